@@ -1,0 +1,1 @@
+//! Benchmarks of tightloop. The criterion microbenchmarks are in `benches/`.

@@ -1,0 +1,89 @@
+//! Loading and validating the TOML files a user writes: one clear error that names the
+//! file and the field, before anything runs.
+
+use std::path::Path;
+
+use serde::de::DeserializeOwned;
+
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("cannot read {path}: {source}")]
+    Io { path: String, source: std::io::Error },
+    #[error("{origin}: {message}")]
+    Parse { origin: String, message: String },
+    #[error("{field}: {message}")]
+    Field { field: String, message: String },
+    #[error("{origin}: {inner}")]
+    InFile { origin: String, inner: Box<ConfigError> },
+    #[error("unknown {kind} `{name}`; known: {known}")]
+    Unknown { kind: &'static str, name: String, known: String },
+}
+
+impl ConfigError {
+    pub fn field(field: impl Into<String>, message: impl Into<String>) -> Self {
+        Self::Field { field: field.into(), message: message.into() }
+    }
+
+    /// Names the file an error came from, once.
+    pub fn in_file(self, origin: &str) -> Self {
+        match self {
+            Self::Field { .. } | Self::Unknown { .. } => {
+                Self::InFile { origin: origin.to_owned(), inner: Box::new(self) }
+            }
+            other => other,
+        }
+    }
+}
+
+/// A configuration type that checks its own invariants after parsing.
+pub trait Validate {
+    fn validate(&self) -> Result<(), ConfigError>;
+}
+
+/// Parses and validates TOML text; `origin` names it in errors (a path or a preset name).
+pub fn from_toml_str<T: DeserializeOwned + Validate>(text: &str, origin: &str) -> Result<T, ConfigError> {
+    let value: T = toml::from_str(text)
+        .map_err(|e| ConfigError::Parse { origin: origin.to_owned(), message: e.to_string().trim_end().to_owned() })?;
+    value.validate().map_err(|e| e.in_file(origin))?;
+    Ok(value)
+}
+
+/// Reads, parses and validates a TOML file.
+pub fn from_toml_file<T: DeserializeOwned + Validate>(path: &Path) -> Result<T, ConfigError> {
+    let origin = path.display().to_string();
+    let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io { path: origin.clone(), source })?;
+    from_toml_str(&text, &origin)
+}
+
+/// Checks that every component is finite and positive.
+pub fn require_positive(field: &str, values: &[f64]) -> Result<(), ConfigError> {
+    for (n, v) in values.iter().enumerate() {
+        if !(v.is_finite() && *v > 0.0) {
+            let name = if values.len() == 1 { field.to_owned() } else { format!("{field}[{n}]") };
+            return Err(ConfigError::field(name, format!("must be positive and finite, got {v}")));
+        }
+    }
+    Ok(())
+}
+
+/// Checks that every component is finite and not negative.
+pub fn require_non_negative(field: &str, values: &[f64]) -> Result<(), ConfigError> {
+    for (n, v) in values.iter().enumerate() {
+        if !(v.is_finite() && *v >= 0.0) {
+            let name = if values.len() == 1 { field.to_owned() } else { format!("{field}[{n}]") };
+            return Err(ConfigError::field(name, format!("must be zero or positive and finite, got {v}")));
+        }
+    }
+    Ok(())
+}
+
+/// Checks that every component is finite.
+pub fn require_finite(field: &str, values: &[f64]) -> Result<(), ConfigError> {
+    for (n, v) in values.iter().enumerate() {
+        if !v.is_finite() {
+            let name = if values.len() == 1 { field.to_owned() } else { format!("{field}[{n}]") };
+            return Err(ConfigError::field(name, format!("must be finite, got {v}")));
+        }
+    }
+    Ok(())
+}

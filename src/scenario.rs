@@ -1,0 +1,348 @@
+//! A scenario file: what to track, against which true robot, with which law, how fast and
+//! for how long (robot-model.md, "The true robot and the three cases"; control-laws.md).
+
+use std::f64::consts::TAU;
+
+use serde::{Deserialize, Serialize};
+
+use crate::config::{require_finite, require_non_negative, require_positive, ConfigError, Validate};
+use crate::robot::{JointTarget, KinematicsError, Robot, Vec2};
+
+/// The scenarios shipped in the repository, by name.
+pub const SHIPPED_SCENARIOS: [(&str, &str); 3] = [
+    ("case1", include_str!("../config/scenarios/case1.toml")),
+    ("case2", include_str!("../config/scenarios/case2.toml")),
+    ("case3", include_str!("../config/scenarios/case3.toml")),
+];
+
+/// The control rates the service supports, Hz.
+pub const RATE_RANGE_HZ: std::ops::RangeInclusive<u32> = 1_000..=10_000;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Hash)]
+#[serde(rename_all = "lowercase")]
+pub enum LawKind {
+    /// The baseline, paper eq. 12.
+    Nftsmc,
+    /// The proposed adaptive law, paper eqs. 14-17.
+    Anftsmc,
+}
+
+impl LawKind {
+    pub const ALL: [LawKind; 2] = [LawKind::Nftsmc, LawKind::Anftsmc];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            LawKind::Nftsmc => "nftsmc",
+            LawKind::Anftsmc => "anftsmc",
+        }
+    }
+}
+
+impl std::fmt::Display for LawKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// How the controller obtains q̇_a and q̈_a.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum ReferenceDerivatives {
+    /// From the exact velocity and acceleration relations of the kinematics.
+    #[default]
+    Exact,
+    /// Backward differences over L control periods (paper Remark 6).
+    BackwardDifference(u32),
+}
+
+/// The end-effector path: E(t) = center + radius (cos ωt, sin ωt).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CirclePath {
+    pub center: [f64; 2],
+    pub radius: f64,
+    /// rad/s
+    pub omega: f64,
+}
+
+impl CirclePath {
+    /// E, Ė, Ë at time t.
+    pub fn point(&self, t: f64) -> (Vec2, Vec2, Vec2) {
+        let (s, c) = (self.omega * t).sin_cos();
+        let r = self.radius;
+        let w = self.omega;
+        (
+            Vec2::new(self.center[0] + r * c, self.center[1] + r * s),
+            Vec2::new(-r * w * s, r * w * c),
+            Vec2::new(-r * w * w * c, -r * w * w * s),
+        )
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Initial {
+    /// Added to q_a(0), rad.
+    #[serde(default)]
+    pub offset: [f64; 2],
+    /// q̇(0), rad/s. The paper starts at rest, hence with a velocity error.
+    #[serde(default)]
+    pub velocity: [f64; 2],
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Wave {
+    Sin,
+    Cos,
+}
+
+/// One joint's disturbance term: wave(frequency t) + bias + velocity_gain q̇_i.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DisturbanceTerm {
+    pub wave: Wave,
+    /// rad/s
+    pub frequency: f64,
+    pub bias: f64,
+    pub velocity_gain: f64,
+}
+
+/// d(t, q̇) = amplitude [term_1, term_2] (paper eqs. 29, 30).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Disturbance {
+    pub amplitude: f64,
+    pub joints: [DisturbanceTerm; 2],
+}
+
+impl Disturbance {
+    pub fn at(&self, t: f64, dq: Vec2) -> Vec2 {
+        Vec2::from_fn(|i, _| {
+            let term = &self.joints[i];
+            let wave = match term.wave {
+                Wave::Sin => (term.frequency * t).sin(),
+                Wave::Cos => (term.frequency * t).cos(),
+            };
+            self.amplitude * (wave + term.bias + term.velocity_gain * dq[i])
+        })
+    }
+}
+
+/// What the true robot has that the nominal model lacks (paper eq. 2, eqs. 27-30).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Uncertainty {
+    /// ΔM = mass_scale M (eq. 27).
+    pub mass_scale: f64,
+    /// ΔC = coriolis_scale C (eq. 27).
+    pub coriolis_scale: f64,
+    /// Coulomb friction per joint, N m (eq. 28).
+    pub coulomb: [f64; 2],
+    /// Viscous friction per joint, N m s/rad (eq. 28).
+    pub viscous: [f64; 2],
+    pub disturbance: Disturbance,
+}
+
+impl Uncertainty {
+    /// The paper's true robot for case 1, 2 or 3 (section 5).
+    pub fn paper_case(case: u8) -> Option<Self> {
+        let disturbance = match case {
+            1 | 2 => Disturbance {
+                amplitude: 0.1,
+                joints: [
+                    DisturbanceTerm { wave: Wave::Sin, frequency: 0.2, bias: 1.0, velocity_gain: 0.8 },
+                    DisturbanceTerm { wave: Wave::Cos, frequency: 0.3, bias: 0.0, velocity_gain: 0.8 },
+                ],
+            },
+            3 => Disturbance {
+                amplitude: 1.0,
+                joints: [
+                    DisturbanceTerm { wave: Wave::Sin, frequency: 2.0, bias: 1.0, velocity_gain: 1.0 },
+                    DisturbanceTerm { wave: Wave::Cos, frequency: 3.0, bias: 0.0, velocity_gain: 1.2 },
+                ],
+            },
+            _ => return None,
+        };
+        Some(Self {
+            mass_scale: 0.25,
+            coriolis_scale: 0.25,
+            coulomb: [0.4976, 0.4570],
+            viscous: [2.9936, 2.7617],
+            disturbance,
+        })
+    }
+
+    /// f(q̇) = diag(coulomb) sign(q̇) + diag(viscous) q̇, with sign(0) = 0 (eq. 28).
+    pub fn friction(&self, dq: Vec2) -> Vec2 {
+        Vec2::from_fn(|i, _| {
+            let sign = if dq[i] > 0.0 {
+                1.0
+            } else if dq[i] < 0.0 {
+                -1.0
+            } else {
+                0.0
+            };
+            self.coulomb[i] * sign + self.viscous[i] * dq[i]
+        })
+    }
+}
+
+impl Validate for Uncertainty {
+    fn validate(&self) -> Result<(), ConfigError> {
+        require_finite("uncertainty.mass_scale", &[self.mass_scale])?;
+        if self.mass_scale <= -1.0 {
+            return Err(ConfigError::field(
+                "uncertainty.mass_scale",
+                format!("must be above -1 so that the true inertia stays positive, got {}", self.mass_scale),
+            ));
+        }
+        require_finite("uncertainty.coriolis_scale", &[self.coriolis_scale])?;
+        require_non_negative("uncertainty.coulomb", &self.coulomb)?;
+        require_non_negative("uncertainty.viscous", &self.viscous)?;
+        require_finite("uncertainty.disturbance.amplitude", &[self.disturbance.amplitude])?;
+        for (n, j) in self.disturbance.joints.iter().enumerate() {
+            require_finite(&format!("uncertainty.disturbance.joints[{n}]"), &[j.frequency, j.bias, j.velocity_gain])?;
+        }
+        Ok(())
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ControllerConfig {
+    pub law: LawKind,
+    /// A gain preset name (`paper`, ...) or a path to a preset file.
+    pub preset: String,
+    #[serde(default)]
+    pub reference_derivatives: ReferenceDerivatives,
+}
+
+/// A scenario file (TOML).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Scenario {
+    pub name: String,
+    /// The paper's case (1, 2 or 3): picks the true robot unless `uncertainty` is given.
+    pub case: u8,
+    pub duration_s: f64,
+    pub rate_hz: u32,
+    /// RK4 steps per control period.
+    pub substeps: u32,
+    /// The performance indices' settling window, s (control-laws.md).
+    pub settle_s: f64,
+    /// A run whose |e| exceeds this on any joint has diverged, rad.
+    pub divergence_limit: f64,
+    pub reference: CirclePath,
+    pub initial: Initial,
+    pub controller: ControllerConfig,
+    pub uncertainty: Option<Uncertainty>,
+}
+
+impl Validate for Scenario {
+    fn validate(&self) -> Result<(), ConfigError> {
+        if Uncertainty::paper_case(self.case).is_none() {
+            return Err(ConfigError::field("case", format!("must be 1, 2 or 3, got {}", self.case)));
+        }
+        require_positive("duration_s", &[self.duration_s])?;
+        if !RATE_RANGE_HZ.contains(&self.rate_hz) {
+            return Err(ConfigError::field(
+                "rate_hz",
+                format!(
+                    "must be between {} and {} Hz, got {}",
+                    RATE_RANGE_HZ.start(),
+                    RATE_RANGE_HZ.end(),
+                    self.rate_hz
+                ),
+            ));
+        }
+        if !(1..=1000).contains(&self.substeps) {
+            return Err(ConfigError::field("substeps", format!("must be between 1 and 1000, got {}", self.substeps)));
+        }
+        require_non_negative("settle_s", &[self.settle_s])?;
+        if self.settle_s >= self.duration_s {
+            return Err(ConfigError::field(
+                "settle_s",
+                format!("{} s leaves nothing of a {} s run", self.settle_s, self.duration_s),
+            ));
+        }
+        require_positive("divergence_limit", &[self.divergence_limit])?;
+        require_finite("reference.center", &self.reference.center)?;
+        require_positive("reference.radius", &[self.reference.radius])?;
+        require_finite("reference.omega", &[self.reference.omega])?;
+        require_finite("initial.offset", &self.initial.offset)?;
+        require_finite("initial.velocity", &self.initial.velocity)?;
+        if let ReferenceDerivatives::BackwardDifference(0) = self.controller.reference_derivatives {
+            return Err(ConfigError::field(
+                "controller.reference_derivatives.backward_difference",
+                "the lag must be at least one period",
+            ));
+        }
+        if let Some(u) = &self.uncertainty {
+            u.validate()?;
+        }
+        Ok(())
+    }
+}
+
+impl Scenario {
+    /// A shipped scenario by name (`case1`, `case2`, `case3`).
+    pub fn shipped(name: &str) -> Result<Self, ConfigError> {
+        let (_, text) = SHIPPED_SCENARIOS.iter().find(|(n, _)| *n == name).ok_or_else(|| ConfigError::Unknown {
+            kind: "scenario",
+            name: name.to_owned(),
+            known: SHIPPED_SCENARIOS.iter().map(|(n, _)| *n).collect::<Vec<_>>().join(", "),
+        })?;
+        crate::config::from_toml_str(text, &format!("config/scenarios/{name}.toml"))
+    }
+
+    pub fn period_s(&self) -> f64 {
+        1.0 / f64::from(self.rate_hz)
+    }
+
+    /// Number of control cycles in the run.
+    pub fn cycles(&self) -> u64 {
+        (self.duration_s * f64::from(self.rate_hz)).round() as u64
+    }
+
+    /// The true robot's uncertainty: the file's, or the paper's for `case`.
+    pub fn uncertainty(&self) -> Uncertainty {
+        self.uncertainty.or_else(|| Uncertainty::paper_case(self.case)).expect("case validated at load")
+    }
+
+    /// The exact joint reference q_a, q̇_a, q̈_a at time t.
+    pub fn joint_target(&self, robot: &Robot, t: f64) -> Result<JointTarget, KinematicsError> {
+        let (e, de, dde) = self.reference.point(t);
+        robot.joint_target(e, de, dde)
+    }
+
+    /// The initial state (q(0), q̇(0)) of the plant.
+    pub fn initial_state(&self, robot: &Robot) -> Result<(Vec2, Vec2), KinematicsError> {
+        let target = self.joint_target(robot, 0.0)?;
+        Ok((target.q + Vec2::from(self.initial.offset), Vec2::from(self.initial.velocity)))
+    }
+
+    /// Checks that the robot's workspace contains the whole reference path, away from
+    /// singular configurations, and that the initial pose closes the loop.
+    pub fn check_workspace(&self, robot: &Robot) -> Result<(), ConfigError> {
+        const SAMPLES: usize = 720;
+        for n in 0..SAMPLES {
+            let angle = TAU * n as f64 / SAMPLES as f64;
+            let t = if self.reference.omega == 0.0 { 0.0 } else { angle / self.reference.omega };
+            if let Err(e) = self.joint_target(robot, t) {
+                return Err(ConfigError::field(
+                    "reference",
+                    format!(
+                        "the circle leaves the workspace of robot `{}` at angle {angle:.3} rad: {e}",
+                        robot.params().name
+                    ),
+                ));
+            }
+        }
+        let (q0, _) = self.initial_state(robot).map_err(|e| ConfigError::field("initial", e.to_string()))?;
+        robot.forward_kinematics(q0).map_err(|e| {
+            ConfigError::field("initial.offset", format!("the initial pose does not close the loop: {e}"))
+        })?;
+        Ok(())
+    }
+}

@@ -1,0 +1,95 @@
+//! Plant and controller in one process, in lockstep: the controller answers state k, the
+//! plant applies that torque over [t_k, t_k+1]. The same library calls the processes make.
+
+use controller::{Controller, Law, Preset};
+use plant::{Simulator, TrueRobot};
+use tightloop::{LawKind, Robot, Scenario, Vec2};
+
+/// Everything recorded of one cycle.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CycleRecord {
+    pub k: u64,
+    pub t: f64,
+    pub q: Vec2,
+    pub dq: Vec2,
+    pub q_a: Vec2,
+    pub dq_a: Vec2,
+    pub tau: Vec2,
+    pub s: Vec2,
+    pub adaptive_bound: Vec2,
+    pub kp_hat: Vec2,
+    pub kd_hat: Vec2,
+    /// The total uncertainty F acting on the plant this cycle (eq. 2).
+    pub uncertainty: Vec2,
+    pub clamped: bool,
+}
+
+impl CycleRecord {
+    pub fn e(&self) -> Vec2 {
+        self.q - self.q_a
+    }
+
+    pub fn de(&self) -> Vec2 {
+        self.dq - self.dq_a
+    }
+}
+
+/// One run's trace, and why it stopped early if it did.
+#[derive(Debug, Clone)]
+pub struct RunRecord {
+    pub law: LawKind,
+    pub scenario: Scenario,
+    pub cycles: Vec<CycleRecord>,
+    /// Set when the run left the workspace, hit a singularity or exceeded the divergence
+    /// limit; the run then stopped at that cycle.
+    pub diverged: Option<String>,
+}
+
+/// Runs a scenario with one law, in lockstep, to the end or to divergence.
+pub fn run(robot: &Robot, scenario: &Scenario, law: LawKind, preset: &Preset) -> anyhow::Result<RunRecord> {
+    let (q0, dq0) = scenario.initial_state(robot)?;
+    let true_robot = TrueRobot { robot: robot.clone(), uncertainty: scenario.uncertainty() };
+    let mut plant = Simulator::new(true_robot, q0, dq0, scenario.period_s(), scenario.substeps);
+    let mut controller = Controller::new(robot.clone(), scenario.clone(), Law::from_preset(law, preset));
+    let total = scenario.cycles();
+    let mut cycles = Vec::with_capacity(total as usize);
+    let mut diverged = None;
+    for k in 0..total {
+        let (q, dq) = plant.state();
+        let step = match controller.step(k, q, dq) {
+            Ok(step) => step,
+            Err(e) => {
+                diverged = Some(format!("cycle {k}: {e}"));
+                break;
+            }
+        };
+        let uncertainty = plant.total_uncertainty(step.tau).unwrap_or(Vec2::repeat(f64::NAN));
+        let record = CycleRecord {
+            k,
+            t: plant.time(),
+            q,
+            dq,
+            q_a: step.target.q,
+            dq_a: step.target.dq,
+            tau: step.tau,
+            s: step.telemetry.s,
+            adaptive_bound: step.telemetry.adaptive_bound,
+            kp_hat: step.telemetry.kp_hat,
+            kd_hat: step.telemetry.kd_hat,
+            uncertainty,
+            clamped: step.clamped,
+        };
+        cycles.push(record);
+        let worst = record.e().amax();
+        if worst > scenario.divergence_limit {
+            diverged =
+                Some(format!("cycle {k}: |e| = {worst:.3} rad exceeds the limit {} rad", scenario.divergence_limit));
+            break;
+        }
+        if let Err(e) = plant.advance(step.tau) {
+            diverged = Some(format!("cycle {k}: {e}"));
+            break;
+        }
+    }
+    Ok(RunRecord { law, scenario: scenario.clone(), cycles, diverged })
+}

@@ -1,0 +1,284 @@
+//! `tightloop study`: the paper's section 5 on the default robot. Three cases times two
+//! laws in lockstep, the Table 2 indices, one CSV trace per run and the figures.
+
+use std::fmt::Write as _;
+use std::fs;
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Mutex;
+
+use anyhow::Context;
+use controller::Preset;
+use serde::Serialize;
+use tightloop::{LawKind, Robot, Scenario};
+
+use crate::indices::Indices;
+use crate::lockstep::{self, RunRecord};
+use crate::plots::{self, Panel, Series};
+
+/// What the command line may override in each shipped case.
+#[derive(Debug, Clone)]
+pub struct StudyOptions {
+    pub preset: String,
+    pub rate_hz: Option<u32>,
+    pub duration_s: Option<f64>,
+    pub plots: bool,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct RunSummary {
+    pub case: u8,
+    pub law: LawKind,
+    #[serde(flatten)]
+    pub indices: Indices,
+    pub diverged: bool,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub diverged_reason: Option<String>,
+    pub trace: String,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Comparison {
+    pub case: u8,
+    /// (ANFTSMC - NFTSMC) / NFTSMC of the whole-run RMSE per joint, percent.
+    pub rmse_change_percent: [f64; 2],
+    pub rmse_settled_change_percent: [f64; 2],
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct StudyReport {
+    pub robot: String,
+    pub preset: String,
+    pub rate_hz: u32,
+    pub duration_s: f64,
+    pub substeps: u32,
+    pub settle_s: f64,
+    pub runs: Vec<RunSummary>,
+    pub comparison: Vec<Comparison>,
+}
+
+/// The three shipped cases with the options applied and checked against the robot.
+pub fn scenarios(robot: &Robot, options: &StudyOptions) -> anyhow::Result<Vec<Scenario>> {
+    let mut out = Vec::new();
+    for case in 1..=3 {
+        let mut scenario = Scenario::shipped(&format!("case{case}"))?;
+        scenario.controller.preset = options.preset.clone();
+        if let Some(rate) = options.rate_hz {
+            scenario.rate_hz = rate;
+        }
+        if let Some(duration) = options.duration_s {
+            scenario.duration_s = duration;
+            scenario.settle_s = scenario.settle_s.min(duration / 2.0);
+        }
+        tightloop::config::Validate::validate(&scenario).context("the options make an invalid scenario")?;
+        scenario.check_workspace(robot)?;
+        out.push(scenario);
+    }
+    Ok(out)
+}
+
+/// Runs every (case, law) pair on up to `available_parallelism` threads.
+pub fn run_all(robot: &Robot, scenarios: &[Scenario], preset: &Preset) -> anyhow::Result<Vec<RunRecord>> {
+    let jobs: Vec<(usize, LawKind)> =
+        (0..scenarios.len()).flat_map(|i| LawKind::ALL.into_iter().map(move |law| (i, law))).collect();
+    let next = AtomicUsize::new(0);
+    let results: Mutex<Vec<Option<anyhow::Result<RunRecord>>>> = Mutex::new((0..jobs.len()).map(|_| None).collect());
+    let workers = std::thread::available_parallelism().map_or(1, |n| n.get()).min(jobs.len());
+    std::thread::scope(|scope| {
+        for _ in 0..workers {
+            scope.spawn(|| loop {
+                let n = next.fetch_add(1, Ordering::Relaxed);
+                let Some(&(i, law)) = jobs.get(n) else { break };
+                let record = lockstep::run(robot, &scenarios[i], law, preset);
+                results.lock().unwrap_or_else(|p| p.into_inner())[n] = Some(record);
+            });
+        }
+    });
+    results
+        .into_inner()
+        .unwrap_or_else(|p| p.into_inner())
+        .into_iter()
+        .map(|r| r.unwrap_or_else(|| Err(anyhow::anyhow!("a study worker stopped without a result"))))
+        .collect()
+}
+
+fn change_percent(baseline: [f64; 2], proposed: [f64; 2]) -> [f64; 2] {
+    [0, 1].map(|j| 100.0 * (proposed[j] - baseline[j]) / baseline[j])
+}
+
+/// Writes one run's trace: time, q, q_a, e, ė, τ, s, m̂0, F per cycle.
+pub fn write_trace(path: &Path, run: &RunRecord) -> anyhow::Result<()> {
+    let file = fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
+    let mut w = BufWriter::new(file);
+    writeln!(
+        w,
+        "k,t,q1,q2,qa1,qa2,e1,e2,de1,de2,tau1,tau2,s1,s2,m0hat1,m0hat2,kphat1,kphat2,kdhat1,kdhat2,F1,F2,clamped"
+    )?;
+    for c in &run.cycles {
+        let (e, de) = (c.e(), c.de());
+        writeln!(
+            w,
+            "{},{},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{}",
+            c.k,
+            c.t,
+            c.q[0],
+            c.q[1],
+            c.q_a[0],
+            c.q_a[1],
+            e[0],
+            e[1],
+            de[0],
+            de[1],
+            c.tau[0],
+            c.tau[1],
+            c.s[0],
+            c.s[1],
+            c.adaptive_bound[0],
+            c.adaptive_bound[1],
+            c.kp_hat[0],
+            c.kp_hat[1],
+            c.kd_hat[0],
+            c.kd_hat[1],
+            c.uncertainty[0],
+            c.uncertainty[1],
+            u8::from(c.clamped)
+        )?;
+    }
+    w.flush()?;
+    Ok(())
+}
+
+fn law_color(law: LawKind) -> plotters::style::RGBColor {
+    match law {
+        LawKind::Nftsmc => plots::RED,
+        LawKind::Anftsmc => plots::BLUE,
+    }
+}
+
+/// Figures like the paper's Figs. 3-14: per case torques, position errors, velocity errors
+/// and the total uncertainty F, both laws overlaid, one panel per joint.
+pub fn write_figures(dir: &Path, case: u8, runs: &[&RunRecord]) -> anyhow::Result<Vec<PathBuf>> {
+    type Pick = fn(&lockstep::CycleRecord) -> nalgebra::Vector2<f64>;
+    let figures: [(&str, &str, &str, Pick); 4] = [
+        ("torque", "control torque", "tau (N m)", |c| c.tau),
+        ("position_error", "position tracking error", "e (rad)", |c| c.e()),
+        ("velocity_error", "velocity tracking error", "de (rad/s)", |c| c.de()),
+        ("uncertainty", "total uncertainty F", "F (N m)", |c| c.uncertainty),
+    ];
+    let mut written = Vec::new();
+    for (file, what, unit, pick) in figures {
+        let panels: Vec<Panel> = (0..2)
+            .map(|j| Panel {
+                y_label: format!("joint {}: {unit}", j + 1),
+                series: runs
+                    .iter()
+                    .map(|r| Series {
+                        label: r.law.name().to_uppercase(),
+                        color: law_color(r.law),
+                        points: r.cycles.iter().map(|c| (c.t, pick(c)[j])).collect(),
+                    })
+                    .collect(),
+            })
+            .collect();
+        let path = dir.join(format!("case{case}_{file}.png"));
+        plots::time_panels(&path, &format!("Case {case}: {what}"), "t (s)", &panels)?;
+        written.push(path);
+    }
+    Ok(written)
+}
+
+/// The Table 2 style text table.
+pub fn table(report: &StudyReport) -> String {
+    let mut out = String::new();
+    let _ = writeln!(
+        out,
+        "preset `{}`, {} Hz, {} s per run, settled after {} s; RMSE in rad",
+        report.preset, report.rate_hz, report.duration_s, report.settle_s
+    );
+    let _ = writeln!(
+        out,
+        "{:<5} {:<5} {:>11} {:>11} {:>8}   {:>11} {:>11} {:>8}   {:>7} {:>7}",
+        "case", "joint", "NFTSMC", "ANFTSMC", "change", "NFTSMC set", "ANFTSMC set", "change", "clampN", "clampA"
+    );
+    for cmp in &report.comparison {
+        let find = |law| report.runs.iter().find(|r| r.case == cmp.case && r.law == law);
+        let (Some(n), Some(a)) = (find(LawKind::Nftsmc), find(LawKind::Anftsmc)) else { continue };
+        for j in 0..2 {
+            let _ = writeln!(
+                out,
+                "{:<5} {:<5} {:>11.3e} {:>11.3e} {:>+7.1}%   {:>11.3e} {:>11.3e} {:>+7.1}%   {:>7} {:>7}",
+                cmp.case,
+                j + 1,
+                n.indices.rmse[j],
+                a.indices.rmse[j],
+                cmp.rmse_change_percent[j],
+                n.indices.rmse_settled[j],
+                a.indices.rmse_settled[j],
+                cmp.rmse_settled_change_percent[j],
+                n.indices.clamped_cycles,
+                a.indices.clamped_cycles,
+            );
+        }
+    }
+    for r in report.runs.iter().filter(|r| r.diverged) {
+        let _ = writeln!(
+            out,
+            "case {} {}: DIVERGED ({})",
+            r.case,
+            r.law,
+            r.diverged_reason.as_deref().unwrap_or("no reason recorded")
+        );
+    }
+    out
+}
+
+/// The whole study: runs, writes DIR/study.json, traces and figures, returns the report.
+pub fn study(robot: &Robot, options: &StudyOptions, out: &Path) -> anyhow::Result<StudyReport> {
+    let preset = Preset::load(&options.preset)?;
+    let scenarios = scenarios(robot, options)?;
+    fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let records = run_all(robot, &scenarios, &preset)?;
+    let mut runs = Vec::new();
+    for r in &records {
+        let trace = format!("case{}_{}.csv", r.scenario.case, r.law);
+        write_trace(&out.join(&trace), r)?;
+        runs.push(RunSummary {
+            case: r.scenario.case,
+            law: r.law,
+            indices: Indices::of(&r.cycles, r.scenario.settle_s, r.scenario.period_s()),
+            diverged: r.diverged.is_some(),
+            diverged_reason: r.diverged.clone(),
+            trace,
+        });
+    }
+    let mut comparison = Vec::new();
+    for s in &scenarios {
+        let find = |law| runs.iter().find(|r| r.case == s.case && r.law == law);
+        if let (Some(n), Some(a)) = (find(LawKind::Nftsmc), find(LawKind::Anftsmc)) {
+            comparison.push(Comparison {
+                case: s.case,
+                rmse_change_percent: change_percent(n.indices.rmse, a.indices.rmse),
+                rmse_settled_change_percent: change_percent(n.indices.rmse_settled, a.indices.rmse_settled),
+            });
+        }
+        if options.plots {
+            let pair: Vec<&RunRecord> = records.iter().filter(|r| r.scenario.case == s.case).collect();
+            write_figures(out, s.case, &pair)?;
+        }
+    }
+    let first = &scenarios[0];
+    let report = StudyReport {
+        robot: robot.params().name.clone(),
+        preset: preset.name.clone(),
+        rate_hz: first.rate_hz,
+        duration_s: first.duration_s,
+        substeps: first.substeps,
+        settle_s: first.settle_s,
+        runs,
+        comparison,
+    };
+    let json = serde_json::to_string_pretty(&report)?;
+    fs::write(out.join("study.json"), json + "\n").with_context(|| format!("writing {}/study.json", out.display()))?;
+    Ok(report)
+}
