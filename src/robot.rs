@@ -17,6 +17,10 @@ pub type Mat2 = Matrix2<f64>;
 /// workspace circle keeps both above 0.3; 1e-6 rad of margin is far from round-off.
 pub const SINGULAR_SINE: f64 = 1e-6;
 
+/// Relative round-off tolerated at the edge of the workspace before a point counts as out
+/// of reach (there it is singular instead).
+const BOUNDARY_ULPS: f64 = 1e-12;
+
 /// The default robot description, shipped in the repository.
 pub const DEFAULT_ROBOT_TOML: &str = include_str!("../config/robots/five-bar.toml");
 
@@ -179,27 +183,53 @@ pub struct Dynamics {
 }
 
 fn u(a: f64) -> Vec2 {
-    Vec2::new(a.cos(), a.sin())
-}
-
-fn u_perp(a: f64) -> Vec2 {
-    Vec2::new(-a.sin(), a.cos())
+    let (s, c) = a.sin_cos();
+    Vec2::new(c, s)
 }
 
 fn perp(v: Vec2) -> Vec2 {
     Vec2::new(-v.y, v.x)
 }
 
-/// The robot: validated parameters and the model's functions.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Robot {
-    params: RobotParams,
+/// Unit vectors of a pose, computed once: u(θi) and u(φi) per chain (u⊥ is their perp).
+/// The passive directions come from (E - Bi) / l2, so the model needs no trigonometry
+/// beyond sin_cos(θ).
+#[derive(Debug, Clone, Copy)]
+struct PoseVectors {
+    crank: [Vec2; 2],
+    distal: [Vec2; 2],
 }
 
-impl Default for Robot {
-    fn default() -> Self {
-        Self { params: RobotParams::default() }
+impl PoseVectors {
+    /// sin(φi - θi), zero when chain i is stretched or folded.
+    fn chain_sine(&self, i: usize) -> f64 {
+        self.crank[i].perp(&self.distal[i])
     }
+
+    fn check(&self) -> Result<(), KinematicsError> {
+        for i in 0..2 {
+            let sine = self.chain_sine(i);
+            if sine.abs() < SINGULAR_SINE {
+                return Err(KinematicsError::ChainSingular { chain: i as u8 + 1, sine });
+            }
+        }
+        // sin(φ1 - φ2)
+        let sine = self.distal[1].perp(&self.distal[0]);
+        if sine.abs() < SINGULAR_SINE {
+            return Err(KinematicsError::PassiveSingular { sine });
+        }
+        Ok(())
+    }
+
+    fn phi(&self) -> Vec2 {
+        Vec2::new(self.distal[0].y.atan2(self.distal[0].x), self.distal[1].y.atan2(self.distal[1].x))
+    }
+}
+
+/// The robot: validated parameters and the model's functions.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Robot {
+    params: RobotParams,
 }
 
 impl Robot {
@@ -226,99 +256,85 @@ impl Robot {
         }
     }
 
-    /// Elbow Bi = Ai + l1 u(θi).
-    pub fn elbow(&self, chain: usize, theta: f64) -> Vec2 {
-        self.base(chain) + self.params.geometry.l1 * u(theta)
-    }
-
-    /// Inverse kinematics E -> (θ, φ) in the configured working modes.
-    pub fn inverse_kinematics(&self, e: Vec2) -> Result<Pose, KinematicsError> {
+    /// IK with the pose's unit vectors.
+    fn inverse_vectors(&self, e: Vec2) -> Result<(Vec2, PoseVectors), KinematicsError> {
         if !(e.x.is_finite() && e.y.is_finite()) {
             return Err(KinematicsError::NotFinite);
         }
         let g = &self.params.geometry;
         let mut theta = Vec2::zeros();
-        let mut phi = Vec2::zeros();
+        let mut v = PoseVectors { crank: [Vec2::zeros(); 2], distal: [Vec2::zeros(); 2] };
         for i in 0..2 {
             let d = e - self.base(i);
             let r = d.norm();
             let cos_arg = (g.l1 * g.l1 + r * r - g.l2 * g.l2) / (2.0 * g.l1 * r);
-            if !(cos_arg.abs() <= 1.0) {
+            // A few ulps past ±1 is the boundary of the workspace, not beyond it: clamp, and
+            // let the singularity check report it.
+            if cos_arg.is_nan() || cos_arg.abs() > 1.0 + BOUNDARY_ULPS {
                 return Err(KinematicsError::Unreachable { chain: i as u8 + 1, x: e.x, y: e.y });
             }
-            theta[i] = d.y.atan2(d.x) + f64::from(g.working_modes[i]) * cos_arg.acos();
-            let from_elbow = e - self.elbow(i, theta[i]);
-            phi[i] = from_elbow.y.atan2(from_elbow.x);
-            let sine = (phi[i] - theta[i]).sin();
-            if sine.abs() < SINGULAR_SINE {
-                return Err(KinematicsError::ChainSingular { chain: i as u8 + 1, sine });
-            }
+            theta[i] = d.y.atan2(d.x) + f64::from(g.working_modes[i]) * cos_arg.clamp(-1.0, 1.0).acos();
+            v.crank[i] = u(theta[i]);
+            v.distal[i] = (d - g.l1 * v.crank[i]) / g.l2;
         }
-        let sine = (phi[0] - phi[1]).sin();
-        if sine.abs() < SINGULAR_SINE {
-            return Err(KinematicsError::PassiveSingular { sine });
-        }
-        Ok(Pose { theta, phi })
+        v.check()?;
+        Ok((theta, v))
     }
 
-    /// Forward kinematics θ -> (E, φ) in the configured assembly mode.
-    pub fn forward_kinematics(&self, theta: Vec2) -> Result<(Vec2, Vec2), KinematicsError> {
+    /// FK with the pose's unit vectors.
+    fn forward_vectors(&self, theta: Vec2) -> Result<(Vec2, PoseVectors), KinematicsError> {
         if !(theta.x.is_finite() && theta.y.is_finite()) {
             return Err(KinematicsError::NotFinite);
         }
         let g = &self.params.geometry;
-        let b1 = self.elbow(0, theta[0]);
-        let b2 = self.elbow(1, theta[1]);
+        let crank = [u(theta[0]), u(theta[1])];
+        let b1 = self.base(0) + g.l1 * crank[0];
+        let b2 = self.base(1) + g.l1 * crank[1];
         let b12 = b2 - b1;
         let h = b12.norm();
         let reach_sq = g.l2 * g.l2 - 0.25 * h * h;
-        if !(reach_sq >= 0.0) || h == 0.0 {
+        if reach_sq.is_nan() || reach_sq < -BOUNDARY_ULPS * g.l2 * g.l2 || h == 0.0 {
             return Err(KinematicsError::LoopOpen { distance: h });
         }
         let n = perp(b12) / h;
-        let e = 0.5 * (b1 + b2) + f64::from(g.assembly_mode) * reach_sq.sqrt() * n;
-        let d1 = e - b1;
-        let d2 = e - b2;
-        let phi = Vec2::new(d1.y.atan2(d1.x), d2.y.atan2(d2.x));
-        let sine = (phi[0] - phi[1]).sin();
-        if sine.abs() < SINGULAR_SINE {
-            return Err(KinematicsError::PassiveSingular { sine });
-        }
-        for i in 0..2 {
-            let sine = (phi[i] - theta[i]).sin();
-            if sine.abs() < SINGULAR_SINE {
-                return Err(KinematicsError::ChainSingular { chain: i as u8 + 1, sine });
-            }
-        }
-        Ok((e, phi))
+        let e = 0.5 * (b1 + b2) + f64::from(g.assembly_mode) * reach_sq.max(0.0).sqrt() * n;
+        let v = PoseVectors { crank, distal: [(e - b1) / g.l2, (e - b2) / g.l2] };
+        v.check()?;
+        Ok((e, v))
+    }
+
+    /// Inverse kinematics E -> (θ, φ) in the configured working modes.
+    pub fn inverse_kinematics(&self, e: Vec2) -> Result<Pose, KinematicsError> {
+        let (theta, v) = self.inverse_vectors(e)?;
+        Ok(Pose { theta, phi: v.phi() })
+    }
+
+    /// Forward kinematics θ -> (E, φ) in the configured assembly mode.
+    pub fn forward_kinematics(&self, theta: Vec2) -> Result<(Vec2, Vec2), KinematicsError> {
+        let (e, v) = self.forward_vectors(theta)?;
+        Ok((e, v.phi()))
     }
 
     /// Per chain, solves [l1 u⊥(θi)  l2 u⊥(φi)] [a; b] = rhs (robot-model.md, velocities
-    /// and accelerations). Returns (crank component, distal component).
-    fn solve_chain(&self, chain: usize, theta: f64, phi: f64, rhs: Vec2) -> Result<(f64, f64), KinematicsError> {
+    /// and accelerations) by Cramer's rule; det = l1 l2 sin(φi - θi), checked non-zero by
+    /// the kinematics. Returns (crank component, distal component).
+    fn solve_chain(&self, v: &PoseVectors, i: usize, rhs: Vec2) -> (f64, f64) {
         let g = &self.params.geometry;
-        let sine = (phi - theta).sin();
-        if sine.abs() < SINGULAR_SINE {
-            return Err(KinematicsError::ChainSingular { chain: chain as u8 + 1, sine });
-        }
-        let a = Mat2::from_columns(&[g.l1 * u_perp(theta), g.l2 * u_perp(phi)]);
-        let det = a.determinant();
-        let crank = (rhs.x * a[(1, 1)] - rhs.y * a[(0, 1)]) / det;
-        let distal = (a[(0, 0)] * rhs.y - a[(1, 0)] * rhs.x) / det;
-        Ok((crank, distal))
+        let (a, b) = (g.l1 * perp(v.crank[i]), g.l2 * perp(v.distal[i]));
+        let det = a.perp(&b);
+        (rhs.perp(&b) / det, a.perp(&rhs) / det)
     }
 
     /// The joint-space reference from a Cartesian point E with its exact first and second
     /// time derivatives: IK, then the velocity and acceleration relations per chain.
     pub fn joint_target(&self, e: Vec2, de: Vec2, dde: Vec2) -> Result<JointTarget, KinematicsError> {
-        let pose = self.inverse_kinematics(e)?;
+        let (theta, v) = self.inverse_vectors(e)?;
         let g = &self.params.geometry;
-        let mut target = JointTarget { q: pose.theta, ..JointTarget::default() };
+        let mut target = JointTarget { q: theta, ..JointTarget::default() };
         for i in 0..2 {
-            let (th, ph) = (pose.theta[i], pose.phi[i]);
-            let (dth, dph) = self.solve_chain(i, th, ph, de)?;
-            let rhs = dde + g.l1 * u(th) * dth * dth + g.l2 * u(ph) * dph * dph;
-            let (ddth, _) = self.solve_chain(i, th, ph, rhs)?;
+            let (dth, dph) = self.solve_chain(&v, i, de);
+            let rhs = dde + g.l1 * v.crank[i] * dth * dth + g.l2 * v.distal[i] * dph * dph;
+            let (ddth, _) = self.solve_chain(&v, i, rhs);
             target.dq[i] = dth;
             target.ddq[i] = ddth;
         }
@@ -326,21 +342,19 @@ impl Robot {
     }
 
     /// The loop-closure map φ̇ = S θ̇ and its drift term w (φ̈ = S θ̈ + w) at a pose.
-    fn closure(&self, theta: Vec2, phi: Vec2, dtheta: Vec2) -> Result<(Mat2, Vec2, Vec2), KinematicsError> {
+    fn closure(&self, v: &PoseVectors, dtheta: Vec2) -> (Mat2, Vec2, Vec2) {
         let g = &self.params.geometry;
-        let pp = Mat2::from_columns(&[g.l2 * u_perp(phi[0]), -g.l2 * u_perp(phi[1])]);
-        let pa = Mat2::from_columns(&[-g.l1 * u_perp(theta[0]), g.l1 * u_perp(theta[1])]);
-        let sine = (phi[0] - phi[1]).sin();
-        let pp_inv = match pp.try_inverse() {
-            Some(inv) if sine.abs() >= SINGULAR_SINE => inv,
-            _ => return Err(KinematicsError::PassiveSingular { sine }),
-        };
+        let pp = Mat2::from_columns(&[g.l2 * perp(v.distal[0]), -g.l2 * perp(v.distal[1])]);
+        let pa = Mat2::from_columns(&[-g.l1 * perp(v.crank[0]), g.l1 * perp(v.crank[1])]);
+        // det Pp = l2² sin(φ1 - φ2), checked non-zero by the kinematics.
+        let det = pp.determinant();
+        let pp_inv = Mat2::new(pp[(1, 1)], -pp[(0, 1)], -pp[(1, 0)], pp[(0, 0)]) / det;
         let s = pp_inv * pa;
         let dphi = s * dtheta;
-        let chain_term = |i: usize| -g.l1 * u(theta[i]) * dtheta[i].powi(2) - g.l2 * u(phi[i]) * dphi[i].powi(2);
+        let chain_term = |i: usize| -g.l1 * v.crank[i] * dtheta[i].powi(2) - g.l2 * v.distal[i] * dphi[i].powi(2);
         let gamma = chain_term(0) - chain_term(1);
         let w = -(pp_inv * gamma);
-        Ok((s, dphi, w))
+        (s, dphi, w)
     }
 
     /// The nominal dynamics at (θ, θ̇), reduced to the active joints through W = [I; S].
@@ -353,8 +367,8 @@ impl Robot {
         if !(dtheta.x.is_finite() && dtheta.y.is_finite()) {
             return Err(KinematicsError::NotFinite);
         }
-        let (_, phi) = self.forward_kinematics(theta)?;
-        let (s, dphi, w) = self.closure(theta, phi, dtheta)?;
+        let (_, v) = self.forward_vectors(theta)?;
+        let (s, dphi, w) = self.closure(&v, dtheta);
         let i = &self.params.inertia;
         let l1 = self.params.geometry.l1;
         let h = i.m2 * l1 * i.lg2;
@@ -368,21 +382,25 @@ impl Robot {
         let mut ga = Vec2::zeros();
         let mut gp = Vec2::zeros();
         for c in 0..2 {
-            let (sn, cs) = (theta[c] - phi[c]).sin_cos();
+            // cos(θ - φ) and sin(θ - φ) from the unit vectors.
+            let cs = v.crank[c].dot(&v.distal[c]);
+            let sn = -v.chain_sine(c);
             mc[(c, c)] = h * cs;
             va[c] = h * sn * dphi[c] * dphi[c];
             vp[c] = -h * sn * dtheta[c] * dtheta[c];
-            ga[c] = (i.m1 * i.lg1 + i.m2 * l1) * gravity * theta[c].cos();
-            gp[c] = i.m2 * i.lg2 * gravity * phi[c].cos();
+            ga[c] = (i.m1 * i.lg1 + i.m2 * l1) * gravity * v.crank[c].x;
+            gp[c] = i.m2 * i.lg2 * gravity * v.distal[c].x;
         }
         let ma = Mat2::from_diagonal_element(m_crank);
         let mp = Mat2::from_diagonal_element(m_distal);
         let st = s.transpose();
         let mc_s = mc * s;
         let m = ma + mc_s + mc_s.transpose() + st * mp * s;
+        // Sᵀ Mp S is symmetric in exact arithmetic; make it so in floating point too.
+        let m = 0.5 * (m + m.transpose());
         let c_dq = mc * w + va + st * (mp * w + vp);
         let g = ga + st * gp;
-        Ok(Dynamics { m, c_dq, g, phi, dphi })
+        Ok(Dynamics { m, c_dq, g, phi: v.phi(), dphi })
     }
 
     /// Kinetic energy ½ θ̇ᵀ M θ̇ plus potential energy at (θ, θ̇), J.
@@ -398,5 +416,121 @@ impl Robot {
             })
             .sum();
         Ok(kinetic + potential)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::Scenario;
+
+    /// Points of the default workspace circle, and their joint targets.
+    fn default_path(samples: usize) -> Vec<(Vec2, JointTarget)> {
+        let robot = Robot::default();
+        let scenario = Scenario::shipped("case2").unwrap();
+        (0..samples)
+            .map(|n| {
+                let t = n as f64 / samples as f64 * std::f64::consts::TAU / scenario.reference.omega;
+                let (e, _, _) = scenario.reference.point(t);
+                (e, scenario.joint_target(&robot, t).unwrap())
+            })
+            .collect()
+    }
+
+    #[test]
+    fn forward_of_inverse_kinematics_is_identity_on_the_path() {
+        let robot = Robot::default();
+        for (e, target) in default_path(360) {
+            let (back, _) = robot.forward_kinematics(target.q).unwrap();
+            assert!((back - e).norm() < 1e-14, "FK(IK({e:?})) = {back:?}");
+        }
+    }
+
+    #[test]
+    fn loop_closes_at_round_off() {
+        let robot = Robot::default();
+        let g = robot.params().geometry;
+        for (_, target) in default_path(360) {
+            let (_, phi) = robot.forward_kinematics(target.q).unwrap();
+            let end = |i: usize| robot.base(i) + g.l1 * u(target.q[i]) + g.l2 * u(phi[i]);
+            assert!((end(0) - end(1)).norm() < 1e-15, "|E1 - E2| = {:e}", (end(0) - end(1)).norm());
+        }
+    }
+
+    #[test]
+    fn inertia_is_symmetric_positive_definite_on_the_path() {
+        let robot = Robot::default();
+        for (_, target) in default_path(360) {
+            let d = robot.dynamics(target.q, target.dq).unwrap();
+            assert!((d.m - d.m.transpose()).amax() < 1e-15);
+            let eig = d.m.symmetric_eigenvalues();
+            assert!(eig.min() > 0.0, "eigenvalues {eig:?}");
+            assert!(d.m.cholesky().is_some());
+        }
+    }
+
+    #[test]
+    fn joint_velocity_matches_finite_difference_of_the_inverse_kinematics() {
+        let robot = Robot::default();
+        let scenario = Scenario::shipped("case1").unwrap();
+        let h = 1e-6;
+        for n in 0..20 {
+            let t = 0.05 * n as f64;
+            let target = scenario.joint_target(&robot, t).unwrap();
+            let ahead = scenario.joint_target(&robot, t + h).unwrap();
+            let behind = scenario.joint_target(&robot, t - h).unwrap();
+            let dq = (ahead.q - behind.q) / (2.0 * h);
+            let ddq = (ahead.dq - behind.dq) / (2.0 * h);
+            assert!((dq - target.dq).amax() < 1e-6, "dq {dq:?} vs {:?}", target.dq);
+            assert!((ddq - target.ddq).amax() < 1e-4, "ddq {ddq:?} vs {:?}", target.ddq);
+        }
+    }
+
+    #[test]
+    fn stretched_chain_is_a_typed_error() {
+        let robot = Robot::default();
+        let g = robot.params().geometry;
+        // Chain 1 fully stretched, towards a point that chain 2 still reaches.
+        let e = robot.base(0) + (g.l1 + g.l2) * u(2.0);
+        let err = robot.inverse_kinematics(e);
+        assert!(matches!(err, Err(KinematicsError::ChainSingular { chain: 1, .. })), "{err:?}");
+        // Beyond the reach: unreachable, not NaN.
+        let far = robot.base(0) + Vec2::new(0.0, 1.1 * (g.l1 + g.l2));
+        assert!(matches!(robot.inverse_kinematics(far), Err(KinematicsError::Unreachable { chain: 1, .. })));
+    }
+
+    #[test]
+    fn aligned_distal_links_are_a_typed_error() {
+        let robot = Robot::default();
+        let g = robot.params().geometry;
+        // Elbows exactly 2 l2 apart, symmetric about the y axis: the distal links align.
+        let theta1 = ((g.l2 - g.l0) / g.l1).acos();
+        let theta = Vec2::new(theta1, std::f64::consts::PI - theta1);
+        let err = robot.forward_kinematics(theta).unwrap_err();
+        assert!(matches!(err, KinematicsError::PassiveSingular { .. }), "{err}");
+        assert!(robot.dynamics(theta, Vec2::zeros()).is_err());
+        // Elbows farther apart than the distal links reach: the loop cannot close.
+        let open = Vec2::new(0.0, std::f64::consts::PI);
+        assert!(matches!(robot.forward_kinematics(open), Err(KinematicsError::LoopOpen { .. })));
+    }
+
+    #[test]
+    fn non_finite_state_is_an_error_not_nan() {
+        let robot = Robot::default();
+        assert_eq!(robot.forward_kinematics(Vec2::new(f64::NAN, 1.0)), Err(KinematicsError::NotFinite));
+        assert!(robot.dynamics(Vec2::new(3.6, 2.3), Vec2::new(f64::INFINITY, 0.0)).is_err());
+    }
+
+    #[test]
+    fn invalid_robot_file_names_the_field() {
+        let text = DEFAULT_ROBOT_TOML.replace("l1 = 0.12", "l1 = -0.12");
+        let err = crate::config::from_toml_str::<RobotParams>(&text, "bad.toml").unwrap_err().to_string();
+        assert!(err.contains("bad.toml") && err.contains("geometry.l1"), "{err}");
+        let text = DEFAULT_ROBOT_TOML.replace("jr = 0.3", "jr = 0.3\nmass = 1.0");
+        let err = crate::config::from_toml_str::<RobotParams>(&text, "bad.toml").unwrap_err().to_string();
+        assert!(err.contains("mass"), "{err}");
+        let text = DEFAULT_ROBOT_TOML.replace("m2 = 0.1\n", "");
+        let err = crate::config::from_toml_str::<RobotParams>(&text, "bad.toml").unwrap_err().to_string();
+        assert!(err.contains("m2"), "{err}");
     }
 }

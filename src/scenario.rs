@@ -346,3 +346,62 @@ impl Scenario {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::from_toml_str;
+
+    #[test]
+    fn shipped_scenarios_load_and_fit_the_default_robot() {
+        let robot = Robot::default();
+        for (name, _) in SHIPPED_SCENARIOS {
+            let s = Scenario::shipped(name).unwrap();
+            s.check_workspace(&robot).unwrap();
+            assert_eq!(s.uncertainty(), Uncertainty::paper_case(s.case).unwrap(), "{name} writes out the paper's case");
+        }
+    }
+
+    #[test]
+    fn bad_scenario_fields_are_named() {
+        let text = SHIPPED_SCENARIOS[0].1;
+        for (from, to, field) in [
+            ("rate_hz = 1000", "rate_hz = 20000", "rate_hz"),
+            ("case = 1", "case = 4", "case"),
+            ("radius = 0.02", "radius = -0.02", "reference.radius"),
+            ("law = \"anftsmc\"", "law = \"pid\"", "law"),
+            ("coulomb = [0.4976, 0.4570]", "coulomb = [-0.4976, 0.4570]", "uncertainty.coulomb[0]"),
+        ] {
+            let err = from_toml_str::<Scenario>(&text.replace(from, to), "s.toml").unwrap_err().to_string();
+            assert!(err.contains(field) && err.contains("s.toml"), "{from} -> {to}: {err}");
+        }
+    }
+
+    #[test]
+    fn a_path_outside_the_workspace_is_refused() {
+        let mut s = Scenario::shipped("case1").unwrap();
+        s.reference.center = [0.0, 0.5];
+        let err = s.check_workspace(&Robot::default()).unwrap_err().to_string();
+        assert!(err.contains("reference") && err.contains("workspace"), "{err}");
+    }
+
+    #[test]
+    fn friction_sign_of_zero_is_zero() {
+        let u = Uncertainty::paper_case(1).unwrap();
+        assert_eq!(u.friction(Vec2::zeros()), Vec2::zeros());
+        let f = u.friction(Vec2::new(1.0, -2.0));
+        assert_eq!(f, Vec2::new(0.4976 + 2.9936, -0.4570 - 2.0 * 2.7617));
+    }
+
+    #[test]
+    fn disturbance_matches_eqs_29_and_30() {
+        let dq = Vec2::new(0.5, -1.0);
+        let t = 1.3;
+        let d1 = Uncertainty::paper_case(1).unwrap().disturbance.at(t, dq);
+        let expected1 = 0.1 * Vec2::new((0.2 * t).sin() + 1.0 + 0.8 * 0.5, (0.3 * t).cos() + -0.8 * 1.0);
+        assert!((d1 - expected1).amax() < 1e-15);
+        let d3 = Uncertainty::paper_case(3).unwrap().disturbance.at(t, dq);
+        let expected3 = Vec2::new((2.0 * t).sin() + 1.0 + 0.5, (3.0 * t).cos() + -1.2 * 1.0);
+        assert!((d3 - expected3).amax() < 1e-15);
+    }
+}

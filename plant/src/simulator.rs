@@ -108,3 +108,121 @@ impl Simulator {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tightloop::scenario::{Disturbance, DisturbanceTerm, Wave};
+    use tightloop::Scenario;
+
+    fn no_uncertainty() -> Uncertainty {
+        let term = DisturbanceTerm { wave: Wave::Sin, frequency: 0.0, bias: 0.0, velocity_gain: 0.0 };
+        Uncertainty {
+            mass_scale: 0.0,
+            coriolis_scale: 0.0,
+            coulomb: [0.0; 2],
+            viscous: [0.0; 2],
+            disturbance: Disturbance { amplitude: 0.0, joints: [term; 2] },
+        }
+    }
+
+    /// With τ = 0 and F = 0 the energy is conserved: this checks M, C q̇ and G against each
+    /// other, since a wrong Coriolis term or gravity would pump energy in or out.
+    #[test]
+    fn energy_is_conserved_without_input_and_friction() {
+        let robot = Robot::default();
+        let scenario = Scenario::shipped("case1").unwrap();
+        let (q0, _) = scenario.initial_state(&robot).unwrap();
+        let dq0 = Vec2::new(0.8, -0.6);
+        let true_robot = TrueRobot { robot: robot.clone(), uncertainty: no_uncertainty() };
+        let mut sim = Simulator::new(true_robot, q0, dq0, 1e-3, 10);
+        let e0 = robot.energy(q0, dq0).unwrap();
+        let mut worst: f64 = 0.0;
+        let mut moved: f64 = 0.0;
+        for _ in 0..1000 {
+            sim.advance(Vec2::zeros()).unwrap();
+            let (q, dq) = sim.state();
+            moved = moved.max((q - q0).amax());
+            worst = worst.max(((robot.energy(q, dq).unwrap() - e0) / e0).abs());
+        }
+        assert!(moved > 0.1, "the robot must actually move in the test ({moved} rad)");
+        assert!(worst < 1e-6, "relative energy drift {worst:e}");
+    }
+
+    #[test]
+    fn a_wrong_coriolis_term_would_break_energy_conservation() {
+        // The same check with ΔC = C, i.e. twice the Coriolis torques, must fail: the test
+        // above can tell a wrong C q̇.
+        let robot = Robot::default();
+        let scenario = Scenario::shipped("case1").unwrap();
+        let (q0, _) = scenario.initial_state(&robot).unwrap();
+        let dq0 = Vec2::new(0.8, -0.6);
+        let mut uncertainty = no_uncertainty();
+        uncertainty.coriolis_scale = 1.0;
+        let mut sim = Simulator::new(TrueRobot { robot: robot.clone(), uncertainty }, q0, dq0, 1e-3, 10);
+        let e0 = robot.energy(q0, dq0).unwrap();
+        let mut worst: f64 = 0.0;
+        for _ in 0..1000 {
+            sim.advance(Vec2::zeros()).unwrap();
+            let (q, dq) = sim.state();
+            worst = worst.max(((robot.energy(q, dq).unwrap() - e0) / e0).abs());
+        }
+        assert!(worst > 1e-4, "drift {worst:e}");
+    }
+
+    #[test]
+    fn same_inputs_give_bit_identical_states() {
+        let robot = Robot::default();
+        let scenario = Scenario::shipped("case3").unwrap();
+        let (q0, dq0) = scenario.initial_state(&robot).unwrap();
+        let make = || {
+            Simulator::new(TrueRobot { robot: robot.clone(), uncertainty: scenario.uncertainty() }, q0, dq0, 1e-3, 10)
+        };
+        let (mut a, mut b) = (make(), make());
+        for k in 0..500 {
+            let tau = Vec2::new((k as f64 * 0.01).sin(), 0.3);
+            a.advance(tau).unwrap();
+            b.advance(tau).unwrap();
+        }
+        assert_eq!(a.state(), b.state());
+        assert_eq!(a.time(), 0.5);
+    }
+
+    #[test]
+    fn zero_order_hold_integrates_a_constant_torque() {
+        // More substeps converge to the same state: the torque is held, not interpolated.
+        let robot = Robot::default();
+        let scenario = Scenario::shipped("case1").unwrap();
+        let (q0, dq0) = scenario.initial_state(&robot).unwrap();
+        let run = |substeps| {
+            let mut sim = Simulator::new(
+                TrueRobot { robot: robot.clone(), uncertainty: scenario.uncertainty() },
+                q0,
+                dq0,
+                1e-3,
+                substeps,
+            );
+            for _ in 0..100 {
+                sim.advance(Vec2::new(1.0, -1.0)).unwrap();
+            }
+            sim.state().0
+        };
+        let (coarse, fine) = (run(10), run(40));
+        // Coulomb friction switches as q̇ crosses zero, which caps RK4's order: 1e-5 rad.
+        assert!((coarse - fine).amax() < 1e-5, "{coarse:?} vs {fine:?}");
+        assert!((fine - q0).amax() > 1e-3, "the torque moved the robot");
+    }
+
+    #[test]
+    fn a_failed_step_leaves_the_state_unchanged() {
+        let robot = Robot::default();
+        let scenario = Scenario::shipped("case1").unwrap();
+        let (q0, dq0) = scenario.initial_state(&robot).unwrap();
+        let mut sim = Simulator::new(TrueRobot { robot, uncertainty: scenario.uncertainty() }, q0, dq0, 1e-3, 10);
+        // A torque that throws the cranks apart within one period.
+        let result = sim.advance(Vec2::new(1e9, -1e9));
+        assert!(result.is_err());
+        assert_eq!(sim.state(), (q0, dq0));
+        assert_eq!(sim.cycle(), 0);
+    }
+}
