@@ -2,6 +2,8 @@
 //! that plant, controller and supervisor speak.
 
 pub mod config;
+pub mod contract;
+pub mod realtime;
 pub mod robot;
 pub mod scenario;
 

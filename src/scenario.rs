@@ -9,7 +9,8 @@ use crate::config::{require_finite, require_non_negative, require_positive, Conf
 use crate::robot::{JointTarget, KinematicsError, Robot, Vec2};
 
 /// The scenarios shipped in the repository, by name.
-pub const SHIPPED_SCENARIOS: [(&str, &str); 3] = [
+pub const SHIPPED_SCENARIOS: [(&str, &str); 4] = [
+    ("default", include_str!("../config/scenarios/default.toml")),
     ("case1", include_str!("../config/scenarios/case1.toml")),
     ("case2", include_str!("../config/scenarios/case2.toml")),
     ("case3", include_str!("../config/scenarios/case3.toml")),
@@ -237,6 +238,48 @@ pub struct Scenario {
     pub initial: Initial,
     pub controller: ControllerConfig,
     pub uncertainty: Option<Uncertainty>,
+    /// The deadline budget a supervised run must meet.
+    #[serde(default)]
+    pub deadline: DeadlineBudget,
+    /// Disturbance cases injected during a run, in time order.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub schedule: Vec<CaseSwitch>,
+}
+
+/// What a supervised run must meet to pass (architecture.md, "What the supervisor measures").
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DeadlineBudget {
+    /// Largest fraction of cycles whose torque may miss its deadline.
+    pub max_miss_ratio: f64,
+    /// Largest run of consecutive misses.
+    pub max_misses_in_a_row: u32,
+    /// The plant trips after this many consecutive misses.
+    pub trip_after_misses: u32,
+    /// The latency percentile that is bounded, e.g. 99.0.
+    pub latency_percentile: f64,
+    /// Its bound as a fraction of the control period.
+    pub latency_bound_fraction: f64,
+}
+
+impl Default for DeadlineBudget {
+    fn default() -> Self {
+        Self {
+            max_miss_ratio: 1e-3,
+            max_misses_in_a_row: 3,
+            trip_after_misses: 20,
+            latency_percentile: 99.0,
+            latency_bound_fraction: 0.5,
+        }
+    }
+}
+
+/// From `at_s` on, the true robot has the uncertainty of `case`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CaseSwitch {
+    pub at_s: f64,
+    pub case: u8,
 }
 
 impl Validate for Scenario {
@@ -281,6 +324,39 @@ impl Validate for Scenario {
         if let Some(u) = &self.uncertainty {
             u.validate()?;
         }
+        let d = &self.deadline;
+        if !(0.0..=1.0).contains(&d.max_miss_ratio) {
+            return Err(ConfigError::field(
+                "deadline.max_miss_ratio",
+                format!("must lie in [0, 1], got {}", d.max_miss_ratio),
+            ));
+        }
+        if d.trip_after_misses == 0 {
+            return Err(ConfigError::field("deadline.trip_after_misses", "must be at least 1"));
+        }
+        if !(d.latency_percentile > 0.0 && d.latency_percentile <= 100.0) {
+            return Err(ConfigError::field(
+                "deadline.latency_percentile",
+                format!("must lie in (0, 100], got {}", d.latency_percentile),
+            ));
+        }
+        require_positive("deadline.latency_bound_fraction", &[d.latency_bound_fraction])?;
+        let mut last = 0.0;
+        for (n, switch) in self.schedule.iter().enumerate() {
+            if !(switch.at_s.is_finite() && switch.at_s >= last) {
+                return Err(ConfigError::field(
+                    format!("schedule[{n}].at_s"),
+                    "times must be finite, non-negative and in order",
+                ));
+            }
+            if Uncertainty::paper_case(switch.case).is_none() {
+                return Err(ConfigError::field(
+                    format!("schedule[{n}].case"),
+                    format!("must be 1, 2 or 3, got {}", switch.case),
+                ));
+            }
+            last = switch.at_s;
+        }
         Ok(())
     }
 }
@@ -308,6 +384,21 @@ impl Scenario {
     /// The true robot's uncertainty: the file's, or the paper's for `case`.
     pub fn uncertainty(&self) -> Uncertainty {
         self.uncertainty.or_else(|| Uncertainty::paper_case(self.case)).expect("case validated at load")
+    }
+
+    /// The true robot's uncertainty for a case: the file's own for `self.case`, else the
+    /// paper's.
+    pub fn uncertainty_for(&self, case: u8) -> Option<Uncertainty> {
+        if case == self.case {
+            Some(self.uncertainty())
+        } else {
+            Uncertainty::paper_case(case)
+        }
+    }
+
+    /// The case switches as (first cycle, case).
+    pub fn switch_cycles(&self) -> impl Iterator<Item = (u64, u8)> + '_ {
+        self.schedule.iter().map(|s| ((s.at_s * f64::from(self.rate_hz)).round() as u64, s.case))
     }
 
     /// The exact joint reference q_a, q̇_a, q̈_a at time t.

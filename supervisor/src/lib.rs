@@ -4,6 +4,7 @@
 pub mod indices;
 pub mod lockstep;
 pub mod plots;
+pub mod run;
 pub mod study;
 
 use std::path::Path;

@@ -4,6 +4,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Instant;
 
+use anyhow::Context;
 use clap::{Parser, Subcommand};
 use serde_json::json;
 use supervisor::study::{self, StudyOptions};
@@ -38,6 +39,56 @@ enum Command {
         /// Skip the PNG figures.
         #[arg(long)]
         no_plots: bool,
+    },
+    /// A supervised run: plant and controller as separate processes over iceoryx2.
+    Run {
+        /// Scenario file, or a shipped name (default, case1, case2, case3).
+        #[arg(long, default_value = "default")]
+        scenario: String,
+        /// Run one case throughout (drops the scenario's schedule).
+        #[arg(long)]
+        case: Option<u8>,
+        /// Control rate, Hz (1000 to 10000).
+        #[arg(long)]
+        rate: Option<u32>,
+        /// Seconds.
+        #[arg(long)]
+        duration: Option<f64>,
+        /// Law: nftsmc or anftsmc.
+        #[arg(long)]
+        law: Option<String>,
+        /// Gain preset name or file.
+        #[arg(long)]
+        preset: Option<String>,
+        /// How the controller waits for a state sample (and lockstep for a torque).
+        #[arg(long, value_parser = ["spin", "event"], default_value = "event")]
+        wait: String,
+        /// How the plant paces its cycles.
+        #[arg(long, value_parser = ["sleep", "hybrid", "spin"], default_value = "hybrid")]
+        pacing: String,
+        /// Simulation only: the plant steps when each torque arrives, with no wall clock.
+        #[arg(long)]
+        lockstep: bool,
+        /// `sim` launches the simulated plant; `external` attaches to a plant started elsewhere
+        /// (a hardware driver) under the same prefix.
+        #[arg(long, value_parser = ["sim", "external"], default_value = "sim")]
+        plant: String,
+        /// Service prefix of this robot instance.
+        #[arg(long, default_value = "tightloop")]
+        prefix: String,
+        /// Ask for SCHED_FIFO at this priority for plant and controller (off by default: on
+        /// two cores, spinning FIFO tasks starve everything else).
+        #[arg(long)]
+        fifo_priority: Option<i32>,
+        /// Robot description file; default: the shipped five-bar.
+        #[arg(long)]
+        robot: Option<PathBuf>,
+        /// Output folder.
+        #[arg(long, default_value = "out/run")]
+        out: PathBuf,
+        /// No progress bar.
+        #[arg(long)]
+        quiet: bool,
     },
     /// Prints the nominal model at one state as JSON: M, C q̇, G, the end effector, φ.
     Model {
@@ -96,6 +147,77 @@ fn run_study(options: StudyOptions, robot: Option<PathBuf>, out: PathBuf) -> any
     Ok(())
 }
 
+struct Overrides {
+    case: Option<u8>,
+    rate: Option<u32>,
+    duration: Option<f64>,
+    law: Option<String>,
+    preset: Option<String>,
+}
+
+#[allow(clippy::too_many_arguments)]
+fn run_supervised(
+    scenario: &str,
+    o: Overrides,
+    robot_file: Option<PathBuf>,
+    wait: String,
+    pacing: String,
+    lockstep: bool,
+    plant: &str,
+    prefix: String,
+    fifo_priority: Option<i32>,
+    out: PathBuf,
+    quiet: bool,
+) -> anyhow::Result<bool> {
+    use tightloop::config::Validate;
+    let mut s = if scenario.ends_with(".toml") {
+        tightloop::config::from_toml_file::<tightloop::Scenario>(std::path::Path::new(scenario))?
+    } else {
+        tightloop::Scenario::shipped(scenario)?
+    };
+    if let Some(case) = o.case {
+        s.case = case;
+        s.uncertainty = None;
+        s.schedule.clear();
+    }
+    if let Some(rate) = o.rate {
+        s.rate_hz = rate;
+    }
+    if let Some(d) = o.duration {
+        s.duration_s = d;
+        s.settle_s = s.settle_s.min(d / 2.0);
+    }
+    if let Some(law) = o.law {
+        s.controller.law = match law.as_str() {
+            "nftsmc" => tightloop::LawKind::Nftsmc,
+            "anftsmc" => tightloop::LawKind::Anftsmc,
+            other => anyhow::bail!("--law: unknown law `{other}`; known: nftsmc, anftsmc"),
+        };
+    }
+    if let Some(p) = o.preset {
+        s.controller.preset = p;
+    }
+    s.validate().map_err(|e| anyhow::anyhow!("{e}")).context("the scenario with the command-line flags")?;
+    let robot = supervisor::load_robot(robot_file.as_deref())?;
+    let options = supervisor::run::RunOptions {
+        scenario: s,
+        robot_file,
+        robot,
+        wait,
+        pacing,
+        lockstep,
+        plant: if plant == "external" { supervisor::run::PlantKind::External } else { supervisor::run::PlantKind::Sim },
+        prefix,
+        out: out.clone(),
+        fifo_priority,
+        progress: !quiet && std::io::IsTerminal::is_terminal(&std::io::stderr()),
+    };
+    let report = supervisor::run::run(&options)?;
+    print!("{}", supervisor::run::summary(&report));
+    println!("wrote {}/report.json, trace.csv, *.hgrm, jitter.png, tracking.png", out.display());
+    Ok(report["verdict"] == "pass")
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
@@ -103,6 +225,42 @@ fn main() -> ExitCode {
             run_study(StudyOptions { preset, rate_hz: rate, duration_s: duration, plots: !no_plots }, robot, out)
         }
         Command::Model { q, dq, robot } => model(q, dq, robot),
+        Command::Run {
+            scenario,
+            case,
+            rate,
+            duration,
+            law,
+            preset,
+            wait,
+            pacing,
+            lockstep,
+            plant,
+            prefix,
+            fifo_priority,
+            robot,
+            out,
+            quiet,
+        } => {
+            let overrides = Overrides { case, rate, duration, law, preset };
+            match run_supervised(
+                &scenario,
+                overrides,
+                robot,
+                wait,
+                pacing,
+                lockstep,
+                &plant,
+                prefix,
+                fifo_priority,
+                out,
+                quiet,
+            ) {
+                Ok(true) => Ok(()),
+                Ok(false) => return ExitCode::from(2),
+                Err(e) => Err(e),
+            }
+        }
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

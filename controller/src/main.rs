@@ -1,0 +1,174 @@
+//! `tightloop-controller`: waits for each state sample, computes the law, publishes the
+//! torque and its telemetry. The steady loop allocates nothing.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::{Duration, Instant};
+
+use clap::{Parser, ValueEnum};
+use controller::{Controller, Law, Preset};
+use tightloop::contract::{self, state_flags, torque_flags, StateSample, Telemetry, TorqueSample};
+use tightloop::realtime::CountingAllocator;
+use tightloop::{Scenario, Vec2};
+
+#[global_allocator]
+static ALLOCATOR: CountingAllocator = CountingAllocator;
+
+#[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum WaitArg {
+    /// Busy-poll the state subscriber.
+    Spin,
+    /// Block on the plant's state-ready event.
+    Event,
+}
+
+#[derive(Parser)]
+#[command(name = "tightloop-controller", about = "The NFTSMC/ANFTSMC controller as a tightloop process")]
+struct Args {
+    /// Scenario file (law, preset, rate, reference).
+    #[arg(long)]
+    scenario: PathBuf,
+    /// Robot description file; default: the shipped five-bar.
+    #[arg(long)]
+    robot: Option<PathBuf>,
+    /// Service prefix of this robot instance.
+    #[arg(long)]
+    prefix: String,
+    #[arg(long, value_enum, default_value = "event")]
+    wait: WaitArg,
+    /// Pin to this core.
+    #[arg(long)]
+    core: Option<usize>,
+    /// Ask for SCHED_FIFO at this priority.
+    #[arg(long)]
+    fifo_priority: Option<i32>,
+    /// Exit when no state sample came for this long, s.
+    #[arg(long, default_value_t = 30.0)]
+    idle_timeout: f64,
+}
+
+#[derive(serde::Serialize, Default)]
+struct Outcome {
+    answered: u64,
+    faults: u64,
+    /// Allocations after the 100th answered cycle (counting allocator).
+    steady_allocations: u64,
+    ended_by: String,
+}
+
+fn main() -> ExitCode {
+    let args = Args::parse();
+    let report = tightloop::realtime::set_up("controller", args.core, args.fifo_priority);
+    match run(&args, &report) {
+        Ok(outcome) => {
+            println!("{}", serde_json::to_string(&outcome).unwrap_or_default());
+            ExitCode::SUCCESS
+        }
+        Err(e) => {
+            eprintln!("tightloop-controller: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(args: &Args, report: &tightloop::realtime::RealtimeReport) -> Result<Outcome, Box<dyn std::error::Error>> {
+    let scenario: Scenario = tightloop::config::from_toml_file(&args.scenario)?;
+    let params = match &args.robot {
+        Some(p) => tightloop::config::from_toml_file(p)?,
+        None => tightloop::RobotParams::default(),
+    };
+    let robot = tightloop::Robot::new(params)?;
+    let preset = Preset::load(&scenario.controller.preset)?;
+    let mut controller = Controller::new(robot, scenario.clone(), Law::from_preset(scenario.controller.law, &preset));
+
+    let node = contract::node("controller")?;
+    let prefix = &args.prefix;
+    let state_sub = contract::pubsub::<StateSample>(&node, prefix, contract::topic::STATE)?
+        .subscriber_builder()
+        .buffer_size(4)
+        .create()?;
+    let torque_pub =
+        contract::pubsub::<TorqueSample>(&node, prefix, contract::topic::TORQUE)?.publisher_builder().create()?;
+    let telemetry_pub =
+        contract::pubsub::<Telemetry>(&node, prefix, contract::topic::TELEMETRY)?.publisher_builder().create()?;
+    let state_ready = contract::event(&node, prefix, contract::topic::STATE_READY)?.listener_builder().create()?;
+    let torque_ready = contract::event(&node, prefix, contract::topic::TORQUE_READY)?.notifier_builder().create()?;
+    // Ready: the supervisor reads this line, then starts the plant's clock.
+    println!("{}", serde_json::to_string(report)?);
+
+    let idle = Duration::from_secs_f64(args.idle_timeout);
+    let mut outcome = Outcome::default();
+    let mut last_seen = Instant::now();
+    let mut steady_base = None;
+    loop {
+        // Wait for a state sample; answer the newest one.
+        let mut newest: Option<StateSample> = None;
+        let mut polls = 0u32;
+        while newest.is_none() {
+            while let Some(sample) = state_sub.receive()? {
+                newest = Some(*sample);
+            }
+            if newest.is_some() {
+                break;
+            }
+            match args.wait {
+                WaitArg::Spin => {
+                    std::hint::spin_loop();
+                    polls = polls.wrapping_add(1);
+                }
+                WaitArg::Event => {
+                    state_ready.timed_wait(|_| {}, Duration::from_millis(50))?;
+                    polls = polls.wrapping_add(4096);
+                }
+            }
+            if polls % 4096 == 0 && last_seen.elapsed() > idle {
+                outcome.ended_by = "idle timeout: no state sample".into();
+                return Ok(outcome);
+            }
+        }
+        let state = newest.expect("loop exits with a sample");
+        let received_ns = contract::monotonic_ns();
+        last_seen = Instant::now();
+        if state.flags & (state_flags::FINAL | state_flags::TRIPPED) != 0 {
+            outcome.ended_by =
+                if state.flags & state_flags::TRIPPED != 0 { "plant tripped" } else { "final state" }.into();
+            break;
+        }
+        let started = contract::monotonic_ns();
+        let result = controller.step(state.k, Vec2::from(state.q), Vec2::from(state.dq));
+        let compute_ns = contract::monotonic_ns() - started;
+        let (tau, flags, telemetry) = match result {
+            Ok(step) => (step.tau, if step.clamped { torque_flags::CLAMPED } else { 0 }, Some(step)),
+            Err(_) => {
+                outcome.faults += 1;
+                (Vec2::zeros(), torque_flags::FAULT, None)
+            }
+        };
+        let sent_ns = contract::monotonic_ns();
+        torque_pub.send_copy(TorqueSample { k: state.k, sent_ns, tau: tau.into(), flags, reserved: 0 })?;
+        torque_ready.notify()?;
+        let zero = [0.0; 2];
+        telemetry_pub.send_copy(Telemetry {
+            k: state.k,
+            state_ns: state.published_ns,
+            received_ns,
+            sent_ns,
+            compute_ns,
+            tau: tau.into(),
+            q_a: telemetry.map_or(zero, |s| s.target.q.into()),
+            dq_a: telemetry.map_or(zero, |s| s.target.dq.into()),
+            s: telemetry.map_or(zero, |s| s.telemetry.s.into()),
+            adaptive_bound: telemetry.map_or(zero, |s| s.telemetry.adaptive_bound.into()),
+            kp_hat: telemetry.map_or(zero, |s| s.telemetry.kp_hat.into()),
+            kd_hat: telemetry.map_or(zero, |s| s.telemetry.kd_hat.into()),
+            flags,
+            reserved: 0,
+        })?;
+        outcome.answered += 1;
+        if outcome.answered == 100 {
+            steady_base = Some(CountingAllocator::count());
+        }
+    }
+    outcome.steady_allocations = steady_base.map_or(0, |base| CountingAllocator::count() - base);
+    Ok(outcome)
+}

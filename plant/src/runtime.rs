@@ -1,0 +1,345 @@
+//! The plant runtime: pacing by absolute deadlines, torque acceptance by cycle number, hold
+//! and trip, safe stop and commands, around a [`Driver`]. A hardware driver implements
+//! `Driver` and reuses all of this unchanged.
+
+use std::time::Duration;
+
+use tightloop::contract::{self, command_kind, state_flags, torque_flags, Command, Ipc, StateSample, TorqueSample};
+use tightloop::Vec2;
+
+/// What a plant is: read the joints, write the torques. The simulator and any hardware
+/// driver implement it.
+pub trait Driver {
+    /// The joint state (q, q̇) now.
+    fn read(&mut self) -> Result<(Vec2, Vec2), String>;
+    /// Applies τ for the coming period. The simulator integrates the period here.
+    fn write(&mut self, tau: Vec2) -> Result<(), String>;
+    /// Zero torque, or a brake.
+    fn safe_stop(&mut self);
+    /// The total uncertainty F under the torque last written, where the driver knows it.
+    fn uncertainty(&self) -> Option<Vec2> {
+        None
+    }
+    /// Switches the disturbance case (simulation only). Returns whether it did.
+    fn set_case(&mut self, _case: u32) -> bool {
+        false
+    }
+    /// The case in force (simulation only).
+    fn case(&self) -> u32 {
+        0
+    }
+}
+
+/// How the plant waits for the next cycle's absolute deadline.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Pacing {
+    /// clock_nanosleep(TIMER_ABSTIME) to the deadline.
+    Sleep,
+    /// Sleep to a margin before the deadline, then spin on the clock.
+    Hybrid,
+    /// Spin on the clock.
+    Spin,
+}
+
+/// How the plant waits for a torque in lockstep mode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Wait {
+    Spin,
+    Event,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Mode {
+    /// Paced by the wall clock, with deadlines.
+    Realtime(Pacing),
+    /// Simulation only: each torque is awaited before the plant steps; no wall clock.
+    Lockstep(Wait),
+}
+
+fn sleep_until(deadline_ns: u64) {
+    let ts = libc::timespec { tv_sec: (deadline_ns / 1_000_000_000) as _, tv_nsec: (deadline_ns % 1_000_000_000) as _ };
+    // SAFETY: an absolute sleep on CLOCK_MONOTONIC with a valid timespec; EINTR just returns early.
+    unsafe { libc::clock_nanosleep(libc::CLOCK_MONOTONIC, libc::TIMER_ABSTIME, &ts, std::ptr::null_mut()) };
+}
+
+/// The spin margin of hybrid pacing: long enough to absorb a timer's wake-up latency.
+const HYBRID_MARGIN_NS: u64 = 80_000;
+
+/// Waits until `deadline_ns` (CLOCK_MONOTONIC); returns the wake-up time.
+pub fn wait_until(pacing: Pacing, deadline_ns: u64, period_ns: u64) -> u64 {
+    match pacing {
+        Pacing::Sleep => sleep_until(deadline_ns),
+        Pacing::Hybrid => {
+            let margin = HYBRID_MARGIN_NS.min(period_ns / 2);
+            if contract::monotonic_ns() + margin < deadline_ns {
+                sleep_until(deadline_ns - margin);
+            }
+            while contract::monotonic_ns() < deadline_ns {
+                std::hint::spin_loop();
+            }
+        }
+        Pacing::Spin => {
+            while contract::monotonic_ns() < deadline_ns {
+                std::hint::spin_loop();
+            }
+        }
+    }
+    loop {
+        let now = contract::monotonic_ns();
+        if now >= deadline_ns {
+            return now;
+        }
+        // clock_nanosleep can return early on a signal.
+        sleep_until(deadline_ns);
+    }
+}
+
+/// The settings of one plant run.
+#[derive(Debug, Clone)]
+pub struct RunConfig {
+    pub prefix: String,
+    pub mode: Mode,
+    pub period_ns: u64,
+    /// States published are k = 0 ..= cycles (the last flagged FINAL and not answered).
+    pub cycles: u64,
+    pub trip_after_misses: u32,
+    pub torque_limit: Vec2,
+    /// How long lockstep waits for a torque before it trips.
+    pub lockstep_timeout: Duration,
+    /// How long the plant waits for the supervisor's start command.
+    pub start_timeout: Duration,
+    /// The cycle after which the steady loop must not allocate (for the allocation count).
+    pub steady_from: u64,
+}
+
+/// How a run ended.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct RunOutcome {
+    pub last_k: u64,
+    pub misses: u64,
+    pub skipped: u64,
+    pub rejected: u64,
+    pub tripped: bool,
+    pub stopped_by_command: bool,
+    pub fault: Option<String>,
+    /// Allocations made after `steady_from` (counting allocator), if the binary counts them.
+    pub steady_allocations: Option<u64>,
+}
+
+/// Runs the plant loop until the last cycle, a stop command, a trip or a fault.
+pub fn run<D: Driver>(
+    driver: &mut D,
+    config: &RunConfig,
+    allocations: Option<fn() -> u64>,
+) -> Result<RunOutcome, Box<dyn core::error::Error>> {
+    let node = contract::node("plant")?;
+    let state_pub =
+        contract::pubsub::<StateSample>(&node, &config.prefix, contract::topic::STATE)?.publisher_builder().create()?;
+    let torque_service = contract::pubsub::<TorqueSample>(&node, &config.prefix, contract::topic::TORQUE)?;
+    let torque_sub = torque_service.subscriber_builder().buffer_size(16).create()?;
+    let command_sub = contract::pubsub::<Command>(&node, &config.prefix, contract::topic::COMMAND)?
+        .subscriber_builder()
+        .buffer_size(64)
+        .create()?;
+    let state_ready =
+        contract::event(&node, &config.prefix, contract::topic::STATE_READY)?.notifier_builder().create()?;
+    let torque_ready =
+        contract::event(&node, &config.prefix, contract::topic::TORQUE_READY)?.listener_builder().create()?;
+
+    // Wait for the supervisor's start: it knows when everyone is subscribed.
+    let start_by = std::time::Instant::now() + config.start_timeout;
+    let mut pending_cases: [(u64, u32); 16] = [(u64::MAX, 0); 16];
+    'start: loop {
+        while let Some(cmd) = command_sub.receive()? {
+            match cmd.kind {
+                command_kind::START => break 'start,
+                command_kind::STOP => return Ok(RunOutcome { stopped_by_command: true, ..RunOutcome::default() }),
+                command_kind::SET_CASE => queue_case(&mut pending_cases, &cmd),
+                _ => {}
+            }
+        }
+        if std::time::Instant::now() > start_by {
+            return Err("no start command from the supervisor".into());
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+
+    let mut outcome = RunOutcome::default();
+    let mut held = Vec2::zeros();
+    let mut misses_in_row = 0u32;
+    let t0 = contract::monotonic_ns() + 2 * config.period_ns;
+    let ideal = |k: u64| t0 + k * config.period_ns;
+    let mut steady_base = None;
+    let mut k = 0u64;
+    let mut flags = 0u32;
+    let mut start_ns = 0u64;
+    let mut ideal_ns = 0u64;
+    if let Mode::Realtime(pacing) = config.mode {
+        start_ns = wait_until(pacing, ideal(0), config.period_ns);
+        ideal_ns = ideal(0);
+    }
+    loop {
+        // Commands: stop, or a case switch from a given cycle.
+        let mut stop = false;
+        while let Some(cmd) = command_sub.receive()? {
+            match cmd.kind {
+                command_kind::STOP => stop = true,
+                command_kind::SET_CASE => queue_case(&mut pending_cases, &cmd),
+                _ => {}
+            }
+        }
+        for slot in pending_cases.iter_mut() {
+            if slot.0 <= k {
+                driver.set_case(slot.1);
+                *slot = (u64::MAX, 0);
+            }
+        }
+        let (q, dq) = driver.read()?;
+        let last = k >= config.cycles || stop || flags & (state_flags::TRIPPED | state_flags::FAULT) != 0;
+        if last {
+            flags |= state_flags::FINAL;
+            outcome.stopped_by_command = stop;
+        }
+        let uncertainty = driver.uncertainty().unwrap_or(Vec2::repeat(f64::NAN));
+        let sample = StateSample {
+            k,
+            published_ns: contract::monotonic_ns(),
+            ideal_ns,
+            start_ns,
+            q: q.into(),
+            dq: dq.into(),
+            tau_applied: held.into(),
+            uncertainty: uncertainty.into(),
+            misses: outcome.misses,
+            skipped: outcome.skipped,
+            misses_in_row,
+            flags,
+            case: driver.case(),
+            reserved: 0,
+        };
+        state_pub.send_copy(sample)?;
+        state_ready.notify()?;
+        outcome.last_k = k;
+        if last {
+            break;
+        }
+        if k == config.steady_from {
+            steady_base = allocations.map(|count| count());
+        }
+
+        // Cycle k+1 starts: take the torque that answers k, if it is in time.
+        let answer = match config.mode {
+            Mode::Realtime(pacing) => {
+                ideal_ns = ideal(k + 1);
+                start_ns = wait_until(pacing, ideal_ns, config.period_ns);
+                take_answer(&torque_sub, k)?
+            }
+            Mode::Lockstep(wait) => {
+                ideal_ns = 0;
+                start_ns = 0;
+                lockstep_answer(&torque_sub, &torque_ready, wait, k, config.lockstep_timeout)?
+            }
+        };
+        flags = 0;
+        match answer {
+            Some(t) if valid(&t, config.torque_limit) => {
+                held = Vec2::from(t.tau);
+                misses_in_row = 0;
+            }
+            Some(_) => {
+                outcome.rejected += 1;
+                misses_in_row += 1;
+                outcome.misses += 1;
+                flags |= state_flags::REJECTED | state_flags::MISSED;
+            }
+            None => {
+                // In lockstep a missing torque means the controller is gone: trip at once.
+                misses_in_row =
+                    if matches!(config.mode, Mode::Lockstep(_)) { config.trip_after_misses } else { misses_in_row + 1 };
+                outcome.misses += 1;
+                flags |= state_flags::MISSED;
+            }
+        }
+        if misses_in_row >= config.trip_after_misses {
+            driver.safe_stop();
+            held = Vec2::zeros();
+            outcome.tripped = true;
+            flags |= state_flags::TRIPPED;
+        } else if let Err(e) = driver.write(held) {
+            driver.safe_stop();
+            outcome.fault = Some(e);
+            flags |= state_flags::FAULT;
+        }
+        k += 1;
+        // Woke a whole period late or more: those cycles are skipped, not replayed; the
+        // world moved on under the held torque.
+        if let Mode::Realtime(_) = config.mode {
+            while flags & (state_flags::TRIPPED | state_flags::FAULT) == 0
+                && k < config.cycles
+                && contract::monotonic_ns() >= ideal(k + 1)
+            {
+                if let Err(e) = driver.write(held) {
+                    driver.safe_stop();
+                    outcome.fault = Some(e);
+                    flags |= state_flags::FAULT;
+                }
+                outcome.skipped += 1;
+                k += 1;
+                ideal_ns = ideal(k);
+            }
+        }
+    }
+    if let (Some(base), Some(count)) = (steady_base, allocations) {
+        outcome.steady_allocations = Some(count() - base);
+    }
+    Ok(outcome)
+}
+
+fn queue_case(pending: &mut [(u64, u32); 16], cmd: &Command) {
+    if let Some(slot) = pending.iter_mut().find(|s| s.0 == u64::MAX) {
+        *slot = (cmd.from_k, cmd.case);
+    }
+}
+
+fn valid(t: &TorqueSample, limit: Vec2) -> bool {
+    t.flags & torque_flags::FAULT == 0 && (0..2).all(|i| t.tau[i].is_finite() && t.tau[i].abs() <= limit[i])
+}
+
+/// Drains the torque buffer; returns the sample answering k, if there is one. Older
+/// answers arrived too late and are dropped.
+fn take_answer(
+    sub: &iceoryx2::port::subscriber::Subscriber<Ipc, TorqueSample, ()>,
+    k: u64,
+) -> Result<Option<TorqueSample>, Box<dyn core::error::Error>> {
+    let mut answer = None;
+    while let Some(sample) = sub.receive()? {
+        if sample.k == k {
+            answer = Some(*sample);
+        }
+    }
+    Ok(answer)
+}
+
+fn lockstep_answer(
+    sub: &iceoryx2::port::subscriber::Subscriber<Ipc, TorqueSample, ()>,
+    listener: &iceoryx2::port::listener::Listener<Ipc>,
+    wait: Wait,
+    k: u64,
+    timeout: Duration,
+) -> Result<Option<TorqueSample>, Box<dyn core::error::Error>> {
+    let deadline = std::time::Instant::now() + timeout;
+    loop {
+        if let Some(answer) = take_answer(sub, k)? {
+            return Ok(Some(answer));
+        }
+        if std::time::Instant::now() > deadline {
+            return Ok(None);
+        }
+        match wait {
+            Wait::Spin => std::hint::spin_loop(),
+            Wait::Event => {
+                listener.timed_wait(|_| {}, Duration::from_millis(10))?;
+            }
+        }
+    }
+}

@@ -1,0 +1,252 @@
+//! The IPC contract: what plant, controller and supervisor (or a hardware driver in their
+//! place) exchange over iceoryx2 publish-subscribe services under one prefix per robot.
+//!
+//! Every payload is `#[repr(C)]`, fixed-size and `ZeroCopySend`, with a type name that
+//! carries its layout version: a peer built against another layout is refused by iceoryx2
+//! when it opens the service, instead of misreading bytes. Times are CLOCK_MONOTONIC
+//! nanoseconds. The README spells the fields out for drivers written in C or C++.
+
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::{event, publish_subscribe};
+
+/// Services and the largest subscriber buffer they allow. The supervisor drains its buffers
+/// every few milliseconds; 8192 samples are 0.8 s at 10 kHz.
+pub const MAX_BUFFER: usize = 8192;
+
+/// The topics under a prefix.
+pub mod topic {
+    pub const STATE: &str = "state";
+    pub const TORQUE: &str = "torque";
+    pub const TELEMETRY: &str = "telemetry";
+    pub const COMMAND: &str = "command";
+    /// Event: the plant published a state sample.
+    pub const STATE_READY: &str = "state-ready";
+    /// Event: the controller published a torque sample.
+    pub const TORQUE_READY: &str = "torque-ready";
+}
+
+/// Bits of [`StateSample::flags`].
+pub mod state_flags {
+    /// The torque answering the previous state did not arrive in time; the last good torque
+    /// was held over the period that just ended.
+    pub const MISSED: u32 = 1 << 0;
+    /// The plant tripped (N misses in a row, or a fault): safe stop, zero torque, last sample.
+    pub const TRIPPED: u32 = 1 << 1;
+    /// The last sample of a run that ended normally or by command.
+    pub const FINAL: u32 = 1 << 2;
+    /// The torque received for the previous state was not finite or exceeded the limit and
+    /// was rejected.
+    pub const REJECTED: u32 = 1 << 3;
+    /// The simulation met a singular configuration or left the workspace.
+    pub const FAULT: u32 = 1 << 4;
+}
+
+/// One state sample per cycle, plant -> controller and supervisor.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("tightloop.StateSample.v1")]
+pub struct StateSample {
+    /// Cycle number k, from 0.
+    pub k: u64,
+    /// When the sample was published.
+    pub published_ns: u64,
+    /// The cycle's ideal start t0 + k T; 0 in lockstep.
+    pub ideal_ns: u64,
+    /// When the cycle actually started (its wake-up); 0 in lockstep.
+    pub start_ns: u64,
+    /// Active joint angles q, rad.
+    pub q: [f64; 2],
+    /// Active joint rates q̇, rad/s.
+    pub dq: [f64; 2],
+    /// The torque held over [t_k-1, t_k], N m.
+    pub tau_applied: [f64; 2],
+    /// Total uncertainty F acting at t_k (simulation; NaN where unknown), N m.
+    pub uncertainty: [f64; 2],
+    /// Deadline misses so far.
+    pub misses: u64,
+    /// Cycles skipped so far because the plant woke more than a period late.
+    pub skipped: u64,
+    /// Current run of consecutive misses.
+    pub misses_in_row: u32,
+    /// [`state_flags`] bits.
+    pub flags: u32,
+    /// The disturbance case in force.
+    pub case: u32,
+    pub reserved: u32,
+}
+
+/// Bits of [`TorqueSample::flags`].
+pub mod torque_flags {
+    /// The law's torque exceeded the limit and was clamped.
+    pub const CLAMPED: u32 = 1 << 0;
+    /// The controller could not compute a torque (singular state, non-finite input);
+    /// `tau` is zero and the plant should treat it as a fault.
+    pub const FAULT: u32 = 1 << 1;
+}
+
+/// One torque sample per state sample, controller -> plant.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("tightloop.TorqueSample.v1")]
+pub struct TorqueSample {
+    /// The k of the state sample this torque answers.
+    pub k: u64,
+    /// When the controller published it.
+    pub sent_ns: u64,
+    /// Commanded torque, within the torque limit, N m.
+    pub tau: [f64; 2],
+    /// [`torque_flags`] bits.
+    pub flags: u32,
+    pub reserved: u32,
+}
+
+/// What the controller computed for one state sample, controller -> supervisor.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("tightloop.Telemetry.v1")]
+pub struct Telemetry {
+    pub k: u64,
+    /// The state sample's `published_ns`.
+    pub state_ns: u64,
+    /// When the controller took the state sample.
+    pub received_ns: u64,
+    /// When it published the torque.
+    pub sent_ns: u64,
+    /// Time spent in the law (reference, model, law, clamp).
+    pub compute_ns: u64,
+    pub tau: [f64; 2],
+    pub q_a: [f64; 2],
+    pub dq_a: [f64; 2],
+    /// Sliding variable s (eq. 9).
+    pub s: [f64; 2],
+    /// m̂0 (eq. 17); NFTSMC: its fixed m0.
+    pub adaptive_bound: [f64; 2],
+    pub kp_hat: [f64; 2],
+    pub kd_hat: [f64; 2],
+    /// [`torque_flags`] bits.
+    pub flags: u32,
+    pub reserved: u32,
+}
+
+/// Command kinds.
+pub mod command_kind {
+    /// Stop the run: safe stop, last sample flagged FINAL.
+    pub const STOP: u32 = 1;
+    /// Switch the disturbance case from cycle `from_k` on.
+    pub const SET_CASE: u32 = 2;
+    /// Start cycling: every peer is connected. A plant waits for it before cycle 0.
+    pub const START: u32 = 3;
+}
+
+/// Supervisor -> plant.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("tightloop.Command.v1")]
+pub struct Command {
+    pub kind: u32,
+    pub case: u32,
+    /// The first cycle the command applies to (0: at once).
+    pub from_k: u64,
+}
+
+pub type Ipc = ipc::Service;
+
+/// `<prefix>/<topic>`.
+pub fn service_name(prefix: &str, topic: &str) -> Result<ServiceName, Box<dyn core::error::Error>> {
+    Ok(format!("{prefix}/{topic}").as_str().try_into()?)
+}
+
+/// A node for one process, named after its role; signal handling is left to the caller.
+pub fn node(role: &str) -> Result<Node<Ipc>, Box<dyn core::error::Error>> {
+    quiet_logs();
+    Ok(NodeBuilder::new().name(&role.try_into()?).signal_handling_mode(SignalHandlingMode::Disabled).create::<Ipc>()?)
+}
+
+/// iceoryx2 warns that it runs on its default configuration, which is what we want.
+pub fn quiet_logs() {
+    set_log_level_from_env_or(LogLevel::Error);
+}
+
+/// Opens (or creates) a publish-subscribe service of the contract with the same QoS in
+/// every process: safe overflow (publishers never block; the newest sample wins in a full
+/// buffer, and gaps in k tell that it happened), no history.
+pub fn pubsub<T: ZeroCopySend + core::fmt::Debug + 'static>(
+    node: &Node<Ipc>,
+    prefix: &str,
+    topic: &str,
+) -> Result<publish_subscribe::PortFactory<Ipc, T, ()>, Box<dyn core::error::Error>> {
+    let name = service_name(prefix, topic)?;
+    Ok(node
+        .service_builder(&name)
+        .publish_subscribe::<T>()
+        .enable_safe_overflow(true)
+        .history_size(0)
+        .subscriber_max_buffer_size(MAX_BUFFER)
+        .subscriber_max_borrowed_samples(4)
+        .max_publishers(2)
+        .max_subscribers(4)
+        .max_nodes(6)
+        .open_or_create()
+        .map_err(|e| format!("service {name}: {e:?}"))?)
+}
+
+/// Opens (or creates) an event service of the contract.
+pub fn event(
+    node: &Node<Ipc>,
+    prefix: &str,
+    topic: &str,
+) -> Result<event::PortFactory<Ipc>, Box<dyn core::error::Error>> {
+    let name = service_name(prefix, topic)?;
+    Ok(node
+        .service_builder(&name)
+        .event()
+        .max_notifiers(4)
+        .max_listeners(4)
+        .max_nodes(6)
+        .open_or_create()
+        .map_err(|e| format!("service {name}: {e:?}"))?)
+}
+
+/// Removes what killed processes left behind (dead nodes and their ports). Returns how
+/// many dead nodes were cleaned.
+pub fn clean_stale_resources() -> usize {
+    let mut cleaned = 0;
+    let _ = Node::<Ipc>::list(Config::global_config(), |state| {
+        if let NodeState::<Ipc>::Dead(view) = state {
+            if view.try_remove_stale_resources().is_ok() {
+                cleaned += 1;
+            }
+        }
+        CallbackProgression::Continue
+    });
+    cleaned
+}
+
+/// CLOCK_MONOTONIC now, ns: one clock for all processes on the host.
+pub fn monotonic_ns() -> u64 {
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: clock_gettime writes into the timespec we own; CLOCK_MONOTONIC always exists.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn payloads_have_versioned_type_names_and_fixed_layouts() {
+        // SAFETY: type_name only returns the attribute's string.
+        unsafe {
+            assert_eq!(StateSample::type_name(), "tightloop.StateSample.v1");
+            assert_eq!(TorqueSample::type_name(), "tightloop.TorqueSample.v1");
+            assert_eq!(Telemetry::type_name(), "tightloop.Telemetry.v1");
+            assert_eq!(Command::type_name(), "tightloop.Command.v1");
+        }
+        // The README documents these sizes for drivers in other languages.
+        assert_eq!(std::mem::size_of::<StateSample>(), 128);
+        assert_eq!(std::mem::size_of::<TorqueSample>(), 40);
+        assert_eq!(std::mem::size_of::<Telemetry>(), 160);
+        assert_eq!(std::mem::size_of::<Command>(), 16);
+    }
+}
