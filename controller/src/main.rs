@@ -51,9 +51,19 @@ struct Args {
 struct Outcome {
     answered: u64,
     faults: u64,
-    /// Allocations after the 100th answered cycle (counting allocator).
+    /// Allocations after the 100th answered cycle (counting allocator), all of them.
     steady_allocations: u64,
+    /// Of those, the ones made inside iceoryx2's publish and notify calls.
+    steady_allocations_in_iceoryx2_send: u64,
     ended_by: String,
+}
+
+/// One line to the supervisor; a supervisor that has gone is not an error here.
+fn say(line: &str) {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    let _ = writeln!(out, "{line}");
+    let _ = out.flush();
 }
 
 fn main() -> ExitCode {
@@ -61,7 +71,7 @@ fn main() -> ExitCode {
     let report = tightloop::realtime::set_up("controller", args.core, args.fifo_priority);
     match run(&args, &report) {
         Ok(outcome) => {
-            println!("{}", serde_json::to_string(&outcome).unwrap_or_default());
+            say(&serde_json::to_string(&outcome).unwrap_or_default());
             ExitCode::SUCCESS
         }
         Err(e) => {
@@ -94,7 +104,7 @@ fn run(args: &Args, report: &tightloop::realtime::RealtimeReport) -> Result<Outc
     let state_ready = contract::event(&node, prefix, contract::topic::STATE_READY)?.listener_builder().create()?;
     let torque_ready = contract::event(&node, prefix, contract::topic::TORQUE_READY)?.notifier_builder().create()?;
     // Ready: the supervisor reads this line, then starts the plant's clock.
-    println!("{}", serde_json::to_string(report)?);
+    say(&serde_json::to_string(report)?);
 
     let idle = Duration::from_secs_f64(args.idle_timeout);
     let mut outcome = Outcome::default();
@@ -145,7 +155,11 @@ fn run(args: &Args, report: &tightloop::realtime::RealtimeReport) -> Result<Outc
             }
         };
         let sent_ns = contract::monotonic_ns();
-        torque_pub.send_copy(TorqueSample { k: state.k, sent_ns, tau: tau.into(), flags, reserved: 0 })?;
+        let before_sends = CountingAllocator::count();
+        torque_pub
+            .loan_uninit()?
+            .write_payload(TorqueSample { k: state.k, sent_ns, tau: tau.into(), flags, reserved: 0 })
+            .send()?;
         torque_ready.notify()?;
         let zero = [0.0; 2];
         telemetry_pub.send_copy(Telemetry {
@@ -164,6 +178,9 @@ fn run(args: &Args, report: &tightloop::realtime::RealtimeReport) -> Result<Outc
             flags,
             reserved: 0,
         })?;
+        if steady_base.is_some() {
+            outcome.steady_allocations_in_iceoryx2_send += CountingAllocator::count() - before_sends;
+        }
         outcome.answered += 1;
         if outcome.answered == 100 {
             steady_base = Some(CountingAllocator::count());

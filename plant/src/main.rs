@@ -98,13 +98,21 @@ impl Driver for SimDriver {
     }
 }
 
+/// One line to the supervisor; a supervisor that has gone is not an error here.
+fn say(line: &str) {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    let _ = writeln!(out, "{line}");
+    let _ = out.flush();
+}
+
 fn main() -> ExitCode {
     let args = Args::parse();
     let report = tightloop::realtime::set_up("plant", args.core, args.fifo_priority);
-    println!("{}", serde_json::to_string(&report).unwrap_or_default());
+    say(&serde_json::to_string(&report).unwrap_or_default());
     match run(&args) {
         Ok(outcome) => {
-            println!("{}", serde_json::to_string(&outcome).unwrap_or_default());
+            say(&serde_json::to_string(&outcome).unwrap_or_default());
             if outcome.tripped || outcome.fault.is_some() {
                 ExitCode::from(3)
             } else {

@@ -124,6 +124,8 @@ pub struct RunOutcome {
     pub fault: Option<String>,
     /// Allocations made after `steady_from` (counting allocator), if the binary counts them.
     pub steady_allocations: Option<u64>,
+    /// Of those, the ones made inside iceoryx2's publish and notify calls.
+    pub steady_allocations_in_iceoryx2_send: u64,
 }
 
 /// Runs the plant loop until the last cycle, a stop command, a trip or a fault.
@@ -167,17 +169,14 @@ pub fn run<D: Driver>(
     let mut outcome = RunOutcome::default();
     let mut held = Vec2::zeros();
     let mut misses_in_row = 0u32;
-    let t0 = contract::monotonic_ns() + 2 * config.period_ns;
-    let ideal = |k: u64| t0 + k * config.period_ns;
+    // The clock starts once the loop is closed: after the first torque has come back, so
+    // that the peers' first-touch costs (page faults, connections) are not counted as misses.
+    let mut t0 = 0u64;
     let mut steady_base = None;
     let mut k = 0u64;
     let mut flags = 0u32;
     let mut start_ns = 0u64;
     let mut ideal_ns = 0u64;
-    if let Mode::Realtime(pacing) = config.mode {
-        start_ns = wait_until(pacing, ideal(0), config.period_ns);
-        ideal_ns = ideal(0);
-    }
     loop {
         // Commands: stop, or a case switch from a given cycle.
         let mut stop = false;
@@ -217,8 +216,12 @@ pub fn run<D: Driver>(
             case: driver.case(),
             reserved: 0,
         };
+        let before_send = allocations.map(|count| count());
         state_pub.send_copy(sample)?;
         state_ready.notify()?;
+        if let (Some(_), Some(before), Some(count)) = (steady_base, before_send, allocations) {
+            outcome.steady_allocations_in_iceoryx2_send += count() - before;
+        }
         outcome.last_k = k;
         if last {
             break;
@@ -229,8 +232,15 @@ pub fn run<D: Driver>(
 
         // Cycle k+1 starts: take the torque that answers k, if it is in time.
         let answer = match config.mode {
+            Mode::Realtime(_) if k == 0 => {
+                let first = lockstep_answer(&torque_sub, &torque_ready, Wait::Event, 0, config.start_timeout)?;
+                t0 = contract::monotonic_ns();
+                ideal_ns = t0 + config.period_ns;
+                start_ns = wait_until(Pacing::Sleep, ideal_ns, config.period_ns);
+                first
+            }
             Mode::Realtime(pacing) => {
-                ideal_ns = ideal(k + 1);
+                ideal_ns = t0 + (k + 1) * config.period_ns;
                 start_ns = wait_until(pacing, ideal_ns, config.period_ns);
                 take_answer(&torque_sub, k)?
             }
@@ -276,7 +286,7 @@ pub fn run<D: Driver>(
         if let Mode::Realtime(_) = config.mode {
             while flags & (state_flags::TRIPPED | state_flags::FAULT) == 0
                 && k < config.cycles
-                && contract::monotonic_ns() >= ideal(k + 1)
+                && contract::monotonic_ns() >= t0 + (k + 1) * config.period_ns
             {
                 if let Err(e) = driver.write(held) {
                     driver.safe_stop();
@@ -285,7 +295,7 @@ pub fn run<D: Driver>(
                 }
                 outcome.skipped += 1;
                 k += 1;
-                ideal_ns = ideal(k);
+                ideal_ns = t0 + k * config.period_ns;
             }
         }
     }

@@ -159,10 +159,8 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
         .subscriber_builder()
         .buffer_size(contract::MAX_BUFFER)
         .create()?;
-    let command_pub = contract::pubsub::<Command>(&node, prefix, contract::topic::COMMAND)
-        .map_err(ipc)?
-        .publisher_builder()
-        .create()?;
+    let command_service = contract::pubsub::<Command>(&node, prefix, contract::topic::COMMAND).map_err(ipc)?;
+    let command_pub = command_service.publisher_builder().create()?;
     // Create the remaining services here too, so that peers open them with our QoS.
     contract::pubsub::<tightloop::contract::TorqueSample>(&node, prefix, contract::topic::TORQUE).map_err(ipc)?;
     contract::event(&node, prefix, contract::topic::STATE_READY).map_err(ipc)?;
@@ -214,12 +212,23 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
     });
     fs::write(options.out.join("pids.json"), pids.to_string())?;
 
+    // The plant (simulated or external) subscribes to commands once it is ready; there is
+    // no history, so wait for it before the schedule and the start are sent.
+    let ready_by = Instant::now() + Duration::from_secs(if options.plant == PlantKind::External { 120 } else { 20 });
+    while command_service.dynamic_config().number_of_subscribers() == 0 {
+        if Instant::now() > ready_by {
+            stop_child(&mut controller, Duration::ZERO);
+            if let Some(p) = plant.as_mut() {
+                stop_child(p, Duration::ZERO);
+            }
+            bail!("no plant subscribed to {prefix}/command");
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
     // The schedule goes to the plant stamped with its cycle, so the switch is cycle-exact.
     for (from_k, case) in scenario.switch_cycles() {
         command_pub.send_copy(Command { kind: command_kind::SET_CASE, case: u32::from(case), from_k })?;
     }
-    // Give the plant a moment to subscribe, then start its clock.
-    std::thread::sleep(Duration::from_millis(100));
     command_pub.send_copy(Command { kind: command_kind::START, case: 0, from_k: 0 })?;
 
     let total = scenario.cycles();

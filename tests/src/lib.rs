@@ -52,3 +52,25 @@ pub fn scratch(test: &str) -> PathBuf {
 pub fn tightloop() -> Command {
     Command::new(binary("tightloop"))
 }
+
+/// Tests that run a real-time loop take this lock: on two cores, two such loops at once
+/// would measure each other.
+pub fn serial() -> std::sync::MutexGuard<'static, ()> {
+    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    LOCK.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+/// A service prefix unique to this test process and name.
+pub fn prefix(test: &str) -> String {
+    format!("tl-test-{}-{test}", std::process::id())
+}
+
+/// The trace of the in-process lockstep run of a scenario file written by `tightloop run`.
+pub fn in_process_trace(scenario_file: &Path, out: &Path) -> String {
+    let scenario: tightloop::Scenario = tightloop::config::from_toml_file(scenario_file).expect("scenario");
+    let robot = tightloop::Robot::default();
+    let preset = controller::Preset::load(&scenario.controller.preset).expect("preset");
+    let record = supervisor::lockstep::run(&robot, &scenario, scenario.controller.law, &preset).expect("run");
+    supervisor::study::write_trace(out, &record).expect("trace");
+    std::fs::read_to_string(out).expect("read trace")
+}

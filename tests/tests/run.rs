@@ -1,0 +1,214 @@
+//! `tightloop run` end to end: real binaries, real iceoryx2 services between real processes.
+
+use std::process::{Command, Output};
+use std::time::Duration;
+
+use serde_json::Value;
+use tests::{in_process_trace, prefix, scratch, serial, tightloop};
+
+fn run(args: &[&str], out: &std::path::Path) -> (Output, Value) {
+    let output = tightloop().arg("run").args(args).arg("--quiet").arg("--out").arg(out).output().unwrap();
+    let report = std::fs::read_to_string(out.join("report.json"))
+        .unwrap_or_else(|_| panic!("no report: {}", String::from_utf8_lossy(&output.stderr)));
+    (output, serde_json::from_str(&report).unwrap())
+}
+
+fn assert_complete(report: &Value) {
+    for key in ["cycles", "deadline_misses", "max_misses_in_a_row", "lost_samples", "trips", "verdict"] {
+        assert!(!report[key].is_null(), "{key} missing in {report}");
+    }
+    for timing in ["latency_ns", "jitter_ns", "compute_ns"] {
+        for p in ["p50", "p90", "p99", "p999", "max"] {
+            assert!(report[timing][p].is_u64(), "{timing}.{p} in {report}");
+        }
+    }
+}
+
+#[test]
+fn lockstep_over_ipc_is_bit_identical_to_the_in_process_study() {
+    let _guard = serial();
+    let out = scratch("lockstep");
+    let (output, report) = run(&["--lockstep", "--duration", "1.5", "--prefix", &prefix("lockstep")], &out);
+    assert!(output.status.success(), "{report}");
+    assert_complete(&report);
+    assert_eq!(report["cycles"], 1500);
+    assert_eq!(report["lost_samples"], 0);
+    assert_eq!(report["duplicate_samples"], 0);
+    assert_eq!(report["verdict"], "pass");
+    // The default scenario switches to case 3 at 5 s; at 1.5 s only case 1 ran.
+    assert!(report["per_case"]["1"]["rmse"].is_array());
+    // Heap allocations in the steady loops (counting allocator in each binary): the plant's
+    // own code makes none; iceoryx2 0.10 allocates once per publish, which is counted
+    // separately. The controller has one allocation outside its sends in the whole run.
+    let outcome = |role: &str| {
+        let o = &report["processes"][role];
+        (o["steady_allocations"].as_u64().unwrap(), o["steady_allocations_in_iceoryx2_send"].as_u64().unwrap())
+    };
+    let (plant_all, plant_send) = outcome("plant_outcome");
+    assert_eq!(plant_all - plant_send, 0, "{report}");
+    let (ctl_all, ctl_send) = outcome("controller_outcome");
+    assert!(ctl_all - ctl_send <= 1, "{report}");
+
+    let ipc = std::fs::read_to_string(out.join("trace.csv")).unwrap();
+    let local = in_process_trace(&out.join("scenario.toml"), &out.join("in_process.csv"));
+    assert_eq!(ipc.lines().count(), 1501);
+    for (n, (a, b)) in ipc.lines().zip(local.lines()).enumerate() {
+        assert_eq!(a, b, "line {n} differs");
+    }
+}
+
+#[test]
+fn a_case_switch_is_injected_at_its_cycle() {
+    let _guard = serial();
+    let out = scratch("schedule");
+    let dir = scratch("schedule_cfg");
+    let text = std::fs::read_to_string(tests::workspace_root().join("config/scenarios/default.toml")).unwrap();
+    let path = dir.join("s.toml");
+    std::fs::write(
+        &path,
+        text.replace("at_s = 5.0", "at_s = 0.5")
+            .replace("duration_s = 10.0", "duration_s = 1.0")
+            .replace("settle_s = 1.0", "settle_s = 0.2"),
+    )
+    .unwrap();
+    let (output, report) =
+        run(&["--lockstep", "--scenario", path.to_str().unwrap(), "--prefix", &prefix("schedule")], &out);
+    assert!(output.status.success(), "{report}");
+    assert_eq!(report["per_case"]["1"]["cycles"], 500, "{report}");
+    assert_eq!(report["per_case"]["3"]["cycles"], 500, "{report}");
+    // The in-process run applies the same switch at the same cycle.
+    let ipc = std::fs::read_to_string(out.join("trace.csv")).unwrap();
+    let local = in_process_trace(&out.join("scenario.toml"), &out.join("in_process.csv"));
+    assert_eq!(ipc, local);
+}
+
+#[test]
+fn a_realtime_run_completes_and_without_misses_matches_lockstep() {
+    let _guard = serial();
+    let out = scratch("realtime");
+    let (output, report) = run(&["--duration", "1", "--rate", "1000", "--prefix", &prefix("realtime")], &out);
+    assert_complete(&report);
+    assert_eq!(report["lost_samples"], 0, "{report}");
+    assert_eq!(report["trips"], 0, "{report}");
+    assert_eq!(report["cycles"], 1000, "{report}");
+    assert!(report["jitter_ns"]["count"].as_u64().unwrap() >= 999);
+    let misses = report["deadline_misses"].as_u64().unwrap();
+    let ipc = std::fs::read_to_string(out.join("trace.csv")).unwrap();
+    let local = in_process_trace(&out.join("scenario.toml"), &out.join("in_process.csv"));
+    if misses == 0 {
+        assert!(output.status.success() || report["verdict_reasons"].to_string().contains("latency"), "{report}");
+        assert_eq!(ipc, local, "a real-time run with zero misses follows the lockstep trajectory");
+    } else {
+        // A held torque changes the trajectory from the first miss on; before it, identical.
+        let first = ipc.lines().zip(local.lines()).position(|(a, b)| a != b);
+        assert!(first.is_some(), "{misses} misses must show in the trajectory");
+        eprintln!("{misses} misses on this machine; trajectories equal up to line {first:?}");
+    }
+}
+
+#[test]
+fn a_stopped_controller_makes_the_plant_trip() {
+    let _guard = serial();
+    let out = scratch("trip");
+    let child = tightloop()
+        .args(["run", "--duration", "6", "--quiet", "--prefix", &prefix("trip"), "--out"])
+        .arg(&out)
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Wait for the pids, then stop the controller mid-run.
+    let pids = (0..200)
+        .find_map(|_| {
+            std::thread::sleep(Duration::from_millis(50));
+            std::fs::read_to_string(out.join("pids.json")).ok().and_then(|t| serde_json::from_str::<Value>(&t).ok())
+        })
+        .expect("pids.json");
+    std::thread::sleep(Duration::from_millis(1000));
+    let controller = pids["controller"].as_i64().unwrap() as i32;
+    // SAFETY: signalling a child process of the run we started.
+    assert_eq!(unsafe { libc::kill(controller, libc::SIGSTOP) }, 0);
+    let output = child.wait_with_output().unwrap();
+    // SAFETY: as above; the supervisor has already killed it, this only tidies up.
+    unsafe { libc::kill(controller, libc::SIGCONT) };
+    assert_eq!(output.status.code(), Some(2), "a failed budget exits 2");
+    let report: Value = serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    assert_eq!(report["trips"], 1, "{report}");
+    assert_eq!(report["verdict"], "fail");
+    let trip_after = report["budget"]["trip_after_misses"].as_u64().unwrap();
+    let periods = report["trip"]["periods_after_last_good_torque"].as_u64().unwrap();
+    assert!(periods <= trip_after + 1, "tripped {periods} periods after the last good torque");
+    assert!(report["last_k"].as_u64().unwrap() < 5000, "the run stopped early: {report}");
+}
+
+#[test]
+fn two_runs_with_different_prefixes_do_not_see_each_other() {
+    let _guard = serial();
+    let (a, b) = (scratch("prefix_a"), scratch("prefix_b"));
+    let spawn = |out: &std::path::Path, p: &str, law: &str| {
+        tightloop()
+            .args(["run", "--lockstep", "--duration", "1", "--quiet", "--law", law, "--prefix", p, "--out"])
+            .arg(out)
+            .spawn()
+            .unwrap()
+    };
+    let mut first = spawn(&a, &prefix("side-a"), "nftsmc");
+    let mut second = spawn(&b, &prefix("side-b"), "anftsmc");
+    assert!(first.wait().unwrap().success());
+    assert!(second.wait().unwrap().success());
+    for (out, law) in [(&a, "nftsmc"), (&b, "anftsmc")] {
+        let report: Value = serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+        assert_eq!(report["lost_samples"], 0);
+        assert_eq!(report["duplicate_samples"], 0);
+        assert_eq!(report["cycles"], 1000);
+        assert_eq!(report["law"], law);
+        // Each trace is its own law's, bit for bit.
+        let ipc = std::fs::read_to_string(out.join("trace.csv")).unwrap();
+        assert_eq!(ipc, in_process_trace(&out.join("scenario.toml"), &out.join("in_process.csv")));
+    }
+}
+
+#[test]
+fn a_run_after_kill_9_starts_cleanly() {
+    let _guard = serial();
+    let p = prefix("kill9");
+    for victim in ["plant", "controller", "supervisor"] {
+        let out = scratch(&format!("kill9_{victim}"));
+        let mut child = tightloop()
+            .args(["run", "--duration", "20", "--quiet", "--prefix", &p, "--out"])
+            .arg(&out)
+            .stdout(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        let pids = (0..200)
+            .find_map(|_| {
+                std::thread::sleep(Duration::from_millis(50));
+                std::fs::read_to_string(out.join("pids.json")).ok().and_then(|t| serde_json::from_str::<Value>(&t).ok())
+            })
+            .expect("pids.json");
+        std::thread::sleep(Duration::from_millis(500));
+        let pid = pids[victim].as_i64().unwrap() as i32;
+        // SAFETY: killing a process of the run we started.
+        assert_eq!(unsafe { libc::kill(pid, libc::SIGKILL) }, 0);
+        let status = child.wait().unwrap();
+        assert!(!status.success(), "{victim} killed: the run cannot pass");
+        std::thread::sleep(Duration::from_millis(200));
+
+        let again = scratch(&format!("kill9_{victim}_again"));
+        let (output, report) = run(&["--lockstep", "--duration", "0.5", "--prefix", &p], &again);
+        assert!(output.status.success(), "after kill -9 of the {victim}: {report}");
+        assert_eq!(report["lost_samples"], 0);
+        assert_eq!(report["cycles"], 500);
+    }
+}
+
+#[test]
+fn a_bad_flag_is_refused_before_any_process_starts() {
+    let out = scratch("bad_flag");
+    let output = tightloop().args(["run", "--rate", "100", "--quiet", "--out"]).arg(&out).output().unwrap();
+    assert!(!output.status.success());
+    assert!(String::from_utf8_lossy(&output.stderr).contains("rate_hz"));
+    assert!(!out.join("pids.json").exists(), "no process was launched");
+    let output =
+        Command::new(tests::binary("tightloop")).args(["run", "--law", "pid", "--out"]).arg(&out).output().unwrap();
+    assert!(String::from_utf8_lossy(&output.stderr).contains("unknown law `pid`"));
+}
