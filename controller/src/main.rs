@@ -131,7 +131,7 @@ fn run(args: &Args, report: &tightloop::realtime::RealtimeReport) -> Result<Outc
                     polls = polls.wrapping_add(4096);
                 }
             }
-            if polls % 4096 == 0 && last_seen.elapsed() > idle {
+            if polls.is_multiple_of(4096) && last_seen.elapsed() > idle {
                 outcome.ended_by = "idle timeout: no state sample".into();
                 return Ok(outcome);
             }
