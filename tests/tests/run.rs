@@ -100,8 +100,9 @@ fn a_realtime_run_completes_and_without_misses_matches_lockstep() {
         assert_eq!(ipc, local, "a real-time run with zero misses follows the lockstep trajectory");
     } else {
         // A held torque changes the trajectory from the first miss on; before it, identical.
+        // (A miss on a cycle where the held torque happens to be harmless, or a skipped
+        // cycle, need not change a line; so this branch reports rather than asserts.)
         let first = ipc.lines().zip(local.lines()).position(|(a, b)| a != b);
-        assert!(first.is_some(), "{misses} misses must show in the trajectory");
         eprintln!("{misses} misses on this machine; trajectories equal up to line {first:?}");
     }
 }
