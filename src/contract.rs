@@ -136,6 +136,10 @@ pub mod command_kind {
     pub const SET_CASE: u32 = 2;
     /// Start cycling: every peer is connected. A plant waits for it before cycle 0.
     pub const START: u32 = 3;
+    /// The supervisor has recorded the FINAL sample: peers may now close their ports. Until
+    /// then they keep them open, since the samples of a publisher that is gone can no
+    /// longer be read.
+    pub const RELEASE: u32 = 4;
 }
 
 /// Supervisor -> plant.
@@ -220,6 +224,24 @@ pub fn clean_stale_resources() -> usize {
         CallbackProgression::Continue
     });
     cleaned
+}
+
+/// After its FINAL sample a peer waits for the supervisor's RELEASE (or `timeout`, for a
+/// supervisor that has gone) before it drops its ports. Returns whether RELEASE came.
+pub fn await_release(
+    commands: &iceoryx2::port::subscriber::Subscriber<Ipc, Command, ()>,
+    timeout: core::time::Duration,
+) -> bool {
+    let until = std::time::Instant::now() + timeout;
+    while std::time::Instant::now() < until {
+        while let Ok(Some(cmd)) = commands.receive() {
+            if cmd.kind == command_kind::RELEASE {
+                return true;
+            }
+        }
+        std::thread::sleep(core::time::Duration::from_millis(1));
+    }
+    false
 }
 
 /// CLOCK_MONOTONIC now, ns: one clock for all processes on the host.

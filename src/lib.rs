@@ -3,6 +3,7 @@
 
 pub mod config;
 pub mod contract;
+pub mod process;
 pub mod realtime;
 pub mod robot;
 pub mod scenario;

@@ -1,15 +1,15 @@
 //! `tightloop-controller`: waits for each state sample, computes the law, publishes the
 //! torque and its telemetry. The steady loop allocates nothing.
 
-use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::{Duration, Instant};
 
 use clap::{Parser, ValueEnum};
 use controller::{Controller, Law, Preset};
-use tightloop::contract::{self, state_flags, torque_flags, StateSample, Telemetry, TorqueSample};
+use tightloop::contract::{self, state_flags, torque_flags, Command, StateSample, Telemetry, TorqueSample};
+use tightloop::process::{report_line, ProcessArgs};
 use tightloop::realtime::CountingAllocator;
-use tightloop::{Scenario, Vec2};
+use tightloop::Vec2;
 
 #[global_allocator]
 static ALLOCATOR: CountingAllocator = CountingAllocator;
@@ -25,23 +25,10 @@ enum WaitArg {
 #[derive(Parser)]
 #[command(name = "tightloop-controller", about = "The NFTSMC/ANFTSMC controller as a tightloop process")]
 struct Args {
-    /// Scenario file (law, preset, rate, reference).
-    #[arg(long)]
-    scenario: PathBuf,
-    /// Robot description file; default: the shipped five-bar.
-    #[arg(long)]
-    robot: Option<PathBuf>,
-    /// Service prefix of this robot instance.
-    #[arg(long)]
-    prefix: String,
+    #[command(flatten)]
+    process: ProcessArgs,
     #[arg(long, value_enum, default_value = "event")]
     wait: WaitArg,
-    /// Pin to this core.
-    #[arg(long)]
-    core: Option<usize>,
-    /// Ask for SCHED_FIFO at this priority.
-    #[arg(long)]
-    fifo_priority: Option<i32>,
     /// Exit when no state sample came for this long, s.
     #[arg(long, default_value_t = 30.0)]
     idle_timeout: f64,
@@ -58,20 +45,12 @@ struct Outcome {
     ended_by: String,
 }
 
-/// One line to the supervisor; a supervisor that has gone is not an error here.
-fn say(line: &str) {
-    use std::io::Write;
-    let mut out = std::io::stdout().lock();
-    let _ = writeln!(out, "{line}");
-    let _ = out.flush();
-}
-
 fn main() -> ExitCode {
     let args = Args::parse();
-    let report = tightloop::realtime::set_up("controller", args.core, args.fifo_priority);
+    let report = tightloop::realtime::set_up("controller", args.process.core, args.process.fifo_priority);
     match run(&args, &report) {
         Ok(outcome) => {
-            say(&serde_json::to_string(&outcome).unwrap_or_default());
+            report_line(&outcome);
             ExitCode::SUCCESS
         }
         Err(e) => {
@@ -82,17 +61,12 @@ fn main() -> ExitCode {
 }
 
 fn run(args: &Args, report: &tightloop::realtime::RealtimeReport) -> Result<Outcome, Box<dyn std::error::Error>> {
-    let scenario: Scenario = tightloop::config::from_toml_file(&args.scenario)?;
-    let params = match &args.robot {
-        Some(p) => tightloop::config::from_toml_file(p)?,
-        None => tightloop::RobotParams::default(),
-    };
-    let robot = tightloop::Robot::new(params)?;
+    let (scenario, robot) = args.process.load()?;
     let preset = Preset::load(&scenario.controller.preset)?;
     let mut controller = Controller::new(robot, scenario.clone(), Law::from_preset(scenario.controller.law, &preset));
 
     let node = contract::node("controller")?;
-    let prefix = &args.prefix;
+    let prefix = &args.process.prefix;
     let state_sub = contract::pubsub::<StateSample>(&node, prefix, contract::topic::STATE)?
         .subscriber_builder()
         .buffer_size(4)
@@ -103,8 +77,12 @@ fn run(args: &Args, report: &tightloop::realtime::RealtimeReport) -> Result<Outc
         contract::pubsub::<Telemetry>(&node, prefix, contract::topic::TELEMETRY)?.publisher_builder().create()?;
     let state_ready = contract::event(&node, prefix, contract::topic::STATE_READY)?.listener_builder().create()?;
     let torque_ready = contract::event(&node, prefix, contract::topic::TORQUE_READY)?.notifier_builder().create()?;
+    let commands = contract::pubsub::<Command>(&node, prefix, contract::topic::COMMAND)?
+        .subscriber_builder()
+        .buffer_size(64)
+        .create()?;
     // Ready: the supervisor reads this line, then starts the plant's clock.
-    say(&serde_json::to_string(report)?);
+    report_line(report);
 
     let idle = Duration::from_secs_f64(args.idle_timeout);
     let mut outcome = Outcome::default();
@@ -140,9 +118,13 @@ fn run(args: &Args, report: &tightloop::realtime::RealtimeReport) -> Result<Outc
         let received_ns = contract::monotonic_ns();
         last_seen = Instant::now();
         if state.flags & (state_flags::FINAL | state_flags::TRIPPED) != 0 {
+            // Counted before anything of the shut-down allocates.
+            outcome.steady_allocations = steady_base.map_or(0, |base| CountingAllocator::count() - base);
             outcome.ended_by =
                 if state.flags & state_flags::TRIPPED != 0 { "plant tripped" } else { "final state" }.into();
-            break;
+            // Keep the telemetry readable until the supervisor has it.
+            contract::await_release(&commands, Duration::from_secs(3));
+            return Ok(outcome);
         }
         let started = contract::monotonic_ns();
         let result = controller.step(state.k, Vec2::from(state.q), Vec2::from(state.dq));
@@ -186,6 +168,4 @@ fn run(args: &Args, report: &tightloop::realtime::RealtimeReport) -> Result<Outc
             steady_base = Some(CountingAllocator::count());
         }
     }
-    outcome.steady_allocations = steady_base.map_or(0, |base| CountingAllocator::count() - base);
-    Ok(outcome)
 }

@@ -2,13 +2,13 @@
 //! supervisor launches it; a hardware driver would be a binary like this one with its own
 //! [`plant::runtime::Driver`].
 
-use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Duration;
 
 use clap::{Parser, ValueEnum};
 use plant::runtime::{self, Driver, Mode, Pacing, RunConfig, Wait};
 use plant::{Simulator, TrueRobot};
+use tightloop::process::{report_line, ProcessArgs};
 use tightloop::realtime::CountingAllocator;
 use tightloop::{Scenario, Vec2};
 
@@ -31,15 +31,8 @@ enum WaitArg {
 #[derive(Parser)]
 #[command(name = "tightloop-plant", about = "The simulated five-bar robot as a tightloop plant process")]
 struct Args {
-    /// Scenario file (the supervisor writes the resolved one).
-    #[arg(long)]
-    scenario: PathBuf,
-    /// Robot description file; default: the shipped five-bar.
-    #[arg(long)]
-    robot: Option<PathBuf>,
-    /// Service prefix of this robot instance.
-    #[arg(long)]
-    prefix: String,
+    #[command(flatten)]
+    process: ProcessArgs,
     #[arg(long, value_enum, default_value = "hybrid")]
     pacing: PacingArg,
     /// Step only when the torque for each state has arrived (no wall clock).
@@ -48,12 +41,6 @@ struct Args {
     /// How lockstep waits for a torque.
     #[arg(long, value_enum, default_value = "event")]
     wait: WaitArg,
-    /// Pin to this core.
-    #[arg(long)]
-    core: Option<usize>,
-    /// Ask for SCHED_FIFO at this priority.
-    #[arg(long)]
-    fifo_priority: Option<i32>,
 }
 
 struct SimDriver {
@@ -98,21 +85,13 @@ impl Driver for SimDriver {
     }
 }
 
-/// One line to the supervisor; a supervisor that has gone is not an error here.
-fn say(line: &str) {
-    use std::io::Write;
-    let mut out = std::io::stdout().lock();
-    let _ = writeln!(out, "{line}");
-    let _ = out.flush();
-}
-
 fn main() -> ExitCode {
     let args = Args::parse();
-    let report = tightloop::realtime::set_up("plant", args.core, args.fifo_priority);
-    say(&serde_json::to_string(&report).unwrap_or_default());
+    let report = tightloop::realtime::set_up("plant", args.process.core, args.process.fifo_priority);
+    report_line(&report);
     match run(&args) {
         Ok(outcome) => {
-            say(&serde_json::to_string(&outcome).unwrap_or_default());
+            report_line(&outcome);
             if outcome.tripped || outcome.fault.is_some() {
                 ExitCode::from(3)
             } else {
@@ -127,12 +106,7 @@ fn main() -> ExitCode {
 }
 
 fn run(args: &Args) -> Result<runtime::RunOutcome, Box<dyn std::error::Error>> {
-    let scenario: Scenario = tightloop::config::from_toml_file(&args.scenario)?;
-    let params = match &args.robot {
-        Some(p) => tightloop::config::from_toml_file(p)?,
-        None => tightloop::RobotParams::default(),
-    };
-    let robot = tightloop::Robot::new(params)?;
+    let (scenario, robot) = args.process.load()?;
     let (q0, dq0) = scenario.initial_state(&robot)?;
     let true_robot = TrueRobot { robot: robot.clone(), uncertainty: scenario.uncertainty() };
     let sim = Simulator::new(true_robot, q0, dq0, scenario.period_s(), scenario.substeps);
@@ -151,7 +125,7 @@ fn run(args: &Args) -> Result<runtime::RunOutcome, Box<dyn std::error::Error>> {
         })
     };
     let config = RunConfig {
-        prefix: args.prefix.clone(),
+        prefix: args.process.prefix.clone(),
         mode,
         period_ns: (1e9 / f64::from(scenario.rate_hz)).round() as u64,
         cycles: scenario.cycles(),

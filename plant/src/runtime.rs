@@ -4,6 +4,8 @@
 
 use std::time::Duration;
 
+use iceoryx2::port::subscriber::Subscriber;
+
 use tightloop::contract::{self, command_kind, state_flags, torque_flags, Command, Ipc, StateSample, TorqueSample};
 use tightloop::Vec2;
 
@@ -93,6 +95,9 @@ pub fn wait_until(pacing: Pacing, deadline_ns: u64, period_ns: u64) -> u64 {
         sleep_until(deadline_ns);
     }
 }
+
+/// How long the plant keeps its ports open after the FINAL sample without a RELEASE.
+const RELEASE_TIMEOUT: Duration = Duration::from_secs(3);
 
 /// The settings of one plant run.
 #[derive(Debug, Clone)]
@@ -224,6 +229,7 @@ pub fn run<D: Driver>(
         }
         outcome.last_k = k;
         if last {
+            contract::await_release(&command_sub, RELEASE_TIMEOUT);
             break;
         }
         if k == config.steady_from {
@@ -318,7 +324,7 @@ fn valid(t: &TorqueSample, limit: Vec2) -> bool {
 /// Drains the torque buffer; returns the sample answering k, if there is one. Older
 /// answers arrived too late and are dropped.
 fn take_answer(
-    sub: &iceoryx2::port::subscriber::Subscriber<Ipc, TorqueSample, ()>,
+    sub: &Subscriber<Ipc, TorqueSample, ()>,
     k: u64,
 ) -> Result<Option<TorqueSample>, Box<dyn core::error::Error>> {
     let mut answer = None;
@@ -331,7 +337,7 @@ fn take_answer(
 }
 
 fn lockstep_answer(
-    sub: &iceoryx2::port::subscriber::Subscriber<Ipc, TorqueSample, ()>,
+    sub: &Subscriber<Ipc, TorqueSample, ()>,
     listener: &iceoryx2::port::listener::Listener<Ipc>,
     wait: Wait,
     k: u64,

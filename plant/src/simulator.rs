@@ -126,25 +126,31 @@ mod tests {
         }
     }
 
-    /// With τ = 0 and F = 0 the energy is conserved: this checks M, C q̇ and G against each
-    /// other, since a wrong Coriolis term or gravity would pump energy in or out.
-    #[test]
-    fn energy_is_conserved_without_input_and_friction() {
+    /// Integrates 1 s without input from the start of case 1 with some velocity, on a true
+    /// robot with `uncertainty`; returns (worst relative drift of the nominal energy, largest
+    /// joint excursion).
+    fn energy_drift(uncertainty: Uncertainty) -> (f64, f64) {
         let robot = Robot::default();
         let scenario = Scenario::shipped("case1").unwrap();
         let (q0, _) = scenario.initial_state(&robot).unwrap();
         let dq0 = Vec2::new(0.8, -0.6);
-        let true_robot = TrueRobot { robot: robot.clone(), uncertainty: no_uncertainty() };
-        let mut sim = Simulator::new(true_robot, q0, dq0, 1e-3, 10);
+        let mut sim = Simulator::new(TrueRobot { robot: robot.clone(), uncertainty }, q0, dq0, 1e-3, 10);
         let e0 = robot.energy(q0, dq0).unwrap();
-        let mut worst: f64 = 0.0;
-        let mut moved: f64 = 0.0;
+        let (mut worst, mut moved) = (0.0f64, 0.0f64);
         for _ in 0..1000 {
             sim.advance(Vec2::zeros()).unwrap();
             let (q, dq) = sim.state();
             moved = moved.max((q - q0).amax());
             worst = worst.max(((robot.energy(q, dq).unwrap() - e0) / e0).abs());
         }
+        (worst, moved)
+    }
+
+    /// With τ = 0 and F = 0 the energy is conserved: this checks M, C q̇ and G against each
+    /// other, since a wrong Coriolis term or gravity would pump energy in or out.
+    #[test]
+    fn energy_is_conserved_without_input_and_friction() {
+        let (worst, moved) = energy_drift(no_uncertainty());
         assert!(moved > 0.1, "the robot must actually move in the test ({moved} rad)");
         assert!(worst < 1e-6, "relative energy drift {worst:e}");
     }
@@ -153,20 +159,9 @@ mod tests {
     fn a_wrong_coriolis_term_would_break_energy_conservation() {
         // The same check with ΔC = C, i.e. twice the Coriolis torques, must fail: the test
         // above can tell a wrong C q̇.
-        let robot = Robot::default();
-        let scenario = Scenario::shipped("case1").unwrap();
-        let (q0, _) = scenario.initial_state(&robot).unwrap();
-        let dq0 = Vec2::new(0.8, -0.6);
         let mut uncertainty = no_uncertainty();
         uncertainty.coriolis_scale = 1.0;
-        let mut sim = Simulator::new(TrueRobot { robot: robot.clone(), uncertainty }, q0, dq0, 1e-3, 10);
-        let e0 = robot.energy(q0, dq0).unwrap();
-        let mut worst: f64 = 0.0;
-        for _ in 0..1000 {
-            sim.advance(Vec2::zeros()).unwrap();
-            let (q, dq) = sim.state();
-            worst = worst.max(((robot.energy(q, dq).unwrap() - e0) / e0).abs());
-        }
+        let (worst, _) = energy_drift(uncertainty);
         assert!(worst > 1e-4, "drift {worst:e}");
     }
 

@@ -57,11 +57,10 @@ pub fn run(robot: &Robot, scenario: &Scenario, law: LawKind, preset: &Preset) ->
     let switches: Vec<(u64, u8)> = scenario.switch_cycles().collect();
     for k in 0..total {
         // The supervisor's case injection, at the same cycle the plant process applies it.
-        for &(from_k, case) in switches.iter().filter(|(from_k, _)| *from_k == k) {
+        for &(_, case) in switches.iter().filter(|(from_k, _)| *from_k == k) {
             if let Some(u) = scenario.uncertainty_for(case) {
                 plant.set_uncertainty(u);
             }
-            let _ = from_k;
         }
         let (q, dq) = plant.state();
         let step = match controller.step(k, q, dq) {

@@ -10,6 +10,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
 use hdrhistogram::Histogram;
+use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use serde::Serialize;
 use serde_json::{json, Value};
@@ -166,20 +167,18 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
     contract::event(&node, prefix, contract::topic::STATE_READY).map_err(ipc)?;
     contract::event(&node, prefix, contract::topic::TORQUE_READY).map_err(ipc)?;
 
-    let mut common =
-        vec!["--scenario".to_owned(), scenario_path.display().to_string(), "--prefix".into(), prefix.into()];
-    if let Some(robot) = &options.robot_file {
-        common.extend(["--robot".into(), robot.display().to_string()]);
-    }
-    let cores = core_count();
-    let fifo = |args: &mut Vec<String>| {
-        if let Some(p) = options.fifo_priority {
-            args.extend(["--fifo-priority".into(), p.to_string()]);
-        }
+    // Controller on core 0, plant on core 1 (the two cores of the latency benchmark); on a
+    // one-core machine both share core 0.
+    let process = |core: usize| tightloop::process::ProcessArgs {
+        scenario: scenario_path.clone(),
+        robot: options.robot_file.clone(),
+        prefix: prefix.to_owned(),
+        core: Some(core),
+        fifo_priority: options.fifo_priority,
     };
-    let mut controller_args = common.clone();
-    controller_args.extend(["--wait".into(), options.wait.clone(), "--core".into(), "0".into()]);
-    fifo(&mut controller_args);
+    let plant_core = if core_count() >= 2 { 1 } else { 0 };
+    let mut controller_args = process(0).to_args();
+    controller_args.extend(["--wait".into(), options.wait.clone()]);
     let mut controller = spawn("tightloop-controller", &controller_args)?;
     let controller_lines = read_lines(&mut controller);
     let controller_report = controller_lines.recv_timeout(Duration::from_secs(20)).unwrap_or_default();
@@ -192,13 +191,11 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
     let mut plant_lines = None;
     let mut plant_report = String::new();
     if options.plant == PlantKind::Sim {
-        let mut plant_args = common.clone();
+        let mut plant_args = process(plant_core).to_args();
         plant_args.extend(["--pacing".into(), options.pacing.clone(), "--wait".into(), options.wait.clone()]);
-        plant_args.extend(["--core".into(), (cores.saturating_sub(1)).min(1).to_string()]);
         if options.lockstep {
             plant_args.push("--lockstep".into());
         }
-        fifo(&mut plant_args);
         let mut child = spawn("tightloop-plant", &plant_args)?;
         let lines = read_lines(&mut child);
         plant_report = lines.recv_timeout(Duration::from_secs(20)).unwrap_or_default();
@@ -212,10 +209,10 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
     });
     fs::write(options.out.join("pids.json"), pids.to_string())?;
 
-    // The plant (simulated or external) subscribes to commands once it is ready; there is
-    // no history, so wait for it before the schedule and the start are sent.
+    // Controller and plant (simulated or external) subscribe to commands once they are
+    // ready; there is no history, so wait for both before the schedule and the start.
     let ready_by = Instant::now() + Duration::from_secs(if options.plant == PlantKind::External { 120 } else { 20 });
-    while command_service.dynamic_config().number_of_subscribers() == 0 {
+    while command_service.dynamic_config().number_of_subscribers() < 2 {
         if Instant::now() > ready_by {
             stop_child(&mut controller, Duration::ZERO);
             if let Some(p) = plant.as_mut() {
@@ -229,16 +226,12 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
     for (from_k, case) in scenario.switch_cycles() {
         command_pub.send_copy(Command { kind: command_kind::SET_CASE, case: u32::from(case), from_k })?;
     }
+    // Every cycle's record is allocated before the clock starts.
+    let mut recorder = Recorder::new(scenario.cycles());
     command_pub.send_copy(Command { kind: command_kind::START, case: 0, from_k: 0 })?;
 
-    let total = scenario.cycles();
-    let mut states: Vec<Option<StateSample>> = vec![None; total as usize + 1];
-    let mut telemetry: Vec<Option<Telemetry>> = vec![None; total as usize + 1];
-    let mut duplicates = 0u64;
-    let mut final_state: Option<StateSample> = None;
-    let mut interrupted = false;
     let progress = if options.progress {
-        let bar = indicatif::ProgressBar::new(total);
+        let bar = indicatif::ProgressBar::new(recorder.states.len() as u64 - 1);
         bar.set_style(
             indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} cycles  {msg}")
                 .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
@@ -247,73 +240,44 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
     } else {
         None
     };
+    let mut interrupted = false;
     let started = Instant::now();
     let limit = Duration::from_secs_f64(scenario.duration_s * if options.lockstep { 50.0 } else { 2.0 } + 30.0);
     let mut plant_exit = None;
-    loop {
-        let alive = node.wait(Duration::from_millis(5)).is_ok();
-        if !alive && !interrupted {
-            interrupted = true;
-            command_pub.send_copy(Command { kind: command_kind::STOP, case: 0, from_k: 0 })?;
-        }
-        while let Some(s) = state_sub.receive()? {
-            let k = s.k as usize;
-            if k < states.len() {
-                if states[k].is_some() {
-                    duplicates += 1;
-                }
-                states[k] = Some(*s);
+    while recorder.final_state.is_none() && started.elapsed() < limit {
+        if node.wait(Duration::from_millis(5)).is_err() {
+            // Ctrl-C or SIGTERM: stop the plant by command, keep recording until its FINAL.
+            if !interrupted {
+                interrupted = true;
+                command_pub.send_copy(Command { kind: command_kind::STOP, case: 0, from_k: 0 })?;
             }
-            if s.flags & state_flags::FINAL != 0 {
-                final_state = Some(*s);
-            }
+            std::thread::sleep(Duration::from_millis(5));
         }
-        while let Some(t) = telemetry_sub.receive()? {
-            let k = t.k as usize;
-            if k < telemetry.len() {
-                telemetry[k] = Some(*t);
-            }
-        }
-        if let Some(bar) = &progress {
-            if let Some(last) = states.iter().rev().flatten().next() {
-                bar.set_position(last.k);
-                bar.set_message(format!("misses {}  case {}", last.misses, last.case));
-            }
-        }
-        if final_state.is_some() {
-            break;
+        recorder.drain(&state_sub, &telemetry_sub)?;
+        if let (Some(bar), Some(last)) = (&progress, recorder.newest) {
+            bar.set_position(last.k);
+            bar.set_message(format!("misses {}  case {}", last.misses, last.case));
         }
         if let Some(p) = plant.as_mut() {
             if let Ok(Some(status)) = p.try_wait() {
+                // A plant that exits without its FINAL sample (killed, crashed).
                 plant_exit = status.code();
-                // Drain what it published before it went.
-                std::thread::sleep(Duration::from_millis(20));
-                while let Some(s) = state_sub.receive()? {
-                    let k = s.k as usize;
-                    if k < states.len() {
-                        states[k] = Some(*s);
-                    }
-                }
+                recorder.drain(&state_sub, &telemetry_sub)?;
                 break;
             }
-        }
-        if started.elapsed() > limit {
-            break;
         }
     }
     if let Some(bar) = progress {
         bar.finish_and_clear();
     }
-    // The controller exits on the final state, after its last telemetry sample.
-    let controller_exit = stop_child(&mut controller, Duration::from_secs(2));
-    while let Some(t) = telemetry_sub.receive()? {
-        let k = t.k as usize;
-        if k < telemetry.len() {
-            telemetry[k] = Some(*t);
-        }
-    }
+    // The controller publishes its last telemetry before the plant's FINAL sample; give it a
+    // moment, take everything, then release the peers, which keep their ports open until now.
+    std::thread::sleep(Duration::from_millis(20));
+    recorder.drain(&state_sub, &telemetry_sub)?;
+    command_pub.send_copy(Command { kind: command_kind::RELEASE, case: 0, from_k: 0 })?;
+    let controller_exit = stop_child(&mut controller, Duration::from_secs(5));
     if let Some(p) = plant.as_mut() {
-        let code = stop_child(p, Duration::from_secs(2));
+        let code = stop_child(p, Duration::from_secs(5));
         plant_exit = plant_exit.or(code);
     }
     let controller_outcome = controller_lines.try_iter().last().unwrap_or_default();
@@ -321,10 +285,7 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
 
     let report = analyse(
         options,
-        &states,
-        &telemetry,
-        duplicates,
-        final_state,
+        &recorder,
         interrupted,
         json!({
             "stale_nodes_cleaned": cleaned,
@@ -339,6 +300,52 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
     Ok(report)
 }
 
+/// Every cycle's state and telemetry sample, indexed by k, as they arrive.
+struct Recorder {
+    states: Vec<Option<StateSample>>,
+    telemetry: Vec<Option<Telemetry>>,
+    /// Samples whose k had already arrived.
+    duplicates: u64,
+    /// The state sample with the highest k so far.
+    newest: Option<StateSample>,
+    final_state: Option<StateSample>,
+}
+
+impl Recorder {
+    /// Room for states k = 0 ..= cycles.
+    fn new(cycles: u64) -> Self {
+        let n = cycles as usize + 1;
+        Self { states: vec![None; n], telemetry: vec![None; n], duplicates: 0, newest: None, final_state: None }
+    }
+
+    /// Takes everything buffered in the two subscribers.
+    fn drain(
+        &mut self,
+        states: &Subscriber<contract::Ipc, StateSample, ()>,
+        telemetry: &Subscriber<contract::Ipc, Telemetry, ()>,
+    ) -> anyhow::Result<()> {
+        while let Some(s) = states.receive()? {
+            if let Some(slot) = self.states.get_mut(s.k as usize) {
+                self.duplicates += u64::from(slot.is_some());
+                *slot = Some(*s);
+            }
+            if self.newest.is_none_or(|n| s.k > n.k) {
+                self.newest = Some(*s);
+            }
+            if s.flags & state_flags::FINAL != 0 {
+                self.final_state = Some(*s);
+            }
+        }
+        while let Some(t) = telemetry.receive()? {
+            if let Some(slot) = self.telemetry.get_mut(t.k as usize) {
+                self.duplicates += u64::from(slot.is_some());
+                *slot = Some(*t);
+            }
+        }
+        Ok(())
+    }
+}
+
 fn parse(line: &str) -> Value {
     serde_json::from_str(line).unwrap_or(Value::Null)
 }
@@ -347,24 +354,16 @@ fn core_count() -> usize {
     core_affinity::get_core_ids().map_or(1, |c| c.len())
 }
 
-#[allow(clippy::too_many_arguments)]
-fn analyse(
-    options: &RunOptions,
-    states: &[Option<StateSample>],
-    telemetry: &[Option<Telemetry>],
-    duplicates: u64,
-    final_state: Option<StateSample>,
-    interrupted: bool,
-    processes: Value,
-) -> anyhow::Result<Value> {
+fn analyse(options: &RunOptions, recorder: &Recorder, interrupted: bool, processes: Value) -> anyhow::Result<Value> {
+    let (states, telemetry, duplicates) = (&recorder.states, &recorder.telemetry, recorder.duplicates);
     let scenario = &options.scenario;
     let out = &options.out;
     let period_ns = 1e9 / f64::from(scenario.rate_hz);
-    let last_k = states.iter().rev().flatten().next().map_or(0, |s| s.k);
-    let last = states.iter().rev().flatten().next().copied();
+    let last = recorder.newest;
+    let last_k = last.map_or(0, |s| s.k);
     let skipped = last.map_or(0, |s| s.skipped);
     let received = states.iter().take(last_k as usize + 1).filter(|s| s.is_some()).count() as u64;
-    let lost_samples = (last_k + 1).saturating_sub(received + skipped) + duplicates;
+    let lost_samples = (last_k + 1).saturating_sub(received + skipped);
     let tripped = states.iter().flatten().any(|s| s.flags & state_flags::TRIPPED != 0);
     let misses = last.map_or(0, |s| s.misses);
     let max_in_row = states.iter().flatten().map(|s| s.misses_in_row).max().unwrap_or(0);
@@ -415,7 +414,6 @@ fn analyse(
     )?;
     let mut per_case = serde_json::Map::new();
     let mut cases: Vec<u32> = cycles.iter().map(|(c, _)| *c).collect();
-    cases.dedup();
     cases.sort_unstable();
     cases.dedup();
     for case in cases {
@@ -432,7 +430,8 @@ fn analyse(
     let miss_ratio = if answered > 0 { misses as f64 / answered as f64 } else { 1.0 };
     let latency_bound = (budget.latency_bound_fraction * period_ns) as u64;
     let latency_at = latency.value_at_quantile(budget.latency_percentile / 100.0);
-    let completed = final_state.is_some_and(|s| s.flags & state_flags::TRIPPED == 0) && last_k >= scenario.cycles();
+    let completed =
+        recorder.final_state.is_some_and(|s| s.flags & state_flags::TRIPPED == 0) && last_k >= scenario.cycles();
     let mut reasons = Vec::new();
     if !completed {
         reasons.push(if interrupted {
@@ -455,6 +454,9 @@ fn analyse(
     }
     if lost_samples > 0 {
         reasons.push(format!("{lost_samples} state samples lost"));
+    }
+    if duplicates > 0 {
+        reasons.push(format!("{duplicates} samples arrived twice"));
     }
     let verdict = if reasons.is_empty() { "pass" } else { "fail" };
 

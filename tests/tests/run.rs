@@ -13,6 +13,16 @@ fn run(args: &[&str], out: &std::path::Path) -> (Output, Value) {
     (output, serde_json::from_str(&report).unwrap())
 }
 
+/// The process ids a running supervisor wrote, once it has launched its children.
+fn wait_for_pids(out: &std::path::Path) -> Value {
+    (0..200)
+        .find_map(|_| {
+            std::thread::sleep(Duration::from_millis(50));
+            std::fs::read_to_string(out.join("pids.json")).ok().and_then(|t| serde_json::from_str::<Value>(&t).ok())
+        })
+        .expect("pids.json")
+}
+
 fn assert_complete(report: &Value) {
     for key in ["cycles", "deadline_misses", "max_misses_in_a_row", "lost_samples", "trips", "verdict"] {
         assert!(!report[key].is_null(), "{key} missing in {report}");
@@ -37,17 +47,14 @@ fn lockstep_over_ipc_is_bit_identical_to_the_in_process_study() {
     assert_eq!(report["verdict"], "pass");
     // The default scenario switches to case 3 at 5 s; at 1.5 s only case 1 ran.
     assert!(report["per_case"]["1"]["rmse"].is_array());
-    // Heap allocations in the steady loops (counting allocator in each binary): the plant's
-    // own code makes none; iceoryx2 0.10 allocates once per publish, which is counted
-    // separately. The controller has one allocation outside its sends in the whole run.
-    let outcome = |role: &str| {
+    // Heap allocations in the steady loops (counting allocator in each binary): our own
+    // code makes none; iceoryx2 0.10 allocates once per publish, counted separately.
+    for role in ["plant_outcome", "controller_outcome"] {
         let o = &report["processes"][role];
-        (o["steady_allocations"].as_u64().unwrap(), o["steady_allocations_in_iceoryx2_send"].as_u64().unwrap())
-    };
-    let (plant_all, plant_send) = outcome("plant_outcome");
-    assert_eq!(plant_all - plant_send, 0, "{report}");
-    let (ctl_all, ctl_send) = outcome("controller_outcome");
-    assert!(ctl_all - ctl_send <= 1, "{report}");
+        let all = o["steady_allocations"].as_u64().unwrap();
+        let in_send = o["steady_allocations_in_iceoryx2_send"].as_u64().unwrap();
+        assert_eq!(all - in_send, 0, "{role}: {report}");
+    }
 
     let ipc = std::fs::read_to_string(out.join("trace.csv")).unwrap();
     let local = in_process_trace(&out.join("scenario.toml"), &out.join("in_process.csv"));
@@ -120,12 +127,7 @@ fn a_stopped_controller_makes_the_plant_trip() {
         .spawn()
         .unwrap();
     // Wait for the pids, then stop the controller mid-run.
-    let pids = (0..200)
-        .find_map(|_| {
-            std::thread::sleep(Duration::from_millis(50));
-            std::fs::read_to_string(out.join("pids.json")).ok().and_then(|t| serde_json::from_str::<Value>(&t).ok())
-        })
-        .expect("pids.json");
+    let pids = wait_for_pids(&out);
     std::thread::sleep(Duration::from_millis(1000));
     let controller = pids["controller"].as_i64().unwrap() as i32;
     // SAFETY: signalling a child process of the run we started.
@@ -182,12 +184,7 @@ fn a_run_after_kill_9_starts_cleanly() {
             .stdout(std::process::Stdio::null())
             .spawn()
             .unwrap();
-        let pids = (0..200)
-            .find_map(|_| {
-                std::thread::sleep(Duration::from_millis(50));
-                std::fs::read_to_string(out.join("pids.json")).ok().and_then(|t| serde_json::from_str::<Value>(&t).ok())
-            })
-            .expect("pids.json");
+        let pids = wait_for_pids(&out);
         std::thread::sleep(Duration::from_millis(500));
         let pid = pids[victim].as_i64().unwrap() as i32;
         // SAFETY: killing a process of the run we started.
@@ -214,4 +211,30 @@ fn a_bad_flag_is_refused_before_any_process_starts() {
     let output =
         Command::new(tests::binary("tightloop")).args(["run", "--law", "pid", "--out"]).arg(&out).output().unwrap();
     assert!(String::from_utf8_lossy(&output.stderr).contains("unknown law `pid`"));
+}
+
+#[test]
+fn ctrl_c_stops_the_run_safely_and_still_writes_the_report() {
+    let _guard = serial();
+    let out = scratch("interrupt");
+    let child = tightloop()
+        .args(["run", "--duration", "20", "--quiet", "--prefix", &prefix("interrupt"), "--out"])
+        .arg(&out)
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let pids = wait_for_pids(&out);
+    std::thread::sleep(Duration::from_millis(1000));
+    // SAFETY: signalling the supervisor we started, as a terminal's Ctrl-C would.
+    assert_eq!(unsafe { libc::kill(pids["supervisor"].as_i64().unwrap() as i32, libc::SIGINT) }, 0);
+    let output = child.wait_with_output().unwrap();
+    assert_eq!(output.status.code(), Some(2), "an interrupted run does not pass");
+    let report: Value = serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    assert_complete(&report);
+    assert_eq!(report["interrupted"], true);
+    assert_eq!(report["trips"], 0, "a commanded stop is not a trip: {report}");
+    assert_eq!(report["processes"]["plant_outcome"]["stopped_by_command"], true, "{report}");
+    assert_eq!(report["lost_samples"], 0, "{report}");
+    let last_k = report["last_k"].as_u64().unwrap();
+    assert!(last_k > 100 && last_k < 20_000, "stopped mid-run at {last_k}");
 }

@@ -1,0 +1,102 @@
+//! What plant and controller processes share: the command-line arguments the supervisor
+//! launches them with (one definition, used on both sides), loading their configuration,
+//! and the JSON lines they report on stdout.
+
+use std::path::{Path, PathBuf};
+
+use crate::config::{from_toml_file, ConfigError};
+use crate::{Robot, RobotParams, Scenario};
+
+/// The arguments every process of a robot instance takes.
+#[derive(Debug, Clone, PartialEq, clap::Args)]
+pub struct ProcessArgs {
+    /// Scenario file (the supervisor writes the resolved one).
+    #[arg(long)]
+    pub scenario: PathBuf,
+    /// Robot description file; default: the shipped five-bar.
+    #[arg(long)]
+    pub robot: Option<PathBuf>,
+    /// Service prefix of this robot instance.
+    #[arg(long)]
+    pub prefix: String,
+    /// Pin to this core.
+    #[arg(long)]
+    pub core: Option<usize>,
+    /// Ask for SCHED_FIFO at this priority.
+    #[arg(long)]
+    pub fifo_priority: Option<i32>,
+}
+
+impl ProcessArgs {
+    /// The same arguments as a command line, for launching a child.
+    pub fn to_args(&self) -> Vec<String> {
+        let mut args = vec![
+            "--scenario".to_owned(),
+            self.scenario.display().to_string(),
+            "--prefix".to_owned(),
+            self.prefix.clone(),
+        ];
+        if let Some(robot) = &self.robot {
+            args.extend(["--robot".to_owned(), robot.display().to_string()]);
+        }
+        if let Some(core) = self.core {
+            args.extend(["--core".to_owned(), core.to_string()]);
+        }
+        if let Some(priority) = self.fifo_priority {
+            args.extend(["--fifo-priority".to_owned(), priority.to_string()]);
+        }
+        args
+    }
+
+    /// The scenario and the robot the arguments name.
+    pub fn load(&self) -> Result<(Scenario, Robot), ConfigError> {
+        Ok((from_toml_file(&self.scenario)?, load_robot(self.robot.as_deref())?))
+    }
+}
+
+/// The robot of a description file, or the shipped default.
+pub fn load_robot(path: Option<&Path>) -> Result<Robot, ConfigError> {
+    let params: RobotParams = match path {
+        Some(p) => from_toml_file(p)?,
+        None => RobotParams::default(),
+    };
+    Robot::new(params)
+}
+
+/// One JSON line to the supervisor on stdout. A supervisor that has gone is not an error
+/// for the child, so a closed pipe is ignored.
+pub fn report_line<T: serde::Serialize>(value: &T) {
+    use std::io::Write;
+    let line = serde_json::to_string(value).unwrap_or_default();
+    let mut out = std::io::stdout().lock();
+    let _ = writeln!(out, "{line}");
+    let _ = out.flush();
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::Parser;
+
+    use super::*;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        process: ProcessArgs,
+    }
+
+    #[test]
+    fn the_launch_command_line_parses_back_to_the_same_arguments() {
+        let args = ProcessArgs {
+            scenario: "out/scenario.toml".into(),
+            robot: Some("my robot.toml".into()),
+            prefix: "tightloop/a".into(),
+            core: Some(1),
+            fifo_priority: Some(80),
+        };
+        let parsed = Cli::parse_from(std::iter::once("child".to_owned()).chain(args.to_args())).process;
+        assert_eq!(parsed, args);
+        let bare = ProcessArgs { robot: None, core: None, fifo_priority: None, ..args };
+        assert_eq!(Cli::parse_from(std::iter::once("child".to_owned()).chain(bare.to_args())).process, bare);
+    }
+}
