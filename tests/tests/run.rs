@@ -1,6 +1,6 @@
 //! `tightloop run` end to end: real binaries, real iceoryx2 services between real processes.
 
-use std::process::{Command, Output};
+use std::process::{Child, Command, Output};
 use std::time::Duration;
 
 use serde_json::Value;
@@ -13,14 +13,23 @@ fn run(args: &[&str], out: &std::path::Path) -> (Output, Value) {
     (output, serde_json::from_str(&report).unwrap())
 }
 
-/// The process ids a running supervisor wrote, once it has launched its children.
-fn wait_for_pids(out: &std::path::Path) -> Value {
-    (0..200)
+/// Starts a real-time run of the default scenario in the background and returns it with the
+/// process ids it wrote, `settle` after its children were launched.
+fn start_realtime_run(out: &std::path::Path, prefix: &str, duration: &str, settle: Duration) -> (Child, Value) {
+    let child = tightloop()
+        .args(["run", "--duration", duration, "--quiet", "--prefix", prefix, "--out"])
+        .arg(out)
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let pids = (0..200)
         .find_map(|_| {
             std::thread::sleep(Duration::from_millis(50));
             std::fs::read_to_string(out.join("pids.json")).ok().and_then(|t| serde_json::from_str::<Value>(&t).ok())
         })
-        .expect("pids.json")
+        .expect("pids.json");
+    std::thread::sleep(settle);
+    (child, pids)
 }
 
 fn assert_complete(report: &Value) {
@@ -120,15 +129,8 @@ fn a_realtime_run_completes_and_without_misses_matches_lockstep() {
 fn a_stopped_controller_makes_the_plant_trip() {
     let _guard = serial();
     let out = scratch("trip");
-    let child = tightloop()
-        .args(["run", "--duration", "6", "--quiet", "--prefix", &prefix("trip"), "--out"])
-        .arg(&out)
-        .stdout(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    // Wait for the pids, then stop the controller mid-run.
-    let pids = wait_for_pids(&out);
-    std::thread::sleep(Duration::from_millis(1000));
+    // Stop the controller mid-run.
+    let (child, pids) = start_realtime_run(&out, &prefix("trip"), "6", Duration::from_millis(1000));
     let controller = pids["controller"].as_i64().unwrap() as i32;
     // SAFETY: signalling a child process of the run we started.
     assert_eq!(unsafe { libc::kill(controller, libc::SIGSTOP) }, 0);
@@ -178,14 +180,7 @@ fn a_run_after_kill_9_starts_cleanly() {
     let p = prefix("kill9");
     for victim in ["plant", "controller", "supervisor"] {
         let out = scratch(&format!("kill9_{victim}"));
-        let mut child = tightloop()
-            .args(["run", "--duration", "20", "--quiet", "--prefix", &p, "--out"])
-            .arg(&out)
-            .stdout(std::process::Stdio::null())
-            .spawn()
-            .unwrap();
-        let pids = wait_for_pids(&out);
-        std::thread::sleep(Duration::from_millis(500));
+        let (mut child, pids) = start_realtime_run(&out, &p, "20", Duration::from_millis(500));
         let pid = pids[victim].as_i64().unwrap() as i32;
         // SAFETY: killing a process of the run we started.
         assert_eq!(unsafe { libc::kill(pid, libc::SIGKILL) }, 0);
@@ -217,14 +212,7 @@ fn a_bad_flag_is_refused_before_any_process_starts() {
 fn ctrl_c_stops_the_run_safely_and_still_writes_the_report() {
     let _guard = serial();
     let out = scratch("interrupt");
-    let child = tightloop()
-        .args(["run", "--duration", "20", "--quiet", "--prefix", &prefix("interrupt"), "--out"])
-        .arg(&out)
-        .stdout(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    let pids = wait_for_pids(&out);
-    std::thread::sleep(Duration::from_millis(1000));
+    let (child, pids) = start_realtime_run(&out, &prefix("interrupt"), "20", Duration::from_millis(1000));
     // SAFETY: signalling the supervisor we started, as a terminal's Ctrl-C would.
     assert_eq!(unsafe { libc::kill(pids["supervisor"].as_i64().unwrap() as i32, libc::SIGINT) }, 0);
     let output = child.wait_with_output().unwrap();
