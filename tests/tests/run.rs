@@ -113,15 +113,16 @@ fn a_realtime_run_completes_and_without_misses_matches_lockstep() {
     let misses = report["deadline_misses"].as_u64().unwrap();
     let ipc = std::fs::read_to_string(out.join("trace.csv")).unwrap();
     let local = in_process_trace(&out.join("scenario.toml"), &out.join("in_process.csv"));
-    if misses == 0 {
+    let skipped = report["skipped_cycles"].as_u64().unwrap();
+    if misses == 0 && skipped == 0 {
         assert!(output.status.success() || report["verdict_reasons"].to_string().contains("latency"), "{report}");
         assert_eq!(ipc, local, "a real-time run with zero misses follows the lockstep trajectory");
     } else {
-        // A held torque changes the trajectory from the first miss on; before it, identical.
-        // (A miss on a cycle where the held torque happens to be harmless, or a skipped
-        // cycle, need not change a line; so this branch reports rather than asserts.)
+        // A held torque or a skipped cycle (the noisy machine's doing) changes the trajectory
+        // from there on; before it, the two are identical.
         let first = ipc.lines().zip(local.lines()).position(|(a, b)| a != b);
-        eprintln!("{misses} misses on this machine; trajectories equal up to line {first:?}");
+        assert!(first.is_some(), "{misses} misses and {skipped} skipped cycles must show in the trajectory");
+        eprintln!("{misses} misses, {skipped} skipped on this machine; trajectories equal up to line {first:?}");
     }
 }
 
