@@ -1,1 +1,12 @@
-//! Benchmarks of tightloop. The criterion microbenchmarks are in `benches/`.
+//! The benchmarks of tightloop: how close the loop is to this machine's limits, and what the
+//! usual alternatives to iceoryx2 would give, measured in one run.
+//!
+//! - [`round_trip`]: state -> controller -> torque between two pinned processes, by transport;
+//! - [`timing`]: the timer floor of each pacing method, and the full loop's jitter;
+//! - [`compute`]: controller step and plant period (criterion);
+//! - [`report`]: bench.json, bench.md and the plots.
+
+pub mod compute;
+pub mod report;
+pub mod round_trip;
+pub mod timing;

@@ -62,7 +62,7 @@ fn main() -> ExitCode {
 
 fn run(args: &Args, report: &tightloop::realtime::RealtimeReport) -> Result<Outcome, Box<dyn std::error::Error>> {
     let (scenario, robot) = args.process.load()?;
-    let preset = Preset::load(&scenario.controller.preset)?;
+    let preset = Preset::load(&scenario.controller.preset, scenario.rate_hz)?;
     let mut controller = Controller::new(robot, scenario.clone(), Law::from_preset(scenario.controller.law, &preset));
 
     let node = contract::node("controller")?;

@@ -20,7 +20,7 @@ fn target() -> JointTarget {
 }
 
 fn paper() -> Preset {
-    Preset::load("paper").unwrap()
+    Preset::load("paper", 1000).unwrap()
 }
 
 // e = (0.25, -1), ė = (1, 0), Table 1 surface: φ = 1.5, r = 9/7, α = 0.8, β = 1.
@@ -198,6 +198,19 @@ fn surface_rules_are_enforced() {
             tightloop::config::from_toml_str::<Preset>(&text.replacen(from, to, 1), "p.toml").unwrap_err().to_string();
         assert!(err.contains(field), "{from} -> {to}: {err}");
     }
-    let err = Preset::load("nope").unwrap_err().to_string();
+    let err = Preset::load("nope", 1000).unwrap_err().to_string();
     assert!(err.contains("nope") && err.contains("paper"), "{err}");
+}
+
+#[test]
+fn tuned_names_the_preset_nearest_to_the_rate() {
+    assert_eq!(Preset::tuned_for(1000), "tuned-1khz");
+    assert_eq!(Preset::tuned_for(3000), "tuned-1khz");
+    assert_eq!(Preset::tuned_for(4000), "tuned-10khz");
+    assert_eq!(Preset::tuned_for(10_000), "tuned-10khz");
+    for rate in [1000, 10_000] {
+        let p = Preset::load("tuned", rate).expect("shipped tuned preset");
+        assert_eq!(p.name, Preset::tuned_for(rate));
+        assert_eq!(p.provenance.as_ref().map(|v| v.rate_hz), Some(rate), "the record says where it was tuned");
+    }
 }

@@ -3,8 +3,11 @@
 
 pub mod indices;
 pub mod lockstep;
+pub mod parallel;
 pub mod plots;
+pub mod robust;
 pub mod run;
 pub mod study;
+pub mod tune;
 
 pub use tightloop::process::load_robot;

@@ -45,12 +45,25 @@ pub struct RunRecord {
     pub diverged: Option<String>,
 }
 
-/// Runs a scenario with one law, in lockstep, to the end or to divergence.
+/// Runs a scenario with one law, in lockstep, to the end or to divergence. The controller's
+/// nominal model is the robot description, as in the paper.
 pub fn run(robot: &Robot, scenario: &Scenario, law: LawKind, preset: &Preset) -> anyhow::Result<RunRecord> {
+    run_with_model(robot, robot, scenario, law, preset)
+}
+
+/// As [`run`], with a controller whose nominal model differs from the robot the plant
+/// simulates (a robustness check: masses and inertias identified wrongly).
+pub fn run_with_model(
+    robot: &Robot,
+    model: &Robot,
+    scenario: &Scenario,
+    law: LawKind,
+    preset: &Preset,
+) -> anyhow::Result<RunRecord> {
     let (q0, dq0) = scenario.initial_state(robot)?;
     let true_robot = TrueRobot { robot: robot.clone(), uncertainty: scenario.uncertainty() };
     let mut plant = Simulator::new(true_robot, q0, dq0, scenario.period_s(), scenario.substeps);
-    let mut controller = Controller::new(robot.clone(), scenario.clone(), Law::from_preset(law, preset));
+    let mut controller = Controller::new(model.clone(), scenario.clone(), Law::from_preset(law, preset));
     let total = scenario.cycles();
     let mut cycles = Vec::with_capacity(total as usize);
     let mut diverged = None;

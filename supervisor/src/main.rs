@@ -24,8 +24,9 @@ enum Command {
         /// Output folder for study.json, the CSV traces and the figures.
         #[arg(long)]
         out: PathBuf,
-        /// Gain preset: a shipped name (`paper`) or a path to a preset .toml file.
-        #[arg(long, default_value = "paper")]
+        /// Gain preset: `tuned` (the tuned preset for the rate), `paper` (Table 1), a shipped
+        /// name (`tuned-1khz`, `tuned-10khz`) or a path to a preset .toml file.
+        #[arg(long, default_value = "tuned")]
         preset: String,
         /// Control rate, Hz (1000 to 10000); default: the scenarios' 1000.
         #[arg(long)]
@@ -39,6 +40,56 @@ enum Command {
         /// Skip the PNG figures.
         #[arg(long)]
         no_plots: bool,
+        /// Also run the preset on conditions it was not tuned on (model inertia ±20 %, rate
+        /// halved, case 3 disturbance doubled) and write robust.json.
+        #[arg(long)]
+        robust: bool,
+    },
+    /// Searches a law's gains by particle swarm over lockstep simulations of the cases;
+    /// writes the tuned preset, every evaluation, tune.json and objective.png.
+    Tune {
+        /// The law to tune, or `both` (one after the other, same budget and seed).
+        #[arg(long, value_parser = ["nftsmc", "anftsmc", "both"])]
+        law: String,
+        /// The cases the objective averages over.
+        #[arg(long, value_delimiter = ',', default_value = "1,2,3")]
+        cases: Vec<u8>,
+        /// Control rate of the simulations, Hz (1000 to 10000).
+        #[arg(long, default_value_t = 1000)]
+        rate: u32,
+        /// Evaluations per law (each one simulates every case).
+        #[arg(long, default_value_t = 360)]
+        budget: usize,
+        /// Seed of the swarm: the same seed gives the same search.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Swarm size.
+        #[arg(long, default_value_t = 12)]
+        particles: usize,
+        /// The preset the search starts from and whose gains centre the ranges.
+        #[arg(long, default_value = "paper")]
+        start: String,
+        /// Name written into the tuned preset; default tuned-<rate>.
+        #[arg(long)]
+        name: Option<String>,
+        /// Seconds per simulation; default: the scenarios' 10.
+        #[arg(long)]
+        duration: Option<f64>,
+        /// Objective penalty, rad per unit fraction of cycles the torque clamp bound.
+        #[arg(long, default_value_t = supervisor::tune::Weights::default().clamp)]
+        clamp_weight: f64,
+        /// Objective penalty, rad per N m/s of chattering index.
+        #[arg(long, default_value_t = supervisor::tune::Weights::default().chattering)]
+        chattering_weight: f64,
+        /// Robot description file; default: the shipped five-bar.
+        #[arg(long)]
+        robot: Option<PathBuf>,
+        /// Output folder.
+        #[arg(long)]
+        out: PathBuf,
+        /// No progress bar.
+        #[arg(long)]
+        quiet: bool,
     },
     /// A supervised run: plant and controller as separate processes over iceoryx2.
     Run {
@@ -138,12 +189,68 @@ fn model(q: Vec2, dq: Vec2, robot: Option<PathBuf>) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn run_study(options: StudyOptions, robot: Option<PathBuf>, out: PathBuf) -> anyhow::Result<()> {
+fn run_study(options: StudyOptions, robust: bool, robot: Option<PathBuf>, out: PathBuf) -> anyhow::Result<()> {
     let robot = supervisor::load_robot(robot.as_deref())?;
     let started = Instant::now();
     let report = study::study(&robot, &options, &out)?;
     print!("{}", study::table(&report));
     println!("wrote {}/study.json, traces and figures in {:.1} s", out.display(), started.elapsed().as_secs_f64());
+    if robust {
+        let started = Instant::now();
+        let scenarios = study::scenarios(&robot, &options)?;
+        let preset = controller::Preset::load(&options.preset, report.rate_hz)?;
+        let check = supervisor::robust::check(&robot, &scenarios, &preset)?;
+        print!("{}", supervisor::robust::table(&check));
+        let path = out.join("robust.json");
+        std::fs::write(&path, serde_json::to_string_pretty(&check)? + "\n")
+            .with_context(|| format!("writing {}", path.display()))?;
+        println!("wrote {} in {:.1} s", path.display(), started.elapsed().as_secs_f64());
+    }
+    Ok(())
+}
+
+#[allow(clippy::too_many_arguments)]
+fn run_tune(
+    law: &str,
+    cases: Vec<u8>,
+    rate: u32,
+    budget: usize,
+    seed: u64,
+    particles: usize,
+    start: String,
+    name: Option<String>,
+    duration: Option<f64>,
+    weights: supervisor::tune::Weights,
+    robot: Option<PathBuf>,
+    out: PathBuf,
+    quiet: bool,
+) -> anyhow::Result<()> {
+    let robot = supervisor::load_robot(robot.as_deref())?;
+    let laws = match law {
+        "nftsmc" => vec![tightloop::LawKind::Nftsmc],
+        "anftsmc" => vec![tightloop::LawKind::Anftsmc],
+        _ => tightloop::LawKind::ALL.to_vec(),
+    };
+    let options = supervisor::tune::TuneOptions {
+        laws,
+        cases,
+        rate_hz: rate,
+        budget,
+        seed,
+        particles,
+        start,
+        name,
+        duration_s: duration,
+        weights,
+        progress: !quiet && std::io::IsTerminal::is_terminal(&std::io::stderr()),
+    };
+    let report = supervisor::tune::tune(&robot, &options, &out)?;
+    print!("{}", supervisor::tune::summary(&report));
+    println!(
+        "wrote {}, evaluations_*.csv, tune.json and objective.png in {}",
+        report.preset_file.display(),
+        out.display()
+    );
     Ok(())
 }
 
@@ -221,9 +328,42 @@ fn run_supervised(
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
-        Command::Study { out, preset, rate, duration, robot, no_plots } => {
-            run_study(StudyOptions { preset, rate_hz: rate, duration_s: duration, plots: !no_plots }, robot, out)
-        }
+        Command::Study { out, preset, rate, duration, robot, no_plots, robust } => run_study(
+            StudyOptions { preset, rate_hz: rate, duration_s: duration, plots: !no_plots },
+            robust,
+            robot,
+            out,
+        ),
+        Command::Tune {
+            law,
+            cases,
+            rate,
+            budget,
+            seed,
+            particles,
+            start,
+            name,
+            duration,
+            clamp_weight,
+            chattering_weight,
+            robot,
+            out,
+            quiet,
+        } => run_tune(
+            &law,
+            cases,
+            rate,
+            budget,
+            seed,
+            particles,
+            start,
+            name,
+            duration,
+            supervisor::tune::Weights { clamp: clamp_weight, chattering: chattering_weight },
+            robot,
+            out,
+            quiet,
+        ),
         Command::Model { q, dq, robot } => model(q, dq, robot),
         Command::Run {
             scenario,

@@ -7,6 +7,7 @@ use std::sync::Once;
 
 use anyhow::{anyhow, Context};
 use plotters::prelude::*;
+pub use plotters::style::RGBColor;
 
 pub const BLUE: RGBColor = RGBColor(31, 119, 180);
 pub const RED: RGBColor = RGBColor(214, 39, 40);

@@ -135,7 +135,7 @@ fn stop_child(child: &mut Child, grace: Duration) -> Option<i32> {
 /// The supervised run. Returns the report (also written to DIR/report.json).
 pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
     let scenario = &options.scenario;
-    controller::Preset::load(&scenario.controller.preset)?;
+    controller::Preset::load(&scenario.controller.preset, scenario.rate_hz)?;
     scenario.check_workspace(&options.robot)?;
     fs::create_dir_all(&options.out).with_context(|| format!("creating {}", options.out.display()))?;
     let scenario_path = options.out.join("scenario.toml");

@@ -5,8 +5,6 @@ use std::fmt::Write as _;
 use std::fs;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::Mutex;
 
 use anyhow::Context;
 use controller::Preset;
@@ -15,6 +13,7 @@ use tightloop::{LawKind, Robot, Scenario};
 
 use crate::indices::Indices;
 use crate::lockstep::{self, RunRecord};
+use crate::parallel;
 use crate::plots::{self, Panel, Series};
 
 /// What the command line may override in each shipped case.
@@ -82,25 +81,7 @@ pub fn scenarios(robot: &Robot, options: &StudyOptions) -> anyhow::Result<Vec<Sc
 pub fn run_all(robot: &Robot, scenarios: &[Scenario], preset: &Preset) -> anyhow::Result<Vec<RunRecord>> {
     let jobs: Vec<(usize, LawKind)> =
         (0..scenarios.len()).flat_map(|i| LawKind::ALL.into_iter().map(move |law| (i, law))).collect();
-    let next = AtomicUsize::new(0);
-    let results: Mutex<Vec<Option<anyhow::Result<RunRecord>>>> = Mutex::new((0..jobs.len()).map(|_| None).collect());
-    let workers = std::thread::available_parallelism().map_or(1, |n| n.get()).min(jobs.len());
-    std::thread::scope(|scope| {
-        for _ in 0..workers {
-            scope.spawn(|| loop {
-                let n = next.fetch_add(1, Ordering::Relaxed);
-                let Some(&(i, law)) = jobs.get(n) else { break };
-                let record = lockstep::run(robot, &scenarios[i], law, preset);
-                results.lock().unwrap_or_else(|p| p.into_inner())[n] = Some(record);
-            });
-        }
-    });
-    results
-        .into_inner()
-        .unwrap_or_else(|p| p.into_inner())
-        .into_iter()
-        .map(|r| r.unwrap_or_else(|| Err(anyhow::anyhow!("a study worker stopped without a result"))))
-        .collect()
+    parallel::map(&jobs, |&(i, law)| lockstep::run(robot, &scenarios[i], law, preset)).into_iter().collect()
 }
 
 fn change_percent(baseline: [f64; 2], proposed: [f64; 2]) -> [f64; 2] {
@@ -235,8 +216,8 @@ pub fn table(report: &StudyReport) -> String {
 
 /// The whole study: runs, writes DIR/study.json, traces and figures, returns the report.
 pub fn study(robot: &Robot, options: &StudyOptions, out: &Path) -> anyhow::Result<StudyReport> {
-    let preset = Preset::load(&options.preset)?;
     let scenarios = scenarios(robot, options)?;
+    let preset = Preset::load(&options.preset, scenarios[0].rate_hz)?;
     fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let records = run_all(robot, &scenarios, &preset)?;
     let mut runs = Vec::new();

@@ -69,7 +69,7 @@ pub fn prefix(test: &str) -> String {
 pub fn in_process_trace(scenario_file: &Path, out: &Path) -> String {
     let scenario: tightloop::Scenario = tightloop::config::from_toml_file(scenario_file).expect("scenario");
     let robot = tightloop::Robot::default();
-    let preset = controller::Preset::load(&scenario.controller.preset).expect("preset");
+    let preset = controller::Preset::load(&scenario.controller.preset, scenario.rate_hz).expect("preset");
     let record = supervisor::lockstep::run(&robot, &scenario, scenario.controller.law, &preset).expect("run");
     supervisor::study::write_trace(out, &record).expect("trace");
     std::fs::read_to_string(out).expect("read trace")

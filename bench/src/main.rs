@@ -1,0 +1,197 @@
+//! `cargo run --release -p bench -- all --out DIR`: every benchmark in one run, side by side.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::time::Instant;
+
+use anyhow::Context;
+use bench::report::{BenchReport, Machine, Settings};
+use bench::round_trip::{self, RoundTripSettings, Transport};
+use bench::{compute, timing};
+use clap::{Args, Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(name = "bench", about = "tightloop's latency benchmarks on two pinned cores")]
+struct Cli {
+    #[command(subcommand)]
+    command: Part,
+}
+
+#[derive(Args, Clone)]
+struct Common {
+    /// Output folder for bench.json, bench.md and the plots.
+    #[arg(long)]
+    out: PathBuf,
+    /// Core of the measuring side (the plant's role).
+    #[arg(long, default_value_t = 1)]
+    measuring_core: usize,
+    /// Core of the echo (the controller's role).
+    #[arg(long, default_value_t = 0)]
+    echo_core: usize,
+    /// Timed round trips per transport.
+    #[arg(long, default_value_t = 100_000)]
+    round_trips: u64,
+    /// Round trips before the timed ones.
+    #[arg(long, default_value_t = 10_000)]
+    warmup: u64,
+    /// Seconds per (method, rate) cell of the timer floor.
+    #[arg(long, default_value_t = 3.0)]
+    floor_seconds: f64,
+    /// Seconds per full-loop run.
+    #[arg(long, default_value_t = 10.0)]
+    loop_seconds: f64,
+    /// criterion's measurement time per benchmark, s.
+    #[arg(long, default_value_t = 3.0)]
+    compute_seconds: f64,
+    /// Only these transports (comma-separated); default all.
+    #[arg(long, value_enum, value_delimiter = ',')]
+    transports: Vec<Transport>,
+}
+
+#[derive(Subcommand)]
+enum Part {
+    /// Everything below, in one run.
+    All(Common),
+    /// Round trip by transport.
+    RoundTrip(Common),
+    /// Wake-up latency of each pacing method at 1, 2, 5, 10 kHz.
+    TimerFloor(Common),
+    /// The timer floor, then the full loop (`tightloop run`) at the same rates.
+    Loop(Common),
+    /// Controller step and plant period (criterion), as fractions of the period.
+    Compute(Common),
+    /// Internal: the echo side of a socket or bare iceoryx2 round trip.
+    #[command(hide = true)]
+    Echo {
+        #[arg(long, value_enum)]
+        transport: Transport,
+        #[arg(long)]
+        address: String,
+        #[arg(long)]
+        core: usize,
+    },
+}
+
+/// The service binaries live next to this one; build them (a no-op when up to date) so that
+/// the benchmark never measures a stale controller.
+fn service_binary(name: &str) -> anyhow::Result<PathBuf> {
+    let exe = std::env::current_exe()?;
+    let dir = exe.parent().context("the bench binary has a folder")?;
+    let manifest = Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join("Cargo.toml");
+    let mut cmd = std::process::Command::new(std::env::var("CARGO").unwrap_or_else(|_| "cargo".into()));
+    cmd.args(["build", "--quiet", "--bins", "--manifest-path"]).arg(&manifest);
+    if dir.file_name().is_some_and(|n| n == "release") {
+        cmd.arg("--release");
+    }
+    let status = cmd.status().context("running cargo build for the service binaries")?;
+    anyhow::ensure!(status.success(), "cargo build --bins failed: {status}");
+    let path = dir.join(name);
+    anyhow::ensure!(path.exists(), "{} was not built", path.display());
+    Ok(path)
+}
+
+fn validate(c: &Common) -> anyhow::Result<()> {
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    for (flag, core) in [("--measuring-core", c.measuring_core), ("--echo-core", c.echo_core)] {
+        anyhow::ensure!(core < cores, "{flag} {core}: this machine has cores 0 to {}", cores - 1);
+    }
+    anyhow::ensure!(c.measuring_core != c.echo_core, "--measuring-core and --echo-core must differ");
+    anyhow::ensure!(c.round_trips > 0, "--round-trips must be positive");
+    for (flag, s) in [
+        ("--floor-seconds", c.floor_seconds),
+        ("--loop-seconds", c.loop_seconds),
+        ("--compute-seconds", c.compute_seconds),
+    ] {
+        anyhow::ensure!(s.is_finite() && s > 0.0, "{flag} must be a positive number of seconds, got {s}");
+    }
+    Ok(())
+}
+
+fn run(part: &Part, c: &Common) -> anyhow::Result<BenchReport> {
+    validate(c)?;
+    let started = Instant::now();
+    let (round, floor, full_loop, compute) = match part {
+        Part::All(_) => (true, true, true, true),
+        Part::RoundTrip(_) => (true, false, false, false),
+        Part::TimerFloor(_) => (false, true, false, false),
+        Part::Loop(_) => (false, true, true, false),
+        Part::Compute(_) => (false, false, false, true),
+        Part::Echo { .. } => unreachable!("the echo has no report"),
+    };
+    let prefix = format!("tl-bench-{}", std::process::id());
+    tightloop::contract::quiet_logs();
+    tightloop::contract::clean_stale_resources();
+    let mut report = BenchReport {
+        command: std::env::args().collect::<Vec<_>>().join(" "),
+        date_utc: String::from_utf8_lossy(&std::process::Command::new("date").args(["-u", "+%F %T"]).output()?.stdout)
+            .trim()
+            .to_owned(),
+        machine: Some(Machine::read()),
+        ..Default::default()
+    };
+    let pinned = round_trip::pin_current(c.measuring_core);
+    report.settings = Some(Settings {
+        measuring_core: c.measuring_core,
+        echo_core: c.echo_core,
+        pinned,
+        scheduler: "SCHED_OTHER (SCHED_FIFO not requested)".into(),
+        round_trips: c.round_trips,
+        warmup: c.warmup,
+        timer_floor_seconds: c.floor_seconds,
+        loop_seconds: c.loop_seconds,
+        compute_seconds: c.compute_seconds,
+    });
+    if round {
+        eprintln!("bench: round trips ({} per transport)", c.round_trips);
+        let settings = RoundTripSettings {
+            round_trips: c.round_trips,
+            warmup: c.warmup,
+            cores: (c.measuring_core, c.echo_core),
+            work: c.out.join("work"),
+            bench_exe: std::env::current_exe()?,
+            controller_exe: service_binary("tightloop-controller")?,
+            prefix: prefix.clone(),
+        };
+        let transports = if c.transports.is_empty() { Transport::ALL.to_vec() } else { c.transports.clone() };
+        report.round_trip = round_trip::measure(&settings, &transports)?;
+    }
+    if floor {
+        eprintln!("bench: timer floor ({} s per cell)", c.floor_seconds);
+        report.timer_floor = timing::timer_floor(c.floor_seconds, c.measuring_core)?;
+    }
+    if full_loop {
+        eprintln!("bench: full loop ({} s per run)", c.loop_seconds);
+        let exe = service_binary("tightloop")?;
+        report.full_loop = timing::full_loop(&exe, c.loop_seconds, &prefix, &c.out, &report.timer_floor)?;
+    }
+    if compute {
+        eprintln!("bench: compute (criterion)");
+        report.compute = compute::measure(&c.out, c.compute_seconds)?;
+    }
+    report.evaluate_targets();
+    let written = report.write(&c.out)?;
+    eprintln!(
+        "bench: wrote {} in {}/ in {:.0} s",
+        written.join(", "),
+        c.out.display(),
+        started.elapsed().as_secs_f64()
+    );
+    Ok(report)
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match &cli.command {
+        Part::Echo { transport, address, core } => round_trip::echo(*transport, address, *core),
+        Part::All(c) | Part::RoundTrip(c) | Part::TimerFloor(c) | Part::Loop(c) | Part::Compute(c) => {
+            run(&cli.command, c).map(|report| print!("{}", report.markdown()))
+        }
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("bench: error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,350 @@
+//! bench.json (the machine, the settings and every figure, so two runs can be compared),
+//! bench.md (the tables) and the PNG plots.
+
+use std::fmt::Write as _;
+use std::path::Path;
+
+use anyhow::Context;
+use serde::Serialize;
+use supervisor::plots::{self, Panel, Series};
+
+use crate::compute::ComputeRow;
+use crate::round_trip::{RoundTripRow, Transport};
+use crate::timing::{LoopRow, TimerFloorRow, LOOP_METHOD, METHODS};
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Machine {
+    pub cores: usize,
+    pub kernel: String,
+    pub cpu_model: String,
+    pub realtime_kernel: bool,
+}
+
+impl Machine {
+    pub fn read() -> Self {
+        let kernel = std::fs::read_to_string("/proc/sys/kernel/osrelease").unwrap_or_default().trim().to_owned();
+        let version = std::fs::read_to_string("/proc/sys/kernel/version").unwrap_or_default();
+        let cpu_model = std::fs::read_to_string("/proc/cpuinfo")
+            .unwrap_or_default()
+            .lines()
+            .find_map(|l| l.strip_prefix("model name").map(|r| r.trim_start_matches([' ', '\t', ':']).to_owned()))
+            .unwrap_or_else(|| "unknown".to_owned());
+        Self {
+            cores: std::thread::available_parallelism().map_or(1, |n| n.get()),
+            realtime_kernel: version.contains("PREEMPT_RT") || kernel.contains("-rt"),
+            kernel,
+            cpu_model,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Settings {
+    pub measuring_core: usize,
+    pub echo_core: usize,
+    /// Whether pinning both sides worked.
+    pub pinned: bool,
+    /// The scheduler the measuring side ran under (SCHED_FIFO is not requested: on two
+    /// cores, two spinning FIFO tasks starve the rest of the machine).
+    pub scheduler: String,
+    pub round_trips: u64,
+    pub warmup: u64,
+    pub timer_floor_seconds: f64,
+    pub loop_seconds: f64,
+    pub compute_seconds: f64,
+}
+
+/// A target of the issue, measured and compared.
+#[derive(Debug, Clone, Serialize)]
+pub struct Target {
+    pub target: String,
+    pub measured: String,
+    pub met: bool,
+}
+
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct BenchReport {
+    pub command: String,
+    pub date_utc: String,
+    pub machine: Option<Machine>,
+    pub settings: Option<Settings>,
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub round_trip: Vec<RoundTripRow>,
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub timer_floor: Vec<TimerFloorRow>,
+    #[serde(rename = "loop", skip_serializing_if = "Vec::is_empty")]
+    pub full_loop: Vec<LoopRow>,
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub compute: Vec<ComputeRow>,
+    pub targets: Vec<Target>,
+}
+
+fn us(ns: u64) -> String {
+    format!("{:.1}", ns as f64 / 1000.0)
+}
+
+impl BenchReport {
+    /// The issue's targets that this report has the figures for.
+    pub fn evaluate_targets(&mut self) {
+        let mut targets = Vec::new();
+        let rt = |t: Transport| self.round_trip.iter().find(|r| r.transport == t);
+        if let (Some(busy), Some(bare)) = (rt(Transport::Iceoryx2Busy), rt(Transport::Iceoryx2Bare)) {
+            let ratio = busy.p50_ns as f64 / bare.p50_ns as f64;
+            targets.push(Target {
+                target: "contract busy-poll round trip p50 within 1.5x of the bare iceoryx2 ping-pong".into(),
+                measured: format!("{} µs / {} µs = {ratio:.2}x", us(busy.p50_ns), us(bare.p50_ns)),
+                met: ratio <= 1.5,
+            });
+        }
+        if let (Some(busy), Some(udp)) = (rt(Transport::Iceoryx2Busy), rt(Transport::UdpLoopback)) {
+            let ratio = udp.p50_ns as f64 / busy.p50_ns as f64;
+            targets.push(Target {
+                target: "contract busy-poll round trip p50 at least 10x below UDP loopback (busy-poll)".into(),
+                measured: format!("{} µs vs {} µs: UDP is {ratio:.1}x", us(busy.p50_ns), us(udp.p50_ns)),
+                met: ratio >= 10.0,
+            });
+        }
+        let loop_1k = self.full_loop.iter().filter(|l| l.rate_hz == 1000).min_by_key(|l| l.jitter_p99_ns);
+        if let Some(l) = loop_1k {
+            targets.push(Target {
+                target: format!("1 kHz loop jitter p99 within 1.5x of the timer floor's p99 ({LOOP_METHOD})"),
+                measured: format!(
+                    "{} µs / {} µs = {:.2}x (best wait: {})",
+                    us(l.jitter_p99_ns),
+                    us(l.floor_p99_ns),
+                    l.jitter_p99_over_floor,
+                    l.wait
+                ),
+                met: l.jitter_p99_over_floor <= 1.5,
+            });
+        }
+        if let Some(step) = self
+            .compute
+            .iter()
+            .filter(|c| c.what.starts_with("controller_step"))
+            .max_by(|a, b| a.median_ns.total_cmp(&b.median_ns))
+        {
+            let at_10k = step.median_ns * 10_000.0 / 1e9;
+            targets.push(Target {
+                target: "controller step under 1 % of the period at 10 kHz".into(),
+                measured: format!("{}: {:.0} ns = {:.2} % of 100 µs", step.what, step.median_ns, at_10k * 100.0),
+                met: at_10k < 0.01,
+            });
+        }
+        self.targets = targets;
+    }
+
+    pub fn markdown(&self) -> String {
+        let mut md = String::new();
+        let _ = writeln!(md, "# tightloop benchmarks\n\n`{}`, {}\n", self.command, self.date_utc);
+        if let Some(m) = &self.machine {
+            let _ = writeln!(
+                md,
+                "Machine: {} cores, {}, kernel {}{}.",
+                m.cores,
+                m.cpu_model,
+                m.kernel,
+                if m.realtime_kernel { " (PREEMPT_RT)" } else { " (not a real-time kernel)" }
+            );
+        }
+        if let Some(s) = &self.settings {
+            let _ = writeln!(
+                md,
+                "Settings: measuring side on core {}, echo on core {} (pinned: {}), scheduler {}; {} round trips after {} of warm-up; timer floor {} s per cell; loop {} s per run.\n",
+                s.measuring_core, s.echo_core, s.pinned, s.scheduler, s.round_trips, s.warmup, s.timer_floor_seconds, s.loop_seconds
+            );
+        }
+        if !self.round_trip.is_empty() {
+            let _ = writeln!(md, "## Round trip state -> controller -> torque, two processes on two cores (µs)\n");
+            let _ = writeln!(
+                md,
+                "| transport | wait | controller step | p50 | p90 | p99 | p99.9 | max | p50 / iceoryx2-busy |"
+            );
+            let _ = writeln!(md, "|---|---|---|---:|---:|---:|---:|---:|---:|");
+            for r in &self.round_trip {
+                let _ = writeln!(
+                    md,
+                    "| {} | {} | {} | {} | {} | {} | {} | {} | {:.2} |",
+                    r.transport.name(),
+                    r.wait,
+                    if r.controller_step_in_echo { "yes" } else { "no (floor)" },
+                    us(r.p50_ns),
+                    us(r.p90_ns),
+                    us(r.p99_ns),
+                    us(r.p999_ns),
+                    us(r.max_ns),
+                    r.ratio_to_iceoryx2_busy
+                );
+            }
+            let _ = writeln!(md);
+        }
+        if !self.timer_floor.is_empty() {
+            let _ = writeln!(md, "## Timer floor: wake-up latency after an absolute deadline (µs)\n");
+            let _ = writeln!(md, "| method | rate | p50 | p99 | p99.9 | max |");
+            let _ = writeln!(md, "|---|---:|---:|---:|---:|---:|");
+            for r in &self.timer_floor {
+                let _ = writeln!(
+                    md,
+                    "| {} | {} Hz | {} | {} | {} | {} |",
+                    r.method,
+                    r.rate_hz,
+                    us(r.p50_ns),
+                    us(r.p99_ns),
+                    us(r.p999_ns),
+                    us(r.max_ns)
+                );
+            }
+            let _ = writeln!(md);
+        }
+        if !self.full_loop.is_empty() {
+            let _ = writeln!(md, "## The full loop (tightloop run, case 1, hybrid pacing): cycle-start jitter (µs)\n");
+            let _ = writeln!(
+                md,
+                "| rate | controller wait | verdict | cycles | jitter p99 | p99.9 | max | miss ratio | floor p99 | jitter p99 / floor p99 | latency p50 |"
+            );
+            let _ = writeln!(md, "|---:|---|---|---:|---:|---:|---:|---:|---:|---:|---:|");
+            for r in &self.full_loop {
+                let _ = writeln!(
+                    md,
+                    "| {} Hz | {} | {}{} | {} | {} | {} | {} | {:.2e} | {} | {:.2} | {} |",
+                    r.rate_hz,
+                    r.wait,
+                    r.verdict,
+                    if r.tripped { " (tripped)" } else { "" },
+                    r.cycles,
+                    us(r.jitter_p99_ns),
+                    us(r.jitter_p999_ns),
+                    us(r.jitter_max_ns),
+                    r.miss_ratio,
+                    us(r.floor_p99_ns),
+                    r.jitter_p99_over_floor,
+                    us(r.latency_p50_ns)
+                );
+            }
+            let _ = writeln!(md);
+        }
+        if !self.compute.is_empty() {
+            let _ = writeln!(md, "## Compute budget (criterion medians) as a fraction of the period\n");
+            let rates: Vec<u32> = self.compute[0].fraction_of_period.iter().map(|(r, _)| *r).collect();
+            let _ = writeln!(
+                md,
+                "| what | median | {} |",
+                rates.iter().map(|r| format!("{} kHz", r / 1000)).collect::<Vec<_>>().join(" | ")
+            );
+            let _ = writeln!(md, "|---|---:|{}", "---:|".repeat(rates.len()));
+            for c in &self.compute {
+                let _ = writeln!(
+                    md,
+                    "| {} | {:.2} µs | {} |",
+                    c.what,
+                    c.median_ns / 1000.0,
+                    c.fraction_of_period
+                        .iter()
+                        .map(|(_, f)| format!("{:.2} %", f * 100.0))
+                        .collect::<Vec<_>>()
+                        .join(" | ")
+                );
+            }
+            let _ = writeln!(md);
+        }
+        if !self.targets.is_empty() {
+            let _ = writeln!(md, "## Targets\n\n| target | measured | met |\n|---|---|---|");
+            for t in &self.targets {
+                let _ = writeln!(md, "| {} | {} | {} |", t.target, t.measured, if t.met { "yes" } else { "no" });
+            }
+        }
+        md
+    }
+
+    /// Writes bench.json, bench.md and the plots the report has data for.
+    pub fn write(&self, out: &Path) -> anyhow::Result<Vec<String>> {
+        std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+        std::fs::write(out.join("bench.json"), serde_json::to_string_pretty(self)? + "\n")?;
+        std::fs::write(out.join("bench.md"), self.markdown())?;
+        let mut written = vec!["bench.json".to_owned(), "bench.md".to_owned()];
+        if !self.round_trip.is_empty() {
+            round_trip_plot(&out.join("round_trip.png"), &self.round_trip)?;
+            written.push("round_trip.png".into());
+        }
+        if !self.timer_floor.is_empty() {
+            timing_plot(&out.join("timer_floor.png"), &self.timer_floor, &self.full_loop)?;
+            written.push("timer_floor.png".into());
+        }
+        Ok(written)
+    }
+}
+
+/// Eight distinguishable colours (the tab10 palette's first eight).
+const COLORS: [plots::RGBColor; 8] = [
+    plots::BLUE,
+    plots::RED,
+    plots::GREEN,
+    plots::ORANGE,
+    plots::RGBColor(148, 103, 189),
+    plots::RGBColor(140, 86, 75),
+    plots::RGBColor(227, 119, 194),
+    plots::RGBColor(127, 127, 127),
+];
+
+/// Latency against percentile, the percentile axis in "nines": 1 = p90, 2 = p99, 3 = p99.9.
+fn round_trip_plot(path: &Path, rows: &[RoundTripRow]) -> anyhow::Result<()> {
+    let nines = [0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0];
+    let series = rows
+        .iter()
+        .enumerate()
+        .filter_map(|(i, r)| {
+            let h = r.histogram.as_ref()?;
+            Some(Series {
+                label: r.transport.name().to_owned(),
+                color: COLORS[i % COLORS.len()],
+                points: nines
+                    .iter()
+                    .map(|&n| (n, (h.value_at_quantile(1.0 - 10f64.powf(-n)) as f64 / 1000.0).log10()))
+                    .collect(),
+            })
+        })
+        .collect();
+    plots::time_panels(
+        path,
+        "Round trip state -> torque by transport (0 = p0, 1 = p90, 2 = p99, 3 = p99.9, 4 = p99.99)",
+        "percentile (nines)",
+        &[Panel { y_label: "log10 round trip (µs)".into(), series }],
+    )
+}
+
+/// p99 wake-up latency against rate per pacing method, with the loop's p99 jitter.
+fn timing_plot(path: &Path, floor: &[TimerFloorRow], full_loop: &[LoopRow]) -> anyhow::Result<()> {
+    let mut series: Vec<Series> = METHODS
+        .iter()
+        .enumerate()
+        .map(|(i, (method, _))| Series {
+            label: format!("floor p99: {method}"),
+            color: COLORS[i],
+            points: floor
+                .iter()
+                .filter(|r| r.method == *method)
+                .map(|r| (f64::from(r.rate_hz) / 1000.0, r.p99_ns as f64 / 1000.0))
+                .collect(),
+        })
+        .collect();
+    for wait in ["spin", "event"] {
+        let points: Vec<(f64, f64)> = full_loop
+            .iter()
+            .filter(|r| r.wait == wait)
+            .map(|r| (f64::from(r.rate_hz) / 1000.0, r.jitter_p99_ns as f64 / 1000.0))
+            .collect();
+        if !points.is_empty() {
+            series.push(Series {
+                label: format!("loop jitter p99, controller {wait}"),
+                color: if wait == "spin" { plots::RGBColor(0, 0, 0) } else { COLORS[4] },
+                points,
+            });
+        }
+    }
+    plots::time_panels(
+        path,
+        "Timer floor and loop jitter (p99)",
+        "rate (kHz)",
+        &[Panel { y_label: "p99 (µs)".into(), series }],
+    )
+}

@@ -1,0 +1,154 @@
+//! The timer floor (cyclictest-style: how late each pacing method wakes for an absolute
+//! deadline, nothing else running in the loop) and the full loop's cycle-start jitter and
+//! miss ratio at the same rates, from real `tightloop run` processes.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use anyhow::Context;
+use hdrhistogram::Histogram;
+use plant::runtime::{wait_until, Pacing};
+use serde::Serialize;
+use serde_json::Value;
+use tightloop::contract;
+
+use crate::round_trip::histogram;
+
+/// The rates of the timer floor and the loop table.
+pub const RATES_HZ: [u32; 4] = [1_000, 2_000, 5_000, 10_000];
+
+/// The pacing methods, named as in the table.
+pub const METHODS: [(&str, Pacing); 3] =
+    [("sleep", Pacing::Sleep), ("sleep-then-spin", Pacing::Hybrid), ("spin", Pacing::Spin)];
+
+/// The name of the method the loop's plant uses by default (`--pacing hybrid`).
+pub const LOOP_METHOD: &str = "sleep-then-spin";
+
+#[derive(Debug, Clone, Serialize)]
+pub struct TimerFloorRow {
+    pub method: &'static str,
+    pub rate_hz: u32,
+    pub count: u64,
+    pub p50_ns: u64,
+    pub p99_ns: u64,
+    pub p999_ns: u64,
+    pub max_ns: u64,
+}
+
+/// Wake-up latency of each method at each rate, `seconds` per cell, on `core`.
+pub fn timer_floor(seconds: f64, core: usize) -> anyhow::Result<Vec<TimerFloorRow>> {
+    let pinned = crate::round_trip::pin_current(core);
+    anyhow::ensure!(pinned, "cannot pin the timer-floor thread to core {core}");
+    let mut rows = Vec::new();
+    for (method, pacing) in METHODS {
+        for rate in RATES_HZ {
+            let h = wake_up_latency(pacing, rate, seconds)?;
+            rows.push(TimerFloorRow {
+                method,
+                rate_hz: rate,
+                count: h.len(),
+                p50_ns: h.value_at_quantile(0.5),
+                p99_ns: h.value_at_quantile(0.99),
+                p999_ns: h.value_at_quantile(0.999),
+                max_ns: h.max(),
+            });
+        }
+    }
+    Ok(rows)
+}
+
+/// Lateness of each wake-up after its absolute deadline t0 + k T. A late wake-up does not
+/// move later deadlines (as in the plant, and as cyclictest does).
+pub fn wake_up_latency(pacing: Pacing, rate_hz: u32, seconds: f64) -> anyhow::Result<Histogram<u64>> {
+    let period = 1_000_000_000 / u64::from(rate_hz);
+    let cycles = (seconds * f64::from(rate_hz)).ceil() as u64;
+    let mut h = histogram();
+    let t0 = contract::monotonic_ns() + 1_000_000;
+    for k in 0..cycles {
+        let deadline = t0 + k * period;
+        let woke = wait_until(pacing, deadline, period);
+        h.record((woke - deadline).max(1))?;
+    }
+    Ok(h)
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct LoopRow {
+    pub rate_hz: u32,
+    pub wait: &'static str,
+    pub pacing: &'static str,
+    pub verdict: String,
+    pub tripped: bool,
+    pub cycles: u64,
+    pub jitter_p50_ns: u64,
+    pub jitter_p99_ns: u64,
+    pub jitter_p999_ns: u64,
+    pub jitter_max_ns: u64,
+    pub miss_ratio: f64,
+    pub latency_p50_ns: u64,
+    pub latency_p99_ns: u64,
+    /// The timer floor's p99 for the loop's pacing method at this rate.
+    pub floor_p99_ns: u64,
+    /// jitter_p99_ns / floor_p99_ns.
+    pub jitter_p99_over_floor: f64,
+    pub report: PathBuf,
+}
+
+fn u64_at(v: &Value, path: &[&str]) -> u64 {
+    path.iter().fold(v, |v, k| &v[*k]).as_u64().unwrap_or(0)
+}
+
+/// Runs the whole service (`tightloop run`) at each rate with each controller wait, one
+/// at a time, and reads each run's report.
+pub fn full_loop(
+    tightloop_exe: &Path,
+    seconds: f64,
+    prefix: &str,
+    out: &Path,
+    floor: &[TimerFloorRow],
+) -> anyhow::Result<Vec<LoopRow>> {
+    let mut rows = Vec::new();
+    for rate in RATES_HZ {
+        for wait in ["spin", "event"] {
+            let dir = out.join(format!("loop-{rate}hz-{wait}"));
+            let status = Command::new(tightloop_exe)
+                .args(["run", "--case", "1", "--rate", &rate.to_string(), "--wait", wait, "--pacing", "hybrid"])
+                .args(["--duration", &seconds.to_string(), "--quiet", "--prefix", &format!("{prefix}-{rate}-{wait}")])
+                .arg("--out")
+                .arg(&dir)
+                .stdout(std::process::Stdio::null())
+                .status()
+                .context("running tightloop run")?;
+            // Exit 2 is a failed deadline budget: a result, not an error.
+            anyhow::ensure!(
+                matches!(status.code(), Some(0 | 2)),
+                "tightloop run at {rate} Hz ({wait}) failed: {status}"
+            );
+            let path = dir.join("report.json");
+            let report: Value = serde_json::from_str(
+                &std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?,
+            )?;
+            let floor_p99 = floor.iter().find(|f| f.method == LOOP_METHOD && f.rate_hz == rate).map_or(0, |f| f.p99_ns);
+            let jitter_p99 = u64_at(&report, &["jitter_ns", "p99"]);
+            rows.push(LoopRow {
+                rate_hz: rate,
+                wait,
+                pacing: "hybrid",
+                verdict: report["verdict"].as_str().unwrap_or("?").to_owned(),
+                tripped: report["trips"].as_u64().unwrap_or(0) > 0,
+                cycles: u64_at(&report, &["cycles"]),
+                jitter_p50_ns: u64_at(&report, &["jitter_ns", "p50"]),
+                jitter_p99_ns: jitter_p99,
+                jitter_p999_ns: u64_at(&report, &["jitter_ns", "p999"]),
+                jitter_max_ns: u64_at(&report, &["jitter_ns", "max"]),
+                miss_ratio: report["miss_ratio"].as_f64().unwrap_or(f64::NAN),
+                latency_p50_ns: u64_at(&report, &["latency_ns", "p50"]),
+                latency_p99_ns: u64_at(&report, &["latency_ns", "p99"]),
+                floor_p99_ns: floor_p99,
+                jitter_p99_over_floor: jitter_p99 as f64 / floor_p99.max(1) as f64,
+                report: path,
+            });
+        }
+    }
+    Ok(rows)
+}

@@ -1,0 +1,781 @@
+//! `tightloop tune`: the paper's future work, "choose the optimal control parameters by
+//! optimization algorithms". A particle swarm (argmin's) searches one law's gains in bounded,
+//! log-scaled ranges around a start preset (Table 1 by default); every candidate is judged by
+//! lockstep simulations of the shipped cases at the tuning rate, run on every core.
+//!
+//! Objective, in rad (smaller is better), averaged over the cases:
+//!   J = mean settled RMSE over both joints
+//!     + clamp_weight · fraction of cycles the torque clamp bound
+//!     + chattering_weight · chattering index (total variation of τ per second, both joints' mean)
+//! A candidate whose run diverged is rejected: J = REJECTED.
+
+use std::fmt::Write as _;
+use std::fs;
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Mutex;
+use std::time::Instant;
+
+use anyhow::Context;
+use argmin::core::{CostFunction, Executor};
+use argmin::solver::particleswarm::{Particle, ParticleSwarm};
+use argmin_math::ArgminRandom;
+use controller::preset::{Provenance, ShippedFigure};
+use controller::Preset;
+use indicatif::{ProgressBar, ProgressStyle};
+use rand::rngs::StdRng;
+use rand::SeedableRng;
+use serde::Serialize;
+use tightloop::{LawKind, Robot, Scenario};
+
+use crate::indices::Indices;
+use crate::plots::{self, Panel, Series};
+use crate::study::{self, StudyOptions};
+use crate::{lockstep, parallel};
+
+/// The objective of a candidate whose run diverged, rad: far above any tracking error.
+pub const REJECTED: f64 = 1.0e3;
+
+/// How far a log-scaled gain may move from its start value, as a factor either way.
+pub const LOG_SPAN: f64 = 1000.0;
+
+/// The surface exponents r = a/b the search may choose from: a, b odd, 1 < a/b < 2, sorted.
+pub const SURFACE_RATIOS: [(u32, u32); 7] = [(11, 9), (9, 7), (7, 5), (13, 9), (11, 7), (5, 3), (9, 5)];
+
+/// φ - a/b, the margin of φ over r (φ > a/b is the surface's validity rule).
+const PHI_MARGIN: (f64, f64) = (0.02, 2.0);
+
+/// How a gain is searched.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Scale {
+    /// ln(value), within LOG_SPAN of the start.
+    Log,
+    /// ln(value) within fixed bounds.
+    LogBounded(f64, f64),
+    /// The value itself within fixed bounds.
+    Linear(f64, f64),
+    /// An index into SURFACE_RATIOS.
+    SurfaceRatio,
+}
+
+/// One searched coordinate.
+#[derive(Debug, Clone, Serialize)]
+pub struct Dimension {
+    pub name: &'static str,
+    pub scale: Scale,
+    /// Bounds in the search coordinate (ln of the value for the log scales).
+    pub lower: f64,
+    pub upper: f64,
+}
+
+/// The searched gains of one law, in the order of their coordinates.
+fn gain_names(law: LawKind) -> &'static [&'static str] {
+    const SURFACE: [&str; 6] = ["ratio_a_b", "phi_margin", "alpha1", "alpha2", "beta1", "beta2"];
+    match law {
+        LawKind::Nftsmc => {
+            const N: [&str; 9] =
+                ["m0", "xi", "rho", SURFACE[0], SURFACE[1], SURFACE[2], SURFACE[3], SURFACE[4], SURFACE[5]];
+            &N
+        }
+        LawKind::Anftsmc => {
+            const A: [&str; 14] = [
+                "kp", "kd", "lambda1", "lambda2", "delta1", "delta2", "c", "rho", SURFACE[0], SURFACE[1], SURFACE[2],
+                SURFACE[3], SURFACE[4], SURFACE[5],
+            ];
+            &A
+        }
+    }
+}
+
+fn scale_of(name: &str) -> Scale {
+    match name {
+        // Remark 2: a large gain for small errors (λ1 < 1), for large error rates (λ2 > 1).
+        "lambda1" => Scale::Linear(0.3, 1.0),
+        "lambda2" => Scale::Linear(1.0, 2.0),
+        "ratio_a_b" => Scale::SurfaceRatio,
+        "phi_margin" => Scale::LogBounded(PHI_MARGIN.0, PHI_MARGIN.1),
+        _ => Scale::Log,
+    }
+}
+
+fn ratio_index(a: u32, b: u32) -> usize {
+    let r = f64::from(a) / f64::from(b);
+    let distance = |&(x, y): &(u32, u32)| (f64::from(x) / f64::from(y) - r).abs();
+    (0..SURFACE_RATIOS.len())
+        .min_by(|&i, &j| distance(&SURFACE_RATIOS[i]).total_cmp(&distance(&SURFACE_RATIOS[j])))
+        .unwrap_or(0)
+}
+
+/// The gains of `law` in `preset`, in natural units, in the order of `gain_names`.
+pub fn gains_of(law: LawKind, preset: &Preset) -> Vec<f64> {
+    let surface = |s: &controller::surface::Surface| {
+        [ratio_index(s.a, s.b) as f64, s.phi - s.r(), s.alpha[0], s.alpha[1], s.beta[0], s.beta[1]]
+    };
+    match law {
+        LawKind::Nftsmc => {
+            let g = &preset.nftsmc;
+            [g.m0, g.xi, g.rho].into_iter().chain(surface(&g.surface)).collect()
+        }
+        LawKind::Anftsmc => {
+            let g = &preset.anftsmc;
+            [g.kp, g.kd, g.lambda1, g.lambda2, g.delta1, g.delta2, g.c, g.rho]
+                .into_iter()
+                .chain(surface(&g.surface))
+                .collect()
+        }
+    }
+}
+
+/// `base` with the gains of `law` replaced by `values` (natural units, `gains_of` order).
+pub fn with_gains(law: LawKind, base: &Preset, values: &[f64]) -> Preset {
+    let set_surface = |s: &mut controller::surface::Surface, v: &[f64]| {
+        let (a, b) = SURFACE_RATIOS[(v[0] as usize).min(SURFACE_RATIOS.len() - 1)];
+        s.a = a;
+        s.b = b;
+        s.phi = s.r() + v[1];
+        s.alpha = [v[2], v[3]];
+        s.beta = [v[4], v[5]];
+    };
+    let mut p = base.clone();
+    match law {
+        LawKind::Nftsmc => {
+            let g = &mut p.nftsmc;
+            (g.m0, g.xi, g.rho) = (values[0], values[1], values[2]);
+            set_surface(&mut g.surface, &values[3..9]);
+        }
+        LawKind::Anftsmc => {
+            let g = &mut p.anftsmc;
+            (g.kp, g.kd, g.lambda1, g.lambda2) = (values[0], values[1], values[2], values[3]);
+            (g.delta1, g.delta2, g.c, g.rho) = (values[4], values[5], values[6], values[7]);
+            set_surface(&mut g.surface, &values[8..14]);
+        }
+    }
+    p
+}
+
+/// The search box of one law around a start preset, and the maps between gains and coordinates.
+#[derive(Debug, Clone, Serialize)]
+pub struct SearchSpace {
+    pub law: LawKind,
+    pub dimensions: Vec<Dimension>,
+}
+
+impl SearchSpace {
+    pub fn around(law: LawKind, start: &Preset) -> Self {
+        let dimensions = gain_names(law)
+            .iter()
+            .zip(gains_of(law, start))
+            .map(|(&name, value)| {
+                let scale = scale_of(name);
+                let (lower, upper) = match scale {
+                    Scale::Log => {
+                        let centre = value.max(1e-9).ln();
+                        (centre - LOG_SPAN.ln(), centre + LOG_SPAN.ln())
+                    }
+                    Scale::LogBounded(lo, hi) => (lo.ln(), hi.ln()),
+                    Scale::Linear(lo, hi) => (lo, hi),
+                    // The upper end is open: floor(x) indexes the list.
+                    Scale::SurfaceRatio => (0.0, SURFACE_RATIOS.len() as f64 - 1e-9),
+                };
+                Dimension { name, scale, lower, upper }
+            })
+            .collect();
+        Self { law, dimensions }
+    }
+
+    pub fn bounds(&self) -> (Vec<f64>, Vec<f64>) {
+        (self.dimensions.iter().map(|d| d.lower).collect(), self.dimensions.iter().map(|d| d.upper).collect())
+    }
+
+    /// Natural gains to coordinates, clamped into the box.
+    pub fn encode(&self, gains: &[f64]) -> Vec<f64> {
+        self.dimensions
+            .iter()
+            .zip(gains)
+            .map(|(d, &v)| {
+                let x = match d.scale {
+                    Scale::Log | Scale::LogBounded(..) => v.max(1e-12).ln(),
+                    Scale::Linear(..) => v,
+                    Scale::SurfaceRatio => v + 0.5,
+                };
+                x.clamp(d.lower, d.upper)
+            })
+            .collect()
+    }
+
+    /// Coordinates to natural gains.
+    pub fn decode(&self, x: &[f64]) -> Vec<f64> {
+        self.dimensions
+            .iter()
+            .zip(x)
+            .map(|(d, &x)| {
+                let x = x.clamp(d.lower, d.upper);
+                match d.scale {
+                    Scale::Log | Scale::LogBounded(..) => x.exp(),
+                    Scale::Linear(..) => x,
+                    Scale::SurfaceRatio => x.floor(),
+                }
+            })
+            .collect()
+    }
+}
+
+/// Penalty weights of the objective.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Weights {
+    /// rad per unit fraction of clamped cycles: 0.1 makes 1 % of cycles cost 1 mrad.
+    pub clamp: f64,
+    /// rad per N m/s of chattering index: 1e-7 makes 10^4 N m/s cost 1 mrad.
+    pub chattering: f64,
+}
+
+impl Default for Weights {
+    fn default() -> Self {
+        Self { clamp: 0.1, chattering: 1e-7 }
+    }
+}
+
+/// One case of one candidate.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct CaseScore {
+    pub case: u8,
+    pub rmse_settled: [f64; 2],
+    pub clamped_fraction: f64,
+    /// Mean of both joints' chattering index, N m/s.
+    pub chattering: f64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub diverged: Option<String>,
+}
+
+impl CaseScore {
+    pub fn of(record: &lockstep::RunRecord) -> Self {
+        let scenario = &record.scenario;
+        let indices = Indices::of(&record.cycles, scenario.settle_s, scenario.period_s());
+        Self {
+            case: scenario.case,
+            rmse_settled: indices.rmse_settled,
+            clamped_fraction: indices.clamped_cycles as f64 / scenario.cycles().max(1) as f64,
+            chattering: 0.5 * (indices.chattering[0] + indices.chattering[1]),
+            diverged: record.diverged.clone(),
+        }
+    }
+
+    /// This case's share of the objective (before averaging over the cases).
+    pub fn objective(&self, w: &Weights) -> f64 {
+        let rmse = 0.5 * (self.rmse_settled[0] + self.rmse_settled[1]);
+        if self.diverged.is_some() || !rmse.is_finite() {
+            return REJECTED;
+        }
+        rmse + w.clamp * self.clamped_fraction + w.chattering * self.chattering
+    }
+}
+
+/// J over the cases; REJECTED if any case diverged.
+pub fn objective(cases: &[CaseScore], w: &Weights) -> f64 {
+    let per_case: Vec<f64> = cases.iter().map(|c| c.objective(w)).collect();
+    if per_case.is_empty() || per_case.contains(&REJECTED) {
+        return REJECTED;
+    }
+    per_case.iter().sum::<f64>() / per_case.len() as f64
+}
+
+/// One evaluated candidate.
+#[derive(Debug, Clone, Serialize)]
+pub struct Evaluation {
+    pub index: usize,
+    /// 0 is the initial swarm (the start preset is its first particle).
+    pub generation: usize,
+    pub gains: Vec<f64>,
+    pub cases: Vec<CaseScore>,
+    pub objective: f64,
+}
+
+impl Evaluation {
+    pub fn rejected(&self) -> bool {
+        self.objective >= REJECTED
+    }
+}
+
+/// What the command line sets.
+#[derive(Debug, Clone)]
+pub struct TuneOptions {
+    pub laws: Vec<LawKind>,
+    pub cases: Vec<u8>,
+    pub rate_hz: u32,
+    pub budget: usize,
+    pub seed: u64,
+    pub particles: usize,
+    pub start: String,
+    pub name: Option<String>,
+    pub duration_s: Option<f64>,
+    pub weights: Weights,
+    pub progress: bool,
+}
+
+impl TuneOptions {
+    /// Checks what the scenarios do not: refused before any simulation runs.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        anyhow::ensure!(self.budget >= 2, "--budget must be at least 2 evaluations, got {}", self.budget);
+        anyhow::ensure!(self.particles >= 2, "--particles must be at least 2, got {}", self.particles);
+        anyhow::ensure!(!self.cases.is_empty(), "--cases must name at least one case");
+        for &c in &self.cases {
+            anyhow::ensure!((1..=3).contains(&c), "--cases: case {c} does not exist; the cases are 1, 2, 3");
+        }
+        for (name, w) in [("--clamp-weight", self.weights.clamp), ("--chattering-weight", self.weights.chattering)] {
+            anyhow::ensure!(w.is_finite() && w >= 0.0, "{name} must be zero or positive, got {w}");
+        }
+        Ok(())
+    }
+
+    /// The swarm size and the number of generations after the initial one, within the budget.
+    pub fn swarm(&self) -> (usize, u64) {
+        let particles = self.particles.min(self.budget);
+        (particles, (self.budget / particles).saturating_sub(1) as u64)
+    }
+
+    fn preset_name(&self) -> String {
+        self.name.clone().unwrap_or_else(|| match self.rate_hz {
+            r if r % 1000 == 0 => format!("tuned-{}khz", r / 1000),
+            r => format!("tuned-{r}hz"),
+        })
+    }
+
+    /// The command line that reproduces this search.
+    pub fn command(&self) -> String {
+        let laws = if self.laws.len() == 2 { "both".to_owned() } else { self.laws[0].to_string() };
+        let cases = self.cases.iter().map(u8::to_string).collect::<Vec<_>>().join(",");
+        let mut cmd = format!(
+            "tightloop tune --law {laws} --cases {cases} --rate {} --budget {} --seed {} --particles {} --start {}",
+            self.rate_hz, self.budget, self.seed, self.particles, self.start
+        );
+        if let Some(d) = self.duration_s {
+            let _ = write!(cmd, " --duration {d}");
+        }
+        let w = self.weights;
+        if w != Weights::default() {
+            let _ = write!(cmd, " --clamp-weight {} --chattering-weight {}", w.clamp, w.chattering);
+        }
+        cmd
+    }
+}
+
+/// The cost function argmin sees: each bulk call is one generation of the swarm.
+struct Candidates<'a> {
+    robot: &'a Robot,
+    scenarios: &'a [Scenario],
+    space: &'a SearchSpace,
+    base: &'a Preset,
+    weights: Weights,
+    log: &'a Mutex<Vec<Evaluation>>,
+    generation: AtomicUsize,
+    bar: &'a ProgressBar,
+}
+
+impl Candidates<'_> {
+    /// Simulates every (candidate, case) pair in parallel and logs the candidates in order.
+    fn evaluate(&self, xs: &[Vec<f64>]) -> Vec<f64> {
+        let gains: Vec<Vec<f64>> = xs.iter().map(|x| self.space.decode(x)).collect();
+        let presets: Vec<Preset> = gains.iter().map(|g| with_gains(self.space.law, self.base, g)).collect();
+        let jobs: Vec<(usize, usize)> =
+            (0..presets.len()).flat_map(|p| (0..self.scenarios.len()).map(move |s| (p, s))).collect();
+        let law = self.space.law;
+        let scores = parallel::map(&jobs, |&(p, s)| {
+            let score = match lockstep::run(self.robot, &self.scenarios[s], law, &presets[p]) {
+                Ok(record) => CaseScore::of(&record),
+                Err(e) => CaseScore {
+                    case: self.scenarios[s].case,
+                    rmse_settled: [f64::NAN; 2],
+                    clamped_fraction: 0.0,
+                    chattering: 0.0,
+                    diverged: Some(format!("{e:#}")),
+                },
+            };
+            self.bar.inc(1);
+            score
+        });
+        let generation = self.generation.fetch_add(1, Ordering::Relaxed);
+        let mut log = self.log.lock().unwrap_or_else(|p| p.into_inner());
+        let mut costs = Vec::with_capacity(presets.len());
+        for (p, g) in gains.into_iter().enumerate() {
+            let n = self.scenarios.len();
+            let cases = scores[p * n..(p + 1) * n].to_vec();
+            let objective = objective(&cases, &self.weights);
+            costs.push(objective);
+            let index = log.len();
+            log.push(Evaluation { index, generation, gains: g, cases, objective });
+        }
+        let best = log.iter().map(|e| e.objective).fold(f64::INFINITY, f64::min);
+        self.bar.set_message(format!("{law}: best J {best:.4e} rad"));
+        costs
+    }
+}
+
+impl CostFunction for Candidates<'_> {
+    type Param = Vec<f64>;
+    type Output = f64;
+
+    fn cost(&self, x: &Vec<f64>) -> Result<f64, argmin::core::Error> {
+        Ok(self.evaluate(std::slice::from_ref(x))[0])
+    }
+
+    // One generation at a time, so that all cores are busy and the log keeps the
+    // swarm's order whatever the threads do.
+    fn bulk_cost<P>(&self, params: &[P]) -> Result<Vec<f64>, argmin::core::Error>
+    where
+        P: std::borrow::Borrow<Vec<f64>> + argmin::core::SyncAlias,
+        f64: argmin::core::SendAlias,
+        Self: argmin::core::SyncAlias,
+    {
+        let xs: Vec<Vec<f64>> = params.iter().map(|p| p.borrow().clone()).collect();
+        Ok(self.evaluate(&xs))
+    }
+}
+
+/// The result of one law's search.
+#[derive(Debug, Clone, Serialize)]
+pub struct LawSearch {
+    pub law: LawKind,
+    pub space: SearchSpace,
+    pub start: Evaluation,
+    pub best: Evaluation,
+    #[serde(skip)]
+    pub evaluations: Vec<Evaluation>,
+    pub elapsed_s: f64,
+}
+
+/// Particle swarm over one law's gains; the start preset is the first particle, so the
+/// best found is never worse than the start.
+pub fn search(
+    robot: &Robot,
+    scenarios: &[Scenario],
+    law: LawKind,
+    start: &Preset,
+    options: &TuneOptions,
+    bar: &ProgressBar,
+) -> anyhow::Result<LawSearch> {
+    let started = Instant::now();
+    let space = SearchSpace::around(law, start);
+    let (lower, upper) = space.bounds();
+    let (particles, generations) = options.swarm();
+    let log = Mutex::new(Vec::new());
+    let candidates = Candidates {
+        robot,
+        scenarios,
+        space: &space,
+        base: start,
+        weights: options.weights,
+        log: &log,
+        generation: AtomicUsize::new(0),
+        bar,
+    };
+
+    // The initial swarm: the start, then uniform draws in the box; velocities as argmin's own.
+    let mut rng = StdRng::seed_from_u64(options.seed);
+    let mut positions = vec![space.encode(&gains_of(law, start))];
+    while positions.len() < particles {
+        positions.push(Vec::<f64>::rand_from_range(&lower, &upper, &mut rng));
+    }
+    let span: Vec<f64> = lower.iter().zip(&upper).map(|(l, u)| u - l).collect();
+    let neg_span: Vec<f64> = span.iter().map(|s| -s).collect();
+    let costs = candidates.evaluate(&positions);
+    let population: Vec<Particle<Vec<f64>, f64>> = positions
+        .into_iter()
+        .zip(costs)
+        .map(|(p, c)| Particle::new(p, c, Vec::<f64>::rand_from_range(&neg_span, &span, &mut rng)))
+        .collect();
+
+    let solver = ParticleSwarm::new((lower, upper), particles)
+        .with_rng_generator(StdRng::seed_from_u64(options.seed.wrapping_add(0x9e37_79b9_7f4a_7c15)));
+    let result = Executor::new(candidates, solver)
+        .configure(|state| state.population(population).max_iters(generations))
+        .run()
+        .map_err(|e| anyhow::anyhow!("the particle swarm stopped: {e}"))?;
+    let swarm_best = result.state().get_best_cost();
+
+    let evaluations = log.into_inner().unwrap_or_else(|p| p.into_inner());
+    let best = evaluations
+        .iter()
+        .min_by(|a, b| a.objective.total_cmp(&b.objective).then(a.index.cmp(&b.index)))
+        .cloned()
+        .context("the search made no evaluation")?;
+    debug_assert!(best.objective <= swarm_best);
+    let start_eval = evaluations[0].clone();
+    Ok(LawSearch { law, space, start: start_eval, best, evaluations, elapsed_s: started.elapsed().as_secs_f64() })
+}
+
+fn write_evaluations(path: &Path, search: &LawSearch) -> anyhow::Result<()> {
+    let file = fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
+    let mut w = BufWriter::new(file);
+    let mut header = String::from("eval,generation,objective,rejected");
+    if let Some(first) = search.evaluations.first() {
+        for c in &first.cases {
+            let k = c.case;
+            let _ = write!(header, ",case{k}_rmse1,case{k}_rmse2,case{k}_clamped_fraction,case{k}_chattering");
+        }
+    }
+    for d in &search.space.dimensions {
+        let _ = write!(header, ",{}", d.name);
+    }
+    writeln!(w, "{header}")?;
+    for e in &search.evaluations {
+        write!(w, "{},{},{:e},{}", e.index, e.generation, e.objective, u8::from(e.rejected()))?;
+        for c in &e.cases {
+            write!(w, ",{:e},{:e},{:e},{:e}", c.rmse_settled[0], c.rmse_settled[1], c.clamped_fraction, c.chattering)?;
+        }
+        for g in &e.gains {
+            write!(w, ",{g:e}")?;
+        }
+        writeln!(w)?;
+    }
+    w.flush()?;
+    Ok(())
+}
+
+fn write_objective_plot(path: &Path, searches: &[LawSearch]) -> anyhow::Result<()> {
+    let color = |law| if law == LawKind::Nftsmc { plots::RED } else { plots::BLUE };
+    let mut series = Vec::new();
+    for s in searches {
+        let accepted = s.evaluations.iter().filter(|e| !e.rejected());
+        series.push(Series {
+            label: format!("{} each evaluation", s.law.name().to_uppercase()),
+            color: if s.law == LawKind::Nftsmc { plots::ORANGE } else { plots::GREEN },
+            points: accepted.map(|e| (e.index as f64, e.objective.log10())).collect(),
+        });
+        let mut best = f64::INFINITY;
+        series.push(Series {
+            label: format!("{} best so far", s.law.name().to_uppercase()),
+            color: color(s.law),
+            points: s
+                .evaluations
+                .iter()
+                .map(|e| {
+                    best = best.min(e.objective);
+                    (e.index as f64, best.log10())
+                })
+                .collect(),
+        });
+    }
+    let panel = Panel { y_label: "log10 J (rad)".to_owned(), series };
+    plots::time_panels(
+        path,
+        "Tuning objective over evaluations (rejected candidates not drawn)",
+        "evaluation",
+        &[panel],
+    )
+}
+
+/// Everything `tune` wrote, for the caller to print.
+#[derive(Debug, Clone, Serialize)]
+pub struct TuneReport {
+    pub command: String,
+    pub robot: String,
+    pub rate_hz: u32,
+    pub cases: Vec<u8>,
+    pub budget: usize,
+    pub particles: usize,
+    pub generations: u64,
+    pub seed: u64,
+    pub start_preset: String,
+    pub weights: Weights,
+    pub searches: Vec<LawSearch>,
+    /// The study with the tuned preset (all three cases, both laws, at the tuning rate).
+    pub study: Vec<ShippedFigure>,
+    pub preset_file: PathBuf,
+}
+
+/// The study figures of a preset at a rate, in the shape a preset records them.
+pub fn study_figures(
+    robot: &Robot,
+    preset: &Preset,
+    rate_hz: u32,
+    duration_s: Option<f64>,
+) -> anyhow::Result<Vec<ShippedFigure>> {
+    let options = StudyOptions { preset: preset.name.clone(), rate_hz: Some(rate_hz), duration_s, plots: false };
+    let scenarios = study::scenarios(robot, &options)?;
+    let records = study::run_all(robot, &scenarios, preset)?;
+    Ok(records
+        .iter()
+        .map(|r| {
+            let indices = Indices::of(&r.cycles, r.scenario.settle_s, r.scenario.period_s());
+            ShippedFigure {
+                case: r.scenario.case,
+                law: r.law,
+                rmse_settled: indices.rmse_settled,
+                clamped_cycles: indices.clamped_cycles,
+            }
+        })
+        .collect())
+}
+
+/// The whole command: searches, DIR/preset.toml, DIR/evaluations_<law>.csv, DIR/tune.json,
+/// DIR/objective.png.
+pub fn tune(robot: &Robot, options: &TuneOptions, out: &Path) -> anyhow::Result<TuneReport> {
+    options.validate()?;
+    let start = Preset::load(&options.start, options.rate_hz)?;
+    let study_options = StudyOptions {
+        preset: options.start.clone(),
+        rate_hz: Some(options.rate_hz),
+        duration_s: options.duration_s,
+        plots: false,
+    };
+    let scenarios: Vec<Scenario> =
+        study::scenarios(robot, &study_options)?.into_iter().filter(|s| options.cases.contains(&s.case)).collect();
+    fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+
+    let runs_per_law = options.swarm().0 as u64 * (options.swarm().1 + 1) * scenarios.len() as u64;
+    let bar = if options.progress {
+        let bar = ProgressBar::new(runs_per_law * options.laws.len() as u64);
+        bar.set_style(
+            ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} simulations, eta {eta} {msg}")
+                .unwrap_or_else(|_| ProgressStyle::default_bar()),
+        );
+        bar
+    } else {
+        ProgressBar::hidden()
+    };
+    let mut tuned = start.clone();
+    tuned.name = options.preset_name();
+    let mut searches = Vec::new();
+    for &law in &options.laws {
+        let found = search(robot, &scenarios, law, &start, options, &bar)?;
+        tuned = with_gains(law, &tuned, &found.best.gains);
+        write_evaluations(&out.join(format!("evaluations_{law}.csv")), &found)?;
+        searches.push(found);
+    }
+    bar.finish_and_clear();
+    tightloop::config::Validate::validate(&tuned).map_err(|e| anyhow::anyhow!("the tuned preset is invalid: {e}"))?;
+
+    let study = study_figures(robot, &tuned, options.rate_hz, options.duration_s)?;
+    tuned.provenance = Some(Provenance {
+        command: options.command(),
+        rate_hz: options.rate_hz,
+        duration_s: scenarios[0].duration_s,
+        budget: options.budget,
+        seed: options.seed,
+        cases: options.cases.clone(),
+        study: study.clone(),
+    });
+    let preset_file = out.join("preset.toml");
+    let header = format!(
+        "# Found by `{}` on the robot `{}`.\n# Laws tuned: {}; the others are the start preset `{}`.\n",
+        options.command(),
+        robot.params().name,
+        options.laws.iter().map(|l| l.name()).collect::<Vec<_>>().join(", "),
+        options.start
+    );
+    fs::write(&preset_file, header + &toml::to_string(&tuned)?)
+        .with_context(|| format!("writing {}", preset_file.display()))?;
+    write_objective_plot(&out.join("objective.png"), &searches)?;
+
+    let (particles, generations) = options.swarm();
+    let report = TuneReport {
+        command: options.command(),
+        robot: robot.params().name.clone(),
+        rate_hz: options.rate_hz,
+        cases: options.cases.clone(),
+        budget: options.budget,
+        particles,
+        generations,
+        seed: options.seed,
+        start_preset: start.name.clone(),
+        weights: options.weights,
+        searches,
+        study,
+        preset_file,
+    };
+    fs::write(out.join("tune.json"), serde_json::to_string_pretty(&report)? + "\n")
+        .with_context(|| format!("writing {}/tune.json", out.display()))?;
+    Ok(report)
+}
+
+/// The text the command prints.
+pub fn summary(report: &TuneReport) -> String {
+    let mut out = String::new();
+    let _ = writeln!(
+        out,
+        "{} Hz, cases {:?}, budget {} ({} particles x {} generations), seed {}",
+        report.rate_hz,
+        report.cases,
+        report.budget,
+        report.particles,
+        report.generations + 1,
+        report.seed
+    );
+    for s in &report.searches {
+        let _ = writeln!(
+            out,
+            "{:<8} J start {:.4e} -> best {:.4e} rad (evaluation {} of {}, {:.0} s)",
+            s.law.name().to_uppercase(),
+            s.start.objective,
+            s.best.objective,
+            s.best.index,
+            s.evaluations.len(),
+            s.elapsed_s
+        );
+        for (d, g) in s.space.dimensions.iter().zip(&s.best.gains) {
+            let _ = writeln!(out, "    {:<11} {g:.6e}", d.name);
+        }
+    }
+    let _ = writeln!(out, "study with the tuned preset (settled RMSE, rad; clamped cycles):");
+    for f in &report.study {
+        let _ = writeln!(
+            out,
+            "  case {} {:<8} {:.3e} {:.3e}  {}",
+            f.case,
+            f.law.name().to_uppercase(),
+            f.rmse_settled[0],
+            f.rmse_settled[1],
+            f.clamped_cycles
+        );
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn coordinates_round_trip_the_start_gains_for_both_laws() {
+        let paper = Preset::load("paper", 1000).expect("shipped");
+        for law in LawKind::ALL {
+            let space = SearchSpace::around(law, &paper);
+            let gains = gains_of(law, &paper);
+            assert_eq!(space.dimensions.len(), gains.len());
+            let back = space.decode(&space.encode(&gains));
+            for ((d, a), b) in space.dimensions.iter().zip(&gains).zip(&back) {
+                assert!((a - b).abs() <= 1e-12 * a.abs().max(1.0), "{law} {}: {a} -> {b}", d.name);
+            }
+            let again = gains_of(law, &with_gains(law, &paper, &back));
+            for (a, b) in gains.iter().zip(&again) {
+                assert!((a - b).abs() <= 1e-12 * a.abs().max(1.0), "{law}: {gains:?} -> {again:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn every_point_of_the_box_is_a_valid_preset() {
+        let paper = Preset::load("paper", 1000).expect("shipped");
+        for law in LawKind::ALL {
+            let space = SearchSpace::around(law, &paper);
+            let (lower, upper) = space.bounds();
+            for corner in [&lower, &upper] {
+                let p = with_gains(law, &paper, &space.decode(corner));
+                tightloop::config::Validate::validate(&p).unwrap_or_else(|e| panic!("{law} corner: {e}"));
+            }
+        }
+    }
+
+    #[test]
+    fn a_diverged_case_rejects_the_candidate_and_penalties_add() {
+        let w = Weights::default();
+        let ok =
+            CaseScore { case: 1, rmse_settled: [1e-3, 3e-3], clamped_fraction: 0.01, chattering: 1e4, diverged: None };
+        assert!((ok.objective(&w) - (2e-3 + 1e-3 + 1e-3)).abs() < 1e-15);
+        let bad = CaseScore { diverged: Some("left the workspace".into()), ..ok.clone() };
+        assert_eq!(objective(&[ok.clone(), bad], &w), REJECTED);
+        assert!((objective(&[ok.clone(), ok], &w) - 4e-3).abs() < 1e-15);
+    }
+}
