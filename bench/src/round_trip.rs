@@ -452,12 +452,7 @@ fn udp_round_trip(settings: &RoundTripSettings, source: &StateSource, t: Transpo
     socket.connect(peer)?;
     socket.set_nonblocking(t.busy())?;
     socket.set_read_timeout(Some(STALL))?;
-    let h = socket_loop(settings, source, t, |b| socket.send(b), |b| socket.recv(b))?;
-    let mut stop = [0u8; STATE_BYTES];
-    stop[0..8].copy_from_slice(&STOP_K.to_le_bytes());
-    socket.send(&stop)?;
-    echo.finish(Duration::from_secs(5))?;
-    Ok(h)
+    socket_loop(settings, source, t, echo, |b| socket.send(b), |b| socket.recv(b))
 }
 
 fn unix_round_trip(settings: &RoundTripSettings, source: &StateSource, t: Transport) -> anyhow::Result<Histogram<u64>> {
@@ -470,27 +465,24 @@ fn unix_round_trip(settings: &RoundTripSettings, source: &StateSource, t: Transp
     socket.connect(echo.ready.trim())?;
     socket.set_nonblocking(t.busy())?;
     socket.set_read_timeout(Some(STALL))?;
-    let h = socket_loop(settings, source, t, |b| socket.send(b), |b| socket.recv(b))?;
-    let mut stop = [0u8; STATE_BYTES];
-    stop[0..8].copy_from_slice(&STOP_K.to_le_bytes());
-    socket.send(&stop)?;
-    echo.finish(Duration::from_secs(5))?;
+    let h = socket_loop(settings, source, t, echo, |b| socket.send(b), |b| socket.recv(b))?;
     let _ = std::fs::remove_dir_all(&dir);
     Ok(h)
 }
 
 /// Send a state, receive until the torque of that cycle arrives (spinning on WouldBlock in
-/// the busy-poll variants).
+/// the busy-poll variants); then stop the echo.
 fn socket_loop(
     settings: &RoundTripSettings,
     source: &StateSource,
     t: Transport,
+    echo: Echo,
     send: impl Fn(&[u8]) -> std::io::Result<usize>,
     recv: impl Fn(&mut [u8]) -> std::io::Result<usize>,
 ) -> anyhow::Result<Histogram<u64>> {
     let mut out = [0u8; STATE_BYTES];
     let mut back = [0u8; TORQUE_BYTES];
-    timed(settings, |k| {
+    let h = timed(settings, |k| {
         encode_state(&source.sample(k), &mut out);
         send(&out)?;
         let since = Instant::now();
@@ -505,7 +497,12 @@ fn socket_loop(
                 bail!("{}: no torque for cycle {k}", t.name());
             }
         }
-    })
+    })?;
+    let mut stop = [0u8; STATE_BYTES];
+    stop[0..8].copy_from_slice(&STOP_K.to_le_bytes());
+    send(&stop)?;
+    echo.finish(Duration::from_secs(5))?;
+    Ok(h)
 }
 
 /// One slot of the in-process floor: a sequence number published after the payload.
@@ -557,6 +554,32 @@ fn in_process_round_trip(settings: &RoundTripSettings) -> anyhow::Result<Histogr
     })
 }
 
+/// Answers states on a connected datagram socket until the stop state: decode, the
+/// controller step, encode, send.
+fn serve_datagrams(
+    controller: &mut Controller,
+    recv: impl Fn(&mut [u8]) -> std::io::Result<usize>,
+    send: impl Fn(&[u8]) -> std::io::Result<usize>,
+) -> anyhow::Result<()> {
+    let mut inbuf = [0u8; STATE_BYTES];
+    let mut out = [0u8; TORQUE_BYTES];
+    loop {
+        match recv(&mut inbuf) {
+            Ok(_) => {
+                let (k, q, dq) = decode_state(&inbuf);
+                if k == STOP_K {
+                    return Ok(());
+                }
+                let tau = controller.step(k, q, dq).map_or(Vec2::zeros(), |s| s.tau);
+                encode_torque(k, tau, &mut out);
+                send(&out)?;
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => std::hint::spin_loop(),
+            Err(e) => return Err(e.into()),
+        }
+    }
+}
+
 /// The echo role (a child process): answers states until told to stop.
 pub fn echo(t: Transport, address: &str, core: usize) -> anyhow::Result<()> {
     pin_current(core);
@@ -565,35 +588,13 @@ pub fn echo(t: Transport, address: &str, core: usize) -> anyhow::Result<()> {
     let scenario = bench_scenario()?;
     let preset = Preset::load(&scenario.controller.preset, scenario.rate_hz)?;
     let mut controller = Controller::new(robot, scenario.clone(), Law::from_preset(scenario.controller.law, &preset));
-    let mut step = |buf: &[u8], out: &mut [u8; TORQUE_BYTES]| -> Option<()> {
-        let (k, q, dq) = decode_state(buf);
-        if k == STOP_K {
-            return None;
-        }
-        let tau = controller.step(k, q, dq).map(|s| s.tau).unwrap_or_else(|_| Vec2::zeros());
-        encode_torque(k, tau, out);
-        Some(())
-    };
-    let mut inbuf = [0u8; STATE_BYTES];
-    let mut out = [0u8; TORQUE_BYTES];
     match t {
         Transport::UdpLoopback | Transport::UdpLoopbackBlocking => {
             let socket = UdpSocket::bind("127.0.0.1:0")?;
             socket.connect(address)?;
             socket.set_nonblocking(t.busy())?;
             println!("{}", socket.local_addr()?);
-            loop {
-                match socket.recv(&mut inbuf) {
-                    Ok(_) => match step(&inbuf, &mut out) {
-                        Some(()) => {
-                            socket.send(&out)?;
-                        }
-                        None => return Ok(()),
-                    },
-                    Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => std::hint::spin_loop(),
-                    Err(e) => return Err(e.into()),
-                }
-            }
+            serve_datagrams(&mut controller, |b| socket.recv(b), |b| socket.send(b))
         }
         Transport::UnixSocket | Transport::UnixSocketBlocking => {
             let dir = Path::new(address);
@@ -601,18 +602,7 @@ pub fn echo(t: Transport, address: &str, core: usize) -> anyhow::Result<()> {
             socket.connect(dir.join("plant.sock"))?;
             socket.set_nonblocking(t.busy())?;
             println!("{}", dir.join("controller.sock").display());
-            loop {
-                match socket.recv(&mut inbuf) {
-                    Ok(_) => match step(&inbuf, &mut out) {
-                        Some(()) => {
-                            socket.send(&out)?;
-                        }
-                        None => return Ok(()),
-                    },
-                    Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => std::hint::spin_loop(),
-                    Err(e) => return Err(e.into()),
-                }
-            }
+            serve_datagrams(&mut controller, |b| socket.recv(b), |b| socket.send(b))
         }
         Transport::Iceoryx2Bare => {
             let node = contract::node("bench-pong").map_err(|e| anyhow::anyhow!("{e}"))?;

@@ -47,50 +47,7 @@ enum Command {
     },
     /// Searches a law's gains by particle swarm over lockstep simulations of the cases;
     /// writes the tuned preset, every evaluation, tune.json and objective.png.
-    Tune {
-        /// The law to tune, or `both` (one after the other, same budget and seed).
-        #[arg(long, value_parser = ["nftsmc", "anftsmc", "both"])]
-        law: String,
-        /// The cases the objective averages over.
-        #[arg(long, value_delimiter = ',', default_value = "1,2,3")]
-        cases: Vec<u8>,
-        /// Control rate of the simulations, Hz (1000 to 10000).
-        #[arg(long, default_value_t = 1000)]
-        rate: u32,
-        /// Evaluations per law (each one simulates every case).
-        #[arg(long, default_value_t = 360)]
-        budget: usize,
-        /// Seed of the swarm: the same seed gives the same search.
-        #[arg(long, default_value_t = 1)]
-        seed: u64,
-        /// Swarm size.
-        #[arg(long, default_value_t = 12)]
-        particles: usize,
-        /// The preset the search starts from and whose gains centre the ranges.
-        #[arg(long, default_value = "paper")]
-        start: String,
-        /// Name written into the tuned preset; default tuned-<rate>.
-        #[arg(long)]
-        name: Option<String>,
-        /// Seconds per simulation; default: the scenarios' 10.
-        #[arg(long)]
-        duration: Option<f64>,
-        /// Objective penalty, rad per unit fraction of cycles the torque clamp bound.
-        #[arg(long, default_value_t = supervisor::tune::Weights::default().clamp)]
-        clamp_weight: f64,
-        /// Objective penalty, rad per N m/s of chattering index.
-        #[arg(long, default_value_t = supervisor::tune::Weights::default().chattering)]
-        chattering_weight: f64,
-        /// Robot description file; default: the shipped five-bar.
-        #[arg(long)]
-        robot: Option<PathBuf>,
-        /// Output folder.
-        #[arg(long)]
-        out: PathBuf,
-        /// No progress bar.
-        #[arg(long)]
-        quiet: bool,
-    },
+    Tune(TuneArgs),
     /// A supervised run: plant and controller as separate processes over iceoryx2.
     Run {
         /// Scenario file, or a shipped name (default, case1, case2, case3).
@@ -155,6 +112,53 @@ enum Command {
     },
 }
 
+/// The flags of `tightloop tune`.
+#[derive(clap::Args)]
+struct TuneArgs {
+    /// The law to tune, or `both` (one after the other, same budget and seed).
+    #[arg(long, value_parser = ["nftsmc", "anftsmc", "both"])]
+    law: String,
+    /// The cases the objective averages over.
+    #[arg(long, value_delimiter = ',', default_value = "1,2,3")]
+    cases: Vec<u8>,
+    /// Control rate of the simulations, Hz (1000 to 10000).
+    #[arg(long, default_value_t = 1000)]
+    rate: u32,
+    /// Evaluations per law (each one simulates every case).
+    #[arg(long, default_value_t = 360)]
+    budget: usize,
+    /// Seed of the swarm: the same seed gives the same search.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Swarm size.
+    #[arg(long, default_value_t = 12)]
+    particles: usize,
+    /// The preset the search starts from and whose gains centre the ranges.
+    #[arg(long, default_value = "paper")]
+    start: String,
+    /// Name written into the tuned preset; default tuned-<rate>.
+    #[arg(long)]
+    name: Option<String>,
+    /// Seconds per simulation; default: the scenarios' 10.
+    #[arg(long)]
+    duration: Option<f64>,
+    /// Objective penalty, rad per unit fraction of cycles the torque clamp bound.
+    #[arg(long, default_value_t = supervisor::tune::Weights::default().clamp)]
+    clamp_weight: f64,
+    /// Objective penalty, rad per N m/s of chattering index.
+    #[arg(long, default_value_t = supervisor::tune::Weights::default().chattering)]
+    chattering_weight: f64,
+    /// Robot description file; default: the shipped five-bar.
+    #[arg(long)]
+    robot: Option<PathBuf>,
+    /// Output folder.
+    #[arg(long)]
+    out: PathBuf,
+    /// No progress bar.
+    #[arg(long)]
+    quiet: bool,
+}
+
 fn parse_pair(text: &str) -> Result<Vec2, String> {
     let parts: Vec<&str> = text.split(',').map(str::trim).collect();
     if parts.len() != 2 {
@@ -209,41 +213,27 @@ fn run_study(options: StudyOptions, robust: bool, robot: Option<PathBuf>, out: P
     Ok(())
 }
 
-#[allow(clippy::too_many_arguments)]
-fn run_tune(
-    law: &str,
-    cases: Vec<u8>,
-    rate: u32,
-    budget: usize,
-    seed: u64,
-    particles: usize,
-    start: String,
-    name: Option<String>,
-    duration: Option<f64>,
-    weights: supervisor::tune::Weights,
-    robot: Option<PathBuf>,
-    out: PathBuf,
-    quiet: bool,
-) -> anyhow::Result<()> {
-    let robot = supervisor::load_robot(robot.as_deref())?;
-    let laws = match law {
+fn run_tune(args: TuneArgs) -> anyhow::Result<()> {
+    let robot = supervisor::load_robot(args.robot.as_deref())?;
+    let laws = match args.law.as_str() {
         "nftsmc" => vec![tightloop::LawKind::Nftsmc],
         "anftsmc" => vec![tightloop::LawKind::Anftsmc],
         _ => tightloop::LawKind::ALL.to_vec(),
     };
     let options = supervisor::tune::TuneOptions {
         laws,
-        cases,
-        rate_hz: rate,
-        budget,
-        seed,
-        particles,
-        start,
-        name,
-        duration_s: duration,
-        weights,
-        progress: !quiet && std::io::IsTerminal::is_terminal(&std::io::stderr()),
+        cases: args.cases,
+        rate_hz: args.rate,
+        budget: args.budget,
+        seed: args.seed,
+        particles: args.particles,
+        start: args.start,
+        name: args.name,
+        duration_s: args.duration,
+        weights: supervisor::tune::Weights { clamp: args.clamp_weight, chattering: args.chattering_weight },
+        progress: !args.quiet && std::io::IsTerminal::is_terminal(&std::io::stderr()),
     };
+    let out = args.out;
     let report = supervisor::tune::tune(&robot, &options, &out)?;
     print!("{}", supervisor::tune::summary(&report));
     println!(
@@ -334,36 +324,7 @@ fn main() -> ExitCode {
             robot,
             out,
         ),
-        Command::Tune {
-            law,
-            cases,
-            rate,
-            budget,
-            seed,
-            particles,
-            start,
-            name,
-            duration,
-            clamp_weight,
-            chattering_weight,
-            robot,
-            out,
-            quiet,
-        } => run_tune(
-            &law,
-            cases,
-            rate,
-            budget,
-            seed,
-            particles,
-            start,
-            name,
-            duration,
-            supervisor::tune::Weights { clamp: clamp_weight, chattering: chattering_weight },
-            robot,
-            out,
-            quiet,
-        ),
+        Command::Tune(args) => run_tune(args),
         Command::Model { q, dq, robot } => model(q, dq, robot),
         Command::Run {
             scenario,

@@ -178,18 +178,20 @@ pub fn table(report: &RobustReport) -> String {
     for condition in Condition::CHECKS {
         let find = |law| report.rows.iter().find(|r| r.condition == condition && r.law == law);
         let (Some(n), Some(a)) = (find(LawKind::Nftsmc), find(LawKind::Anftsmc)) else { continue };
-        let mark = |r: &RobustRow| if r.diverged { " DIVERGED" } else { "" };
+        let value = |r: &RobustRow| format!("{:.3e}{}", r.mean_rmse_settled, if r.diverged { "!" } else { "" });
         let _ = writeln!(
             out,
-            "{:<28} {:>11.3e} {:>8.2}   {:>11.3e} {:>8.2}{}{}",
+            "{:<28} {:>11} {:>8.2}   {:>11} {:>8.2}",
             condition.label(),
-            n.mean_rmse_settled,
+            value(n),
             n.ratio_to_nominal,
-            a.mean_rmse_settled,
+            value(a),
             a.ratio_to_nominal,
-            mark(n),
-            mark(a)
         );
+    }
+    if report.rows.iter().any(|r| r.diverged) {
+        let _ =
+            writeln!(out, "! a run of this condition diverged and stopped early; its RMSE covers the cycles it ran");
     }
     out
 }

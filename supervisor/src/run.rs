@@ -582,7 +582,14 @@ pub fn summary(report: &Value) -> String {
     s += &format!("  latency {}\n  jitter  {}\n  compute {}\n", p("latency_ns"), p("jitter_ns"), p("compute_ns"));
     if let Some(cases) = report["per_case"].as_object() {
         for (case, idx) in cases {
-            s += &format!("  case {case}: RMSE {} rad, settled {} rad\n", idx["rmse"], idx["rmse_settled"]);
+            let pair = |v: &Value| {
+                format!("{:.3e}, {:.3e}", v[0].as_f64().unwrap_or(f64::NAN), v[1].as_f64().unwrap_or(f64::NAN))
+            };
+            s += &format!(
+                "  case {case}: RMSE [{}] rad, settled [{}] rad\n",
+                pair(&idx["rmse"]),
+                pair(&idx["rmse_settled"])
+            );
         }
     }
     if let Some(reasons) = report["verdict_reasons"].as_array() {
