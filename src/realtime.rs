@@ -29,14 +29,10 @@ pub fn set_up(role: &str, core: Option<usize>, fifo_priority: Option<i32>) -> Re
     unsafe { libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL) };
     let pinning = match core {
         None => "not requested".to_owned(),
-        Some(id) => {
-            let known = core_affinity::get_core_ids().unwrap_or_default();
-            match known.into_iter().find(|c| c.id == id) {
-                Some(c) if core_affinity::set_for_current(c) => "ok".to_owned(),
-                Some(_) => format!("sched_setaffinity to core {id} failed"),
-                None => format!("no core {id} on this machine"),
-            }
-        }
+        Some(id) => match pin_current_thread(id) {
+            Ok(()) => "ok".to_owned(),
+            Err(e) => e,
+        },
     };
     let sched_fifo = match fifo_priority {
         None => "not requested".to_owned(),
@@ -63,6 +59,45 @@ pub fn set_up(role: &str, core: Option<usize>, fifo_priority: Option<i32>) -> Re
         pinning,
         sched_fifo,
         mlockall,
+    }
+}
+
+/// CPUs online on this machine, whatever this process's affinity mask allows (a child
+/// inherits its parent's mask, so the mask says nothing about the machine).
+pub fn online_cores() -> usize {
+    // SAFETY: sysconf only reads a system value.
+    let n = unsafe { libc::sysconf(libc::_SC_NPROCESSORS_ONLN) };
+    usize::try_from(n).unwrap_or(1).max(1)
+}
+
+/// Pins the calling thread to CPU `core`. Works from a process whose inherited mask does not
+/// contain `core` (core_affinity's `get_core_ids` lists only the cores the mask allows).
+pub fn pin_current_thread(core: usize) -> Result<(), String> {
+    if core >= online_cores() {
+        return Err(format!("no core {core} on this machine (cores 0 to {})", online_cores() - 1));
+    }
+    if core_affinity::set_for_current(core_affinity::CoreId { id: core }) {
+        Ok(())
+    } else {
+        Err(format!("sched_setaffinity to core {core} failed"))
+    }
+}
+
+/// Lets the calling thread run on every online CPU again (for launching processes that must
+/// not inherit a pinned mask).
+pub fn unpin_current_thread() -> Result<(), String> {
+    // SAFETY: a zeroed cpu_set_t is a valid empty set; CPU_SET and sched_setaffinity only
+    // touch the set we own and this thread's affinity.
+    unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        for cpu in 0..online_cores() {
+            libc::CPU_SET(cpu, &mut set);
+        }
+        if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) == 0 {
+            Ok(())
+        } else {
+            Err(format!("sched_setaffinity to all cores failed: {}", std::io::Error::last_os_error()))
+        }
     }
 }
 

@@ -91,7 +91,7 @@ fn service_binary(name: &str) -> anyhow::Result<PathBuf> {
 }
 
 fn validate(c: &Common) -> anyhow::Result<()> {
-    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let cores = tightloop::realtime::online_cores();
     for (flag, core) in [("--measuring-core", c.measuring_core), ("--echo-core", c.echo_core)] {
         anyhow::ensure!(core < cores, "{flag} {core}: this machine has cores 0 to {}", cores - 1);
     }
@@ -129,11 +129,11 @@ fn run(part: &Part, c: &Common) -> anyhow::Result<BenchReport> {
         machine: Some(Machine::read()),
         ..Default::default()
     };
-    let pinned = round_trip::pin_current(c.measuring_core);
+    round_trip::pin_current(c.measuring_core)?;
     report.settings = Some(Settings {
         measuring_core: c.measuring_core,
         echo_core: c.echo_core,
-        pinned,
+        pinned: true,
         scheduler: "SCHED_OTHER (SCHED_FIFO not requested)".into(),
         round_trips: c.round_trips,
         warmup: c.warmup,
@@ -161,6 +161,8 @@ fn run(part: &Part, c: &Common) -> anyhow::Result<BenchReport> {
     }
     if full_loop {
         eprintln!("bench: full loop ({} s per run)", c.loop_seconds);
+        // `tightloop run` pins its own children; it must not inherit this thread's mask.
+        tightloop::realtime::unpin_current_thread().map_err(|e| anyhow::anyhow!(e))?;
         let exe = service_binary("tightloop")?;
         report.full_loop = timing::full_loop(&exe, c.loop_seconds, &prefix, &c.out, &report.timer_floor)?;
     }

@@ -30,7 +30,7 @@ impl Machine {
             .find_map(|l| l.strip_prefix("model name").map(|r| r.trim_start_matches([' ', '\t', ':']).to_owned()))
             .unwrap_or_else(|| "unknown".to_owned());
         Self {
-            cores: std::thread::available_parallelism().map_or(1, |n| n.get()),
+            cores: tightloop::realtime::online_cores(),
             realtime_kernel: version.contains("PREEMPT_RT") || kernel.contains("-rt"),
             kernel,
             cpu_model,
@@ -42,7 +42,7 @@ impl Machine {
 pub struct Settings {
     pub measuring_core: usize,
     pub echo_core: usize,
-    /// Whether pinning both sides worked.
+    /// Both sides pinned (the bench refuses to measure otherwise).
     pub pinned: bool,
     /// The scheduler the measuring side ran under (SCHED_FIFO is not requested: on two
     /// cores, two spinning FIFO tasks starve the rest of the machine).

@@ -231,7 +231,7 @@ pub fn encode_torque(k: u64, tau: Vec2, buf: &mut [u8; TORQUE_BYTES]) {
 
 /// Measures every transport in `transports`, in order.
 pub fn measure(settings: &RoundTripSettings, transports: &[Transport]) -> anyhow::Result<Vec<RoundTripRow>> {
-    anyhow::ensure!(pin_current(settings.cores.0), "cannot pin the measuring side to core {}", settings.cores.0);
+    pin_current(settings.cores.0)?;
     let robot = Robot::default();
     let scenario = bench_scenario()?;
     let source = StateSource::new(&scenario, &robot)?;
@@ -296,12 +296,8 @@ impl Echo {
     }
 }
 
-pub fn pin_current(core: usize) -> bool {
-    core_affinity::get_core_ids()
-        .unwrap_or_default()
-        .into_iter()
-        .find(|c| c.id == core)
-        .is_some_and(core_affinity::set_for_current)
+pub fn pin_current(core: usize) -> anyhow::Result<()> {
+    tightloop::realtime::pin_current_thread(core).map_err(|e| anyhow::anyhow!("pinning to core {core}: {e}"))
 }
 
 /// Runs `once(k)` (one timed round trip) warm-up + N times on the measuring core.
@@ -355,6 +351,9 @@ fn contract_round_trip(
     cmd.arg("--scenario").arg(scenario_file).args(["--prefix", &prefix, "--core", &settings.cores.1.to_string()]);
     cmd.args(["--wait", if t.busy() { "spin" } else { "event" }]);
     let echo = Echo::spawn(cmd)?;
+    // The controller's ready line is its real-time report.
+    let obtained: serde_json::Value = serde_json::from_str(&echo.ready).unwrap_or_default();
+    anyhow::ensure!(obtained["pinning"] == "ok", "{}: the controller did not pin: {}", t.name(), echo.ready.trim());
     let busy = t.busy();
     let h = timed(settings, |k| {
         state_pub.send_copy(source.sample(k))?;
@@ -535,15 +534,28 @@ impl Slot {
 fn in_process_round_trip(settings: &RoundTripSettings) -> anyhow::Result<Histogram<u64>> {
     let state = Slot::new();
     let torque = Slot::new();
+    // 0: starting, 1: pinned and serving, 2: could not pin (it would measure timeslicing).
+    let echo_status = std::sync::atomic::AtomicU8::new(0);
     let total = settings.warmup + settings.round_trips;
     std::thread::scope(|scope| {
         let echo = scope.spawn(|| {
-            pin_current(settings.cores.1);
+            if pin_current(settings.cores.1).is_err() {
+                echo_status.store(2, Ordering::Release);
+                return;
+            }
+            echo_status.store(1, Ordering::Release);
             for k in 0..total {
                 std::hint::black_box(state.await_k(k, STATE_BYTES / 8));
                 torque.publish(k, TORQUE_BYTES / 8);
             }
         });
+        while echo_status.load(Ordering::Acquire) == 0 {
+            std::hint::spin_loop();
+        }
+        if echo_status.load(Ordering::Acquire) == 2 {
+            let _ = echo.join();
+            bail!("in-process: the echo thread cannot pin to core {}", settings.cores.1);
+        }
         let measured = timed(settings, |k| {
             state.publish(k, STATE_BYTES / 8);
             std::hint::black_box(torque.await_k(k, TORQUE_BYTES / 8));
@@ -582,7 +594,7 @@ fn serve_datagrams(
 
 /// The echo role (a child process): answers states until told to stop.
 pub fn echo(t: Transport, address: &str, core: usize) -> anyhow::Result<()> {
-    pin_current(core);
+    pin_current(core)?;
     contract::quiet_logs();
     let robot = Robot::default();
     let scenario = bench_scenario()?;

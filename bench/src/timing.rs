@@ -37,8 +37,7 @@ pub struct TimerFloorRow {
 
 /// Wake-up latency of each method at each rate, `seconds` per cell, on `core`.
 pub fn timer_floor(seconds: f64, core: usize) -> anyhow::Result<Vec<TimerFloorRow>> {
-    let pinned = crate::round_trip::pin_current(core);
-    anyhow::ensure!(pinned, "cannot pin the timer-floor thread to core {core}");
+    crate::round_trip::pin_current(core)?;
     let mut rows = Vec::new();
     for (method, pacing) in METHODS {
         for rate in RATES_HZ {

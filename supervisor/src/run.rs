@@ -351,7 +351,7 @@ fn parse(line: &str) -> Value {
 }
 
 fn core_count() -> usize {
-    core_affinity::get_core_ids().map_or(1, |c| c.len())
+    tightloop::realtime::online_cores()
 }
 
 fn analyse(options: &RunOptions, recorder: &Recorder, interrupted: bool, processes: Value) -> anyhow::Result<Value> {
