@@ -36,7 +36,12 @@ fn the_tuner_improves_on_its_start_and_is_deterministic_for_a_seed() {
     let preset = Preset::load(a.join("preset.toml").to_str().unwrap(), 1000).unwrap();
     let best_gains: Vec<f64> =
         search["best"]["gains"].as_array().unwrap().iter().map(|g| g.as_f64().unwrap()).collect();
-    assert_eq!(supervisor::tune::gains_of(LawKind::Anftsmc, &preset), best_gains);
+    // φ is stored as a/b + margin, and JSON parsing may round the last bit: compare closely.
+    let written = supervisor::tune::gains_of(LawKind::Anftsmc, &preset);
+    assert_eq!(written.len(), best_gains.len());
+    for (w, b) in written.iter().zip(&best_gains) {
+        assert!((w - b).abs() <= 1e-12 * b.abs().max(1.0), "{written:?} vs {best_gains:?}");
+    }
     assert_eq!(preset.nftsmc, Preset::load("paper", 1000).unwrap().nftsmc, "the untuned law keeps the start's gains");
 
     let b = scratch("tune_b");
