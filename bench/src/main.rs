@@ -34,8 +34,8 @@ struct Common {
     /// Round trips before the timed ones.
     #[arg(long, default_value_t = 10_000)]
     warmup: u64,
-    /// Seconds per (method, rate) cell of the timer floor.
-    #[arg(long, default_value_t = 3.0)]
+    /// Seconds per (method, rate, other core's load) cell of the timer floor.
+    #[arg(long, default_value_t = 2.0)]
     floor_seconds: f64,
     /// Seconds per full-loop run.
     #[arg(long, default_value_t = 10.0)]
@@ -157,7 +157,7 @@ fn run(part: &Part, c: &Common) -> anyhow::Result<BenchReport> {
     }
     if floor {
         eprintln!("bench: timer floor ({} s per cell)", c.floor_seconds);
-        report.timer_floor = timing::timer_floor(c.floor_seconds, c.measuring_core)?;
+        report.timer_floor = timing::timer_floor(c.floor_seconds, c.measuring_core, c.echo_core)?;
     }
     if full_loop {
         eprintln!("bench: full loop ({} s per run)", c.loop_seconds);

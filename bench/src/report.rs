@@ -10,7 +10,7 @@ use supervisor::plots::{self, Panel, Series};
 
 use crate::compute::ComputeRow;
 use crate::round_trip::{RoundTripRow, Transport};
-use crate::timing::{LoopRow, TimerFloorRow, LOOP_METHOD, METHODS};
+use crate::timing::{LoopRow, OtherCore, TimerFloorRow, LOOP_METHOD, METHODS};
 
 #[derive(Debug, Clone, Serialize)]
 pub struct Machine {
@@ -107,7 +107,9 @@ impl BenchReport {
         let loop_1k = self.full_loop.iter().filter(|l| l.rate_hz == 1000).min_by_key(|l| l.jitter_p99_ns);
         if let Some(l) = loop_1k {
             targets.push(Target {
-                target: format!("1 kHz loop jitter p99 within 1.5x of the timer floor's p99 ({LOOP_METHOD})"),
+                target: format!(
+                    "1 kHz loop jitter p99 within 1.5x of the timer floor's p99 ({LOOP_METHOD}, other core loaded as the wait loads it)"
+                ),
                 measured: format!(
                     "{} µs / {} µs = {:.2}x (best wait: {})",
                     us(l.jitter_p99_ns),
@@ -180,14 +182,15 @@ impl BenchReport {
         }
         if !self.timer_floor.is_empty() {
             let _ = writeln!(md, "## Timer floor: wake-up latency after an absolute deadline (µs)\n");
-            let _ = writeln!(md, "| method | rate | p50 | p99 | p99.9 | max |");
-            let _ = writeln!(md, "|---|---:|---:|---:|---:|---:|");
+            let _ = writeln!(md, "| method | rate | other core | p50 | p99 | p99.9 | max |");
+            let _ = writeln!(md, "|---|---:|---|---:|---:|---:|---:|");
             for r in &self.timer_floor {
                 let _ = writeln!(
                     md,
-                    "| {} | {} Hz | {} | {} | {} | {} |",
+                    "| {} | {} Hz | {} | {} | {} | {} | {} |",
                     r.method,
                     r.rate_hz,
+                    r.other_core.name(),
                     us(r.p50_ns),
                     us(r.p99_ns),
                     us(r.p999_ns),
@@ -200,13 +203,13 @@ impl BenchReport {
             let _ = writeln!(md, "## The full loop (tightloop run, case 1, hybrid pacing): cycle-start jitter (µs)\n");
             let _ = writeln!(
                 md,
-                "| rate | controller wait | verdict | cycles | jitter p99 | p99.9 | max | miss ratio | floor p99 | jitter p99 / floor p99 | latency p50 |"
+                "| rate | controller wait | verdict | cycles | jitter p99 | p99.9 | max | miss ratio | floor p99 (other core) | jitter p99 / floor p99 | latency p50 |"
             );
             let _ = writeln!(md, "|---:|---|---|---:|---:|---:|---:|---:|---:|---:|---:|");
             for r in &self.full_loop {
                 let _ = writeln!(
                     md,
-                    "| {} Hz | {} | {}{} | {} | {} | {} | {} | {:.2e} | {} | {:.2} | {} |",
+                    "| {} Hz | {} | {}{} | {} | {} | {} | {} | {:.2e} | {} ({}) | {:.2} | {} |",
                     r.rate_hz,
                     r.wait,
                     r.verdict,
@@ -217,6 +220,7 @@ impl BenchReport {
                     us(r.jitter_max_ns),
                     r.miss_ratio,
                     us(r.floor_p99_ns),
+                    r.floor_other_core.name(),
                     r.jitter_p99_over_floor,
                     us(r.latency_p50_ns)
                 );
@@ -314,29 +318,30 @@ fn round_trip_plot(path: &Path, rows: &[RoundTripRow]) -> anyhow::Result<()> {
 
 /// p99 wake-up latency against rate per pacing method, with the loop's p99 jitter.
 fn timing_plot(path: &Path, floor: &[TimerFloorRow], full_loop: &[LoopRow]) -> anyhow::Result<()> {
-    let mut series: Vec<Series> = METHODS
-        .iter()
-        .enumerate()
-        .map(|(i, (method, _))| Series {
-            label: format!("floor p99: {method}"),
-            color: COLORS[i],
-            points: floor
-                .iter()
-                .filter(|r| r.method == *method)
-                .map(|r| (f64::from(r.rate_hz) / 1000.0, r.p99_ns as f64 / 1000.0))
-                .collect(),
-        })
-        .collect();
+    let mut series = Vec::new();
+    for (l, load) in [OtherCore::Idle, OtherCore::Busy].into_iter().enumerate() {
+        for (i, (method, _)) in METHODS.iter().enumerate() {
+            series.push(Series {
+                label: format!("floor p99: {method}, other core {}", load.name()),
+                color: COLORS[i + 3 * l],
+                points: floor
+                    .iter()
+                    .filter(|r| r.method == *method && r.other_core == load)
+                    .map(|r| (f64::from(r.rate_hz) / 1000.0, (r.p99_ns as f64 / 1000.0).log10()))
+                    .collect(),
+            });
+        }
+    }
     for wait in ["spin", "event"] {
         let points: Vec<(f64, f64)> = full_loop
             .iter()
             .filter(|r| r.wait == wait)
-            .map(|r| (f64::from(r.rate_hz) / 1000.0, r.jitter_p99_ns as f64 / 1000.0))
+            .map(|r| (f64::from(r.rate_hz) / 1000.0, (r.jitter_p99_ns as f64 / 1000.0).log10()))
             .collect();
         if !points.is_empty() {
             series.push(Series {
                 label: format!("loop jitter p99, controller {wait}"),
-                color: if wait == "spin" { plots::RGBColor(0, 0, 0) } else { COLORS[4] },
+                color: if wait == "spin" { plots::RGBColor(0, 0, 0) } else { COLORS[7] },
                 points,
             });
         }
@@ -345,6 +350,6 @@ fn timing_plot(path: &Path, floor: &[TimerFloorRow], full_loop: &[LoopRow]) -> a
         path,
         "Timer floor and loop jitter (p99)",
         "rate (kHz)",
-        &[Panel { y_label: "p99 (µs)".into(), series }],
+        &[Panel { y_label: "log10 p99 (µs)".into(), series }],
     )
 }

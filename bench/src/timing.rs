@@ -24,10 +24,39 @@ pub const METHODS: [(&str, Pacing); 3] =
 /// The name of the method the loop's plant uses by default (`--pacing hybrid`).
 pub const LOOP_METHOD: &str = "sleep-then-spin";
 
+/// What the other core does while the floor is measured. On a VM an idle vCPU halts and the
+/// host may run something else on it; a busy one keeps the guest scheduled.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum OtherCore {
+    Idle,
+    /// A thread spins on it, as the controller does with `--wait spin`.
+    Busy,
+}
+
+impl OtherCore {
+    pub fn name(self) -> &'static str {
+        match self {
+            OtherCore::Idle => "idle",
+            OtherCore::Busy => "busy",
+        }
+    }
+
+    /// The load the loop's other core carries with this controller wait.
+    pub fn of_wait(wait: &str) -> Self {
+        if wait == "spin" {
+            OtherCore::Busy
+        } else {
+            OtherCore::Idle
+        }
+    }
+}
+
 #[derive(Debug, Clone, Serialize)]
 pub struct TimerFloorRow {
     pub method: &'static str,
     pub rate_hz: u32,
+    pub other_core: OtherCore,
     pub count: u64,
     pub p50_ns: u64,
     pub p99_ns: u64,
@@ -35,23 +64,44 @@ pub struct TimerFloorRow {
     pub max_ns: u64,
 }
 
-/// Wake-up latency of each method at each rate, `seconds` per cell, on `core`.
-pub fn timer_floor(seconds: f64, core: usize) -> anyhow::Result<Vec<TimerFloorRow>> {
+/// Wake-up latency of each method at each rate, `seconds` per cell, on `core`; first with
+/// `other_core` idle, then with a thread spinning on it.
+pub fn timer_floor(seconds: f64, core: usize, other_core: usize) -> anyhow::Result<Vec<TimerFloorRow>> {
     crate::round_trip::pin_current(core)?;
     let mut rows = Vec::new();
-    for (method, pacing) in METHODS {
-        for rate in RATES_HZ {
-            let h = wake_up_latency(pacing, rate, seconds)?;
-            rows.push(TimerFloorRow {
-                method,
-                rate_hz: rate,
-                count: h.len(),
-                p50_ns: h.value_at_quantile(0.5),
-                p99_ns: h.value_at_quantile(0.99),
-                p999_ns: h.value_at_quantile(0.999),
-                max_ns: h.max(),
-            });
-        }
+    for load in [OtherCore::Idle, OtherCore::Busy] {
+        let stop = std::sync::atomic::AtomicBool::new(false);
+        std::thread::scope(|scope| -> anyhow::Result<()> {
+            if load == OtherCore::Busy {
+                scope.spawn(|| {
+                    if crate::round_trip::pin_current(other_core).is_ok() {
+                        while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                            std::hint::spin_loop();
+                        }
+                    }
+                });
+            }
+            let measured = (|| {
+                for (method, pacing) in METHODS {
+                    for rate in RATES_HZ {
+                        let h = wake_up_latency(pacing, rate, seconds)?;
+                        rows.push(TimerFloorRow {
+                            method,
+                            rate_hz: rate,
+                            other_core: load,
+                            count: h.len(),
+                            p50_ns: h.value_at_quantile(0.5),
+                            p99_ns: h.value_at_quantile(0.99),
+                            p999_ns: h.value_at_quantile(0.999),
+                            max_ns: h.max(),
+                        });
+                    }
+                }
+                Ok(())
+            })();
+            stop.store(true, std::sync::atomic::Ordering::Relaxed);
+            measured
+        })?;
     }
     Ok(rows)
 }
@@ -86,8 +136,10 @@ pub struct LoopRow {
     pub miss_ratio: f64,
     pub latency_p50_ns: u64,
     pub latency_p99_ns: u64,
-    /// The timer floor's p99 for the loop's pacing method at this rate.
+    /// The timer floor's p99 for the loop's pacing method at this rate, with the other core
+    /// loaded as this wait loads it (spin: busy, event: idle).
     pub floor_p99_ns: u64,
+    pub floor_other_core: OtherCore,
     /// jitter_p99_ns / floor_p99_ns.
     pub jitter_p99_over_floor: f64,
     pub report: PathBuf,
@@ -127,7 +179,11 @@ pub fn full_loop(
             let report: Value = serde_json::from_str(
                 &std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?,
             )?;
-            let floor_p99 = floor.iter().find(|f| f.method == LOOP_METHOD && f.rate_hz == rate).map_or(0, |f| f.p99_ns);
+            let load = OtherCore::of_wait(wait);
+            let floor_p99 = floor
+                .iter()
+                .find(|f| f.method == LOOP_METHOD && f.rate_hz == rate && f.other_core == load)
+                .map_or(0, |f| f.p99_ns);
             let jitter_p99 = u64_at(&report, &["jitter_ns", "p99"]);
             rows.push(LoopRow {
                 rate_hz: rate,
@@ -144,6 +200,7 @@ pub fn full_loop(
                 latency_p50_ns: u64_at(&report, &["latency_ns", "p50"]),
                 latency_p99_ns: u64_at(&report, &["latency_ns", "p99"]),
                 floor_p99_ns: floor_p99,
+                floor_other_core: load,
                 jitter_p99_over_floor: jitter_p99 as f64 / floor_p99.max(1) as f64,
                 report: path,
             });

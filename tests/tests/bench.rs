@@ -41,7 +41,7 @@ fn the_loop_part_pairs_each_full_run_with_the_timer_floor_at_its_rate() {
     let out = scratch("bench_loop");
     let report = bench(&["loop", "--floor-seconds", "0.05", "--loop-seconds", "0.3"], &out);
     let floor = report["timer_floor"].as_array().unwrap();
-    assert_eq!(floor.len(), 12, "3 methods x 4 rates");
+    assert_eq!(floor.len(), 24, "3 methods x 4 rates x the other core idle or busy");
     for r in floor {
         let expected = (0.05 * r["rate_hz"].as_f64().unwrap()).ceil() as u64;
         assert_eq!(r["count"], expected, "one wake-up per period: {r}");
@@ -51,6 +51,8 @@ fn the_loop_part_pairs_each_full_run_with_the_timer_floor_at_its_rate() {
     for r in runs {
         assert!(r["cycles"].as_u64().unwrap() > 0, "{r}");
         assert!(std::path::Path::new(r["report"].as_str().unwrap()).exists(), "{r}");
+        let load = if r["wait"] == "spin" { "busy" } else { "idle" };
+        assert_eq!(r["floor_other_core"], load, "{r}");
         let ratio = r["jitter_p99_over_floor"].as_f64().unwrap();
         let expected = r["jitter_p99_ns"].as_f64().unwrap() / r["floor_p99_ns"].as_f64().unwrap().max(1.0);
         assert!((ratio - expected).abs() <= 1e-9 * expected.max(1.0), "{r}");
