@@ -135,7 +135,7 @@ fn stop_child(child: &mut Child, grace: Duration) -> Option<i32> {
 /// The supervised run. Returns the report (also written to DIR/report.json).
 pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
     let scenario = &options.scenario;
-    controller::Preset::load(&scenario.controller.preset, scenario.rate_hz)?;
+    let preset = controller::Preset::load(&scenario.controller.preset, scenario.rate_hz)?;
     scenario.check_workspace(&options.robot)?;
     fs::create_dir_all(&options.out).with_context(|| format!("creating {}", options.out.display()))?;
     let scenario_path = options.out.join("scenario.toml");
@@ -285,6 +285,7 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
 
     let report = analyse(
         options,
+        &preset.name,
         &recorder,
         interrupted,
         json!({
@@ -354,7 +355,13 @@ fn core_count() -> usize {
     tightloop::realtime::online_cores()
 }
 
-fn analyse(options: &RunOptions, recorder: &Recorder, interrupted: bool, processes: Value) -> anyhow::Result<Value> {
+fn analyse(
+    options: &RunOptions,
+    preset_name: &str,
+    recorder: &Recorder,
+    interrupted: bool,
+    processes: Value,
+) -> anyhow::Result<Value> {
     let (states, telemetry, duplicates) = (&recorder.states, &recorder.telemetry, recorder.duplicates);
     let scenario = &options.scenario;
     let out = &options.out;
@@ -470,6 +477,8 @@ fn analyse(options: &RunOptions, recorder: &Recorder, interrupted: bool, process
         "scenario": scenario.name,
         "law": scenario.controller.law,
         "preset": scenario.controller.preset,
+        // What `preset` resolved to (`tuned` names one preset per rate).
+        "preset_name": preset_name,
         "rate_hz": scenario.rate_hz,
         "duration_s": scenario.duration_s,
         "mode": if options.lockstep { "lockstep" } else { "realtime" },

@@ -54,6 +54,8 @@ fn lockstep_over_ipc_is_bit_identical_to_the_in_process_study() {
     assert_eq!(report["lost_samples"], 0);
     assert_eq!(report["duplicate_samples"], 0);
     assert_eq!(report["verdict"], "pass");
+    assert_eq!(report["preset"], "tuned");
+    assert_eq!(report["preset_name"], "tuned-1khz", "the default resolves to the preset for 1 kHz");
     // The default scenario switches to case 3 at 5 s; at 1.5 s only case 1 ran.
     assert!(report["per_case"]["1"]["rmse"].is_array());
     // Heap allocations in the steady loops (counting allocator in each binary): our own
