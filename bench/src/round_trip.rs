@@ -278,20 +278,10 @@ impl Echo {
     }
 
     fn finish(mut self, grace: Duration) -> anyhow::Result<()> {
-        let until = Instant::now() + grace;
-        loop {
-            if let Some(status) = self.child.try_wait()? {
-                if !status.success() {
-                    bail!("the echo failed: {status}");
-                }
-                return Ok(());
-            }
-            if Instant::now() > until {
-                let _ = self.child.kill();
-                let _ = self.child.wait();
-                bail!("the echo did not stop within {grace:?}");
-            }
-            std::thread::sleep(Duration::from_millis(2));
+        match supervisor::run::stop_child(&mut self.child, grace) {
+            Some(0) => Ok(()),
+            Some(code) => bail!("the echo failed with exit code {code}"),
+            None => bail!("the echo did not stop within {grace:?} and was killed, or died by a signal"),
         }
     }
 }

@@ -124,7 +124,8 @@ struct TuneArgs {
     /// Control rate of the simulations, Hz (1000 to 10000).
     #[arg(long, default_value_t = 1000)]
     rate: u32,
-    /// Evaluations per law (each one simulates every case).
+    /// Evaluations per law (each one simulates every case), rounded down to whole
+    /// generations of the swarm.
     #[arg(long, default_value_t = 360)]
     budget: usize,
     /// Seed of the swarm: the same seed gives the same search.

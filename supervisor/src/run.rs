@@ -118,7 +118,9 @@ fn read_lines(child: &mut Child) -> std::sync::mpsc::Receiver<String> {
     rx
 }
 
-fn stop_child(child: &mut Child, grace: Duration) -> Option<i32> {
+/// Waits up to `grace` for a child to exit, then kills it. Returns its exit code (None when
+/// it was killed or died by a signal).
+pub fn stop_child(child: &mut Child, grace: Duration) -> Option<i32> {
     let until = Instant::now() + grace;
     loop {
         match child.try_wait() {
