@@ -42,17 +42,23 @@ pub mod state_flags {
 }
 
 /// One state sample per cycle, plant -> controller and supervisor.
+///
+/// v2 carries what the supervisor needs to account for every cycle on the one clock: the
+/// wake-up of the cycle the plant woke for (uncapped, so a 30 ms stall shows as 30 ms), the
+/// cycles it skipped before this one, when the applied torque was sent and taken, and the
+/// longest gap the plant's own spin wait saw (the CPU taken away from it).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("tightloop.StateSample.v1")]
+#[type_name("tightloop.StateSample.v2")]
 pub struct StateSample {
     /// Cycle number k, from 0.
     pub k: u64,
     /// When the sample was published.
     pub published_ns: u64,
-    /// The cycle's ideal start t0 + k T; 0 in lockstep.
+    /// The ideal start t0 + j T of the cycle j = k - `skipped_before` the plant woke for;
+    /// 0 before the clock starts (k = 0) and in lockstep.
     pub ideal_ns: u64,
-    /// When the cycle actually started (its wake-up); 0 in lockstep.
+    /// When the plant actually woke for that cycle; 0 where `ideal_ns` is 0.
     pub start_ns: u64,
     /// Active joint angles q, rad.
     pub q: [f64; 2],
@@ -64,15 +70,31 @@ pub struct StateSample {
     pub uncertainty: [f64; 2],
     /// Deadline misses so far.
     pub misses: u64,
-    /// Cycles skipped so far because the plant woke more than a period late.
+    /// Cycles skipped so far because the plant woke a period or more late.
     pub skipped: u64,
+    /// `sent_ns` of the torque taken at this wake-up (the answer to cycle j - 1); 0 if none.
+    pub torque_sent_ns: u64,
+    /// When the plant took that torque off its subscriber; 0 if none was taken.
+    pub torque_taken_ns: u64,
+    /// The longest gap between two clock reads in the plant's spin wait before this wake-up
+    /// (0 when it slept the whole wait): time the CPU was taken from a running plant.
+    pub wait_gap_ns: u64,
     /// Current run of consecutive misses.
     pub misses_in_row: u32,
     /// [`state_flags`] bits.
     pub flags: u32,
     /// The disturbance case in force.
     pub case: u32,
-    pub reserved: u32,
+    /// Cycles skipped just before this one: states k - skipped_before .. k - 1 were never
+    /// published.
+    pub skipped_before: u32,
+}
+
+impl StateSample {
+    /// The cycle the plant woke for when it published this sample.
+    pub fn woke_for(&self) -> u64 {
+        self.k.saturating_sub(u64::from(self.skipped_before))
+    }
 }
 
 /// Bits of [`TorqueSample::flags`].
@@ -103,7 +125,7 @@ pub struct TorqueSample {
 /// What the controller computed for one state sample, controller -> supervisor.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("tightloop.Telemetry.v1")]
+#[type_name("tightloop.Telemetry.v2")]
 pub struct Telemetry {
     pub k: u64,
     /// The state sample's `published_ns`.
@@ -123,6 +145,9 @@ pub struct Telemetry {
     pub adaptive_bound: [f64; 2],
     pub kp_hat: [f64; 2],
     pub kd_hat: [f64; 2],
+    /// The longest gap between two polls while the controller spun for this state (0 with
+    /// event wait): time the CPU was taken from a running controller.
+    pub wait_gap_ns: u64,
     /// [`torque_flags`] bits.
     pub flags: u32,
     pub reserved: u32,
@@ -260,15 +285,15 @@ mod tests {
     fn payloads_have_versioned_type_names_and_fixed_layouts() {
         // SAFETY: type_name only returns the attribute's string.
         unsafe {
-            assert_eq!(StateSample::type_name(), "tightloop.StateSample.v1");
+            assert_eq!(StateSample::type_name(), "tightloop.StateSample.v2");
             assert_eq!(TorqueSample::type_name(), "tightloop.TorqueSample.v1");
-            assert_eq!(Telemetry::type_name(), "tightloop.Telemetry.v1");
+            assert_eq!(Telemetry::type_name(), "tightloop.Telemetry.v2");
             assert_eq!(Command::type_name(), "tightloop.Command.v1");
         }
         // The README documents these sizes for drivers in other languages.
-        assert_eq!(std::mem::size_of::<StateSample>(), 128);
+        assert_eq!(std::mem::size_of::<StateSample>(), 152);
         assert_eq!(std::mem::size_of::<TorqueSample>(), 40);
-        assert_eq!(std::mem::size_of::<Telemetry>(), 160);
+        assert_eq!(std::mem::size_of::<Telemetry>(), 168);
         assert_eq!(std::mem::size_of::<Command>(), 16);
     }
 }

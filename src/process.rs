@@ -73,6 +73,22 @@ pub fn report_line<T: serde::Serialize>(value: &T) {
     let _ = out.flush();
 }
 
+/// Waits up to `grace` for a child to exit, then kills it. Returns its exit code (None when
+/// it was killed or died by a signal).
+pub fn stop_child(child: &mut std::process::Child, grace: std::time::Duration) -> Option<i32> {
+    let until = std::time::Instant::now() + grace;
+    loop {
+        match child.try_wait() {
+            Ok(Some(status)) => return status.code(),
+            Ok(None) if std::time::Instant::now() < until => std::thread::sleep(std::time::Duration::from_millis(5)),
+            _ => {
+                let _ = child.kill();
+                return child.wait().ok().and_then(|s| s.code());
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use clap::Parser;

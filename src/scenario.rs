@@ -254,6 +254,11 @@ pub struct DeadlineBudget {
     pub max_miss_ratio: f64,
     /// Largest run of consecutive misses.
     pub max_misses_in_a_row: u32,
+    /// Largest fraction of cycles the plant may skip (it woke a period or more late, so the
+    /// cycle never ran). As strict as misses by default.
+    pub max_skipped_ratio: f64,
+    /// Largest run of consecutive skipped cycles.
+    pub max_skipped_in_a_row: u32,
     /// The plant trips after this many consecutive misses.
     pub trip_after_misses: u32,
     /// The latency percentile that is bounded, e.g. 99.0.
@@ -267,6 +272,8 @@ impl Default for DeadlineBudget {
         Self {
             max_miss_ratio: 1e-3,
             max_misses_in_a_row: 3,
+            max_skipped_ratio: 1e-3,
+            max_skipped_in_a_row: 3,
             trip_after_misses: 20,
             latency_percentile: 99.0,
             latency_bound_fraction: 0.5,
@@ -331,6 +338,12 @@ impl Validate for Scenario {
                 format!("must lie in [0, 1], got {}", d.max_miss_ratio),
             ));
         }
+        if !(0.0..=1.0).contains(&d.max_skipped_ratio) {
+            return Err(ConfigError::field(
+                "deadline.max_skipped_ratio",
+                format!("must lie in [0, 1], got {}", d.max_skipped_ratio),
+            ));
+        }
         if d.trip_after_misses == 0 {
             return Err(ConfigError::field("deadline.trip_after_misses", "must be at least 1"));
         }
@@ -374,6 +387,11 @@ impl Scenario {
 
     pub fn period_s(&self) -> f64 {
         1.0 / f64::from(self.rate_hz)
+    }
+
+    /// The control period in ns, as the plant paces it.
+    pub fn period_ns(&self) -> u64 {
+        (1e9 / f64::from(self.rate_hz)).round() as u64
     }
 
     /// Number of control cycles in the run.

@@ -5,8 +5,8 @@ use std::fmt::Write as _;
 use std::path::Path;
 
 use anyhow::Context;
+use figures::{self as plots, Panel, Series};
 use serde::Serialize;
-use supervisor::plots::{self, Panel, Series};
 
 use crate::compute::ComputeRow;
 use crate::round_trip::{RoundTripRow, Transport};

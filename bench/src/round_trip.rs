@@ -5,7 +5,7 @@
 //! The measuring side (core 0) plays the plant: it stamps a state sample, sends it, waits
 //! for the torque answering that cycle and records the difference. The echo side (core 1)
 //! is the real controller binary for the iceoryx2 contract rows, and this binary's `echo`
-//! role for the rest: the same 128-byte state and 40-byte torque, the same
+//! role for the rest: the same 152-byte state and 40-byte torque, the same
 //! `Controller::step` in between for the socket rows, nothing in between for the floors.
 
 use std::io::{BufRead, BufReader};
@@ -181,10 +181,13 @@ impl StateSource {
             uncertainty: [f64::NAN; 2],
             misses: 0,
             skipped: 0,
+            torque_sent_ns: 0,
+            torque_taken_ns: 0,
+            wait_gap_ns: 0,
             misses_in_row: 0,
             flags: 0,
             case: 1,
-            reserved: 0,
+            skipped_before: 0,
         }
     }
 }
@@ -278,7 +281,7 @@ impl Echo {
     }
 
     fn finish(mut self, grace: Duration) -> anyhow::Result<()> {
-        match supervisor::run::stop_child(&mut self.child, grace) {
+        match tightloop::process::stop_child(&mut self.child, grace) {
             Some(0) => Ok(()),
             Some(code) => bail!("the echo failed with exit code {code}"),
             None => bail!("the echo did not stop within {grace:?} and was killed, or died by a signal"),

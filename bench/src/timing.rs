@@ -115,7 +115,7 @@ pub fn wake_up_latency(pacing: Pacing, rate_hz: u32, seconds: f64) -> anyhow::Re
     let t0 = contract::monotonic_ns() + 1_000_000;
     for k in 0..cycles {
         let deadline = t0 + k * period;
-        let woke = wait_until(pacing, deadline, period);
+        let woke = wait_until(pacing, deadline, period).at_ns;
         h.record((woke - deadline).max(1))?;
     }
     Ok(h)

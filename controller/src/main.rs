@@ -92,6 +92,9 @@ fn run(args: &Args, report: &tightloop::realtime::RealtimeReport) -> Result<Outc
         // Wait for a state sample; answer the newest one.
         let mut newest: Option<StateSample> = None;
         let mut polls = 0u32;
+        // The longest gap between two polls of a spinning wait: time the CPU was taken from us.
+        let mut wait_gap_ns = 0u64;
+        let mut last_poll = contract::monotonic_ns();
         while newest.is_none() {
             while let Some(sample) = state_sub.receive()? {
                 newest = Some(*sample);
@@ -102,6 +105,9 @@ fn run(args: &Args, report: &tightloop::realtime::RealtimeReport) -> Result<Outc
             match args.wait {
                 WaitArg::Spin => {
                     std::hint::spin_loop();
+                    let now = contract::monotonic_ns();
+                    wait_gap_ns = wait_gap_ns.max(now - last_poll);
+                    last_poll = now;
                     polls = polls.wrapping_add(1);
                 }
                 WaitArg::Event => {
@@ -157,6 +163,7 @@ fn run(args: &Args, report: &tightloop::realtime::RealtimeReport) -> Result<Outc
             adaptive_bound: telemetry.map_or(zero, |s| s.telemetry.adaptive_bound.into()),
             kp_hat: telemetry.map_or(zero, |s| s.telemetry.kp_hat.into()),
             kd_hat: telemetry.map_or(zero, |s| s.telemetry.kd_hat.into()),
+            wait_gap_ns,
             flags,
             reserved: 0,
         })?;

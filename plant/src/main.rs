@@ -127,7 +127,7 @@ fn run(args: &Args) -> Result<runtime::RunOutcome, Box<dyn std::error::Error>> {
     let config = RunConfig {
         prefix: args.process.prefix.clone(),
         mode,
-        period_ns: (1e9 / f64::from(scenario.rate_hz)).round() as u64,
+        period_ns: scenario.period_ns(),
         cycles: scenario.cycles(),
         trip_after_misses: scenario.deadline.trip_after_misses,
         torque_limit: robot.torque_limit(),

@@ -67,29 +67,50 @@ fn sleep_until(deadline_ns: u64) {
 /// The spin margin of hybrid pacing: long enough to absorb a timer's wake-up latency.
 const HYBRID_MARGIN_NS: u64 = 80_000;
 
-/// Waits until `deadline_ns` (CLOCK_MONOTONIC); returns the wake-up time.
-pub fn wait_until(pacing: Pacing, deadline_ns: u64, period_ns: u64) -> u64 {
-    match pacing {
-        Pacing::Sleep => sleep_until(deadline_ns),
+/// Spins on the clock until `deadline_ns`; returns the longest gap between two clock reads,
+/// which is time the CPU was taken from the spinning plant (host steal, an interrupt, another
+/// task on the core).
+fn spin_until(deadline_ns: u64) -> u64 {
+    let mut last = contract::monotonic_ns();
+    let mut longest = 0;
+    while last < deadline_ns {
+        std::hint::spin_loop();
+        let now = contract::monotonic_ns();
+        longest = longest.max(now - last);
+        last = now;
+    }
+    longest
+}
+
+/// One wake-up at an absolute deadline.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct WakeUp {
+    /// When the wait returned (CLOCK_MONOTONIC ns).
+    pub at_ns: u64,
+    /// The longest gap the spin part of the wait saw; 0 when it only slept.
+    pub spin_gap_ns: u64,
+}
+
+/// Waits until `deadline_ns` (CLOCK_MONOTONIC).
+pub fn wait_until(pacing: Pacing, deadline_ns: u64, period_ns: u64) -> WakeUp {
+    let spin_gap_ns = match pacing {
+        Pacing::Sleep => {
+            sleep_until(deadline_ns);
+            0
+        }
         Pacing::Hybrid => {
             let margin = HYBRID_MARGIN_NS.min(period_ns / 2);
             if contract::monotonic_ns() + margin < deadline_ns {
                 sleep_until(deadline_ns - margin);
             }
-            while contract::monotonic_ns() < deadline_ns {
-                std::hint::spin_loop();
-            }
+            spin_until(deadline_ns)
         }
-        Pacing::Spin => {
-            while contract::monotonic_ns() < deadline_ns {
-                std::hint::spin_loop();
-            }
-        }
-    }
+        Pacing::Spin => spin_until(deadline_ns),
+    };
     loop {
         let now = contract::monotonic_ns();
         if now >= deadline_ns {
-            return now;
+            return WakeUp { at_ns: now, spin_gap_ns };
         }
         // clock_nanosleep can return early on a signal.
         sleep_until(deadline_ns);
@@ -180,8 +201,11 @@ pub fn run<D: Driver>(
     let mut steady_base = None;
     let mut k = 0u64;
     let mut flags = 0u32;
-    let mut start_ns = 0u64;
+    // The wake-up that led to the state about to be published (all zero before the clock).
+    let mut wake = WakeUp { at_ns: 0, spin_gap_ns: 0 };
     let mut ideal_ns = 0u64;
+    let mut skipped_before = 0u32;
+    let mut taken: Option<Taken> = None;
     loop {
         // Commands: stop, or a case switch from a given cycle.
         let mut stop = false;
@@ -209,17 +233,20 @@ pub fn run<D: Driver>(
             k,
             published_ns: contract::monotonic_ns(),
             ideal_ns,
-            start_ns,
+            start_ns: wake.at_ns,
             q: q.into(),
             dq: dq.into(),
             tau_applied: held.into(),
             uncertainty: uncertainty.into(),
             misses: outcome.misses,
             skipped: outcome.skipped,
+            torque_sent_ns: taken.map_or(0, |t| t.sample.sent_ns),
+            torque_taken_ns: taken.map_or(0, |t| t.at_ns),
+            wait_gap_ns: wake.spin_gap_ns,
             misses_in_row,
             flags,
             case: driver.case(),
-            reserved: 0,
+            skipped_before,
         };
         let before_send = allocations.map(|count| count());
         state_pub.send_copy(sample)?;
@@ -237,29 +264,27 @@ pub fn run<D: Driver>(
         }
 
         // Cycle k+1 starts: take the torque that answers k, if it is in time.
-        let answer = match config.mode {
+        taken = match config.mode {
             Mode::Realtime(_) if k == 0 => {
                 let first = lockstep_answer(&torque_sub, &torque_ready, Wait::Event, 0, config.start_timeout)?;
                 t0 = contract::monotonic_ns();
                 ideal_ns = t0 + config.period_ns;
-                start_ns = wait_until(Pacing::Sleep, ideal_ns, config.period_ns);
+                wake = wait_until(Pacing::Sleep, ideal_ns, config.period_ns);
                 first
             }
             Mode::Realtime(pacing) => {
                 ideal_ns = t0 + (k + 1) * config.period_ns;
-                start_ns = wait_until(pacing, ideal_ns, config.period_ns);
-                take_answer(&torque_sub, k)?
+                let (woke, answer) = await_cycle(pacing, ideal_ns, config.period_ns, &torque_sub, &torque_ready, k)?;
+                wake = woke;
+                answer
             }
-            Mode::Lockstep(wait) => {
-                ideal_ns = 0;
-                start_ns = 0;
-                lockstep_answer(&torque_sub, &torque_ready, wait, k, config.lockstep_timeout)?
-            }
+            Mode::Lockstep(wait) => lockstep_answer(&torque_sub, &torque_ready, wait, k, config.lockstep_timeout)?,
         };
         flags = 0;
-        match answer {
-            Some(t) if valid(&t, config.torque_limit) => {
-                held = Vec2::from(t.tau);
+        skipped_before = 0;
+        match taken {
+            Some(t) if valid(&t.sample, config.torque_limit) => {
+                held = Vec2::from(t.sample.tau);
                 misses_in_row = 0;
             }
             Some(_) => {
@@ -288,7 +313,8 @@ pub fn run<D: Driver>(
         }
         k += 1;
         // Woke a whole period late or more: those cycles are skipped, not replayed; the
-        // world moved on under the held torque.
+        // world moved on under the held torque. The next sample keeps the ideal start and the
+        // wake-up of the cycle the plant woke for, so its lateness is reported in full.
         if let Mode::Realtime(_) = config.mode {
             while flags & (state_flags::TRIPPED | state_flags::FAULT) == 0
                 && k < config.cycles
@@ -300,8 +326,8 @@ pub fn run<D: Driver>(
                     flags |= state_flags::FAULT;
                 }
                 outcome.skipped += 1;
+                skipped_before += 1;
                 k += 1;
-                ideal_ns = t0 + k * config.period_ns;
             }
         }
     }
@@ -309,6 +335,13 @@ pub fn run<D: Driver>(
         outcome.steady_allocations = Some(count() - base);
     }
     Ok(outcome)
+}
+
+/// A torque sample and when the plant took it.
+#[derive(Debug, Clone, Copy)]
+struct Taken {
+    sample: TorqueSample,
+    at_ns: u64,
 }
 
 fn queue_case(pending: &mut [(u64, u32); 16], cmd: &Command) {
@@ -321,19 +354,51 @@ fn valid(t: &TorqueSample, limit: Vec2) -> bool {
     t.flags & torque_flags::FAULT == 0 && (0..2).all(|i| t.tau[i].is_finite() && t.tau[i].abs() <= limit[i])
 }
 
-/// Drains the torque buffer; returns the sample answering k, if there is one. Older
-/// answers arrived too late and are dropped.
-fn take_answer(
-    sub: &Subscriber<Ipc, TorqueSample, ()>,
-    k: u64,
-) -> Result<Option<TorqueSample>, Box<dyn core::error::Error>> {
+/// Drains the torque buffer; returns the sample answering k, if there is one, with the time
+/// it was taken. Older answers arrived too late and are dropped.
+fn take_answer(sub: &Subscriber<Ipc, TorqueSample, ()>, k: u64) -> Result<Option<Taken>, Box<dyn core::error::Error>> {
     let mut answer = None;
     while let Some(sample) = sub.receive()? {
         if sample.k == k {
-            answer = Some(*sample);
+            answer = Some(Taken { sample: *sample, at_ns: contract::monotonic_ns() });
         }
     }
     Ok(answer)
+}
+
+/// Waits for cycle k+1's start at `deadline_ns`, taking the torque that answers k as soon
+/// as it arrives (so that its taken stamp is the real arrival, not the next wake-up): on the
+/// torque event (sleep, hybrid) or by polling (spin) until shortly before the deadline, then
+/// the pacing's own precise wait. The torque is applied at the deadline either way.
+fn await_cycle(
+    pacing: Pacing,
+    deadline_ns: u64,
+    period_ns: u64,
+    sub: &Subscriber<Ipc, TorqueSample, ()>,
+    listener: &iceoryx2::port::listener::Listener<Ipc>,
+    k: u64,
+) -> Result<(WakeUp, Option<Taken>), Box<dyn core::error::Error>> {
+    let early_ns = deadline_ns.saturating_sub(HYBRID_MARGIN_NS.min(period_ns / 2));
+    let mut taken;
+    loop {
+        taken = take_answer(sub, k)?;
+        let now = contract::monotonic_ns();
+        if taken.is_some() || now >= early_ns {
+            break;
+        }
+        match pacing {
+            Pacing::Spin => std::hint::spin_loop(),
+            Pacing::Sleep | Pacing::Hybrid => {
+                listener.timed_wait(|_| {}, Duration::from_nanos(early_ns - now))?;
+            }
+        }
+    }
+    let wake = wait_until(pacing, deadline_ns, period_ns);
+    if taken.is_none() {
+        // It may have come in the last moments before the deadline.
+        taken = take_answer(sub, k)?;
+    }
+    Ok((wake, taken))
 }
 
 fn lockstep_answer(
@@ -342,7 +407,7 @@ fn lockstep_answer(
     wait: Wait,
     k: u64,
     timeout: Duration,
-) -> Result<Option<TorqueSample>, Box<dyn core::error::Error>> {
+) -> Result<Option<Taken>, Box<dyn core::error::Error>> {
     let deadline = std::time::Instant::now() + timeout;
     loop {
         if let Some(answer) = take_answer(sub, k)? {

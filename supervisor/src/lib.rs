@@ -1,10 +1,14 @@
 //! The supervisor: the `tightloop` command. The study runs plant and controller in one
 //! process; `run` (the three-process service) launches them as children.
 
+pub mod accounting;
+pub mod host;
 pub mod indices;
+pub mod launch;
 pub mod lockstep;
 pub mod parallel;
-pub mod plots;
+pub mod record;
+pub mod report;
 pub mod robust;
 pub mod run;
 pub mod study;

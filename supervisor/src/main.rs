@@ -309,10 +309,14 @@ fn run_supervised(
         out: out.clone(),
         fifo_priority,
         progress: !quiet && std::io::IsTerminal::is_terminal(&std::io::stderr()),
+        warnings: Vec::new(),
     };
     let report = supervisor::run::run(&options)?;
     print!("{}", supervisor::run::summary(&report));
-    println!("wrote {}/report.json, trace.csv, *.hgrm, jitter.png, tracking.png", out.display());
+    println!(
+        "wrote {}/report.json, trace.csv, outcomes.csv, *.hgrm, jitter.png, timeline.png, tracking.png",
+        out.display()
+    );
     Ok(report["verdict"] == "pass")
 }
 

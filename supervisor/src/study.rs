@@ -14,7 +14,7 @@ use tightloop::{LawKind, Robot, Scenario};
 use crate::indices::Indices;
 use crate::lockstep::{self, RunRecord};
 use crate::parallel;
-use crate::plots::{self, Panel, Series};
+use figures::{self as plots, Panel, Series};
 
 /// What the command line may override in each shipped case.
 #[derive(Debug, Clone)]
@@ -130,7 +130,7 @@ pub fn write_trace(path: &Path, run: &RunRecord) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn law_color(law: LawKind) -> plotters::style::RGBColor {
+fn law_color(law: LawKind) -> plots::RGBColor {
     match law {
         LawKind::Nftsmc => plots::RED,
         LawKind::Anftsmc => plots::BLUE,

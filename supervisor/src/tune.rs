@@ -30,9 +30,9 @@ use serde::Serialize;
 use tightloop::{LawKind, Robot, Scenario};
 
 use crate::indices::Indices;
-use crate::plots::{self, Panel, Series};
 use crate::study::{self, StudyOptions};
 use crate::{lockstep, parallel};
+use figures::{self as plots, Panel, Series};
 
 /// The objective of a candidate whose run diverged, rad: far above any tracking error.
 pub const REJECTED: f64 = 1.0e3;

@@ -55,6 +55,17 @@ fn bounds(panel: &Panel) -> (f64, f64, f64, f64) {
 
 /// Draws the panels one above the other into a PNG at `path`.
 pub fn time_panels(path: &Path, title: &str, x_label: &str, panels: &[Panel]) -> anyhow::Result<()> {
+    time_panels_marked(path, title, x_label, panels, &[])
+}
+
+/// As [`time_panels`], with vertical markers (x, label) drawn across every panel.
+pub fn time_panels_marked(
+    path: &Path,
+    title: &str,
+    x_label: &str,
+    panels: &[Panel],
+    markers: &[(f64, String)],
+) -> anyhow::Result<()> {
     register_font();
     let height = 60 + 300 * panels.len() as u32;
     let root = BitMapBackend::new(path, (1000, height)).into_drawing_area();
@@ -88,6 +99,13 @@ pub fn time_panels(path: &Path, title: &str, x_label: &str, panels: &[Panel]) ->
                     .label(series.label.as_str())
                     .legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], color.stroke_width(3)));
             }
+            for (x, label) in markers {
+                chart.draw_series(std::iter::once(PathElement::new(
+                    [(*x, y0), (*x, y1)],
+                    BLACK.mix(0.6).stroke_width(2),
+                )))?;
+                chart.draw_series(std::iter::once(Text::new(label.clone(), (*x, y1), ("sans-serif", 15))))?;
+            }
             chart
                 .configure_series_labels()
                 .background_style(WHITE.mix(0.85))
@@ -101,14 +119,22 @@ pub fn time_panels(path: &Path, title: &str, x_label: &str, panels: &[Panel]) ->
     draw().map_err(|e| anyhow!("{e}")).with_context(|| format!("drawing {}", path.display()))
 }
 
-/// A histogram with a log-scaled count axis: `bins` are (lower edge, upper edge, count).
-pub fn log_histogram(path: &Path, title: &str, x_label: &str, bins: &[(f64, f64, u64)]) -> anyhow::Result<()> {
+/// A histogram with a log-scaled count axis: `bins` are (lower edge, upper edge, count);
+/// `marker` (x, label) draws a vertical line, such as the deadline.
+pub fn log_histogram(
+    path: &Path,
+    title: &str,
+    x_label: &str,
+    bins: &[(f64, f64, u64)],
+    marker: Option<(f64, &str)>,
+) -> anyhow::Result<()> {
     register_font();
     let root = BitMapBackend::new(path, (1000, 600)).into_drawing_area();
     let draw = || -> Result<(), Box<dyn std::error::Error + '_>> {
         root.fill(&WHITE)?;
         let x0 = bins.iter().map(|b| b.0).fold(f64::INFINITY, f64::min).min(0.0);
         let x1 = bins.iter().map(|b| b.1).fold(f64::NEG_INFINITY, f64::max).max(x0 + 1.0);
+        let x1 = marker.map_or(x1, |(x, _)| x1.max(x * 1.05));
         let top = bins.iter().map(|b| b.2).max().unwrap_or(1).max(1) as f64 * 2.0;
         let mut chart = ChartBuilder::on(&root)
             .caption(title, ("sans-serif", 24))
@@ -122,6 +148,10 @@ pub fn log_histogram(path: &Path, title: &str, x_label: &str, bins: &[(f64, f64,
                 .filter(|b| b.2 > 0)
                 .map(|&(lo, hi, n)| Rectangle::new([(lo, 0.5), (hi, n as f64)], BLUE.filled())),
         )?;
+        if let Some((x, label)) = marker {
+            chart.draw_series(std::iter::once(PathElement::new([(x, 0.5), (x, top)], RED.stroke_width(2))))?;
+            chart.draw_series(std::iter::once(Text::new(label.to_owned(), (x, top / 2.0), ("sans-serif", 16))))?;
+        }
         root.present()?;
         Ok(())
     };

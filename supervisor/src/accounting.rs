@@ -1,0 +1,872 @@
+//! Deadline accounting on the one clock: every cycle of a run gets one outcome, every miss
+//! and skip a cause read from the timestamps, and every episode of them an explanation from
+//! the host's own record (steal, CPU gaps, run-queue waits). Pure: no IPC, no files, so
+//! that it is tested on synthetic timelines.
+//!
+//! Cycle j is published as state j at its ideal start t0 + jT; its deadline is the next
+//! cycle's ideal start t0 + (j+1)T, when the plant takes the torque that answers j. The state
+//! the plant publishes after that wake-up says whether it did (`MISSED`, `REJECTED`), so the
+//! outcome of j is read from state j, its telemetry, and the first state published after it.
+
+use hdrhistogram::Histogram;
+use serde::Serialize;
+use tightloop::contract::{state_flags, torque_flags, StateSample, Telemetry};
+use tightloop::scenario::DeadlineBudget;
+
+/// Why a cycle's torque was not applied at its deadline (or why the cycle never ran).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Cause {
+    /// The plant woke a period or more late (skipped cycles), or published its state so late
+    /// that the state reached the controller after the deadline.
+    PlantStall,
+    /// The state was published in time but reached the controller after the deadline.
+    ControllerWake,
+    /// The controller had the state in time but sent the torque after the deadline.
+    ComputeOverrun,
+    /// The torque was sent before the deadline but the plant did not have it at its wake-up.
+    Transport,
+    /// The controller never answered the state.
+    ControllerSilent,
+    /// The controller answered with a torque the plant rejected (not finite, over the limit,
+    /// or flagged FAULT).
+    ControllerFault,
+}
+
+impl Cause {
+    pub const ALL: [Cause; 6] = [
+        Cause::PlantStall,
+        Cause::ControllerWake,
+        Cause::ComputeOverrun,
+        Cause::Transport,
+        Cause::ControllerSilent,
+        Cause::ControllerFault,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Cause::PlantStall => "plant_stall",
+            Cause::ControllerWake => "controller_wake",
+            Cause::ComputeOverrun => "compute_overrun",
+            Cause::Transport => "transport",
+            Cause::ControllerSilent => "controller_silent",
+            Cause::ControllerFault => "controller_fault",
+        }
+    }
+
+    /// The processes whose lateness this cause is.
+    fn late_roles(self) -> &'static [Role] {
+        match self {
+            Cause::PlantStall => &[Role::Plant],
+            Cause::Transport => &[Role::Controller, Role::Plant],
+            _ => &[Role::Controller],
+        }
+    }
+}
+
+/// The outcome of one cycle.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case", tag = "outcome")]
+pub enum Outcome {
+    /// The plant applied the answer at the cycle's deadline.
+    OnTime,
+    /// Answered, but not taken at the deadline: the torque was sent `lateness_ns` after it
+    /// (0 for a transport delay).
+    Late { cause: Cause, lateness_ns: u64 },
+    /// Never answered.
+    Unanswered,
+    /// Answered with a torque the plant rejected.
+    Rejected,
+    /// The plant woke a period or more late and never ran this cycle.
+    Skipped,
+    /// The supervisor has no record of the cycle's state (a recording gap).
+    Lost,
+}
+
+impl Outcome {
+    pub fn cause(self) -> Option<Cause> {
+        match self {
+            Outcome::OnTime | Outcome::Lost => None,
+            Outcome::Late { cause, .. } => Some(cause),
+            Outcome::Unanswered => Some(Cause::ControllerSilent),
+            Outcome::Rejected => Some(Cause::ControllerFault),
+            Outcome::Skipped => Some(Cause::PlantStall),
+        }
+    }
+
+    pub fn is_miss(self) -> bool {
+        matches!(self, Outcome::Late { .. } | Outcome::Unanswered | Outcome::Rejected)
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Outcome::OnTime => "on_time",
+            Outcome::Late { .. } => "late",
+            Outcome::Unanswered => "unanswered",
+            Outcome::Rejected => "rejected",
+            Outcome::Skipped => "skipped",
+            Outcome::Lost => "lost",
+        }
+    }
+}
+
+/// The two loop processes, for the host's record.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Role {
+    Controller = 0,
+    Plant = 1,
+}
+
+/// One reading of the host, taken by the supervisor every few milliseconds: steal on the
+/// core of each loop process (from /proc/stat) and the time each process waited on its
+/// run queue while runnable (from /proc/PID/schedstat), indexed by [`Role`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+pub struct HostSample {
+    pub t_ns: u64,
+    pub steal_ns: [u64; 2],
+    pub runq_wait_ns: [u64; 2],
+}
+
+/// What explains an episode of misses or skips.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Explanation {
+    /// The hypervisor took the late process's core: steal grew on it during the episode.
+    HostSteal,
+    /// The late process's own spin loop saw the CPU taken from it while it waited on no run
+    /// queue: the host or the kernel (interrupts), not another task.
+    HostGap,
+    /// Another task ran on the late process's core while it was runnable (run-queue wait).
+    /// Not the host: a scheduling matter of this machine (SCHED_FIFO, isolcpus).
+    Preempted,
+    /// Nothing in the host's record explains it: the loop's own miss.
+    None,
+}
+
+impl Explanation {
+    pub fn by_host(self) -> bool {
+        matches!(self, Explanation::HostSteal | Explanation::HostGap)
+    }
+}
+
+/// Consecutive cycles with the same cause.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Episode {
+    pub cause: Cause,
+    /// Skipped cycles (the plant never ran them), or misses (the plant held a torque).
+    pub skipped: bool,
+    pub first_k: u64,
+    pub cycles: u64,
+    /// Ideal start of the first cycle and deadline of the last (0 in lockstep).
+    pub start_ns: u64,
+    pub end_ns: u64,
+    pub explanation: Explanation,
+    /// Steal on the late process's core in the episode's window, ns.
+    pub steal_ns: u64,
+    /// The longest spin gap the late process reported in the episode, ns.
+    pub spin_gap_ns: u64,
+    /// Run-queue wait of the late process in the episode's window, ns.
+    pub runq_wait_ns: u64,
+}
+
+impl Episode {
+    pub fn length_ns(&self, period_ns: u64) -> u64 {
+        self.cycles * period_ns
+    }
+}
+
+/// A cause's line in the report.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+pub struct CauseCount {
+    pub count: u64,
+    pub episodes: u64,
+    pub longest_ns: u64,
+}
+
+/// The whole accounting of a run.
+#[derive(Debug, Clone)]
+pub struct Accounting {
+    pub period_ns: u64,
+    /// One outcome per cycle k = 0 .. cycles-1 (every cycle whose deadline came).
+    pub outcomes: Vec<Outcome>,
+    pub episodes: Vec<Episode>,
+    pub on_time: u64,
+    pub late: u64,
+    pub unanswered: u64,
+    pub rejected: u64,
+    pub skipped: u64,
+    pub lost: u64,
+    pub max_misses_in_a_row: u64,
+    pub max_skipped_in_a_row: u64,
+    /// Cycle start lateness, uncapped, ns.
+    pub jitter: Histogram<u64>,
+    /// State published -> torque taken by the plant, for the torques it applied, ns.
+    pub latency: Histogram<u64>,
+    /// State published -> torque sent by the controller, for every answer, ns.
+    pub latency_to_send: Histogram<u64>,
+    pub compute: Histogram<u64>,
+    /// Torques the controller flagged FAULT (it could not compute a law).
+    pub controller_faults: u64,
+}
+
+pub fn histogram() -> Histogram<u64> {
+    // 1 ns to 600 s, 3 significant digits: no timing this service can see is out of range.
+    Histogram::new_with_bounds(1, 600_000_000_000, 3).expect("valid histogram bounds")
+}
+
+fn record(h: &mut Histogram<u64>, v: u64) {
+    // Saturates at the top bound rather than failing: a 10-minute stall is still recorded.
+    h.saturating_record(v.max(1));
+}
+
+/// What the accountant reads: the states and telemetry indexed by k (None where nothing
+/// arrived), up to and including the last state, and the host's record.
+pub struct Timeline<'a> {
+    pub states: &'a [Option<StateSample>],
+    pub telemetry: &'a [Option<Telemetry>],
+    pub host: &'a [HostSample],
+    pub period_ns: u64,
+}
+
+/// The tolerance around an episode within which steal counts: /proc/stat reports steal in
+/// 10 ms ticks, so an episode's steal can show up to a tick before or after it.
+const STEAL_TOLERANCE_NS: u64 = 10_000_000;
+/// The tolerance for run-queue waits and CPU gaps (the supervisor samples every few ms).
+const SAMPLE_TOLERANCE_NS: u64 = 3_000_000;
+/// A run-queue wait or CPU gap shorter than this does not explain a miss.
+const MIN_EVIDENCE_NS: u64 = 50_000;
+
+impl Accounting {
+    pub fn of(timeline: &Timeline) -> Self {
+        let period = timeline.period_ns;
+        let states = timeline.states;
+        let last_k = states.iter().rposition(Option::is_some).unwrap_or(0);
+        // t0 from any state that woke on the clock.
+        let t0 = states.iter().flatten().find(|s| s.ideal_ns > 0).map(|s| s.ideal_ns - s.woke_for() * period);
+        let ideal = |j: u64| t0.map_or(0, |t0| t0 + j * period);
+
+        // For each cycle: whether it was skipped, and the state that reports on its torque
+        // (the state published after the wake-up for cycle j+1).
+        let mut skipped = vec![false; last_k + 1];
+        let mut report_of: Vec<Option<usize>> = vec![None; last_k + 1];
+        for (n, s) in states.iter().enumerate() {
+            let Some(s) = s else { continue };
+            let woke_for = s.woke_for() as usize;
+            for flag in skipped.iter_mut().take(n).skip(woke_for) {
+                *flag = true;
+            }
+            if woke_for >= 1 && woke_for <= last_k {
+                report_of[woke_for - 1] = Some(n);
+            }
+        }
+
+        let mut acc = Accounting {
+            period_ns: period,
+            outcomes: Vec::with_capacity(last_k),
+            episodes: Vec::new(),
+            on_time: 0,
+            late: 0,
+            unanswered: 0,
+            rejected: 0,
+            skipped: 0,
+            lost: 0,
+            max_misses_in_a_row: 0,
+            max_skipped_in_a_row: 0,
+            jitter: histogram(),
+            latency: histogram(),
+            latency_to_send: histogram(),
+            compute: histogram(),
+            controller_faults: 0,
+        };
+        for s in states.iter().flatten() {
+            if s.ideal_ns > 0 {
+                record(&mut acc.jitter, s.start_ns.saturating_sub(s.ideal_ns));
+            }
+        }
+        let (mut misses_in_row, mut skipped_in_row) = (0u64, 0u64);
+        for j in 0..last_k {
+            let telemetry = timeline.telemetry.get(j).copied().flatten();
+            if let Some(t) = telemetry {
+                record(&mut acc.compute, t.compute_ns);
+                if let Some(s) = states[j] {
+                    record(&mut acc.latency_to_send, t.sent_ns.saturating_sub(s.published_ns));
+                }
+                acc.controller_faults += u64::from(t.flags & torque_flags::FAULT != 0);
+            }
+            let outcome = if skipped[j] {
+                Outcome::Skipped
+            } else {
+                match (states[j], report_of[j].and_then(|n| states[n])) {
+                    (Some(state), Some(report)) => {
+                        let outcome =
+                            outcome_of(&state, &report, telemetry, ideal(j as u64), ideal(j as u64 + 1), t0.is_some());
+                        if outcome == Outcome::OnTime {
+                            record(&mut acc.latency, report.torque_taken_ns.saturating_sub(state.published_ns));
+                        }
+                        outcome
+                    }
+                    _ => Outcome::Lost,
+                }
+            };
+            match outcome {
+                Outcome::OnTime => acc.on_time += 1,
+                Outcome::Late { .. } => acc.late += 1,
+                Outcome::Unanswered => acc.unanswered += 1,
+                Outcome::Rejected => acc.rejected += 1,
+                Outcome::Skipped => acc.skipped += 1,
+                Outcome::Lost => acc.lost += 1,
+            }
+            // A skipped cycle neither counts as a miss in a row nor ends a run of them (the
+            // plant's own counter behaves the same); an applied torque ends both runs.
+            if outcome.is_miss() {
+                misses_in_row += 1;
+            } else if outcome == Outcome::OnTime {
+                misses_in_row = 0;
+            }
+            skipped_in_row = if outcome == Outcome::Skipped { skipped_in_row + 1 } else { 0 };
+            acc.max_misses_in_a_row = acc.max_misses_in_a_row.max(misses_in_row);
+            acc.max_skipped_in_a_row = acc.max_skipped_in_a_row.max(skipped_in_row);
+            acc.outcomes.push(outcome);
+        }
+        acc.episodes = episodes(&acc.outcomes, timeline, &ideal);
+        acc
+    }
+
+    pub fn cycles(&self) -> u64 {
+        self.outcomes.len() as u64
+    }
+
+    pub fn deadline_misses(&self) -> u64 {
+        self.late + self.unanswered + self.rejected
+    }
+
+    /// Misses and skips in episodes that nothing in the host's record explains.
+    pub fn unexplained(&self) -> u64 {
+        self.episodes.iter().filter(|e| !e.explanation.by_host()).map(|e| e.cycles).sum()
+    }
+
+    /// Misses and skips per explanation.
+    pub fn by_explanation(&self) -> std::collections::BTreeMap<Explanation, u64> {
+        let mut map = std::collections::BTreeMap::new();
+        for e in &self.episodes {
+            *map.entry(e.explanation).or_insert(0) += e.cycles;
+        }
+        map
+    }
+
+    /// Misses and skips per cause.
+    pub fn by_cause(&self) -> Vec<(Cause, CauseCount)> {
+        self.count_causes(|_| true)
+    }
+
+    /// Per cause, only the episodes `pick` keeps.
+    pub fn count_causes(&self, pick: impl Fn(&Episode) -> bool) -> Vec<(Cause, CauseCount)> {
+        Cause::ALL
+            .iter()
+            .map(|&cause| {
+                let mut c = CauseCount::default();
+                for e in self.episodes.iter().filter(|e| e.cause == cause && pick(e)) {
+                    c.count += e.cycles;
+                    c.episodes += 1;
+                    c.longest_ns = c.longest_ns.max(e.length_ns(self.period_ns));
+                }
+                (cause, c)
+            })
+            .collect()
+    }
+}
+
+fn outcome_of(
+    state: &StateSample,
+    report: &StateSample,
+    telemetry: Option<Telemetry>,
+    ideal_ns: u64,
+    deadline_ns: u64,
+    clocked: bool,
+) -> Outcome {
+    if report.flags & state_flags::MISSED == 0 {
+        return Outcome::OnTime;
+    }
+    if report.flags & state_flags::REJECTED != 0 {
+        return Outcome::Rejected;
+    }
+    let Some(t) = telemetry else { return Outcome::Unanswered };
+    if !clocked {
+        // Lockstep has no deadline: an answer the plant did not take came after it gave up.
+        return Outcome::Late { cause: Cause::ControllerWake, lateness_ns: 0 };
+    }
+    let lateness_ns = t.sent_ns.saturating_sub(deadline_ns);
+    let cause = if t.sent_ns <= deadline_ns {
+        Cause::Transport
+    } else if t.received_ns > deadline_ns {
+        // The state reached the controller too late: whose delay was the larger part of it?
+        let plant_delay = state.published_ns.saturating_sub(ideal_ns);
+        let wake_delay = t.received_ns.saturating_sub(state.published_ns);
+        if plant_delay >= wake_delay {
+            Cause::PlantStall
+        } else {
+            Cause::ControllerWake
+        }
+    } else {
+        Cause::ComputeOverrun
+    };
+    Outcome::Late { cause, lateness_ns }
+}
+
+fn episodes(outcomes: &[Outcome], timeline: &Timeline, ideal: &dyn Fn(u64) -> u64) -> Vec<Episode> {
+    let mut list: Vec<Episode> = Vec::new();
+    for (j, outcome) in outcomes.iter().enumerate() {
+        let Some(cause) = outcome.cause() else { continue };
+        let skipped = *outcome == Outcome::Skipped;
+        let j = j as u64;
+        match list.last_mut() {
+            Some(e) if e.cause == cause && e.skipped == skipped && e.first_k + e.cycles == j => {
+                e.cycles += 1;
+                e.end_ns = ideal(j + 1);
+            }
+            _ => list.push(Episode {
+                cause,
+                skipped,
+                first_k: j,
+                cycles: 1,
+                start_ns: ideal(j),
+                end_ns: ideal(j + 1),
+                explanation: Explanation::None,
+                steal_ns: 0,
+                spin_gap_ns: 0,
+                runq_wait_ns: 0,
+            }),
+        }
+    }
+    for e in &mut list {
+        explain(e, timeline);
+    }
+    list
+}
+
+/// Growth of a host counter over [from, to]: the reading at or before `from` to the reading
+/// at or after `to`.
+fn growth(host: &[HostSample], from: u64, to: u64, pick: impl Fn(&HostSample) -> u64) -> u64 {
+    if host.is_empty() {
+        return 0;
+    }
+    let start = host.partition_point(|h| h.t_ns <= from).saturating_sub(1);
+    let end = host.partition_point(|h| h.t_ns < to).min(host.len() - 1);
+    pick(&host[end]).saturating_sub(pick(&host[start]))
+}
+
+fn explain(e: &mut Episode, timeline: &Timeline) {
+    if e.start_ns == 0 {
+        return; // lockstep: no clock, no host to blame
+    }
+    let roles = e.cause.late_roles();
+    let (from, to) = (e.start_ns, e.end_ns);
+    let steal = |r: Role| {
+        growth(timeline.host, from.saturating_sub(STEAL_TOLERANCE_NS), to + STEAL_TOLERANCE_NS, |h| {
+            h.steal_ns[r as usize]
+        })
+    };
+    let runq = |r: Role| {
+        growth(timeline.host, from.saturating_sub(SAMPLE_TOLERANCE_NS), to + SAMPLE_TOLERANCE_NS, |h| {
+            h.runq_wait_ns[r as usize]
+        })
+    };
+    // The spin gaps the late process reported for the cycles of the episode and the one
+    // after it (a stall shows in the sample published once it ends).
+    let ks = e.first_k as usize..=(e.first_k + e.cycles) as usize;
+    let gap = |r: Role| match r {
+        Role::Plant => ks
+            .clone()
+            .filter_map(|k| timeline.states.get(k).copied().flatten())
+            .map(|s| s.wait_gap_ns)
+            .max()
+            .unwrap_or(0),
+        Role::Controller => ks
+            .clone()
+            .filter_map(|k| timeline.telemetry.get(k).copied().flatten())
+            .map(|t| t.wait_gap_ns)
+            .max()
+            .unwrap_or(0),
+    };
+    e.steal_ns = roles.iter().map(|&r| steal(r)).max().unwrap_or(0);
+    e.runq_wait_ns = roles.iter().map(|&r| runq(r)).max().unwrap_or(0);
+    e.spin_gap_ns = roles.iter().map(|&r| gap(r)).max().unwrap_or(0);
+    e.explanation = if e.steal_ns > 0 {
+        Explanation::HostSteal
+    } else if roles.iter().any(|&r| gap(r) >= MIN_EVIDENCE_NS && runq(r) < gap(r) / 2) {
+        Explanation::HostGap
+    } else if e.runq_wait_ns >= MIN_EVIDENCE_NS {
+        Explanation::Preempted
+    } else {
+        Explanation::None
+    };
+}
+
+/// The run as a whole, for the verdict.
+#[derive(Debug, Clone, Default)]
+pub struct RunFacts {
+    pub planned_cycles: u64,
+    pub completed: bool,
+    pub interrupted: bool,
+    pub tripped_at: Option<u64>,
+    pub last_k: u64,
+    pub lockstep: bool,
+    pub duplicates: u64,
+    /// Why the run ended early, where the supervisor knows (a plant that exited, ...).
+    pub ended_by: Option<String>,
+}
+
+/// The verdict's reasons; an empty list is a pass.
+pub fn verdict(acc: &Accounting, facts: &RunFacts, budget: &DeadlineBudget) -> Vec<String> {
+    let mut reasons = Vec::new();
+    let cycles = acc.cycles().max(1) as f64;
+    if !facts.completed {
+        reasons.push(match (&facts.ended_by, facts.interrupted) {
+            (_, true) => format!("interrupted at cycle {} of {}", facts.last_k, facts.planned_cycles),
+            (Some(why), false) => format!("ended at cycle {} of {}: {why}", facts.last_k, facts.planned_cycles),
+            (None, false) => format!("ended at cycle {} of {}", facts.last_k, facts.planned_cycles),
+        });
+    }
+    if let Some(k) = facts.tripped_at {
+        reasons.push(format!("the plant tripped at cycle {k}"));
+    }
+    let miss_ratio = acc.deadline_misses() as f64 / cycles;
+    if miss_ratio > budget.max_miss_ratio {
+        let causes = acc
+            .count_causes(|e| !e.skipped)
+            .into_iter()
+            .filter(|(_, n)| n.count > 0)
+            .map(|(c, n)| format!("{} {} (longest {})", c.name(), n.count, fmt_ns(n.longest_ns)))
+            .collect::<Vec<_>>()
+            .join(", ");
+        reasons.push(format!("miss ratio {miss_ratio:.2e} > {:.2e}: {causes}", budget.max_miss_ratio));
+    }
+    if acc.max_misses_in_a_row > u64::from(budget.max_misses_in_a_row) {
+        reasons.push(format!("{} misses in a row > {}", acc.max_misses_in_a_row, budget.max_misses_in_a_row));
+    }
+    let skip_ratio = acc.skipped as f64 / cycles;
+    if skip_ratio > budget.max_skipped_ratio {
+        let longest = acc.episodes.iter().filter(|e| e.skipped).map(|e| e.length_ns(acc.period_ns)).max().unwrap_or(0);
+        reasons.push(format!(
+            "{} skipped cycles, ratio {skip_ratio:.2e} > {:.2e}: plant_stall, longest {}",
+            acc.skipped,
+            budget.max_skipped_ratio,
+            fmt_ns(longest)
+        ));
+    }
+    if acc.max_skipped_in_a_row > u64::from(budget.max_skipped_in_a_row) {
+        reasons.push(format!("{} skipped in a row > {}", acc.max_skipped_in_a_row, budget.max_skipped_in_a_row));
+    }
+    if !facts.lockstep {
+        let bound = (budget.latency_bound_fraction * acc.period_ns as f64) as u64;
+        let at = acc.latency.value_at_quantile(budget.latency_percentile / 100.0);
+        if at > bound {
+            reasons.push(format!("latency p{} {} > {}", budget.latency_percentile, fmt_ns(at), fmt_ns(bound)));
+        }
+    }
+    if acc.lost > 0 {
+        reasons.push(format!("{} cycles lost from the record", acc.lost));
+    }
+    if facts.duplicates > 0 {
+        reasons.push(format!("{} samples arrived twice", facts.duplicates));
+    }
+    if acc.rejected > 0 {
+        reasons.push(format!("{} torques rejected by the plant (controller_fault)", acc.rejected));
+    }
+    if acc.controller_faults > 0 {
+        reasons.push(format!("{} controller faults (no torque could be computed)", acc.controller_faults));
+    }
+    reasons
+}
+
+/// A duration for people: ns, µs or ms.
+pub fn fmt_ns(ns: u64) -> String {
+    if ns >= 1_000_000 {
+        format!("{:.1} ms", ns as f64 / 1e6)
+    } else if ns >= 1_000 {
+        format!("{:.1} µs", ns as f64 / 1e3)
+    } else {
+        format!("{ns} ns")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const T: u64 = 1_000_000; // 1 kHz
+    const T0: u64 = 1_000_000_000;
+
+    /// A synthetic timeline: the plant publishes each cycle 5 µs after its ideal start, the
+    /// controller takes it 20 µs later, computes 2 µs, and the plant takes the torque at the
+    /// next wake-up. Each test then breaks one thing.
+    struct Synth {
+        states: Vec<Option<StateSample>>,
+        telemetry: Vec<Option<Telemetry>>,
+        host: Vec<HostSample>,
+    }
+
+    fn state(k: u64) -> StateSample {
+        let ideal = if k == 0 { 0 } else { T0 + k * T };
+        StateSample {
+            k,
+            published_ns: T0 + k * T + 5_000,
+            ideal_ns: ideal,
+            start_ns: if k == 0 { 0 } else { ideal + 3_000 },
+            q: [0.0; 2],
+            dq: [0.0; 2],
+            tau_applied: [0.0; 2],
+            uncertainty: [0.0; 2],
+            misses: 0,
+            skipped: 0,
+            torque_sent_ns: if k == 0 { 0 } else { T0 + (k - 1) * T + 27_000 },
+            torque_taken_ns: if k == 0 { 0 } else { T0 + (k - 1) * T + 32_000 },
+            wait_gap_ns: 0,
+            misses_in_row: 0,
+            flags: 0,
+            case: 1,
+            skipped_before: 0,
+        }
+    }
+
+    fn telemetry(k: u64) -> Telemetry {
+        let published = T0 + k * T + 5_000;
+        Telemetry {
+            k,
+            state_ns: published,
+            received_ns: published + 20_000,
+            sent_ns: published + 22_000,
+            compute_ns: 2_000,
+            tau: [0.0; 2],
+            q_a: [0.0; 2],
+            dq_a: [0.0; 2],
+            s: [0.0; 2],
+            adaptive_bound: [0.0; 2],
+            kp_hat: [0.0; 2],
+            kd_hat: [0.0; 2],
+            wait_gap_ns: 0,
+            flags: 0,
+            reserved: 0,
+        }
+    }
+
+    impl Synth {
+        fn new(cycles: u64) -> Self {
+            let mut states: Vec<_> = (0..=cycles).map(|k| Some(state(k))).collect();
+            if let Some(Some(last)) = states.last_mut() {
+                last.flags |= state_flags::FINAL;
+            }
+            let telemetry = (0..=cycles).map(|k| (k < cycles).then(|| telemetry(k))).collect();
+            // A quiet host: samples every 2 ms, no steal, no waits.
+            let host =
+                (0..=(cycles + 2) / 2).map(|i| HostSample { t_ns: T0 + i * 2 * T, ..Default::default() }).collect();
+            Self { states, telemetry, host }
+        }
+
+        /// The torque answering `k` was not applied: state k+1 says MISSED.
+        fn missed(&mut self, k: u64) {
+            let s = self.states[k as usize + 1].as_mut().unwrap();
+            s.flags |= state_flags::MISSED;
+            s.torque_sent_ns = 0;
+            s.torque_taken_ns = 0;
+        }
+
+        /// The plant slept through `n` periods from cycle `from`: it woke for `from` n
+        /// periods late, skipped `from .. from+n`, and published `from + n`.
+        fn plant_stall(&mut self, from: u64, n: u64) {
+            for k in from..from + n {
+                self.states[k as usize] = None;
+                self.telemetry[k as usize] = None;
+            }
+            let s = self.states[(from + n) as usize].as_mut().unwrap();
+            s.ideal_ns = T0 + from * T;
+            s.start_ns = T0 + (from + n) * T + 1_000;
+            s.skipped_before = n as u32;
+        }
+
+        fn account(&self) -> Accounting {
+            Accounting::of(&Timeline {
+                states: &self.states,
+                telemetry: &self.telemetry,
+                host: &self.host,
+                period_ns: T,
+            })
+        }
+
+        fn steal_on(&mut self, role: Role, at_ns: u64, ns: u64) {
+            for h in self.host.iter_mut().filter(|h| h.t_ns >= at_ns) {
+                h.steal_ns[role as usize] += ns;
+            }
+        }
+    }
+
+    fn reasons(acc: &Accounting) -> Vec<String> {
+        let facts = RunFacts { planned_cycles: acc.cycles(), completed: true, ..Default::default() };
+        verdict(acc, &facts, &DeadlineBudget::default())
+    }
+
+    fn cause(acc: &Accounting, c: Cause) -> CauseCount {
+        acc.by_cause().into_iter().find(|(x, _)| *x == c).unwrap().1
+    }
+
+    #[test]
+    fn a_clean_timeline_passes_with_every_cycle_on_time() {
+        let acc = Synth::new(1000).account();
+        assert_eq!(acc.cycles(), 1000);
+        assert_eq!(acc.on_time, 1000);
+        assert!(acc.episodes.is_empty());
+        assert!((3_000..=3_003).contains(&acc.jitter.max()), "{}", acc.jitter.max());
+        // published at +5 µs, taken by the plant 27 µs later
+        assert!((27_000..=27_030).contains(&acc.latency.max()), "{}", acc.latency.max());
+        assert!(reasons(&acc).is_empty(), "{:?}", reasons(&acc));
+    }
+
+    #[test]
+    fn a_plant_stall_of_30_periods_is_30_skipped_cycles_with_30_ms_of_jitter() {
+        let mut t = Synth::new(1000);
+        t.plant_stall(400, 30);
+        let acc = t.account();
+        assert_eq!(acc.cycles(), 1000, "every cycle has an outcome");
+        assert_eq!(acc.skipped, 30);
+        assert_eq!(acc.deadline_misses(), 0);
+        assert_eq!(acc.max_skipped_in_a_row, 30);
+        assert!(acc.jitter.max() >= 30 * T, "uncapped: {}", acc.jitter.max());
+        let c = cause(&acc, Cause::PlantStall);
+        assert_eq!((c.count, c.episodes, c.longest_ns), (30, 1, 30 * T));
+        assert!(acc.outcomes[400..430].iter().all(|o| *o == Outcome::Skipped));
+        assert_eq!(acc.outcomes[399], Outcome::OnTime);
+        assert_eq!(acc.outcomes[430], Outcome::OnTime);
+        let r = reasons(&acc);
+        assert_eq!(r.len(), 2, "{r:?}");
+        assert!(r[0].contains("30 skipped cycles") && r[0].contains("plant_stall, longest 30.0 ms"), "{r:?}");
+        assert!(r[1].contains("30 skipped in a row > 3"), "{r:?}");
+        // Nothing in the host's record explains it.
+        assert_eq!(acc.unexplained(), 30);
+    }
+
+    #[test]
+    fn a_silent_controller_is_unanswered_cycles() {
+        let mut t = Synth::new(1000);
+        for k in 200..210 {
+            t.telemetry[k] = None;
+            t.missed(k as u64);
+        }
+        let acc = t.account();
+        assert_eq!(acc.unanswered, 10);
+        assert_eq!(acc.max_misses_in_a_row, 10);
+        let c = cause(&acc, Cause::ControllerSilent);
+        assert_eq!((c.count, c.longest_ns), (10, 10 * T));
+        let r = reasons(&acc);
+        assert!(
+            r.iter().any(|l| l.contains("miss ratio 1.00e-2") && l.contains("controller_silent 10 (longest 10.0 ms)")),
+            "{r:?}"
+        );
+        assert!(r.iter().any(|l| l.contains("10 misses in a row > 3")), "{r:?}");
+    }
+
+    #[test]
+    fn a_late_wake_of_the_controller_is_controller_wake() {
+        let mut t = Synth::new(1000);
+        let tel = t.telemetry[300].as_mut().unwrap();
+        tel.received_ns = T0 + 301 * T + 200_000;
+        tel.sent_ns = tel.received_ns + 2_000;
+        t.missed(300);
+        let acc = t.account();
+        assert_eq!(acc.late, 1);
+        assert_eq!(acc.outcomes[300], Outcome::Late { cause: Cause::ControllerWake, lateness_ns: 202_000 });
+    }
+
+    #[test]
+    fn a_compute_overrun_is_told_from_a_late_wake() {
+        let mut t = Synth::new(1000);
+        let tel = t.telemetry[300].as_mut().unwrap();
+        tel.compute_ns = 1_500_000;
+        tel.sent_ns = tel.received_ns + 1_500_000;
+        t.missed(300);
+        let acc = t.account();
+        assert!(
+            matches!(acc.outcomes[300], Outcome::Late { cause: Cause::ComputeOverrun, .. }),
+            "{:?}",
+            acc.outcomes[300]
+        );
+        assert_eq!(cause(&acc, Cause::ComputeOverrun).count, 1);
+    }
+
+    #[test]
+    fn a_torque_sent_in_time_but_not_taken_is_transport() {
+        let mut t = Synth::new(1000);
+        t.missed(500);
+        let acc = t.account();
+        assert_eq!(acc.outcomes[500], Outcome::Late { cause: Cause::Transport, lateness_ns: 0 });
+    }
+
+    #[test]
+    fn a_rejected_torque_is_a_controller_fault_in_the_verdict() {
+        let mut t = Synth::new(1000);
+        t.missed(10);
+        t.states[11].as_mut().unwrap().flags |= state_flags::REJECTED;
+        t.telemetry[10].as_mut().unwrap().flags |= torque_flags::FAULT;
+        let acc = t.account();
+        assert_eq!(acc.rejected, 1);
+        assert_eq!(acc.controller_faults, 1);
+        let r = reasons(&acc);
+        assert!(r.iter().any(|l| l.contains("1 torques rejected by the plant (controller_fault)")), "{r:?}");
+        assert!(r.iter().any(|l| l.contains("1 controller faults")), "{r:?}");
+    }
+
+    #[test]
+    fn a_mix_is_told_apart_and_steal_explains_only_its_own_episode() {
+        let mut t = Synth::new(2000);
+        t.plant_stall(100, 5); // plant: 5 skipped
+        for k in 700..703 {
+            t.telemetry[k] = None; // controller silent for 3 cycles
+            t.missed(k as u64);
+        }
+        t.missed(1500); // transport
+                        // The host stole 4 ms of the plant's core during the stall, and nothing else.
+        t.steal_on(Role::Plant, T0 + 102 * T, 4_000_000);
+        let acc = t.account();
+        assert_eq!(acc.cycles(), 2000);
+        assert_eq!((acc.skipped, acc.unanswered, acc.late, acc.on_time), (5, 3, 1, 1991));
+        assert_eq!(acc.episodes.len(), 3);
+        assert_eq!(acc.episodes[0].explanation, Explanation::HostSteal);
+        assert_eq!(
+            acc.episodes[1].explanation,
+            Explanation::None,
+            "steal on the plant's core does not explain the controller"
+        );
+        assert_eq!(acc.unexplained(), 4);
+        assert_eq!(acc.max_misses_in_a_row, 3);
+        let r = reasons(&acc);
+        assert!(r.iter().any(|l| l.contains("controller_silent 3") && l.contains("transport 1")), "{r:?}");
+        assert!(r.iter().any(|l| l.contains("5 skipped cycles")), "{r:?}");
+    }
+
+    #[test]
+    fn a_spin_gap_without_a_run_queue_wait_is_the_host_and_with_one_is_preemption() {
+        let mut t = Synth::new(1000);
+        for k in [300, 600] {
+            t.telemetry[k] = None;
+            t.missed(k as u64);
+            t.telemetry[k + 1].as_mut().unwrap().wait_gap_ns = 900_000;
+        }
+        // Another task held the controller's core around cycle 600.
+        for h in t.host.iter_mut().filter(|h| h.t_ns >= T0 + 600 * T) {
+            h.runq_wait_ns[Role::Controller as usize] += 850_000;
+        }
+        let acc = t.account();
+        assert_eq!(acc.episodes[0].explanation, Explanation::HostGap);
+        assert_eq!(acc.episodes[1].explanation, Explanation::Preempted);
+        assert_eq!(acc.unexplained(), 1, "preemption by a local task is not the host's doing");
+    }
+
+    #[test]
+    fn a_missing_state_is_lost_not_on_time() {
+        let mut t = Synth::new(100);
+        t.states[50] = None;
+        let acc = t.account();
+        assert_eq!(acc.lost, 2, "cycle 50 has no state and cycle 49 no report");
+        assert!(reasons(&acc).iter().any(|l| l.contains("2 cycles lost")));
+    }
+}

@@ -1,0 +1,171 @@
+//! The host, measured during a run: a thread of the supervisor reads steal per core
+//! (/proc/stat) and the run-queue wait of plant and controller (/proc/PID/schedstat) every
+//! couple of milliseconds, so that each miss can be told apart as the loop's or the host's.
+
+use std::fs;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::thread::JoinHandle;
+use std::time::Duration;
+
+use serde::Serialize;
+use tightloop::contract::monotonic_ns;
+
+use crate::accounting::{HostSample, Role};
+
+/// How often the host is read.
+pub const SAMPLE_INTERVAL: Duration = Duration::from_millis(2);
+
+/// Steal of every core since boot, ns (/proc/stat counts it in clock ticks).
+pub fn steal_per_core() -> Vec<u64> {
+    let Ok(text) = fs::read_to_string("/proc/stat") else { return Vec::new() };
+    parse_steal(&text, clock_tick_ns())
+}
+
+fn clock_tick_ns() -> u64 {
+    // SAFETY: sysconf only reads a system value.
+    let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) };
+    1_000_000_000 / u64::try_from(hz).ok().filter(|&h| h > 0).unwrap_or(100)
+}
+
+/// The steal column (the 8th value) of each `cpuN` line.
+pub fn parse_steal(stat: &str, tick_ns: u64) -> Vec<u64> {
+    let mut cores = Vec::new();
+    for line in stat.lines() {
+        let mut fields = line.split_ascii_whitespace();
+        let Some(name) = fields.next() else { continue };
+        let Some(index) = name.strip_prefix("cpu").and_then(|n| n.parse::<usize>().ok()) else { continue };
+        let steal = fields.nth(7).and_then(|v| v.parse::<u64>().ok()).unwrap_or(0);
+        if cores.len() <= index {
+            cores.resize(index + 1, 0);
+        }
+        cores[index] = steal * tick_ns;
+    }
+    cores
+}
+
+/// Run-queue wait of a process's main thread so far, ns (the second field of schedstat).
+pub fn runq_wait_ns(pid: u32) -> Option<u64> {
+    let text = fs::read_to_string(format!("/proc/{pid}/schedstat")).ok()?;
+    text.split_ascii_whitespace().nth(1)?.parse().ok()
+}
+
+/// Voluntary and involuntary context switches of a process so far.
+pub fn context_switches(pid: u32) -> Option<(u64, u64)> {
+    let text = fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    let field = |name: &str| text.lines().find_map(|l| l.strip_prefix(name)).and_then(|v| v.trim().parse::<u64>().ok());
+    Some((field("voluntary_ctxt_switches:")?, field("nonvoluntary_ctxt_switches:")?))
+}
+
+/// The processes and cores the sampler watches, indexed by [`Role`].
+#[derive(Debug, Clone, Copy)]
+pub struct Watched {
+    pub pids: [Option<u32>; 2],
+    pub cores: [usize; 2],
+}
+
+/// A running sampler; `finish` stops it and returns its readings.
+pub struct Sampler {
+    stop: Arc<AtomicBool>,
+    thread: JoinHandle<Vec<HostSample>>,
+}
+
+impl Sampler {
+    /// Starts sampling, with room for `expected` readings allocated up front.
+    pub fn start(watched: Watched, expected: usize) -> Self {
+        let stop = Arc::new(AtomicBool::new(false));
+        let flag = stop.clone();
+        let thread = std::thread::spawn(move || {
+            let mut samples = Vec::with_capacity(expected);
+            let tick = clock_tick_ns();
+            while !flag.load(Ordering::Relaxed) {
+                samples.push(read(&watched, tick));
+                std::thread::sleep(SAMPLE_INTERVAL);
+            }
+            samples.push(read(&watched, tick));
+            samples
+        });
+        Self { stop, thread }
+    }
+
+    pub fn finish(self) -> Vec<HostSample> {
+        self.stop.store(true, Ordering::Relaxed);
+        self.thread.join().unwrap_or_default()
+    }
+}
+
+fn read(watched: &Watched, tick_ns: u64) -> HostSample {
+    let steal = fs::read_to_string("/proc/stat").map(|t| parse_steal(&t, tick_ns)).unwrap_or_default();
+    let mut sample = HostSample { t_ns: monotonic_ns(), ..HostSample::default() };
+    for role in [Role::Controller, Role::Plant] {
+        let i = role as usize;
+        sample.steal_ns[i] = steal.get(watched.cores[i]).copied().unwrap_or(0);
+        sample.runq_wait_ns[i] = watched.pids[i].and_then(runq_wait_ns).unwrap_or(0);
+    }
+    sample
+}
+
+/// The host's part of the report.
+#[derive(Debug, Clone, Serialize)]
+pub struct HostReport {
+    /// Steal during the run on each loop core, ns, by core id.
+    pub steal_ns: std::collections::BTreeMap<String, u64>,
+    /// Steal as a fraction of the run's wall time, by core id.
+    pub steal_fraction: std::collections::BTreeMap<String, f64>,
+    /// Run-queue wait of each process during the run, ns.
+    pub runq_wait_ns: std::collections::BTreeMap<String, u64>,
+    /// Involuntary context switches of each process during its life.
+    pub involuntary_switches: std::collections::BTreeMap<String, Option<u64>>,
+    pub samples: usize,
+    pub sample_interval_ns: u64,
+}
+
+impl HostReport {
+    pub fn of(samples: &[HostSample], watched: &Watched, switches: [Option<u64>; 2]) -> Self {
+        let (first, last) = match (samples.first(), samples.last()) {
+            (Some(a), Some(b)) => (*a, *b),
+            _ => (HostSample::default(), HostSample::default()),
+        };
+        let wall = last.t_ns.saturating_sub(first.t_ns).max(1) as f64;
+        let mut report = HostReport {
+            steal_ns: Default::default(),
+            steal_fraction: Default::default(),
+            runq_wait_ns: Default::default(),
+            involuntary_switches: Default::default(),
+            samples: samples.len(),
+            sample_interval_ns: SAMPLE_INTERVAL.as_nanos() as u64,
+        };
+        for (role, name) in [(Role::Controller, "controller"), (Role::Plant, "plant")] {
+            let i = role as usize;
+            let core = watched.cores[i].to_string();
+            let steal = last.steal_ns[i].saturating_sub(first.steal_ns[i]);
+            report.steal_ns.insert(core.clone(), steal);
+            report.steal_fraction.insert(core, steal as f64 / wall);
+            report.runq_wait_ns.insert(name.into(), last.runq_wait_ns[i].saturating_sub(first.runq_wait_ns[i]));
+            report.involuntary_switches.insert(name.into(), switches[i]);
+        }
+        report
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn steal_is_read_per_core_in_ns() {
+        let stat = "cpu  29907 0 2890 9880 140 0 25 105 0 0\n\
+                    cpu0 14675 0 1369 5322 33 0 7 55 0 0\n\
+                    cpu1 15231 0 1520 4557 107 0 17 49 0 0\n\
+                    intr 167844 0 0\n";
+        assert_eq!(parse_steal(stat, 10_000_000), vec![550_000_000, 490_000_000]);
+    }
+
+    #[test]
+    fn this_process_has_a_run_queue_record() {
+        assert!(runq_wait_ns(std::process::id()).is_some());
+        let (_, involuntary) = context_switches(std::process::id()).unwrap();
+        let _ = involuntary;
+        assert!(context_switches(u32::MAX).is_none());
+    }
+}

@@ -1,0 +1,77 @@
+//! Launching the loop's processes: the binaries beside the supervisor's own, each in its own
+//! process group, with its stdout read on a thread (the start-up report and the outcome).
+
+use std::io::{BufRead, BufReader};
+use std::process::{Child, Command as Process, Stdio};
+use std::time::Duration;
+
+use anyhow::{bail, Context};
+use serde_json::Value;
+
+pub use tightloop::process::stop_child;
+
+/// Starts `bin` from the supervisor's folder.
+pub fn spawn(bin: &str, args: &[String]) -> anyhow::Result<Child> {
+    let exe = std::env::current_exe()?;
+    let path = exe.parent().context("the executable has a folder")?.join(bin);
+    if !path.exists() {
+        bail!("{} is missing: build the workspace with `cargo build --release`", path.display());
+    }
+    let mut cmd = Process::new(&path);
+    cmd.args(args).stdout(Stdio::piped()).stderr(Stdio::inherit()).stdin(Stdio::null());
+    // Own process group: a Ctrl-C reaches the supervisor only, which then stops the plant
+    // safely by command.
+    std::os::unix::process::CommandExt::process_group(&mut cmd, 0);
+    cmd.spawn().with_context(|| format!("launching {}", path.display()))
+}
+
+/// A launched child and the JSON lines it prints.
+pub struct Launched {
+    pub child: Child,
+    pub lines: std::sync::mpsc::Receiver<String>,
+    /// Its first line: what it obtained (pinning, SCHED_FIFO, mlockall).
+    pub report: Value,
+}
+
+impl Launched {
+    /// Spawns `bin` and waits up to `timeout` for its start-up line.
+    pub fn start(bin: &str, args: &[String], timeout: Duration) -> anyhow::Result<Self> {
+        let mut child = spawn(bin, args)?;
+        let lines = read_lines(&mut child);
+        let first = lines.recv_timeout(timeout).unwrap_or_default();
+        if first.is_empty() {
+            stop_child(&mut child, Duration::ZERO);
+            bail!("{bin} did not start within {} s", timeout.as_secs());
+        }
+        Ok(Self { child, lines, report: parse(&first) })
+    }
+
+    pub fn pid(&self) -> u32 {
+        self.child.id()
+    }
+
+    /// Stops it (after `grace`) and returns its exit code and last line (its outcome).
+    pub fn finish(&mut self, grace: Duration) -> (Option<i32>, Value) {
+        let code = stop_child(&mut self.child, grace);
+        (code, self.lines.try_iter().last().map_or(Value::Null, |l| parse(&l)))
+    }
+}
+
+/// Reads a child's stdout lines on a thread.
+fn read_lines(child: &mut Child) -> std::sync::mpsc::Receiver<String> {
+    let (tx, rx) = std::sync::mpsc::channel();
+    if let Some(out) = child.stdout.take() {
+        std::thread::spawn(move || {
+            for line in BufReader::new(out).lines().map_while(Result::ok) {
+                if tx.send(line).is_err() {
+                    break;
+                }
+            }
+        });
+    }
+    rx
+}
+
+fn parse(line: &str) -> Value {
+    serde_json::from_str(line).unwrap_or(Value::Null)
+}
