@@ -269,6 +269,35 @@ pub fn await_release(
     false
 }
 
+/// Blocks until `listener` has an event or CLOCK_MONOTONIC reaches `until_ns`, then takes
+/// the pending events. Returns whether an event came.
+///
+/// iceoryx2 0.10's own `timed_wait` times out through SO_RCVTIMEO, which the kernel rounds
+/// to jiffies: a wait meant to end before a 1 ms deadline could end several ms late. This
+/// polls the listener's descriptor with ppoll, a high-resolution timer, instead. A signal
+/// (SIGSTOP/SIGCONT, a debugger) ends the wait early rather than failing it.
+pub fn wait_event_until(
+    listener: &iceoryx2::port::listener::Listener<Ipc>,
+    until_ns: u64,
+) -> Result<bool, Box<dyn core::error::Error>> {
+    let now = monotonic_ns();
+    if now >= until_ns {
+        return Ok(false);
+    }
+    let rest = until_ns - now;
+    let timeout = libc::timespec { tv_sec: (rest / 1_000_000_000) as _, tv_nsec: (rest % 1_000_000_000) as _ };
+    // SAFETY: the descriptor belongs to the listener, which outlives this call.
+    let fd = unsafe { listener.file_descriptor().native_handle() };
+    let mut poll = libc::pollfd { fd, events: libc::POLLIN, revents: 0 };
+    // SAFETY: one valid pollfd, a valid timeout, no signal mask change.
+    let ready = unsafe { libc::ppoll(&mut poll, 1, &timeout, std::ptr::null()) };
+    if ready > 0 {
+        listener.try_wait(|_| {}).map_err(|e| format!("listener: {e:?}"))?;
+        return Ok(true);
+    }
+    Ok(false)
+}
+
 /// CLOCK_MONOTONIC now, ns: one clock for all processes on the host.
 pub fn monotonic_ns() -> u64 {
     let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };

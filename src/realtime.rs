@@ -27,6 +27,9 @@ pub fn set_up(role: &str, core: Option<usize>, fifo_priority: Option<i32>) -> Re
     // orphan holding the services.
     // SAFETY: prctl with PR_SET_PDEATHSIG only sets this process's death signal.
     unsafe { libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL) };
+    // Timers fire when asked, not up to 50 µs later (the default slack of a normal task).
+    // SAFETY: prctl with PR_SET_TIMERSLACK only changes this thread's timer slack.
+    unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, 1) };
     let pinning = match core {
         None => "not requested".to_owned(),
         Some(id) => match pin_current_thread(id) {

@@ -111,7 +111,7 @@ fn run(args: &Args, report: &tightloop::realtime::RealtimeReport) -> Result<Outc
                     polls = polls.wrapping_add(1);
                 }
                 WaitArg::Event => {
-                    state_ready.timed_wait(|_| {}, Duration::from_millis(50))?;
+                    contract::wait_event_until(&state_ready, contract::monotonic_ns() + 50_000_000)?;
                     polls = polls.wrapping_add(4096);
                 }
             }

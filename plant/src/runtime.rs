@@ -389,7 +389,7 @@ fn await_cycle(
         match pacing {
             Pacing::Spin => std::hint::spin_loop(),
             Pacing::Sleep | Pacing::Hybrid => {
-                listener.timed_wait(|_| {}, Duration::from_nanos(early_ns - now))?;
+                contract::wait_event_until(listener, early_ns)?;
             }
         }
     }
@@ -419,7 +419,7 @@ fn lockstep_answer(
         match wait {
             Wait::Spin => std::hint::spin_loop(),
             Wait::Event => {
-                listener.timed_wait(|_| {}, Duration::from_millis(10))?;
+                contract::wait_event_until(listener, contract::monotonic_ns() + 10_000_000)?;
             }
         }
     }

@@ -16,8 +16,19 @@ fn run(args: &[&str], out: &std::path::Path) -> (Output, Value) {
 /// Starts a real-time run of the default scenario in the background and returns it with the
 /// process ids it wrote, `settle` after its children were launched.
 fn start_realtime_run(out: &std::path::Path, prefix: &str, duration: &str, settle: Duration) -> (Child, Value) {
+    start_realtime_run_of("default", out, prefix, duration, settle)
+}
+
+/// As [`start_realtime_run`], with another scenario (a name or a file).
+fn start_realtime_run_of(
+    scenario: &str,
+    out: &std::path::Path,
+    prefix: &str,
+    duration: &str,
+    settle: Duration,
+) -> (Child, Value) {
     let child = tightloop()
-        .args(["run", "--duration", duration, "--quiet", "--prefix", prefix, "--out"])
+        .args(["run", "--scenario", scenario, "--duration", duration, "--quiet", "--prefix", prefix, "--out"])
         .arg(out)
         .stdout(std::process::Stdio::piped())
         .spawn()
@@ -228,4 +239,70 @@ fn ctrl_c_stops_the_run_safely_and_still_writes_the_report() {
     assert_eq!(report["lost_samples"], 0, "{report}");
     let last_k = report["last_k"].as_u64().unwrap();
     assert!(last_k > 100 && last_k < 20_000, "stopped mid-run at {last_k}");
+}
+
+/// The report's episode of `cause` that begins within `window` of `at_ns`.
+fn episode_near(report: &Value, cause: &str, at_ns: u64, window: std::ops::Range<i64>) -> Option<Value> {
+    report["episodes"]
+        .as_array()?
+        .iter()
+        .find(|e| {
+            let start = e["start_ns"].as_u64().unwrap_or(0) as i64 - at_ns as i64;
+            e["cause"] == cause && window.contains(&start)
+        })
+        .cloned()
+}
+
+#[test]
+fn a_stalled_plant_and_a_stalled_controller_are_each_attributed_to_their_cause() {
+    let _guard = serial();
+    let out = scratch("stalls");
+    // The host may itself stall a process for 20 ms (a trip at 1 kHz); the test is of the
+    // attribution, so this run trips only after 1000 misses in a row.
+    let dir = scratch("stalls_cfg");
+    let text = std::fs::read_to_string(tests::workspace_root().join("config/scenarios/default.toml")).unwrap();
+    let scenario = dir.join("s.toml");
+    std::fs::write(&scenario, text.replace("trip_after_misses = 20", "trip_after_misses = 1000")).unwrap();
+    let (child, pids) =
+        start_realtime_run_of(scenario.to_str().unwrap(), &out, &prefix("stalls"), "4", Duration::from_millis(1200));
+    let stop_for = |pid: i32, ms: u64| {
+        let at = tightloop::contract::monotonic_ns();
+        // SAFETY: signalling a child process of the run we started.
+        assert_eq!(unsafe { libc::kill(pid, libc::SIGSTOP) }, 0);
+        std::thread::sleep(Duration::from_millis(ms));
+        // SAFETY: as above.
+        assert_eq!(unsafe { libc::kill(pid, libc::SIGCONT) }, 0);
+        at
+    };
+    let plant_at = stop_for(pids["plant"].as_i64().unwrap() as i32, 30);
+    std::thread::sleep(Duration::from_millis(800));
+    let controller_at = stop_for(pids["controller"].as_i64().unwrap() as i32, 10);
+    let output = child.wait_with_output().unwrap();
+    let report: Value = serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    assert_eq!(output.status.code(), Some(2), "the skipped cycles fail the budget: {report}");
+    assert_eq!(report["trips"], 0, "{report}");
+    assert_eq!(report["cycles"], 4000, "every cycle has an outcome: {report}");
+
+    // The plant's 30 ms: about 30 skipped cycles in one plant_stall episode.
+    let stall = episode_near(&report, "plant_stall", plant_at, -5_000_000..10_000_000)
+        .unwrap_or_else(|| panic!("no plant_stall episode at the SIGSTOP: {}", report["episodes"]));
+    let length_ms = stall["cycles"].as_f64().unwrap();
+    assert!((25.0..=45.0).contains(&length_ms), "plant stall of {length_ms} ms: {stall}");
+    assert_eq!(stall["skipped"], true, "{stall}");
+    assert!(report["jitter_ns"]["max"].as_u64().unwrap() >= 25_000_000, "uncapped jitter: {}", report["jitter_ns"]);
+    assert!(report["skipped_cycles"].as_u64().unwrap() >= 25, "{report}");
+    let reasons = report["verdict_reasons"].to_string();
+    assert!(reasons.contains("skipped cycles") && reasons.contains("plant_stall"), "{reasons}");
+
+    // The controller's 10 ms: about 10 unanswered cycles, controller_silent.
+    let silent = episode_near(&report, "controller_silent", controller_at, -5_000_000..10_000_000)
+        .unwrap_or_else(|| panic!("no controller_silent episode at the SIGSTOP: {}", report["episodes"]));
+    let length_ms = silent["cycles"].as_f64().unwrap();
+    assert!((7.0..=25.0).contains(&length_ms), "controller silent for {length_ms} ms: {silent}");
+    assert!(report["unanswered"].as_u64().unwrap() >= 7, "{report}");
+    assert!(reasons.contains("controller_silent"), "{reasons}");
+    // Both appear in the per-cause table.
+    for cause in ["plant_stall", "controller_silent"] {
+        assert!(report["misses_by_cause"][cause]["longest_ns"].as_u64().unwrap() >= 7_000_000, "{cause}: {report}");
+    }
 }
