@@ -98,6 +98,19 @@ enum Command {
         #[arg(long)]
         quiet: bool,
     },
+    /// Is this host ready for a real-time loop? Kernel and limits, a gap sampler on each loop
+    /// core alone and on both at once, a wake-up test per pacing, and a verdict per rate.
+    Doctor {
+        /// Seconds per measurement (the whole check takes about 4.5 times this).
+        #[arg(long, default_value_t = 3.0, allow_negative_numbers = true)]
+        seconds: f64,
+        /// Print the report as JSON on stdout instead of the tables.
+        #[arg(long)]
+        json: bool,
+        /// Also write DIR/doctor.json.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Prints the nominal model at one state as JSON: M, C q̇, G, the end effector, φ.
     Model {
         /// Active joint angles θ1,θ2 in rad.
@@ -173,6 +186,16 @@ fn parse_pair(text: &str) -> Result<Vec2, String> {
         }
     }
     Ok(v)
+}
+
+fn doctor(seconds: f64, json: bool, out: Option<PathBuf>) -> anyhow::Result<()> {
+    let report = supervisor::doctor::run(seconds, out.as_deref(), json)?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        print!("{}", supervisor::doctor::table(&report));
+    }
+    Ok(())
 }
 
 fn model(q: Vec2, dq: Vec2, robot: Option<PathBuf>) -> anyhow::Result<()> {
@@ -297,6 +320,7 @@ fn run_supervised(
     }
     s.validate().map_err(|e| anyhow::anyhow!("{e}")).context("the scenario with the command-line flags")?;
     let robot = supervisor::load_robot(robot_file.as_deref())?;
+    let warnings = if lockstep { Vec::new() } else { supervisor::doctor::warnings_for(s.rate_hz, &s.deadline) };
     let options = supervisor::run::RunOptions {
         scenario: s,
         robot_file,
@@ -309,8 +333,11 @@ fn run_supervised(
         out: out.clone(),
         fifo_priority,
         progress: !quiet && std::io::IsTerminal::is_terminal(&std::io::stderr()),
-        warnings: Vec::new(),
+        warnings,
     };
+    for w in &options.warnings {
+        eprintln!("warning: {w}");
+    }
     let report = supervisor::run::run(&options)?;
     print!("{}", supervisor::run::summary(&report));
     println!(
@@ -331,6 +358,7 @@ fn main() -> ExitCode {
         ),
         Command::Tune(args) => run_tune(args),
         Command::Model { q, dq, robot } => model(q, dq, robot),
+        Command::Doctor { seconds, json, out } => doctor(seconds, json, out),
         Command::Run {
             scenario,
             case,

@@ -1,0 +1,446 @@
+//! `tightloop doctor`: is this host ready for a real-time loop? Facts read from the system
+//! (kernel, clocksource, idle driver, isolation, limits, virtualization, steal), then
+//! measurements: an osnoise-style gap sampler on each loop core alone and on both at once,
+//! and an absolute-deadline wake-up test of each pacing. From these, a verdict per rate.
+
+use std::fs;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context};
+use serde::{Deserialize, Serialize};
+use tightloop::contract::monotonic_ns;
+use tightloop::scenario::DeadlineBudget;
+
+use crate::host;
+use crate::report::percentiles;
+
+/// The rates the verdict covers.
+pub const RATES_HZ: [u32; 4] = [1_000, 2_000, 5_000, 10_000];
+/// A clock read this much later than the one before is a gap: the CPU was taken away.
+const GAP_THRESHOLD_NS: u64 = 10_000;
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct CoreNoise {
+    pub core: usize,
+    /// Share of the sampled time lost in gaps over the threshold.
+    pub stolen_fraction: f64,
+    pub max_gap_ns: u64,
+    pub gaps_over_1ms: u64,
+    pub gaps: u64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct WakeUpTest {
+    pub pacing: String,
+    pub rate_hz: u32,
+    pub p50_ns: u64,
+    pub p99_ns: u64,
+    pub max_ns: u64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct RateVerdict {
+    pub hz: u32,
+    /// `holds`, `marginal` or `cannot_hold`.
+    pub verdict: String,
+    pub reason: String,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Doctor {
+    pub kernel: String,
+    pub realtime_kernel: bool,
+    pub clocksource: String,
+    pub cpuidle_driver: String,
+    pub governor: String,
+    pub isolcpus: String,
+    pub nohz_full: String,
+    pub cores: usize,
+    /// The cores the loop uses (controller, plant) and their SMT siblings.
+    pub loop_cores: Vec<usize>,
+    pub smt_siblings: Vec<String>,
+    pub sched_rt_runtime_us: Option<i64>,
+    pub rlimit_rtprio: String,
+    pub rlimit_memlock: String,
+    pub can_sched_fifo: bool,
+    pub can_mlockall: bool,
+    pub virtualization: String,
+    /// Steal since boot as a share of uptime, per core.
+    pub steal_since_boot: Vec<f64>,
+    pub seconds: f64,
+    /// The gap sampler on each loop core while the other is idle.
+    pub noise_alone: Vec<CoreNoise>,
+    /// The gap sampler on both loop cores at once (what a loop of two spinning processes sees).
+    pub noise: Vec<CoreNoise>,
+    pub wake_up: Vec<WakeUpTest>,
+    pub rates: Vec<RateVerdict>,
+    /// The boot this was measured in (`run` trusts a saved doctor report of the same boot).
+    pub boot_id: String,
+}
+
+fn read(path: &str) -> String {
+    fs::read_to_string(path).map(|s| s.trim().to_owned()).unwrap_or_else(|_| "unknown".to_owned())
+}
+
+fn rlimit(resource: libc::__rlimit_resource_t) -> String {
+    let mut r = libc::rlimit { rlim_cur: 0, rlim_max: 0 };
+    // SAFETY: getrlimit writes into the struct we own.
+    if unsafe { libc::getrlimit(resource, &mut r) } != 0 {
+        return "unknown".into();
+    }
+    let show = |v: libc::rlim_t| if v == libc::RLIM_INFINITY { "unlimited".to_owned() } else { v.to_string() };
+    format!("{} (max {})", show(r.rlim_cur), show(r.rlim_max))
+}
+
+/// Tries SCHED_FIFO on a throwaway thread.
+fn can_sched_fifo() -> bool {
+    std::thread::spawn(|| {
+        let param = libc::sched_param { sched_priority: 1 };
+        // SAFETY: plain syscall on the calling thread with a valid parameter struct.
+        unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) == 0 }
+    })
+    .join()
+    .unwrap_or(false)
+}
+
+fn can_mlockall() -> bool {
+    // SAFETY: mlockall/munlockall only change the paging of this process.
+    unsafe {
+        let ok = libc::mlockall(libc::MCL_CURRENT) == 0;
+        libc::munlockall();
+        ok
+    }
+}
+
+fn virtualization() -> String {
+    let cpuinfo = fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let flag = cpuinfo.lines().any(|l| l.starts_with("flags") && l.split_whitespace().any(|f| f == "hypervisor"));
+    let hv = read("/sys/hypervisor/type");
+    let vendor = read("/sys/class/dmi/id/sys_vendor");
+    match (flag, hv.as_str()) {
+        (false, "unknown") => "none detected".into(),
+        (_, "unknown") => format!("virtual machine (cpu flag hypervisor; vendor {vendor})"),
+        (_, kind) => format!("virtual machine ({kind}; vendor {vendor})"),
+    }
+}
+
+fn steal_since_boot() -> Vec<f64> {
+    let uptime: f64 = read("/proc/uptime").split_whitespace().next().and_then(|v| v.parse().ok()).unwrap_or(0.0);
+    host::steal_per_core().iter().map(|&ns| if uptime > 0.0 { ns as f64 / 1e9 / uptime } else { 0.0 }).collect()
+}
+
+/// Spins on the clock on `core` for `seconds`, recording every gap over the threshold.
+fn sample_gaps(core: usize, seconds: f64) -> anyhow::Result<(CoreNoise, Vec<u64>)> {
+    let handle = std::thread::spawn(move || -> Result<(CoreNoise, Vec<u64>), String> {
+        tightloop::realtime::pin_current_thread(core)?;
+        let mut gaps = Vec::with_capacity(100_000);
+        let start = monotonic_ns();
+        let end = start + (seconds * 1e9) as u64;
+        let mut last = start;
+        while last < end {
+            let now = monotonic_ns();
+            let gap = now - last;
+            if gap > GAP_THRESHOLD_NS && gaps.len() < gaps.capacity() {
+                gaps.push(gap);
+            }
+            last = now;
+        }
+        let lost: u64 = gaps.iter().sum();
+        let noise = CoreNoise {
+            core,
+            stolen_fraction: lost as f64 / (last - start) as f64,
+            max_gap_ns: gaps.iter().copied().max().unwrap_or(0),
+            gaps_over_1ms: gaps.iter().filter(|&&g| g > 1_000_000).count() as u64,
+            gaps: gaps.len() as u64,
+        };
+        Ok((noise, gaps))
+    });
+    handle.join().map_err(|_| anyhow::anyhow!("the gap sampler panicked"))?.map_err(|e| anyhow::anyhow!(e))
+}
+
+/// Gap samplers on several cores at once.
+fn sample_gaps_together(cores: &[usize], seconds: f64) -> anyhow::Result<Vec<(CoreNoise, Vec<u64>)>> {
+    let handles: Vec<_> = cores.iter().map(|&c| std::thread::spawn(move || sample_gaps(c, seconds))).collect();
+    handles.into_iter().map(|h| h.join().map_err(|_| anyhow::anyhow!("the gap sampler panicked"))?).collect()
+}
+
+fn wake_up_test(
+    core: usize,
+    pacing: plant::runtime::Pacing,
+    name: &str,
+    rate_hz: u32,
+    seconds: f64,
+) -> anyhow::Result<WakeUpTest> {
+    let name = name.to_owned();
+    let h = std::thread::spawn(move || -> Result<WakeUpTest, String> {
+        tightloop::realtime::pin_current_thread(core)?;
+        // SAFETY: prctl with PR_SET_TIMERSLACK only changes this thread's timer slack.
+        unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, 1) };
+        let period = 1_000_000_000 / u64::from(rate_hz);
+        let mut hist = crate::accounting::histogram();
+        let t0 = monotonic_ns() + period;
+        for k in 0..(seconds * f64::from(rate_hz)) as u64 {
+            let deadline = t0 + k * period;
+            let woke = plant::runtime::wait_until(pacing, deadline, period).at_ns;
+            hist.saturating_record((woke - deadline).max(1));
+        }
+        let p = percentiles(&hist);
+        Ok(WakeUpTest { pacing: name, rate_hz, p50_ns: p.p50, p99_ns: p.p99, max_ns: p.max })
+    });
+    h.join().map_err(|_| anyhow::anyhow!("the wake-up test panicked"))?.map_err(|e| anyhow::anyhow!(e))
+}
+
+/// The verdict for one rate from the noise both cores saw at once.
+pub fn rate_verdict(
+    hz: u32,
+    noise: &[(CoreNoise, Vec<u64>)],
+    best_wake_p99_ns: u64,
+    seconds: f64,
+    budget: &DeadlineBudget,
+) -> RateVerdict {
+    let period = 1_000_000_000 / u64::from(hz);
+    let fmt = crate::accounting::fmt_ns;
+    let worst = noise.iter().max_by_key(|(n, _)| n.max_gap_ns);
+    let trip = u64::from(budget.trip_after_misses) * period;
+    let verdict = |v: &str, reason: String| RateVerdict { hz, verdict: v.to_owned(), reason };
+    if let Some((n, _)) = worst.filter(|(n, _)| n.max_gap_ns >= trip) {
+        return verdict(
+            "cannot_hold",
+            format!(
+                "gaps of {} on core {} exceed trip_after_misses x period = {}",
+                fmt(n.max_gap_ns),
+                n.core,
+                fmt(trip)
+            ),
+        );
+    }
+    // A gap longer than half a period costs the cycles it covers; which core's gaps cost most.
+    let cycles = (seconds * f64::from(hz)).max(1.0);
+    let (core, cost) = noise
+        .iter()
+        .map(|(n, gaps)| (n.core, gaps.iter().filter(|&&g| g > period / 2).map(|g| g.div_ceil(period)).sum::<u64>()))
+        .max_by_key(|(_, c)| *c)
+        .unwrap_or((0, 0));
+    let ratio = cost as f64 / cycles;
+    if ratio > 10.0 * budget.max_miss_ratio {
+        return verdict(
+            "cannot_hold",
+            format!(
+                "gaps over half a period on core {core} would cost a spinning loop {ratio:.1e} of cycles, over 10x the budget's {:.0e}",
+                budget.max_miss_ratio
+            ),
+        );
+    }
+    let in_a_row = u64::from(budget.max_misses_in_a_row) * period;
+    if let Some((n, _)) = worst.filter(|(n, _)| n.max_gap_ns > in_a_row) {
+        return verdict(
+            "marginal",
+            format!(
+                "gaps of {} on core {} exceed max_misses_in_a_row x period = {} (a miss ratio of {ratio:.1e} expected)",
+                fmt(n.max_gap_ns),
+                n.core,
+                fmt(in_a_row)
+            ),
+        );
+    }
+    if ratio > budget.max_miss_ratio {
+        return verdict(
+            "marginal",
+            format!("gaps would cost a spinning loop {ratio:.1e} of cycles, over the budget's {:.0e}", budget.max_miss_ratio),
+        );
+    }
+    if best_wake_p99_ns > period / 2 {
+        return verdict("marginal", format!("the best wake-up p99 is {}, over half the period", fmt(best_wake_p99_ns)));
+    }
+    verdict(
+        "holds",
+        format!("longest gap {}, expected miss ratio {ratio:.1e}", fmt(worst.map_or(0, |(n, _)| n.max_gap_ns))),
+    )
+}
+
+/// The whole check. `progress` reports each phase.
+pub fn check(seconds: f64, progress: &dyn Fn(&str)) -> anyhow::Result<Doctor> {
+    if !(seconds.is_finite() && (0.1..=600.0).contains(&seconds)) {
+        bail!("--seconds: must be between 0.1 and 600, got {seconds}");
+    }
+    let cores = tightloop::realtime::online_cores();
+    let loop_cores: Vec<usize> = if cores >= 2 { vec![0, 1] } else { vec![0] };
+    let version = read("/proc/sys/kernel/version");
+    let realtime_kernel = read("/sys/kernel/realtime") == "1" || version.contains("PREEMPT_RT");
+    let mut noise_alone = Vec::new();
+    for &c in &loop_cores {
+        progress(&format!("gap sampler on core {c} alone ({seconds} s)"));
+        noise_alone.push(sample_gaps(c, seconds)?.0);
+    }
+    progress(&format!("gap samplers on cores {loop_cores:?} at once ({seconds} s)"));
+    let together = sample_gaps_together(&loop_cores, seconds)?;
+    let plant_core = *loop_cores.last().unwrap_or(&0);
+    let mut wake_up = Vec::new();
+    for (pacing, name) in [
+        (plant::runtime::Pacing::Sleep, "sleep"),
+        (plant::runtime::Pacing::Hybrid, "hybrid"),
+        (plant::runtime::Pacing::Spin, "spin"),
+    ] {
+        progress(&format!("wake-up test, {name} pacing at 1 kHz on core {plant_core} ({:.1} s)", seconds / 2.0));
+        wake_up.push(wake_up_test(plant_core, pacing, name, 1_000, seconds / 2.0)?);
+    }
+    let best = wake_up.iter().map(|w| w.p99_ns).min().unwrap_or(0);
+    let budget = DeadlineBudget::default();
+    let rates = RATES_HZ.iter().map(|&hz| rate_verdict(hz, &together, best, seconds, &budget)).collect();
+    Ok(Doctor {
+        kernel: format!("{} ({version})", read("/proc/sys/kernel/osrelease")),
+        realtime_kernel,
+        clocksource: read("/sys/devices/system/clocksource/clocksource0/current_clocksource"),
+        cpuidle_driver: read("/sys/devices/system/cpu/cpuidle/current_driver"),
+        governor: read("/sys/devices/system/cpu/cpu0/cpufreq/scaling_governor"),
+        isolcpus: read("/sys/devices/system/cpu/isolated"),
+        nohz_full: read("/sys/devices/system/cpu/nohz_full"),
+        cores,
+        smt_siblings: loop_cores
+            .iter()
+            .map(|c| read(&format!("/sys/devices/system/cpu/cpu{c}/topology/thread_siblings_list")))
+            .collect(),
+        loop_cores,
+        sched_rt_runtime_us: read("/proc/sys/kernel/sched_rt_runtime_us").parse().ok(),
+        rlimit_rtprio: rlimit(libc::RLIMIT_RTPRIO),
+        rlimit_memlock: rlimit(libc::RLIMIT_MEMLOCK),
+        can_sched_fifo: can_sched_fifo(),
+        can_mlockall: can_mlockall(),
+        virtualization: virtualization(),
+        steal_since_boot: steal_since_boot(),
+        seconds,
+        noise_alone,
+        noise: together.into_iter().map(|(n, _)| n).collect(),
+        wake_up,
+        rates,
+        boot_id: read("/proc/sys/kernel/random/boot_id"),
+    })
+}
+
+/// Where `doctor` keeps its last report for `run` to consult.
+pub fn saved_path() -> PathBuf {
+    std::env::var_os("XDG_CACHE_HOME")
+        .map(PathBuf::from)
+        .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache")))
+        .unwrap_or_else(std::env::temp_dir)
+        .join("tightloop")
+        .join("doctor.json")
+}
+
+pub fn save(doctor: &Doctor, path: &Path) -> anyhow::Result<()> {
+    if let Some(dir) = path.parent() {
+        fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    fs::write(path, serde_json::to_string_pretty(doctor)? + "\n").with_context(|| format!("writing {}", path.display()))
+}
+
+/// What `run` warns about before it starts, for a loop at `rate_hz`: the verdict of a doctor
+/// report saved in this boot, and the steal the host has taken since boot. Facts only; it
+/// never refuses.
+pub fn warnings_for(rate_hz: u32, budget: &DeadlineBudget) -> Vec<String> {
+    let mut warnings = Vec::new();
+    let boot = read("/proc/sys/kernel/random/boot_id");
+    let saved: Option<Doctor> = fs::read_to_string(saved_path())
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok())
+        .filter(|d: &Doctor| d.boot_id == boot);
+    match saved {
+        Some(d) => {
+            let nearest = d.rates.iter().min_by_key(|r| r.hz.abs_diff(rate_hz));
+            if let Some(r) = nearest.filter(|r| r.verdict != "holds") {
+                warnings.push(format!(
+                    "`tightloop doctor` (this boot) says {} Hz {}: {}",
+                    r.hz,
+                    r.verdict.replace('_', " "),
+                    r.reason
+                ));
+            }
+        }
+        None => {
+            for (core, f) in steal_since_boot().iter().enumerate() {
+                if *f > 0.005 {
+                    warnings.push(format!(
+                        "the host has stolen {:.1} % of core {core} since boot: gaps of {} or more (trip_after_misses x period) would trip the plant; `tightloop doctor` measures them",
+                        f * 100.0,
+                        crate::accounting::fmt_ns(u64::from(budget.trip_after_misses) * 1_000_000_000 / u64::from(rate_hz))
+                    ));
+                }
+            }
+        }
+    }
+    warnings
+}
+
+/// The table `doctor` prints.
+pub fn table(d: &Doctor) -> String {
+    let fmt = crate::accounting::fmt_ns;
+    let mut s = format!(
+        "kernel {}\n  realtime kernel: {}   clocksource: {}   cpuidle: {}   governor: {}\n",
+        d.kernel, d.realtime_kernel, d.clocksource, d.cpuidle_driver, d.governor
+    );
+    s += &format!(
+        "  isolcpus: {}   nohz_full: {}   cores: {}   SMT siblings of {:?}: {:?}\n",
+        d.isolcpus, d.nohz_full, d.cores, d.loop_cores, d.smt_siblings
+    );
+    s += &format!(
+        "  sched_rt_runtime_us: {:?}   RLIMIT_RTPRIO {}   RLIMIT_MEMLOCK {}   SCHED_FIFO: {}   mlockall: {}\n",
+        d.sched_rt_runtime_us,
+        d.rlimit_rtprio,
+        d.rlimit_memlock,
+        if d.can_sched_fifo { "yes" } else { "no" },
+        if d.can_mlockall { "yes" } else { "no" }
+    );
+    let steal: Vec<String> = d.steal_since_boot.iter().map(|f| format!("{:.2} %", f * 100.0)).collect();
+    s += &format!("  virtualization: {}   steal since boot: {}\n", d.virtualization, steal.join(", "));
+    s += &format!(
+        "\n| noise ({} s each) | core | stolen | longest gap | gaps > 1 ms |\n|---|---|---|---|---|\n",
+        d.seconds
+    );
+    for (label, list) in [("alone", &d.noise_alone), ("both at once", &d.noise)] {
+        for n in list.iter() {
+            s += &format!(
+                "| {label} | {} | {:.2} % | {} | {} |\n",
+                n.core,
+                n.stolen_fraction * 100.0,
+                fmt(n.max_gap_ns),
+                n.gaps_over_1ms
+            );
+        }
+    }
+    s += "\n| wake-up at 1 kHz | p50 | p99 | max |\n|---|---|---|---|\n";
+    for w in &d.wake_up {
+        s += &format!("| {} | {} | {} | {} |\n", w.pacing, fmt(w.p50_ns), fmt(w.p99_ns), fmt(w.max_ns));
+    }
+    s += "\n| rate | verdict | reason |\n|---|---|---|\n";
+    for r in &d.rates {
+        s += &format!("| {} Hz | {} | {} |\n", r.hz, r.verdict, r.reason);
+    }
+    s
+}
+
+/// Runs the check with a time budget the caller can see.
+pub fn run(seconds: f64, out: Option<&Path>, json: bool) -> anyhow::Result<Doctor> {
+    if let Some(dir) = out {
+        fs::create_dir_all(dir).with_context(|| format!("--out: cannot create {}", dir.display()))?;
+        let probe = dir.join(".doctor-write-test");
+        fs::write(&probe, b"").with_context(|| format!("--out: {} is not writable", dir.display()))?;
+        let _ = fs::remove_file(probe);
+    }
+    let started = Instant::now();
+    let quiet = json;
+    let d = check(seconds, &|phase| {
+        if !quiet {
+            eprintln!("doctor: {phase}");
+        }
+    })?;
+    if let Some(dir) = out {
+        save(&d, &dir.join("doctor.json"))?;
+    }
+    // Kept for `run`'s warnings; a cache that cannot be written is not an error.
+    let _ = save(&d, &saved_path());
+    if !quiet {
+        eprintln!("doctor: done in {:.1} s", started.elapsed().as_secs_f64());
+    }
+    Ok(d)
+}
