@@ -60,6 +60,19 @@ enum Part {
     Loop(Common),
     /// Controller step and plant period (criterion), as fractions of the period.
     Compute(Common),
+    /// A long supervised run with the service's defaults (10^6 cycles at 1 kHz by default):
+    /// the deadline accounting at scale, with the unexplained misses. Writes DIR/deadline.json.
+    Deadline {
+        /// Output folder (the run's own files go to DIR/run).
+        #[arg(long)]
+        out: PathBuf,
+        /// Cycles to run.
+        #[arg(long, default_value_t = 1_000_000)]
+        cycles: u64,
+        /// Control rate, Hz.
+        #[arg(long, default_value_t = 1000)]
+        rate: u32,
+    },
     /// Internal: the echo side of a socket or bare iceoryx2 round trip.
     #[command(hide = true)]
     Echo {
@@ -116,7 +129,7 @@ fn run(part: &Part, c: &Common) -> anyhow::Result<BenchReport> {
         Part::TimerFloor(_) => (false, true, false, false),
         Part::Loop(_) => (false, true, true, false),
         Part::Compute(_) => (false, false, false, true),
-        Part::Echo { .. } => unreachable!("the echo has no report"),
+        Part::Echo { .. } | Part::Deadline { .. } => unreachable!("no benchmark report"),
     };
     let prefix = format!("tl-bench-{}", std::process::id());
     tightloop::contract::quiet_logs();
@@ -185,6 +198,9 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match &cli.command {
         Part::Echo { transport, address, core } => round_trip::echo(*transport, address, *core),
+        Part::Deadline { out, cycles, rate } => {
+            service_binary("tightloop").and_then(|exe| timing::deadline(&exe, out, *cycles, *rate))
+        }
         Part::All(c) | Part::RoundTrip(c) | Part::TimerFloor(c) | Part::Loop(c) | Part::Compute(c) => {
             run(&cli.command, c).map(|report| print!("{}", report.markdown()))
         }

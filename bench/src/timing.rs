@@ -164,6 +164,9 @@ pub fn full_loop(
             let dir = out.join(format!("loop-{rate}hz-{wait}"));
             let status = Command::new(tightloop_exe)
                 .args(["run", "--case", "1", "--rate", &rate.to_string(), "--wait", wait, "--pacing", "hybrid"])
+                // The rows keep the settings of the earlier benchmark runs (no SCHED_FIFO),
+                // so that they compare; a spinning FIFO wait would meet RT throttling.
+                .args(["--fifo-priority", "0"])
                 .args(["--duration", &seconds.to_string(), "--quiet", "--prefix", &format!("{prefix}-{rate}-{wait}")])
                 .arg("--out")
                 .arg(&dir)
@@ -207,4 +210,46 @@ pub fn full_loop(
         }
     }
     Ok(rows)
+}
+
+/// A long run of the whole service with its defaults, read back as the deadline accounting
+/// at scale: every cycle's outcome, the causes, what the host explains and what it does not.
+pub fn deadline(tightloop_exe: &Path, out: &Path, cycles: u64, rate: u32) -> anyhow::Result<()> {
+    anyhow::ensure!(cycles > 0, "--cycles must be positive");
+    let run_dir = out.join("run");
+    let duration = cycles as f64 / f64::from(rate);
+    let started = std::time::Instant::now();
+    eprintln!("bench: deadline, {cycles} cycles at {rate} Hz ({duration:.0} s); run nothing else meanwhile");
+    let status = Command::new(tightloop_exe)
+        .args(["run", "--rate", &rate.to_string(), "--duration", &duration.to_string(), "--quiet"])
+        .args(["--prefix", &format!("tl-bench-deadline-{}", std::process::id()), "--out"])
+        .arg(&run_dir)
+        .status()
+        .context("running tightloop run")?;
+    anyhow::ensure!(matches!(status.code(), Some(0 | 2)), "tightloop run failed: {status}");
+    let path = run_dir.join("report.json");
+    let report: Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?)?;
+    let summary = serde_json::json!({
+        "command": std::env::args().collect::<Vec<_>>().join(" "),
+        "wall_s": started.elapsed().as_secs_f64(),
+        "rate_hz": rate,
+        "cycles": report["cycles"],
+        "verdict": report["verdict"],
+        "verdict_reasons": report["verdict_reasons"],
+        "answered_on_time": report["answered_on_time"],
+        "deadline_misses": report["deadline_misses"],
+        "skipped_cycles": report["skipped_cycles"],
+        "unexplained_misses": report["unexplained_misses"],
+        "misses_by_cause": report["misses_by_cause"],
+        "misses_by_explanation": report["misses_by_explanation"],
+        "jitter_ns": report["jitter_ns"],
+        "latency_ns": report["latency_ns"],
+        "host": report["host"],
+        "obtained": report["obtained"],
+        "target_zero_unexplained_met": report["unexplained_misses"].as_u64() == Some(0),
+    });
+    std::fs::write(out.join("deadline.json"), serde_json::to_string_pretty(&summary)? + "\n")?;
+    println!("{}", serde_json::to_string_pretty(&summary)?);
+    Ok(())
 }

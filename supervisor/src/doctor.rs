@@ -247,7 +247,10 @@ pub fn rate_verdict(
     if ratio > budget.max_miss_ratio {
         return verdict(
             "marginal",
-            format!("gaps would cost a spinning loop {ratio:.1e} of cycles, over the budget's {:.0e}", budget.max_miss_ratio),
+            format!(
+                "gaps would cost a spinning loop {ratio:.1e} of cycles, over the budget's {:.0e}",
+                budget.max_miss_ratio
+            ),
         );
     }
     if best_wake_p99_ns > period / 2 {

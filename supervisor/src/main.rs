@@ -71,8 +71,9 @@ enum Command {
         /// How the controller waits for a state sample (and lockstep for a torque).
         #[arg(long, value_parser = ["spin", "event"], default_value = "event")]
         wait: String,
-        /// How the plant paces its cycles.
-        #[arg(long, value_parser = ["sleep", "hybrid", "spin"], default_value = "hybrid")]
+        /// How the plant paces its cycles. `sleep` by default: on a shared VM a spinning
+        /// process loses more to the host (docs/performance.md, "Defaults from evidence").
+        #[arg(long, value_parser = ["sleep", "hybrid", "spin"], default_value = "sleep")]
         pacing: String,
         /// Simulation only: the plant steps when each torque arrives, with no wall clock.
         #[arg(long)]
@@ -84,10 +85,12 @@ enum Command {
         /// Service prefix of this robot instance.
         #[arg(long, default_value = "tightloop")]
         prefix: String,
-        /// Ask for SCHED_FIFO at this priority for plant and controller (off by default: on
-        /// two cores, spinning FIFO tasks starve everything else).
-        #[arg(long)]
-        fifo_priority: Option<i32>,
+        /// SCHED_FIFO priority for plant and controller; 0 for none. On by default: with the
+        /// blocking defaults (event wait, sleep pacing) FIFO keeps other tasks, the supervisor
+        /// included, from preempting the loop. Where it is refused the report says so. Avoid it
+        /// with spinning waits on two cores: RT throttling then stalls the spinner.
+        #[arg(long, default_value_t = 50, value_parser = clap::value_parser!(i32).range(0..=99))]
+        fifo_priority: i32,
         /// Robot description file; default: the shipped five-bar.
         #[arg(long)]
         robot: Option<PathBuf>,
@@ -286,7 +289,7 @@ fn run_supervised(
     lockstep: bool,
     plant: &str,
     prefix: String,
-    fifo_priority: Option<i32>,
+    fifo_priority: i32,
     out: PathBuf,
     quiet: bool,
 ) -> anyhow::Result<bool> {
@@ -331,7 +334,7 @@ fn run_supervised(
         plant: if plant == "external" { supervisor::run::PlantKind::External } else { supervisor::run::PlantKind::Sim },
         prefix,
         out: out.clone(),
-        fifo_priority,
+        fifo_priority: (fifo_priority > 0).then_some(fifo_priority),
         progress: !quiet && std::io::IsTerminal::is_terminal(&std::io::stderr()),
         warnings,
     };
