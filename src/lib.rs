@@ -2,9 +2,10 @@
 //! that plant, controller and supervisor speak.
 
 pub mod config;
-pub mod contract;
+/// The IPC contract (its own crate, so that a driver depends on it without the model).
+pub use tightloop_contract as contract;
+pub use tightloop_contract::realtime;
 pub mod process;
-pub mod realtime;
 pub mod robot;
 pub mod scenario;
 

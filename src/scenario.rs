@@ -89,6 +89,13 @@ pub struct Initial {
     /// q̇(0), rad/s. The paper starts at rest, hence with a velocity error.
     #[serde(default)]
     pub velocity: [f64; 2],
+    /// How far (rad, each joint) a hardware plant may be from q(0) for the run to start.
+    #[serde(default = "default_start_tolerance")]
+    pub tolerance: f64,
+}
+
+fn default_start_tolerance() -> f64 {
+    0.05
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -322,6 +329,12 @@ impl Validate for Scenario {
         require_finite("reference.omega", &[self.reference.omega])?;
         require_finite("initial.offset", &self.initial.offset)?;
         require_finite("initial.velocity", &self.initial.velocity)?;
+        if !(self.initial.tolerance.is_finite() && self.initial.tolerance > 0.0) {
+            return Err(ConfigError::field(
+                "initial.tolerance",
+                format!("must be positive and finite, got {}", self.initial.tolerance),
+            ));
+        }
         if let ReferenceDerivatives::BackwardDifference(0) = self.controller.reference_derivatives {
             return Err(ConfigError::field(
                 "controller.reference_derivatives.backward_difference",

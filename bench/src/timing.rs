@@ -7,10 +7,10 @@ use std::process::Command;
 
 use anyhow::Context;
 use hdrhistogram::Histogram;
-use plant::runtime::{wait_until, Pacing};
 use serde::Serialize;
 use serde_json::Value;
 use tightloop::contract;
+use tightloop_driver::pacing::{wait_until, Pacing};
 
 use crate::round_trip::histogram;
 

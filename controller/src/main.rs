@@ -6,7 +6,9 @@ use std::time::{Duration, Instant};
 
 use clap::{Parser, ValueEnum};
 use controller::{Controller, Law, Preset};
-use tightloop::contract::{self, state_flags, torque_flags, Command, StateSample, Telemetry, TorqueSample};
+use tightloop::contract::{
+    self, command_kind, state_flags, torque_flags, Command, StateSample, Telemetry, TorqueSample,
+};
 use tightloop::process::{report_line, ProcessArgs};
 use tightloop::realtime::CountingAllocator;
 use tightloop::Vec2;
@@ -47,7 +49,7 @@ struct Outcome {
 
 fn main() -> ExitCode {
     let args = Args::parse();
-    let report = tightloop::realtime::set_up("controller", args.process.core, args.process.fifo_priority);
+    let report = tightloop::realtime::set_up("controller", args.process.core, args.process.fifo_priority, true);
     match run(&args, &report) {
         Ok(outcome) => {
             report_line(&outcome);
@@ -115,9 +117,19 @@ fn run(args: &Args, report: &tightloop::realtime::RealtimeReport) -> Result<Outc
                     polls = polls.wrapping_add(4096);
                 }
             }
-            if polls.is_multiple_of(4096) && last_seen.elapsed() > idle {
-                outcome.ended_by = "idle timeout: no state sample".into();
-                return Ok(outcome);
+            if polls.is_multiple_of(4096) {
+                if last_seen.elapsed() > idle {
+                    outcome.ended_by = "idle timeout: no state sample".into();
+                    return Ok(outcome);
+                }
+                // The supervisor releases the peers once it has recorded everything, also
+                // when the plant is gone and no FINAL state will come.
+                while let Some(cmd) = commands.receive()? {
+                    if cmd.kind == command_kind::RELEASE {
+                        outcome.ended_by = "stopped by the supervisor".into();
+                        return Ok(outcome);
+                    }
+                }
             }
         }
         let state = newest.expect("loop exits with a sample");

@@ -1,7 +1,8 @@
-//! The plant: the true-robot simulator, and the runtime that paces a [`runtime::Driver`]
-//! and speaks the contract. The process binary joins the two.
+//! The simulated plant: the true-robot simulator, and the simulator as a driver of the
+//! plant runtime (`tightloop-driver`). The process binary joins the two.
 
-pub mod runtime;
+pub mod sim_driver;
 pub mod simulator;
 
+pub use sim_driver::SimDriver;
 pub use simulator::{SimError, Simulator, TrueRobot};

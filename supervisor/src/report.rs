@@ -275,6 +275,18 @@ pub fn tripped(states: &[Option<StateSample>]) -> Option<u64> {
 
 /// The text summary printed at the end.
 pub fn summary(report: &Value) -> String {
+    if report["phase"].as_str().is_some_and(|p| p != "done") {
+        let reasons: Vec<&str> =
+            report["verdict_reasons"].as_array().into_iter().flatten().filter_map(Value::as_str).collect();
+        return format!(
+            "{} ({} {} Hz): FAIL before the loop started, in phase `{}`\n  fail: {}\n",
+            report["scenario"].as_str().unwrap_or(""),
+            report["mode"].as_str().unwrap_or(""),
+            report["rate_hz"],
+            report["phase"].as_str().unwrap_or(""),
+            reasons.join("\n  fail: ")
+        );
+    }
     let us = |v: &Value| v.as_f64().unwrap_or(0.0) / 1e3;
     let p = |key: &str| {
         let v = &report[key];

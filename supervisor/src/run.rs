@@ -10,6 +10,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context};
 use iceoryx2::prelude::*;
 use serde_json::{json, Value};
+use tightloop::contract::session::{fnv1a, ScheduledCase, Session, SessionReply, CONTRACT_VERSION, MAX_SCHEDULE};
 use tightloop::contract::{self, command_kind, Command, StateSample, Telemetry};
 use tightloop::{Robot, Scenario};
 
@@ -55,7 +56,9 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
     scenario.check_workspace(&options.robot)?;
     fs::create_dir_all(&options.out).with_context(|| format!("creating {}", options.out.display()))?;
     let scenario_path = options.out.join("scenario.toml");
-    fs::write(&scenario_path, toml::to_string(scenario)?)?;
+    let scenario_text = toml::to_string(scenario)?;
+    fs::write(&scenario_path, &scenario_text)?;
+    let session = session_of(scenario, &options.robot, fnv1a(scenario_text.as_bytes()))?;
 
     contract::quiet_logs();
     let cleaned = contract::clean_stale_resources();
@@ -78,6 +81,15 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
         .create()?;
     let command_service = contract::pubsub::<Command>(&node, prefix, contract::topic::COMMAND).map_err(ipc)?;
     let command_pub = command_service.publisher_builder().create()?;
+    let session_pub = contract::pubsub::<Session>(&node, prefix, contract::topic::SESSION)
+        .map_err(ipc)?
+        .publisher_builder()
+        .create()?;
+    let reply_sub = contract::pubsub::<SessionReply>(&node, prefix, contract::topic::SESSION_REPLY)
+        .map_err(ipc)?
+        .subscriber_builder()
+        .buffer_size(4)
+        .create()?;
     // Create the remaining services here too, so that peers open them with our QoS.
     contract::pubsub::<tightloop::contract::TorqueSample>(&node, prefix, contract::topic::TORQUE).map_err(ipc)?;
     contract::event(&node, prefix, contract::topic::STATE_READY).map_err(ipc)?;
@@ -92,13 +104,18 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
         fifo_priority: options.fifo_priority,
     };
     let startup = Duration::from_secs(20);
+    // How long the supervisor waits for a plant to subscribe and answer the session; the
+    // controller's idle timeout and the plant's start timeout are set to agree with it.
+    let plant_wait = Duration::from_secs(if options.plant == PlantKind::External { 120 } else { 20 });
+    let patience = (plant_wait + Duration::from_secs(10)).as_secs_f64().to_string();
     let mut controller_args = process(controller_core).to_args();
-    controller_args.extend(["--wait".into(), options.wait.clone()]);
+    controller_args.extend(["--wait".into(), options.wait.clone(), "--idle-timeout".into(), patience.clone()]);
     let mut controller = Launched::start("tightloop-controller", &controller_args, startup)?;
     let mut plant = None;
     if options.plant == PlantKind::Sim {
         let mut plant_args = process(plant_core).to_args();
         plant_args.extend(["--pacing".into(), options.pacing.clone(), "--wait".into(), options.wait.clone()]);
+        plant_args.extend(["--die-with-parent".into(), "--start-timeout".into(), patience]);
         if options.lockstep {
             plant_args.push("--lockstep".into());
         }
@@ -118,25 +135,76 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
     fs::write(options.out.join("pids.json"), pids.to_string())?;
 
     // Controller and plant (simulated or external) subscribe to commands once they are
-    // ready; there is no history, so wait for both before the schedule and the start.
-    let ready_by = Instant::now() + Duration::from_secs(if options.plant == PlantKind::External { 120 } else { 20 });
+    // ready; there is no history, so wait for both before the session and the start. A
+    // Ctrl-C or SIGTERM ends every wait, and the report says how far the run came.
+    let early =
+        |phase: &str, reason: String, interrupted: bool, controller: &mut Launched, plant: &mut Option<Launched>| {
+            let _ = command_pub.send_copy(Command { kind: command_kind::STOP, case: 0, from_k: 0 });
+            std::thread::sleep(Duration::from_millis(20));
+            let _ = command_pub.send_copy(Command { kind: command_kind::RELEASE, case: 0, from_k: 0 });
+            let (controller_exit, _) = controller.finish(Duration::from_secs(2));
+            let plant_exit = plant.as_mut().map(|p| p.finish(Duration::from_secs(2)).0);
+            early_report(
+                options,
+                &preset.name,
+                phase,
+                reason,
+                interrupted,
+                json!({"controller_exit": controller_exit, "plant_exit": plant_exit}),
+            )
+        };
+    let waiting = format!("waiting for a plant on {prefix}/command");
+    let ready_by = Instant::now() + plant_wait;
     while command_service.dynamic_config().number_of_subscribers() < 2 {
-        if Instant::now() > ready_by {
-            controller.finish(Duration::ZERO);
-            if let Some(p) = plant.as_mut() {
-                p.finish(Duration::ZERO);
-            }
-            bail!("no plant subscribed to {prefix}/command");
+        if node.wait(Duration::from_millis(2)).is_err() {
+            return early(&waiting, format!("interrupted while {waiting}"), true, &mut controller, &mut plant);
         }
-        std::thread::sleep(Duration::from_millis(2));
+        if Instant::now() > ready_by {
+            let reason = format!("no plant subscribed to {prefix}/command within {} s", plant_wait.as_secs());
+            return early(&waiting, reason, false, &mut controller, &mut plant);
+        }
     }
-    // The schedule goes to the plant stamped with its cycle, so the switch is cycle-exact.
-    for (from_k, case) in scenario.switch_cycles() {
-        command_pub.send_copy(Command { kind: command_kind::SET_CASE, case: u32::from(case), from_k })?;
+    // The session: the plant accepts what the run is, or refuses it with its reason.
+    session_pub.send_copy(session)?;
+    let reply = loop {
+        if let Some(r) = reply_sub.receive()? {
+            if r.session_id == session.session_id {
+                break *r;
+            }
+        }
+        if node.wait(Duration::from_millis(2)).is_err() {
+            return early(
+                "session",
+                "interrupted while waiting for the plant's answer to the session".into(),
+                true,
+                &mut controller,
+                &mut plant,
+            );
+        }
+        if Instant::now() > ready_by + Duration::from_secs(5) {
+            let reason = "the plant did not answer the session (a plant of an older contract?)".to_owned();
+            return early("session", reason, false, &mut controller, &mut plant);
+        }
+    };
+    if reply.accepted != 1 {
+        let reason = format!("the plant refused the session: {}", reply.reason_text());
+        eprintln!("error: {reason}");
+        return early("session", reason, false, &mut controller, &mut plant);
+    }
+    // A NaN position fails the check too.
+    let at_start = (0..2).all(|i| (reply.q[i] - session.q0[i]).abs() <= session.q0_tolerance);
+    if !at_start {
+        let reason = format!(
+            "the robot is at q = [{:.4}, {:.4}] rad; the reference starts at q0 = [{:.4}, {:.4}] rad (tolerance {} rad): move it there first",
+            reply.q[0], reply.q[1], session.q0[0], session.q0[1], session.q0_tolerance
+        );
+        eprintln!("error: {reason}");
+        return early("session", reason, false, &mut controller, &mut plant);
     }
     // Every cycle's record, and room for the host's readings, allocated before the clock starts.
     let mut recorder = Recorder::new(scenario.cycles());
-    let watched = Watched { pids: [Some(controller.pid()), plant.as_ref().map(Launched::pid)], cores: cores() };
+    let plant_pid = plant.as_ref().map(Launched::pid).or(Some(reply.pid).filter(|&p| p != 0));
+    let watched = Watched { pids: [Some(controller.pid()), plant_pid], cores: cores() };
     let expected_samples = (scenario.duration_s / host::SAMPLE_INTERVAL.as_secs_f64() * 1.2) as usize + 1000;
     let sampler = host::Sampler::start(watched, if options.lockstep { 1000 } else { expected_samples });
     command_pub.send_copy(Command { kind: command_kind::START, case: 0, from_k: 0 })?;
@@ -154,6 +222,10 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
     let limit = Duration::from_secs_f64(scenario.duration_s * if options.lockstep { 50.0 } else { 2.0 } + 30.0);
     let mut plant_exit = None;
     let mut ended_by = None;
+    // A plant that stops publishing is gone: 100 ms of silence on the clock, 3 s in lockstep
+    // (where it waits for each torque), the plant's start timeout before its first state.
+    let silence = if options.lockstep { Duration::from_secs(3) } else { Duration::from_millis(100) };
+    let mut last_progress = (None, Instant::now());
     while recorder.final_state.is_none() && started.elapsed() < limit {
         if node.wait(Duration::from_millis(5)).is_err() {
             // Ctrl-C or SIGTERM: stop the plant by command, keep recording until its FINAL.
@@ -167,6 +239,16 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
         if let (Some(bar), Some(last)) = (&progress, recorder.newest) {
             bar.set_position(last.k);
             bar.set_message(format!("misses {}  skipped {}  case {}", last.misses, last.skipped, last.case));
+        }
+        let newest = recorder.newest.map(|n| n.k);
+        if newest != last_progress.0 {
+            last_progress = (newest, Instant::now());
+        } else if let Some(k) = newest.filter(|_| last_progress.1.elapsed() > silence && !interrupted) {
+            ended_by = Some(format!("plant gone at cycle {k}: no state sample for {} ms", silence.as_millis()));
+            break;
+        } else if newest.is_none() && last_progress.1.elapsed() > plant_wait {
+            ended_by = Some(format!("the plant sent no state within {} s of START", plant_wait.as_secs()));
+            break;
         }
         if let Some(p) = plant.as_mut() {
             if let Ok(Some(status)) = p.child.try_wait() {
@@ -193,8 +275,12 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
     recorder.drain(&state_sub, &telemetry_sub)?;
     let switches = [
         host::context_switches(controller.pid()).map(|(_, involuntary)| involuntary),
-        plant.as_ref().and_then(|p| host::context_switches(p.pid())).map(|(_, involuntary)| involuntary),
+        plant_pid.and_then(host::context_switches).map(|(_, involuntary)| involuntary),
     ];
+    if ended_by.is_some() {
+        // The plant is gone or hung: the controller is stopped, not left waiting.
+        command_pub.send_copy(Command { kind: command_kind::STOP, case: 0, from_k: 0 })?;
+    }
     let host_samples = sampler.finish();
     command_pub.send_copy(Command { kind: command_kind::RELEASE, case: 0, from_k: 0 })?;
     let (controller_exit, controller_outcome) = controller.finish(Duration::from_secs(5));
@@ -217,6 +303,23 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
         ended_by,
     };
     let mut reasons = crate::accounting::verdict(&acc, &facts, &scenario.deadline);
+    if let Some(violation) = rate_violation(states, period_ns) {
+        reasons.push(violation);
+    }
+    if let Some(f) = recorder.final_state.filter(|f| f.flags & contract::state_flags::FAULT != 0) {
+        let said = plant_outcome["fault"].as_str().map(|f| format!(": {f}")).unwrap_or_default();
+        reasons.push(format!("the plant faulted at cycle {}{said}", f.k));
+    }
+    if let Some(f) = recorder.final_state {
+        let by = f.flags & (contract::state_flags::TRIPPED | contract::state_flags::FAULT) != 0 || interrupted;
+        if f.k != scenario.cycles() && !by && !matches!(&plant_outcome, v if v["stopped_by_signal"] == true) {
+            reasons.push(format!(
+                "contract violation: the plant ended at cycle {} of the session's {}",
+                f.k,
+                scenario.cycles()
+            ));
+        }
+    }
     if recorder.out_of_range > 0 {
         reasons.push(format!(
             "contract violation: {} samples with k beyond the run's {} cycles",
@@ -289,6 +392,8 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
         "wait": options.wait,
         "pacing": options.pacing,
         "fifo_priority": options.fifo_priority,
+        "phase": "done",
+        "session": {"accepted": true, "q_plant": reply.q, "q0": session.q0, "period_ns": session.period_ns, "cycles": session.cycles, "scenario_hash": format!("{:016x}", session.scenario_hash)},
         "prefix": options.prefix,
         "planned_cycles": scenario.cycles(),
         "last_k": last_k,
@@ -311,6 +416,85 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
         map.extend(acc_fields);
     }
     fs::write(out.join("report.json"), serde_json::to_string_pretty(&report)? + "\n")?;
+    Ok(report)
+}
+
+/// What the run is, for the plant.
+fn session_of(scenario: &Scenario, robot: &Robot, scenario_hash: u64) -> anyhow::Result<Session> {
+    let (q0, dq0) = scenario.initial_state(robot)?;
+    let mut schedule = [ScheduledCase::default(); MAX_SCHEDULE];
+    let switches: Vec<_> = scenario.switch_cycles().collect();
+    if switches.len() > MAX_SCHEDULE {
+        bail!("schedule: {} case switches, the session carries at most {MAX_SCHEDULE}", switches.len());
+    }
+    for (slot, (from_k, case)) in schedule.iter_mut().zip(&switches) {
+        *slot = ScheduledCase { from_k: *from_k, case: u32::from(*case), reserved: 0 };
+    }
+    let limit = robot.torque_limit();
+    Ok(Session {
+        session_id: contract::monotonic_ns() ^ u64::from(std::process::id()) << 32,
+        contract_version: CONTRACT_VERSION,
+        initial_case: u32::from(scenario.case),
+        period_ns: scenario.period_ns(),
+        cycles: scenario.cycles(),
+        trip_after_misses: scenario.deadline.trip_after_misses,
+        schedule_len: switches.len() as u32,
+        scenario_hash,
+        torque_limit: [limit[0], limit[1]],
+        q0: q0.into(),
+        dq0: dq0.into(),
+        q0_tolerance: scenario.initial.tolerance,
+        schedule,
+    })
+}
+
+/// A plant that paces at another period than the session's: read from its own ideal starts.
+fn rate_violation(states: &[Option<StateSample>], period_ns: u64) -> Option<String> {
+    let clocked = || states.iter().flatten().filter(|s| s.ideal_ns > 0);
+    let (first, last) = (clocked().next()?, clocked().next_back()?);
+    let cycles = last.woke_for().checked_sub(first.woke_for()).filter(|&c| c >= 10)?;
+    let measured = (last.ideal_ns - first.ideal_ns) as f64 / cycles as f64;
+    ((measured - period_ns as f64).abs() > 0.01 * period_ns as f64).then(|| {
+        format!(
+            "contract violation: the plant runs at {:.1} Hz (period {:.0} ns), the session at {:.1} Hz",
+            1e9 / measured,
+            measured,
+            1e9 / period_ns as f64
+        )
+    })
+}
+
+/// The report of a run that ended before its loop started (interrupted, no plant, a refused
+/// session): it says which phase the run reached and why it ended there.
+fn early_report(
+    options: &RunOptions,
+    preset_name: &str,
+    phase: &str,
+    reason: String,
+    interrupted: bool,
+    processes: Value,
+) -> anyhow::Result<Value> {
+    let s = &options.scenario;
+    let report = json!({
+        "scenario": s.name,
+        "law": s.controller.law,
+        "preset": s.controller.preset,
+        "preset_name": preset_name,
+        "rate_hz": s.rate_hz,
+        "duration_s": s.duration_s,
+        "mode": if options.lockstep { "lockstep" } else { "realtime" },
+        "wait": options.wait,
+        "pacing": options.pacing,
+        "prefix": options.prefix,
+        "phase": phase,
+        "planned_cycles": s.cycles(),
+        "cycles": 0,
+        "interrupted": interrupted,
+        "verdict": "fail",
+        "verdict_reasons": [reason],
+        "processes": processes,
+    });
+    fs::write(options.out.join("report.json"), serde_json::to_string_pretty(&report)? + "\n")?;
     Ok(report)
 }
 

@@ -6,8 +6,14 @@
 //! when it opens the service, instead of misreading bytes. Times are CLOCK_MONOTONIC
 //! nanoseconds. The README spells the fields out for drivers written in C or C++.
 
+pub mod realtime;
+pub mod session;
+
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::{event, publish_subscribe};
+
+/// The iceoryx2 release this contract is built and tested with; peers must use the same.
+pub const ICEORYX2_VERSION: &str = "0.10";
 
 /// Services and the largest subscriber buffer they allow. The supervisor drains its buffers
 /// every few milliseconds; 8192 samples are 0.8 s at 10 kHz.
@@ -19,6 +25,10 @@ pub mod topic {
     pub const TORQUE: &str = "torque";
     pub const TELEMETRY: &str = "telemetry";
     pub const COMMAND: &str = "command";
+    /// The session, supervisor -> plant, before START.
+    pub const SESSION: &str = "session";
+    /// The plant's acceptance or refusal of the session.
+    pub const SESSION_REPLY: &str = "session-reply";
     /// Event: the plant published a state sample.
     pub const STATE_READY: &str = "state-ready";
     /// Event: the controller published a torque sample.
@@ -324,5 +334,11 @@ mod tests {
         assert_eq!(std::mem::size_of::<TorqueSample>(), 40);
         assert_eq!(std::mem::size_of::<Telemetry>(), 168);
         assert_eq!(std::mem::size_of::<Command>(), 16);
+        // docs/contract.md gives these sizes and the offsets behind them.
+        assert_eq!(std::mem::size_of::<session::Session>(), 360);
+        assert_eq!(std::mem::size_of::<session::SessionReply>(), 240);
+        assert_eq!(std::mem::offset_of!(StateSample, skipped_before), 148);
+        assert_eq!(std::mem::offset_of!(Telemetry, wait_gap_ns), 152);
+        assert_eq!(std::mem::offset_of!(session::Session, schedule), 104);
     }
 }

@@ -21,12 +21,14 @@ pub struct RealtimeReport {
 }
 
 /// Pins to `core` (if given), asks for SCHED_FIFO at `priority` (if requested) and locks
-/// memory.
-pub fn set_up(role: &str, core: Option<usize>, fifo_priority: Option<i32>) -> RealtimeReport {
-    // A child of the supervisor dies with it, so a `kill -9` of the supervisor leaves no
-    // orphan holding the services.
-    // SAFETY: prctl with PR_SET_PDEATHSIG only sets this process's death signal.
-    unsafe { libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL) };
+/// memory. `die_with_parent` is for processes the supervisor launched: a `kill -9` of the
+/// supervisor then leaves no orphan holding the services. A hardware driver started on its
+/// own must not set it: it stops safely when the supervisor goes, by its own detection.
+pub fn set_up(role: &str, core: Option<usize>, fifo_priority: Option<i32>, die_with_parent: bool) -> RealtimeReport {
+    if die_with_parent {
+        // SAFETY: prctl with PR_SET_PDEATHSIG only sets this process's death signal.
+        unsafe { libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL) };
+    }
     // Timers fire when asked, not up to 50 µs later (the default slack of a normal task).
     // SAFETY: prctl with PR_SET_TIMERSLACK only changes this thread's timer slack.
     unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, 1) };

@@ -1,0 +1,525 @@
+//! The plant runtime: the session with the supervisor, pacing by absolute deadlines, torque
+//! acceptance by cycle number, hold and trip, commands, and a safe stop on every way out,
+//! around a [`Driver`]. A hardware driver reuses all of this unchanged.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use tightloop_contract::session::{Session, SessionReply};
+use tightloop_contract::{
+    self as contract, command_kind, state_flags, torque_flags, Command, Ipc, StateSample, TorqueSample,
+};
+
+use crate::pacing::{wait_until, Pacing, WakeUp, HYBRID_MARGIN_NS};
+use crate::{Driver, DriverError};
+
+/// How the plant waits for a torque in lockstep mode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Wait {
+    Spin,
+    Event,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Mode {
+    /// Paced by the wall clock, with deadlines.
+    Realtime(Pacing),
+    /// Simulation only: each torque is awaited before the plant steps; no wall clock.
+    Lockstep(Wait),
+}
+
+/// How long the plant keeps its ports open after the FINAL sample without a RELEASE.
+const RELEASE_TIMEOUT: Duration = Duration::from_secs(3);
+/// How often (in cycles) the plant checks that the supervisor is still there.
+const SUPERVISOR_CHECK_CYCLES: u64 = 64;
+
+/// The settings of one plant run that do not come from the session.
+#[derive(Debug, Clone)]
+pub struct RunConfig {
+    pub prefix: String,
+    pub mode: Mode,
+    /// How lockstep waits for a torque before it trips.
+    pub lockstep_timeout: Duration,
+    /// How long the plant waits for the session and then for START.
+    pub start_timeout: Duration,
+    /// The cycle after which the steady loop must not allocate (for the allocation count).
+    pub steady_from: u64,
+}
+
+/// How a run ended.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct RunOutcome {
+    pub last_k: u64,
+    pub misses: u64,
+    pub skipped: u64,
+    pub rejected: u64,
+    pub tripped: bool,
+    pub stopped_by_command: bool,
+    /// SIGTERM or SIGINT.
+    pub stopped_by_signal: bool,
+    /// The supervisor's command publisher disappeared.
+    pub supervisor_gone: bool,
+    pub fault: Option<String>,
+    /// Safe stops made (one on every way out).
+    pub safe_stops: u32,
+    /// Allocations made after `steady_from` (counting allocator), if the binary counts them.
+    pub steady_allocations: Option<u64>,
+    /// Of those, the ones made inside iceoryx2's publish and notify calls.
+    pub steady_allocations_in_iceoryx2_send: u64,
+}
+
+/// Why a run could not be done.
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    #[error("iceoryx2: {0}")]
+    Ipc(String),
+    #[error("no session from the supervisor within {0:?}")]
+    NoSession(Duration),
+    #[error("the session was refused: {0}")]
+    Refused(String),
+    #[error("no start command from the supervisor within {0:?}")]
+    NoStart(Duration),
+    #[error(transparent)]
+    Driver(#[from] DriverError),
+}
+
+impl From<Box<dyn core::error::Error>> for RunError {
+    fn from(e: Box<dyn core::error::Error>) -> Self {
+        RunError::Ipc(e.to_string())
+    }
+}
+
+macro_rules! ipc {
+    ($e:expr) => {
+        $e.map_err(|e| RunError::Ipc(format!("{e:?}")))
+    };
+}
+
+static STOP_REQUESTED: AtomicBool = AtomicBool::new(false);
+
+/// Asks a running plant to stop safely, as SIGTERM and SIGINT do.
+pub fn request_stop() {
+    STOP_REQUESTED.store(true, Ordering::SeqCst);
+}
+
+extern "C" fn on_termination_signal(_: libc::c_int) {
+    STOP_REQUESTED.store(true, Ordering::SeqCst);
+}
+
+/// SIGTERM and SIGINT then end the run with a safe stop and a FINAL sample.
+pub fn handle_termination_signals() {
+    for signal in [libc::SIGTERM, libc::SIGINT] {
+        // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+        unsafe { libc::signal(signal, on_termination_signal as *const () as libc::sighandler_t) };
+    }
+}
+
+/// Holds the driver and stops it safely exactly once: when asked, or when dropped (an early
+/// return, an error, a panic unwinding through the runtime).
+pub struct SafeStop<'a, D: Driver> {
+    driver: &'a mut D,
+    stops: u32,
+}
+
+impl<'a, D: Driver> SafeStop<'a, D> {
+    pub fn new(driver: &'a mut D) -> Self {
+        Self { driver, stops: 0 }
+    }
+
+    pub fn driver(&mut self) -> &mut D {
+        self.driver
+    }
+
+    pub fn stop(&mut self) {
+        if self.stops == 0 {
+            self.driver.safe_stop();
+            self.stops = 1;
+        }
+    }
+
+    pub fn stopped(&self) -> bool {
+        self.stops > 0
+    }
+}
+
+impl<D: Driver> Drop for SafeStop<'_, D> {
+    fn drop(&mut self) {
+        self.stop();
+    }
+}
+
+/// Runs the plant: session, start, the loop until the last cycle, a stop, a trip or a fault.
+pub fn run<D: Driver>(
+    driver: &mut D,
+    config: &RunConfig,
+    allocations: Option<fn() -> u64>,
+) -> Result<RunOutcome, RunError> {
+    STOP_REQUESTED.store(false, Ordering::SeqCst);
+    let node = contract::node("plant")?;
+    let prefix = config.prefix.as_str();
+    let state_pub =
+        ipc!(contract::pubsub::<StateSample>(&node, prefix, contract::topic::STATE)?.publisher_builder().create())?;
+    let torque_sub = ipc!(contract::pubsub::<TorqueSample>(&node, prefix, contract::topic::TORQUE)?
+        .subscriber_builder()
+        .buffer_size(16)
+        .create())?;
+    let session_sub = ipc!(contract::pubsub::<Session>(&node, prefix, contract::topic::SESSION)?
+        .subscriber_builder()
+        .buffer_size(4)
+        .create())?;
+    let reply_pub = ipc!(contract::pubsub::<SessionReply>(&node, prefix, contract::topic::SESSION_REPLY)?
+        .publisher_builder()
+        .create())?;
+    let command_service = contract::pubsub::<Command>(&node, prefix, contract::topic::COMMAND)?;
+    // Subscribed last: the supervisor counts command subscribers to know the plant is ready.
+    let command_sub = ipc!(command_service.subscriber_builder().buffer_size(64).create())?;
+    let state_ready = ipc!(contract::event(&node, prefix, contract::topic::STATE_READY)?.notifier_builder().create())?;
+    let torque_ready =
+        ipc!(contract::event(&node, prefix, contract::topic::TORQUE_READY)?.listener_builder().create())?;
+
+    let mut guard = SafeStop::new(driver);
+    let mut outcome = RunOutcome::default();
+
+    // The session: what the run is. Refused sessions get their reason back.
+    let by = Instant::now() + config.start_timeout;
+    let session = loop {
+        if let Some(s) = ipc!(session_sub.receive())? {
+            break *s;
+        }
+        if STOP_REQUESTED.load(Ordering::SeqCst) {
+            outcome.stopped_by_signal = true;
+            return Ok(finish(guard, outcome));
+        }
+        if Instant::now() > by {
+            return Err(RunError::NoSession(config.start_timeout));
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    };
+    let accepted = session.check().map_err(DriverError::Refused).and_then(|()| {
+        guard.driver().configure(&session)?;
+        guard.driver().position()
+    });
+    match accepted {
+        Ok((q, dq)) => {
+            ipc!(reply_pub.send_copy(SessionReply::accept(session.session_id, q, dq)))?;
+        }
+        Err(e) => {
+            let reason = match &e {
+                DriverError::Refused(r) => r.clone(),
+                other => other.to_string(),
+            };
+            ipc!(reply_pub.send_copy(SessionReply::refuse(session.session_id, &reason)))?;
+            contract::await_release(&command_sub, RELEASE_TIMEOUT);
+            return Err(RunError::Refused(reason));
+        }
+    }
+    let mut pending_cases = [(u64::MAX, 0u32); 32];
+    for s in session.switches() {
+        queue_case(&mut pending_cases, s.from_k, s.case);
+    }
+    if session.initial_case != 0 {
+        guard.driver().set_case(session.initial_case);
+    }
+
+    // START: every peer is connected.
+    loop {
+        let mut started = false;
+        while let Some(cmd) = ipc!(command_sub.receive())? {
+            match cmd.kind {
+                command_kind::START => started = true,
+                command_kind::STOP => {
+                    outcome.stopped_by_command = true;
+                    return Ok(finish(guard, outcome));
+                }
+                command_kind::SET_CASE => queue_case(&mut pending_cases, cmd.from_k, cmd.case),
+                _ => {}
+            }
+        }
+        if started {
+            break;
+        }
+        if STOP_REQUESTED.load(Ordering::SeqCst) {
+            outcome.stopped_by_signal = true;
+            return Ok(finish(guard, outcome));
+        }
+        if Instant::now() > by {
+            return Err(RunError::NoStart(config.start_timeout));
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    guard.driver().activate()?;
+
+    let period_ns = session.period_ns;
+    let cycles = session.cycles;
+    let limit = session.torque_limit;
+    let mut held = [0.0; 2];
+    let mut misses_in_row = 0u32;
+    // The clock starts once the loop is closed: after the first torque has come back, so
+    // that the peers' first-touch costs (page faults, connections) are not counted as misses.
+    let mut t0 = 0u64;
+    let mut steady_base = None;
+    let mut k = 0u64;
+    let mut flags = 0u32;
+    // The wake-up that led to the state about to be published (all zero before the clock).
+    let mut wake = WakeUp { at_ns: 0, spin_gap_ns: 0 };
+    let mut ideal_ns = 0u64;
+    let mut skipped_before = 0u32;
+    let mut taken: Option<Taken> = None;
+    loop {
+        // Commands: stop, or a case switch from a given cycle; a signal; a supervisor gone.
+        let mut stop = false;
+        while let Some(cmd) = ipc!(command_sub.receive())? {
+            match cmd.kind {
+                command_kind::STOP => {
+                    stop = true;
+                    outcome.stopped_by_command = true;
+                }
+                command_kind::SET_CASE => queue_case(&mut pending_cases, cmd.from_k, cmd.case),
+                _ => {}
+            }
+        }
+        if STOP_REQUESTED.load(Ordering::Relaxed) {
+            stop = true;
+            outcome.stopped_by_signal = true;
+        }
+        if k.is_multiple_of(SUPERVISOR_CHECK_CYCLES) && command_service.dynamic_config().number_of_publishers() == 0 {
+            stop = true;
+            outcome.supervisor_gone = true;
+        }
+        for slot in pending_cases.iter_mut() {
+            if slot.0 <= k {
+                guard.driver().set_case(slot.1);
+                *slot = (u64::MAX, 0);
+            }
+        }
+        let read = guard.driver().read();
+        let (q, dq) = match read {
+            Ok(state) => state,
+            Err(e) => {
+                // The last sample still goes out, flagged, so that the supervisor knows why.
+                guard.stop();
+                outcome.fault = Some(e.to_string());
+                flags |= state_flags::FAULT;
+                ([f64::NAN; 2], [f64::NAN; 2])
+            }
+        };
+        let last = k >= cycles || stop || flags & (state_flags::TRIPPED | state_flags::FAULT) != 0;
+        if last {
+            flags |= state_flags::FINAL;
+            if !guard.stopped() {
+                if let Err(e) = guard.driver().deactivate() {
+                    outcome.fault.get_or_insert(e.to_string());
+                }
+                guard.stop();
+            }
+        }
+        let uncertainty = guard.driver().uncertainty().unwrap_or([f64::NAN; 2]);
+        let sample = StateSample {
+            k,
+            published_ns: contract::monotonic_ns(),
+            ideal_ns,
+            start_ns: wake.at_ns,
+            q,
+            dq,
+            tau_applied: held,
+            uncertainty,
+            misses: outcome.misses,
+            skipped: outcome.skipped,
+            torque_sent_ns: taken.map_or(0, |t| t.sample.sent_ns),
+            torque_taken_ns: taken.map_or(0, |t| t.at_ns),
+            wait_gap_ns: wake.spin_gap_ns,
+            misses_in_row,
+            flags,
+            case: guard.driver().case(),
+            skipped_before,
+        };
+        let before_send = allocations.map(|count| count());
+        ipc!(state_pub.send_copy(sample))?;
+        ipc!(state_ready.notify())?;
+        if let (Some(_), Some(before), Some(count)) = (steady_base, before_send, allocations) {
+            outcome.steady_allocations_in_iceoryx2_send += count() - before;
+        }
+        outcome.last_k = k;
+        if last {
+            if !outcome.supervisor_gone {
+                contract::await_release(&command_sub, RELEASE_TIMEOUT);
+            }
+            break;
+        }
+        if k == config.steady_from {
+            steady_base = allocations.map(|count| count());
+        }
+
+        // Cycle k+1 starts: take the torque that answers k, if it is in time.
+        taken = match config.mode {
+            Mode::Realtime(_) if k == 0 => {
+                let first = lockstep_answer(&torque_sub, &torque_ready, Wait::Event, 0, config.start_timeout)?;
+                t0 = contract::monotonic_ns();
+                ideal_ns = t0 + period_ns;
+                wake = wait_until(Pacing::Sleep, ideal_ns, period_ns);
+                first
+            }
+            Mode::Realtime(pacing) => {
+                ideal_ns = t0 + (k + 1) * period_ns;
+                let (woke, answer) = await_cycle(pacing, ideal_ns, period_ns, &torque_sub, &torque_ready, k)?;
+                wake = woke;
+                answer
+            }
+            Mode::Lockstep(wait) => lockstep_answer(&torque_sub, &torque_ready, wait, k, config.lockstep_timeout)?,
+        };
+        flags = 0;
+        skipped_before = 0;
+        match taken {
+            Some(t) if valid(&t.sample, limit) => {
+                held = t.sample.tau;
+                misses_in_row = 0;
+            }
+            Some(_) => {
+                outcome.rejected += 1;
+                misses_in_row += 1;
+                outcome.misses += 1;
+                flags |= state_flags::REJECTED | state_flags::MISSED;
+            }
+            None => {
+                // In lockstep a missing torque means the controller is gone: trip at once.
+                misses_in_row = if matches!(config.mode, Mode::Lockstep(_)) {
+                    session.trip_after_misses
+                } else {
+                    misses_in_row + 1
+                };
+                outcome.misses += 1;
+                flags |= state_flags::MISSED;
+            }
+        }
+        if misses_in_row >= session.trip_after_misses {
+            guard.stop();
+            held = [0.0; 2];
+            outcome.tripped = true;
+            flags |= state_flags::TRIPPED;
+        } else if let Err(e) = guard.driver().write(held) {
+            guard.stop();
+            outcome.fault = Some(e.to_string());
+            flags |= state_flags::FAULT;
+        }
+        k += 1;
+        // Woke a whole period late or more: those cycles are skipped, not replayed; the
+        // world moved on under the held torque. The next sample keeps the ideal start and the
+        // wake-up of the cycle the plant woke for, so its lateness is reported in full.
+        if let Mode::Realtime(_) = config.mode {
+            while flags & (state_flags::TRIPPED | state_flags::FAULT) == 0
+                && k < cycles
+                && contract::monotonic_ns() >= t0 + (k + 1) * period_ns
+            {
+                if let Err(e) = guard.driver().write(held) {
+                    guard.stop();
+                    outcome.fault = Some(e.to_string());
+                    flags |= state_flags::FAULT;
+                }
+                outcome.skipped += 1;
+                skipped_before += 1;
+                k += 1;
+            }
+        }
+    }
+    if let (Some(base), Some(count)) = (steady_base, allocations) {
+        outcome.steady_allocations = Some(count() - base);
+    }
+    Ok(finish(guard, outcome))
+}
+
+fn finish<D: Driver>(mut guard: SafeStop<'_, D>, mut outcome: RunOutcome) -> RunOutcome {
+    guard.stop();
+    outcome.safe_stops = guard.stops;
+    outcome
+}
+
+/// A torque sample and when the plant took it.
+#[derive(Debug, Clone, Copy)]
+struct Taken {
+    sample: TorqueSample,
+    at_ns: u64,
+}
+
+fn queue_case(pending: &mut [(u64, u32); 32], from_k: u64, case: u32) {
+    if let Some(slot) = pending.iter_mut().find(|s| s.0 == u64::MAX) {
+        *slot = (from_k, case);
+    }
+}
+
+fn valid(t: &TorqueSample, limit: [f64; 2]) -> bool {
+    t.flags & torque_flags::FAULT == 0 && (0..2).all(|i| t.tau[i].is_finite() && t.tau[i].abs() <= limit[i])
+}
+
+/// Drains the torque buffer; returns the sample answering k, if there is one, with the time
+/// it was taken. Older answers arrived too late and are dropped.
+fn take_answer(sub: &Subscriber<Ipc, TorqueSample, ()>, k: u64) -> Result<Option<Taken>, RunError> {
+    let mut answer = None;
+    while let Some(sample) = ipc!(sub.receive())? {
+        if sample.k == k {
+            answer = Some(Taken { sample: *sample, at_ns: contract::monotonic_ns() });
+        }
+    }
+    Ok(answer)
+}
+
+/// Waits for cycle k+1's start at `deadline_ns`, taking the torque that answers k as soon
+/// as it arrives (so that its taken stamp is the real arrival, not the next wake-up): on the
+/// torque event (sleep, hybrid) or by polling (spin) until shortly before the deadline, then
+/// the pacing's own precise wait. The torque is applied at the deadline either way.
+fn await_cycle(
+    pacing: Pacing,
+    deadline_ns: u64,
+    period_ns: u64,
+    sub: &Subscriber<Ipc, TorqueSample, ()>,
+    listener: &Listener<Ipc>,
+    k: u64,
+) -> Result<(WakeUp, Option<Taken>), RunError> {
+    let early_ns = deadline_ns.saturating_sub(HYBRID_MARGIN_NS.min(period_ns / 2));
+    let mut taken;
+    loop {
+        taken = take_answer(sub, k)?;
+        let now = contract::monotonic_ns();
+        if taken.is_some() || now >= early_ns {
+            break;
+        }
+        match pacing {
+            Pacing::Spin => std::hint::spin_loop(),
+            Pacing::Sleep | Pacing::Hybrid => {
+                contract::wait_event_until(listener, early_ns)?;
+            }
+        }
+    }
+    let wake = wait_until(pacing, deadline_ns, period_ns);
+    if taken.is_none() {
+        // It may have come in the last moments before the deadline.
+        taken = take_answer(sub, k)?;
+    }
+    Ok((wake, taken))
+}
+
+fn lockstep_answer(
+    sub: &Subscriber<Ipc, TorqueSample, ()>,
+    listener: &Listener<Ipc>,
+    wait: Wait,
+    k: u64,
+    timeout: Duration,
+) -> Result<Option<Taken>, RunError> {
+    let deadline = Instant::now() + timeout;
+    loop {
+        if let Some(answer) = take_answer(sub, k)? {
+            return Ok(Some(answer));
+        }
+        if Instant::now() > deadline || STOP_REQUESTED.load(Ordering::Relaxed) {
+            return Ok(None);
+        }
+        match wait {
+            Wait::Spin => std::hint::spin_loop(),
+            Wait::Event => {
+                contract::wait_event_until(listener, contract::monotonic_ns() + 10_000_000)?;
+            }
+        }
+    }
+}

@@ -1,0 +1,370 @@
+//! The driver lifecycle through the real runtime and real iceoryx2 services: this test
+//! plays supervisor and controller, a recording driver plays the robot. On every way out
+//! (end, STOP, trip, an error, a panic, a signal, a supervisor gone, a refused session) the
+//! driver is stopped safely exactly once.
+
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use iceoryx2::prelude::*;
+use tightloop_contract::session::{ScheduledCase, Session, SessionReply, CONTRACT_VERSION, MAX_SCHEDULE};
+use tightloop_contract::{self as contract, command_kind, state_flags, Command, StateSample, TorqueSample};
+use tightloop_driver::runtime::{self, Mode, RunConfig, RunError, RunOutcome, Wait};
+use tightloop_driver::{Driver, DriverError, Pacing};
+
+/// The runtime's stop request is process-wide: these tests run one at a time.
+static SERIAL: Mutex<()> = Mutex::new(());
+
+#[derive(Clone, Default)]
+struct Calls(Arc<Mutex<Vec<String>>>);
+
+impl Calls {
+    fn push(&self, call: &str) {
+        self.0.lock().unwrap().push(call.to_owned());
+    }
+    fn list(&self) -> Vec<String> {
+        self.0.lock().unwrap().clone()
+    }
+    fn count(&self, call: &str) -> usize {
+        self.list().iter().filter(|c| *c == call).count()
+    }
+}
+
+#[derive(Default)]
+struct Recording {
+    calls: Calls,
+    reads: u64,
+    writes: u64,
+    fail_read_at: Option<u64>,
+    panic_write_at: Option<u64>,
+    refuse: bool,
+}
+
+impl Driver for Recording {
+    fn configure(&mut self, session: &Session) -> Result<(), DriverError> {
+        self.calls.push("configure");
+        if self.refuse {
+            return Err(DriverError::Refused(format!("this robot does not run at {:.0} Hz", session.period_hz())));
+        }
+        Ok(())
+    }
+    fn position(&mut self) -> Result<([f64; 2], [f64; 2]), DriverError> {
+        self.calls.push("position");
+        Ok(([0.1, 0.2], [0.0; 2]))
+    }
+    fn activate(&mut self) -> Result<(), DriverError> {
+        self.calls.push("activate");
+        Ok(())
+    }
+    fn read(&mut self) -> Result<([f64; 2], [f64; 2]), DriverError> {
+        self.reads += 1;
+        if self.fail_read_at == Some(self.reads) {
+            self.calls.push("read failed");
+            return Err(DriverError::Io("encoder bus down".into()));
+        }
+        Ok(([0.1, 0.2], [0.0; 2]))
+    }
+    fn write(&mut self, _tau: [f64; 2]) -> Result<(), DriverError> {
+        self.writes += 1;
+        if self.panic_write_at == Some(self.writes) {
+            panic!("the driver panicked on purpose");
+        }
+        Ok(())
+    }
+    fn deactivate(&mut self) -> Result<(), DriverError> {
+        self.calls.push("deactivate");
+        Ok(())
+    }
+    fn safe_stop(&mut self) {
+        self.calls.push("safe_stop");
+    }
+}
+
+/// The supervisor's and the controller's ports.
+struct Peers {
+    _node: Node<contract::Ipc>,
+    session: iceoryx2::port::publisher::Publisher<contract::Ipc, Session, ()>,
+    replies: iceoryx2::port::subscriber::Subscriber<contract::Ipc, SessionReply, ()>,
+    commands: Option<iceoryx2::port::publisher::Publisher<contract::Ipc, Command, ()>>,
+    command_service: iceoryx2::service::port_factory::publish_subscribe::PortFactory<contract::Ipc, Command, ()>,
+    states: iceoryx2::port::subscriber::Subscriber<contract::Ipc, StateSample, ()>,
+    torques: iceoryx2::port::publisher::Publisher<contract::Ipc, TorqueSample, ()>,
+    torque_ready: iceoryx2::port::notifier::Notifier<contract::Ipc>,
+}
+
+fn peers(prefix: &str) -> Peers {
+    let node = contract::node("lifecycle-test").unwrap();
+    let command_service = contract::pubsub::<Command>(&node, prefix, contract::topic::COMMAND).unwrap();
+    Peers {
+        session: contract::pubsub::<Session>(&node, prefix, contract::topic::SESSION)
+            .unwrap()
+            .publisher_builder()
+            .create()
+            .unwrap(),
+        replies: contract::pubsub::<SessionReply>(&node, prefix, contract::topic::SESSION_REPLY)
+            .unwrap()
+            .subscriber_builder()
+            .buffer_size(4)
+            .create()
+            .unwrap(),
+        commands: Some(command_service.publisher_builder().create().unwrap()),
+        states: contract::pubsub::<StateSample>(&node, prefix, contract::topic::STATE)
+            .unwrap()
+            .subscriber_builder()
+            .buffer_size(256)
+            .create()
+            .unwrap(),
+        torques: contract::pubsub::<TorqueSample>(&node, prefix, contract::topic::TORQUE)
+            .unwrap()
+            .publisher_builder()
+            .create()
+            .unwrap(),
+        torque_ready: contract::event(&node, prefix, contract::topic::TORQUE_READY)
+            .unwrap()
+            .notifier_builder()
+            .create()
+            .unwrap(),
+        command_service,
+        _node: node,
+    }
+}
+
+fn session(cycles: u64) -> Session {
+    Session {
+        session_id: 42,
+        contract_version: CONTRACT_VERSION,
+        initial_case: 1,
+        period_ns: 1_000_000,
+        cycles,
+        trip_after_misses: 3,
+        schedule_len: 0,
+        scenario_hash: 0,
+        torque_limit: [10.0; 2],
+        q0: [0.1, 0.2],
+        dq0: [0.0; 2],
+        q0_tolerance: 0.05,
+        schedule: [ScheduledCase::default(); MAX_SCHEDULE],
+    }
+}
+
+fn command(p: &Peers, kind: u32) {
+    p.commands.as_ref().unwrap().send_copy(Command { kind, case: 0, from_k: 0 }).unwrap();
+}
+
+/// Starts the runtime on a thread with `driver`, does the session, and (if accepted) START.
+fn start(
+    prefix: &str,
+    mut driver: Recording,
+    mode: Mode,
+    cycles: u64,
+) -> (Peers, SessionReply, std::thread::JoinHandle<std::thread::Result<Result<RunOutcome, RunError>>>) {
+    let p = peers(prefix);
+    let config = RunConfig {
+        prefix: prefix.to_owned(),
+        mode,
+        lockstep_timeout: Duration::from_secs(2),
+        start_timeout: Duration::from_secs(10),
+        steady_from: 0,
+    };
+    let plant = std::thread::spawn(move || catch_unwind(AssertUnwindSafe(|| runtime::run(&mut driver, &config, None))));
+    let by = Instant::now() + Duration::from_secs(10);
+    while p.command_service.dynamic_config().number_of_subscribers() < 1 {
+        assert!(Instant::now() < by, "the plant never subscribed");
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    p.session.send_copy(session(cycles)).unwrap();
+    let reply = loop {
+        if let Some(r) = p.replies.receive().unwrap() {
+            break *r;
+        }
+        assert!(Instant::now() < by, "no session reply");
+        std::thread::sleep(Duration::from_millis(1));
+    };
+    if reply.accepted == 1 {
+        command(&p, command_kind::START);
+    }
+    (p, reply, plant)
+}
+
+/// Plays the controller: answers each state (while `answer(k)`), runs `at(k)` after each, and
+/// returns the states up to FINAL. After FINAL, releases the plant.
+fn drive(p: &mut Peers, answer: impl Fn(u64) -> bool, mut at: impl FnMut(&mut Peers, u64)) -> Vec<StateSample> {
+    let mut seen = Vec::new();
+    let by = Instant::now() + Duration::from_secs(20);
+    loop {
+        assert!(Instant::now() < by, "no FINAL state: {:?}", seen.last());
+        let Some(s) = p.states.receive().unwrap().map(|s| *s) else {
+            std::thread::yield_now();
+            continue;
+        };
+        seen.push(s);
+        if s.flags & state_flags::FINAL != 0 {
+            if p.commands.is_some() {
+                command(p, command_kind::RELEASE);
+            }
+            return seen;
+        }
+        if answer(s.k) {
+            p.torques
+                .send_copy(TorqueSample {
+                    k: s.k,
+                    sent_ns: contract::monotonic_ns(),
+                    tau: [0.1; 2],
+                    flags: 0,
+                    reserved: 0,
+                })
+                .unwrap();
+            p.torque_ready.notify().unwrap();
+        }
+        at(p, s.k);
+    }
+}
+
+fn outcome(plant: std::thread::JoinHandle<std::thread::Result<Result<RunOutcome, RunError>>>) -> RunOutcome {
+    plant.join().unwrap().expect("no panic").expect("the run ends without an error")
+}
+
+fn prefix(name: &str) -> String {
+    format!("tl-lifecycle-{}-{name}", std::process::id())
+}
+
+const LOCKSTEP: Mode = Mode::Lockstep(Wait::Event);
+
+#[test]
+fn the_end_of_a_run_deactivates_then_stops_once() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let rec = Recording::default();
+    let calls = rec.calls.clone();
+    let (mut p, reply, plant) = start(&prefix("end"), rec, LOCKSTEP, 5);
+    assert_eq!(reply.accepted, 1);
+    assert_eq!(reply.q, [0.1, 0.2], "the plant reports where the robot is");
+    let states = drive(&mut p, |_| true, |_, _| {});
+    let o = outcome(plant);
+    assert_eq!(states.last().unwrap().k, 5);
+    assert_eq!((o.safe_stops, o.tripped, o.stopped_by_command), (1, false, false));
+    assert_eq!(calls.list(), ["configure", "position", "activate", "deactivate", "safe_stop"]);
+}
+
+#[test]
+fn stop_by_command_stops_once() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let rec = Recording::default();
+    let calls = rec.calls.clone();
+    let (mut p, _, plant) = start(&prefix("stop"), rec, LOCKSTEP, 1000);
+    let states = drive(
+        &mut p,
+        |_| true,
+        |p, k| {
+            if k == 3 {
+                command(p, command_kind::STOP)
+            }
+        },
+    );
+    let o = outcome(plant);
+    assert!(o.stopped_by_command && states.last().unwrap().k < 1000, "{o:?}");
+    assert_eq!(calls.count("safe_stop"), 1, "{:?}", calls.list());
+}
+
+#[test]
+fn a_trip_stops_once() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let rec = Recording::default();
+    let calls = rec.calls.clone();
+    let (mut p, _, plant) = start(&prefix("trip"), rec, Mode::Realtime(Pacing::Sleep), 5000);
+    // Answer the first cycles, then fall silent: three misses in a row trip the plant.
+    let states = drive(&mut p, |k| k < 5, |_, _| {});
+    let o = outcome(plant);
+    assert!(o.tripped, "{o:?}");
+    assert_ne!(states.last().unwrap().flags & state_flags::TRIPPED, 0);
+    assert_eq!(calls.count("safe_stop"), 1, "{:?}", calls.list());
+    assert_eq!(calls.count("deactivate"), 0, "a trip is not a normal end");
+}
+
+#[test]
+fn a_driver_error_stops_once_and_flags_the_last_sample() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let rec = Recording { fail_read_at: Some(4), ..Default::default() };
+    let calls = rec.calls.clone();
+    let (mut p, _, plant) = start(&prefix("error"), rec, LOCKSTEP, 1000);
+    let states = drive(&mut p, |_| true, |_, _| {});
+    let o = outcome(plant);
+    assert!(o.fault.as_deref().is_some_and(|f| f.contains("encoder bus down")), "{o:?}");
+    assert_ne!(states.last().unwrap().flags & state_flags::FAULT, 0);
+    assert_eq!(calls.count("safe_stop"), 1, "{:?}", calls.list());
+}
+
+#[test]
+fn a_panicking_driver_is_still_stopped_once() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let rec = Recording { panic_write_at: Some(3), ..Default::default() };
+    let calls = rec.calls.clone();
+    let (p, _, plant) = start(&prefix("panic"), rec, LOCKSTEP, 1000);
+    // The plant panics after the third torque: no FINAL comes; answer until it is gone.
+    let by = Instant::now() + Duration::from_secs(5);
+    while !plant.is_finished() && Instant::now() < by {
+        while let Some(s) = p.states.receive().unwrap().map(|s| *s) {
+            p.torques.send_copy(TorqueSample { k: s.k, sent_ns: 0, tau: [0.1; 2], flags: 0, reserved: 0 }).unwrap();
+            p.torque_ready.notify().unwrap();
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    assert!(plant.join().unwrap().is_err(), "the panic reaches the caller");
+    assert_eq!(calls.count("safe_stop"), 1, "{:?}", calls.list());
+}
+
+#[test]
+fn a_termination_signal_stops_once() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let rec = Recording::default();
+    let calls = rec.calls.clone();
+    let (mut p, _, plant) = start(&prefix("signal"), rec, LOCKSTEP, 1000);
+    let states = drive(
+        &mut p,
+        |_| true,
+        |_, k| {
+            if k == 3 {
+                runtime::request_stop()
+            }
+        },
+    );
+    let o = outcome(plant);
+    assert!(o.stopped_by_signal && states.last().unwrap().k < 1000, "{o:?}");
+    assert_eq!(calls.count("safe_stop"), 1, "{:?}", calls.list());
+}
+
+#[test]
+fn a_supervisor_that_is_gone_stops_the_plant_once() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let rec = Recording::default();
+    let calls = rec.calls.clone();
+    let (mut p, _, plant) = start(&prefix("gone"), rec, LOCKSTEP, 1000);
+    // The supervisor's command publisher goes at cycle 10; the plant checks every 64 cycles.
+    let states = drive(
+        &mut p,
+        |_| true,
+        |p, k| {
+            if k == 10 {
+                p.commands = None
+            }
+        },
+    );
+    let o = outcome(plant);
+    assert!(o.supervisor_gone, "{o:?}");
+    assert!(states.last().unwrap().k <= 64, "stopped at the first check: {}", states.last().unwrap().k);
+    assert_eq!(calls.count("safe_stop"), 1, "{:?}", calls.list());
+}
+
+#[test]
+fn a_refused_session_is_answered_with_its_reason_and_stops_once() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let rec = Recording { refuse: true, ..Default::default() };
+    let calls = rec.calls.clone();
+    let (p, reply, plant) = start(&prefix("refused"), rec, LOCKSTEP, 1000);
+    assert_eq!(reply.accepted, 0);
+    assert_eq!(reply.reason_text(), "this robot does not run at 1000 Hz");
+    command(&p, command_kind::RELEASE);
+    let result = plant.join().unwrap().expect("no panic");
+    assert!(matches!(result, Err(RunError::Refused(ref r)) if r.contains("1000 Hz")), "{result:?}");
+    assert_eq!(calls.list(), ["configure", "safe_stop"]);
+}

@@ -1,0 +1,163 @@
+//! A plant started on its own (`--plant external`): the session, a UDP hardware driver, a
+//! mismatched plant, a plant killed mid-run, and Ctrl-C while the supervisor waits.
+
+use std::io::{BufRead, BufReader};
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+use tests::{binary, prefix, scratch, serial, tightloop};
+
+fn read_report(out: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).expect("report.json")).unwrap()
+}
+
+/// A copy of the default scenario with `edits` applied, and a trip rule the host's own
+/// stalls cannot meet (these tests are of the driver, not of the host).
+fn scenario(dir: &Path, name: &str, edits: &[(&str, &str)]) -> String {
+    let mut text = std::fs::read_to_string(tests::workspace_root().join("config/scenarios/default.toml")).unwrap();
+    text =
+        text.replace("trip_after_misses = 20", "trip_after_misses = 1000").replace("settle_s = 1.0", "settle_s = 0.2");
+    for (from, to) in edits {
+        assert!(text.contains(from), "{from}");
+        text = text.replace(from, to);
+    }
+    let path = dir.join(name);
+    std::fs::write(&path, text).unwrap();
+    path.to_str().unwrap().to_owned()
+}
+
+fn supervisor(scenario: &str, prefix: &str, out: &Path) -> Child {
+    tightloop()
+        .args(["run", "--plant", "external", "--scenario", scenario, "--quiet", "--prefix", prefix, "--out"])
+        .arg(out)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+fn kill(child: &mut Child) {
+    let _ = child.kill();
+    let _ = child.wait();
+}
+
+#[test]
+fn a_udp_hardware_driver_runs_a_supervised_loop() {
+    let _guard = serial();
+    let dir = scratch("udp");
+    let out = dir.join("run");
+    let p = prefix("udp");
+    let mut device =
+        Command::new(binary("device-sim")).args(["--listen", "127.0.0.1:0"]).stdout(Stdio::piped()).spawn().unwrap();
+    let mut address = String::new();
+    BufReader::new(device.stdout.take().unwrap()).read_line(&mut address).unwrap();
+    let sup = supervisor(&scenario(&dir, "s.toml", &[("duration_s = 10.0", "duration_s = 1.0")]), &p, &out);
+    let mut driver = Command::new(binary("udp-driver"))
+        .args(["--prefix", &p, "--core", "1", "--start-timeout", "20", "--device", address.trim()])
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    let output = sup.wait_with_output().unwrap();
+    let driver_status = driver.wait().unwrap();
+    kill(&mut device);
+    let report = read_report(&out);
+    assert_eq!(report["phase"], "done", "{report}\n{}", String::from_utf8_lossy(&output.stderr));
+    assert_eq!(report["session"]["accepted"], true, "{report}");
+    assert_eq!(report["cycles"], 1000, "{report}");
+    assert_eq!(report["last_k"], 1000, "{report}");
+    assert_eq!(report["lost_cycles"], 0, "{report}");
+    assert!(driver_status.success(), "the driver ends cleanly: {driver_status}");
+    // The loop closed over UDP: the robot tracked the reference. (A hardware plant does not
+    // know the disturbance case; its samples say case 0.)
+    let rmse = report["per_case"]["0"]["rmse_settled"][0].as_f64().unwrap();
+    assert!(rmse.is_finite() && rmse < 0.05, "settled RMSE {rmse}: {report}");
+    assert!(report["latency_ns"]["p50"].as_u64().unwrap() > 0, "{report}");
+}
+
+#[test]
+fn a_plant_whose_run_disagrees_is_refused_with_a_report() {
+    let _guard = serial();
+    let dir = scratch("mismatch");
+    for (name, plant_edit, needle) in [
+        ("longer", ("duration_s = 10.0", "duration_s = 3.0"), "3000 cycles"),
+        ("shorter", ("duration_s = 10.0", "duration_s = 0.5"), "500 cycles"),
+        ("rate", ("rate_hz = 1000", "rate_hz = 2000"), "2000 Hz"),
+    ] {
+        let out = dir.join(name);
+        let p = prefix(&format!("mismatch-{name}"));
+        let ours = scenario(&dir, &format!("{name}-supervisor.toml"), &[("duration_s = 10.0", "duration_s = 1.0")]);
+        let theirs = scenario(&dir, &format!("{name}-plant.toml"), &[plant_edit]);
+        let sup = supervisor(&ours, &p, &out);
+        let plant = Command::new(binary("tightloop-plant"))
+            .args(["--prefix", &p, "--start-timeout", "20", "--scenario", &theirs])
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        let output = sup.wait_with_output().unwrap();
+        let plant_output = plant.wait_with_output().unwrap();
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert_eq!(output.status.code(), Some(2), "{name}: {stderr}");
+        assert!(!stderr.contains("panicked"), "{name}: {stderr}");
+        assert!(stderr.contains("refused the session") && stderr.contains(needle), "{name}: {stderr}");
+        let report = read_report(&out);
+        assert_eq!(report["phase"], "session", "{name}: {report}");
+        assert!(report["verdict_reasons"][0].as_str().unwrap().contains(needle), "{name}: {report}");
+        // The plant says so too, and exits with an error.
+        assert!(!plant_output.status.success(), "{name}");
+        assert!(String::from_utf8_lossy(&plant_output.stderr).contains("refused"), "{name}");
+    }
+}
+
+#[test]
+fn a_plant_killed_mid_run_is_reported_gone_within_100_ms() {
+    let _guard = serial();
+    let dir = scratch("gone");
+    let out = dir.join("run");
+    let p = prefix("gone");
+    let sup = supervisor(&scenario(&dir, "s.toml", &[]), &p, &out);
+    let mut plant = Command::new(binary("tightloop-plant"))
+        .args(["--prefix", &p, "--core", "1", "--start-timeout", "20"])
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(1500));
+    plant.kill().unwrap();
+    let killed = Instant::now();
+    let _ = plant.wait();
+    let output = sup.wait_with_output().unwrap();
+    let took = killed.elapsed();
+    let report = read_report(&out);
+    assert_eq!(output.status.code(), Some(2), "{report}");
+    let reasons = report["verdict_reasons"].to_string();
+    assert!(reasons.contains("plant gone at cycle") && reasons.contains("100 ms"), "{reasons}");
+    // Detection is 100 ms of silence; the rest is the teardown (RELEASE, the controller's exit).
+    assert!(took < Duration::from_secs(4), "the supervisor took {took:?} after the kill");
+    let last_k = report["last_k"].as_u64().unwrap();
+    assert!((500..9000).contains(&last_k), "{last_k}");
+}
+
+#[test]
+fn ctrl_c_while_waiting_for_a_plant_still_writes_a_report() {
+    let _guard = serial();
+    let dir = scratch("waiting");
+    let out = dir.join("run");
+    let sup = supervisor("default", &prefix("waiting"), &out);
+    let pids = (0..100)
+        .find_map(|_| {
+            std::thread::sleep(Duration::from_millis(50));
+            std::fs::read_to_string(out.join("pids.json")).ok().and_then(|t| serde_json::from_str::<Value>(&t).ok())
+        })
+        .expect("pids.json");
+    std::thread::sleep(Duration::from_millis(300));
+    // SAFETY: signalling the supervisor we started, as a terminal's Ctrl-C would.
+    assert_eq!(unsafe { libc::kill(pids["supervisor"].as_i64().unwrap() as i32, libc::SIGINT) }, 0);
+    let output = sup.wait_with_output().unwrap();
+    assert_eq!(output.status.code(), Some(2));
+    let report = read_report(&out);
+    assert_eq!(report["interrupted"], true, "{report}");
+    assert!(report["phase"].as_str().unwrap().starts_with("waiting for a plant"), "{report}");
+    assert!(String::from_utf8_lossy(&output.stdout).contains("before the loop started"));
+}
