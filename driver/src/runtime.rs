@@ -307,6 +307,8 @@ pub fn run<D: Driver>(
             }
         };
         let last = k >= cycles || stop || flags & (state_flags::TRIPPED | state_flags::FAULT) != 0;
+        // F under the last torque, taken before a safe stop clears it.
+        let uncertainty = guard.driver().uncertainty().unwrap_or([f64::NAN; 2]);
         if last {
             flags |= state_flags::FINAL;
             if !guard.stopped() {
@@ -316,7 +318,6 @@ pub fn run<D: Driver>(
                 guard.stop();
             }
         }
-        let uncertainty = guard.driver().uncertainty().unwrap_or([f64::NAN; 2]);
         let sample = StateSample {
             k,
             published_ns: contract::monotonic_ns(),

@@ -53,7 +53,18 @@ impl Launched {
     /// Stops it (after `grace`) and returns its exit code and last line (its outcome).
     pub fn finish(&mut self, grace: Duration) -> (Option<i32>, Value) {
         let code = stop_child(&mut self.child, grace);
-        (code, self.lines.try_iter().last().map_or(Value::Null, |l| parse(&l)))
+        // The reader thread may not have passed on the last line when the exit is seen: read
+        // until its end of file (the pipe closes with the process), a second at most.
+        let mut last = None;
+        let until = std::time::Instant::now() + Duration::from_secs(1);
+        loop {
+            let left = until.saturating_duration_since(std::time::Instant::now());
+            match self.lines.recv_timeout(left) {
+                Ok(line) => last = Some(line),
+                Err(_) => break,
+            }
+        }
+        (code, last.map_or(Value::Null, |l| parse(&l)))
     }
 }
 
