@@ -3,7 +3,7 @@
 use clap::Parser;
 use tightloop_driver::{Driver, DriverArgs, DriverError, Session};
 
-struct MyArm { /* the device handle */ }
+struct MyArm {/* the device handle */}
 
 impl Driver for MyArm {
     fn configure(&mut self, s: &Session) -> Result<(), DriverError> {
@@ -19,7 +19,8 @@ impl Driver for MyArm {
         let _ = tau; // to the drives
         Ok(())
     }
-    fn safe_stop(&mut self) { /* zero torque, brakes on */ }
+    fn safe_stop(&mut self) { /* zero torque, brakes on */
+    }
 }
 
 fn main() -> std::process::ExitCode {

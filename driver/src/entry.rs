@@ -68,6 +68,9 @@ pub struct DriverArgs {
     /// driver started on its own stops safely when the supervisor goes instead).
     #[arg(long)]
     pub die_with_parent: bool,
+    /// A plant broken on purpose for the conformance tests: it never trips.
+    #[arg(long, hide = true)]
+    pub never_trip_broken_on_purpose: bool,
 }
 
 impl DriverArgs {
@@ -93,6 +96,7 @@ impl DriverArgs {
             lockstep_timeout: Duration::from_secs(2),
             start_timeout: Duration::from_secs_f64(self.start_timeout.clamp(0.1, 86_400.0)),
             steady_from: 100,
+            never_trip: self.never_trip_broken_on_purpose,
         }
     }
 }

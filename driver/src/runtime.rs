@@ -47,6 +47,8 @@ pub struct RunConfig {
     pub start_timeout: Duration,
     /// The cycle after which the steady loop must not allocate (for the allocation count).
     pub steady_from: u64,
+    /// Broken on purpose (conformance tests only): never trip.
+    pub never_trip: bool,
 }
 
 /// How a run ended.
@@ -395,7 +397,7 @@ pub fn run<D: Driver>(
                 flags |= state_flags::MISSED;
             }
         }
-        if misses_in_row >= session.trip_after_misses {
+        if misses_in_row >= session.trip_after_misses && !config.never_trip {
             guard.stop();
             held = [0.0; 2];
             outcome.tripped = true;

@@ -166,6 +166,7 @@ fn start(
         lockstep_timeout: Duration::from_secs(2),
         start_timeout: Duration::from_secs(10),
         steady_from: 0,
+        never_trip: false,
     };
     let plant = std::thread::spawn(move || catch_unwind(AssertUnwindSafe(|| runtime::run(&mut driver, &config, None))));
     let by = Instant::now() + Duration::from_secs(10);

@@ -2,6 +2,7 @@
 //! process; `run` (the three-process service) launches them as children.
 
 pub mod accounting;
+pub mod conformance;
 pub mod doctor;
 pub mod host;
 pub mod indices;

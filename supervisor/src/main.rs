@@ -114,6 +114,15 @@ enum Command {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// Does a plant speak the contract? Runs it (through the shell, `{prefix}` replaced)
+    /// against a harness that plays supervisor and controller; writes DIR/conformance.json.
+    Conformance {
+        /// The plant's command line, e.g. 'target/release/tightloop-plant --prefix {prefix}'.
+        #[arg(long)]
+        plant_cmd: String,
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Prints the nominal model at one state as JSON: M, C q̇, G, the end effector, φ.
     Model {
         /// Active joint angles θ1,θ2 in rad.
@@ -362,6 +371,17 @@ fn main() -> ExitCode {
         Command::Tune(args) => run_tune(args),
         Command::Model { q, dq, robot } => model(q, dq, robot),
         Command::Doctor { seconds, json, out } => doctor(seconds, json, out),
+        Command::Conformance { plant_cmd, out } => match supervisor::conformance::run(&plant_cmd, &out) {
+            Ok(c) => {
+                print!("{}", supervisor::conformance::table(&c));
+                if c.passed {
+                    Ok(())
+                } else {
+                    return ExitCode::from(2);
+                }
+            }
+            Err(e) => Err(e),
+        },
         Command::Run {
             scenario,
             case,

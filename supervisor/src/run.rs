@@ -420,7 +420,7 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
 }
 
 /// What the run is, for the plant.
-fn session_of(scenario: &Scenario, robot: &Robot, scenario_hash: u64) -> anyhow::Result<Session> {
+pub(crate) fn session_of(scenario: &Scenario, robot: &Robot, scenario_hash: u64) -> anyhow::Result<Session> {
     let (q0, dq0) = scenario.initial_state(robot)?;
     let mut schedule = [ScheduledCase::default(); MAX_SCHEDULE];
     let switches: Vec<_> = scenario.switch_cycles().collect();

@@ -1,0 +1,610 @@
+//! `tightloop conformance --plant-cmd CMD --out DIR`: does a plant speak the contract? The
+//! harness plays supervisor and controller (the real control law, in process) against the
+//! candidate, started through the shell with `{prefix}` replaced, and checks what the
+//! contract promises: the session, the period, k, the torque applied the cycle after, hold,
+//! trip, rejection, STOP, RELEASE, a restart after kill -9, and libfranka's communication
+//! figure.
+
+use std::fs;
+use std::path::Path;
+use std::process::{Child, Command as Process, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use controller::{Controller, Law, Preset};
+use iceoryx2::prelude::*;
+use serde::Serialize;
+use tightloop::contract::session::{Session, SessionReply};
+use tightloop::contract::{self, command_kind, state_flags, Command, StateSample, TorqueSample};
+use tightloop::{Robot, Scenario, Vec2};
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Check {
+    pub name: String,
+    pub passed: bool,
+    pub detail: String,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Conformance {
+    pub plant_cmd: String,
+    pub checks: Vec<Check>,
+    pub passed: bool,
+}
+
+/// Trip rule of the harness's sessions.
+const TRIP_AFTER: u32 = 5;
+/// How long a candidate may take to come up (subscribe to commands).
+const COME_UP: Duration = Duration::from_secs(20);
+
+type Sub<T> = iceoryx2::port::subscriber::Subscriber<contract::Ipc, T, ()>;
+type Pub<T> = iceoryx2::port::publisher::Publisher<contract::Ipc, T, ()>;
+
+/// The supervisor's and the controller's ports under one prefix.
+struct Harness {
+    _node: Node<contract::Ipc>,
+    prefix: String,
+    session: Pub<Session>,
+    replies: Sub<SessionReply>,
+    commands: Pub<Command>,
+    command_service: iceoryx2::service::port_factory::publish_subscribe::PortFactory<contract::Ipc, Command, ()>,
+    states: Sub<StateSample>,
+    torques: Pub<TorqueSample>,
+    torque_ready: iceoryx2::port::notifier::Notifier<contract::Ipc>,
+}
+
+fn ipc<E: std::fmt::Debug>(e: E) -> anyhow::Error {
+    anyhow::anyhow!("iceoryx2: {e:?}")
+}
+
+impl Harness {
+    fn new(prefix: &str) -> anyhow::Result<Self> {
+        let node = contract::node("conformance").map_err(|e| anyhow::anyhow!("{e}"))?;
+        let b = |e: Box<dyn std::error::Error>| anyhow::anyhow!("{e}");
+        let command_service = contract::pubsub::<Command>(&node, prefix, contract::topic::COMMAND).map_err(b)?;
+        let h = Harness {
+            session: contract::pubsub::<Session>(&node, prefix, contract::topic::SESSION)
+                .map_err(b)?
+                .publisher_builder()
+                .create()
+                .map_err(ipc)?,
+            replies: contract::pubsub::<SessionReply>(&node, prefix, contract::topic::SESSION_REPLY)
+                .map_err(b)?
+                .subscriber_builder()
+                .buffer_size(4)
+                .create()
+                .map_err(ipc)?,
+            commands: command_service.publisher_builder().create().map_err(ipc)?,
+            states: contract::pubsub::<StateSample>(&node, prefix, contract::topic::STATE)
+                .map_err(b)?
+                .subscriber_builder()
+                .buffer_size(contract::MAX_BUFFER)
+                .create()
+                .map_err(ipc)?,
+            torques: contract::pubsub::<TorqueSample>(&node, prefix, contract::topic::TORQUE)
+                .map_err(b)?
+                .publisher_builder()
+                .create()
+                .map_err(ipc)?,
+            torque_ready: contract::event(&node, prefix, contract::topic::TORQUE_READY)
+                .map_err(b)?
+                .notifier_builder()
+                .create()
+                .map_err(ipc)?,
+            command_service,
+            prefix: prefix.to_owned(),
+            _node: node,
+        };
+        contract::event(&h._node, prefix, contract::topic::STATE_READY).map_err(b)?;
+        Ok(h)
+    }
+
+    fn command(&self, kind: u32) {
+        let _ = self.commands.send_copy(Command { kind, case: 0, from_k: 0 });
+    }
+
+    /// Waits until the candidate subscribed to commands (it is up), or says why not.
+    fn wait_up(&self, candidate: &mut Candidate) -> Result<Duration, String> {
+        let started = Instant::now();
+        while self.command_service.dynamic_config().number_of_subscribers() < 1 {
+            if let Some(code) = candidate.exited() {
+                return Err(format!("the plant exited at once ({code}): {}", candidate.stderr_tail()));
+            }
+            if started.elapsed() > COME_UP {
+                return Err(format!(
+                    "the plant did not subscribe to {}/command within {} s",
+                    self.prefix,
+                    COME_UP.as_secs()
+                ));
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        Ok(started.elapsed())
+    }
+
+    fn offer(&self, session: Session) -> Result<SessionReply, String> {
+        self.session.send_copy(session).map_err(|e| format!("{e:?}"))?;
+        let by = Instant::now() + Duration::from_secs(5);
+        loop {
+            if let Ok(Some(r)) = self.replies.receive() {
+                if r.session_id == session.session_id {
+                    return Ok(*r);
+                }
+            }
+            if Instant::now() > by {
+                return Err("no answer to the session within 5 s".into());
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    }
+}
+
+/// What the harness does with the state of cycle k.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Answer {
+    Law,
+    Withhold,
+    Torque([f64; 2]),
+    Stop,
+}
+
+/// A run of the candidate: every state it published and every torque the harness sent.
+struct Exchange {
+    states: Vec<StateSample>,
+    sent: std::collections::BTreeMap<u64, [f64; 2]>,
+    timed_out: bool,
+}
+
+fn drive(h: &Harness, controller: &mut Controller, script: &dyn Fn(u64) -> Answer, limit: Duration) -> Exchange {
+    let mut ex = Exchange { states: Vec::new(), sent: Default::default(), timed_out: false };
+    let by = Instant::now() + limit;
+    let mut stopped = false;
+    loop {
+        if Instant::now() > by {
+            ex.timed_out = true;
+            return ex;
+        }
+        let Ok(Some(s)) = h.states.receive().map(|s| s.map(|s| *s)) else {
+            std::hint::spin_loop();
+            continue;
+        };
+        ex.states.push(s);
+        if s.flags & state_flags::FINAL != 0 {
+            return ex;
+        }
+        let tau = match script(s.k) {
+            Answer::Stop if !stopped => {
+                stopped = true;
+                h.command(command_kind::STOP);
+                None
+            }
+            Answer::Law | Answer::Stop => {
+                controller.step(s.k, Vec2::from(s.q), Vec2::from(s.dq)).ok().map(|step| [step.tau[0], step.tau[1]])
+            }
+            Answer::Withhold => None,
+            Answer::Torque(t) => Some(t),
+        };
+        if let Some(tau) = tau {
+            let _ = h.torques.send_copy(TorqueSample {
+                k: s.k,
+                sent_ns: contract::monotonic_ns(),
+                tau,
+                flags: 0,
+                reserved: 0,
+            });
+            let _ = h.torque_ready.notify();
+            ex.sent.insert(s.k, tau);
+        }
+    }
+}
+
+/// The candidate process, through the shell, in its own process group.
+struct Candidate {
+    child: Child,
+    stderr: std::path::PathBuf,
+}
+
+impl Candidate {
+    fn start(cmd: &str, prefix: &str, stderr: &Path) -> anyhow::Result<Self> {
+        let line = cmd.replace("{prefix}", prefix);
+        let err = fs::File::create(stderr).with_context(|| format!("creating {}", stderr.display()))?;
+        let mut p = Process::new("sh");
+        p.args(["-c", &line]).stdin(Stdio::null()).stdout(Stdio::null()).stderr(err);
+        std::os::unix::process::CommandExt::process_group(&mut p, 0);
+        let child = p.spawn().with_context(|| format!("starting `{line}`"))?;
+        Ok(Self { child, stderr: stderr.to_owned() })
+    }
+
+    fn exited(&mut self) -> Option<String> {
+        match self.child.try_wait() {
+            Ok(Some(s)) => Some(s.to_string()),
+            _ => None,
+        }
+    }
+
+    fn stderr_tail(&self) -> String {
+        let text = fs::read_to_string(&self.stderr).unwrap_or_default();
+        let tail: Vec<&str> = text.lines().rev().take(3).collect();
+        tail.into_iter().rev().collect::<Vec<_>>().join(" | ")
+    }
+
+    /// Waits up to `within` for the exit.
+    fn wait_exit(&mut self, within: Duration) -> Option<String> {
+        let by = Instant::now() + within;
+        while Instant::now() < by {
+            if let Some(code) = self.exited() {
+                return Some(code);
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        None
+    }
+
+    /// SIGKILL to the whole group (the shell and what it started).
+    fn kill9(&mut self) {
+        // SAFETY: signalling the process group we created for the candidate.
+        unsafe { libc::kill(-(self.child.id() as i32), libc::SIGKILL) };
+        let _ = self.child.wait();
+    }
+}
+
+impl Drop for Candidate {
+    fn drop(&mut self) {
+        if self.exited().is_none() {
+            self.kill9();
+        }
+    }
+}
+
+struct Checks(Vec<Check>);
+
+impl Checks {
+    fn add(&mut self, name: &str, passed: bool, detail: impl Into<String>) {
+        self.0.push(Check { name: name.to_owned(), passed, detail: detail.into() });
+    }
+}
+
+/// The session the harness offers: the default scenario's reference at 1 kHz.
+fn session(robot: &Robot, scenario: &Scenario, cycles: u64) -> anyhow::Result<Session> {
+    let mut s = crate::run::session_of(scenario, robot, 0)?;
+    s.cycles = cycles;
+    s.trip_after_misses = TRIP_AFTER;
+    s.schedule_len = 0;
+    Ok(s)
+}
+
+pub fn run(plant_cmd: &str, out: &Path) -> anyhow::Result<Conformance> {
+    fs::create_dir_all(out).with_context(|| format!("--out: cannot create {}", out.display()))?;
+    contract::quiet_logs();
+    contract::clean_stale_resources();
+    let robot = Robot::default();
+    let mut scenario = Scenario::shipped("default")?;
+    scenario.schedule.clear();
+    let preset = Preset::load(&scenario.controller.preset, scenario.rate_hz)?;
+    let law = || Law::from_preset(scenario.controller.law, &preset);
+    let base = format!("tl-conf-{}", std::process::id());
+    let mut checks = Checks(Vec::new());
+    let period = scenario.period_ns();
+
+    // 1. The main run: session, period, k, apply, reject, hold, trip, RELEASE.
+    let h = Harness::new(&format!("{base}-main"))?;
+    let mut plant = Candidate::start(plant_cmd, &h.prefix, &out.join("candidate-main.stderr"))?;
+    match h.wait_up(&mut plant) {
+        Err(why) => {
+            checks.add("comes_up", false, why);
+            return finish(plant_cmd, checks, out);
+        }
+        Ok(took) => {
+            checks.add("comes_up", true, format!("subscribed to commands after {:.0} ms", took.as_secs_f64() * 1e3))
+        }
+    }
+    let s = session(&robot, &scenario, 3000)?;
+    match h.offer(s) {
+        Ok(r) if r.accepted == 1 => {
+            checks.add("session_accepted", true, format!("accepted; the robot is at {:?}", r.q))
+        }
+        Ok(r) => checks.add("session_accepted", false, format!("refused: {}", r.reason_text())),
+        Err(e) => checks.add("session_accepted", false, e),
+    }
+    h.command(command_kind::START);
+    let mut controller = Controller::new(robot.clone(), scenario.clone(), law());
+    let limit = robot.torque_limit();
+    let over = [limit[0] * 1.5, 0.0];
+    // 300..=302: invalid torques; 400: one withheld; from 600: withheld until the trip.
+    let script = move |k: u64| match k {
+        300 => Answer::Torque([f64::NAN, 0.0]),
+        301 => Answer::Torque([f64::INFINITY, 0.0]),
+        302 => Answer::Torque(over),
+        400 => Answer::Withhold,
+        k if k >= 600 => Answer::Withhold,
+        _ => Answer::Law,
+    };
+    let ex = drive(&h, &mut controller, &script, Duration::from_secs(20));
+    main_run_checks(&mut checks, &ex, period);
+    // RELEASE: the ports stay open until it comes, then the plant exits.
+    std::thread::sleep(Duration::from_millis(300));
+    let open_until_release = plant.exited().is_none();
+    h.command(command_kind::RELEASE);
+    let exit = plant.wait_exit(Duration::from_secs(5));
+    checks.add(
+        "release_honoured",
+        open_until_release && exit.is_some(),
+        match (&exit, open_until_release) {
+            (Some(code), true) => format!("kept its ports 300 ms after FINAL, exited on RELEASE ({code})"),
+            (_, false) => "exited before RELEASE: the last samples may be lost".into(),
+            (None, true) => "still running 5 s after RELEASE".into(),
+        },
+    );
+    drop(plant);
+    drop(h);
+
+    // 2. A session it must refuse: another contract version.
+    let h = Harness::new(&format!("{base}-refuse"))?;
+    let mut plant = Candidate::start(plant_cmd, &h.prefix, &out.join("candidate-refuse.stderr"))?;
+    if let Err(why) = h.wait_up(&mut plant) {
+        checks.add("session_mismatch_refused", false, why);
+    } else {
+        let mut bad = session(&robot, &scenario, 3000)?;
+        bad.contract_version += 1;
+        let r = h.offer(bad);
+        let (passed, detail) = match &r {
+            Ok(r) if r.accepted == 0 && !r.reason_text().is_empty() => (true, format!("refused: {}", r.reason_text())),
+            Ok(r) if r.accepted == 0 => (false, "refused without a reason".into()),
+            Ok(_) => (false, "accepted a session of another contract version".into()),
+            Err(e) => (false, e.clone()),
+        };
+        checks.add("session_mismatch_refused", passed, detail);
+        h.command(command_kind::RELEASE);
+        let _ = plant.wait_exit(Duration::from_secs(5));
+    }
+    drop(plant);
+    drop(h);
+
+    // 3. STOP mid-run: a safe stop and a FINAL sample.
+    let h = Harness::new(&format!("{base}-stop"))?;
+    let mut plant = Candidate::start(plant_cmd, &h.prefix, &out.join("candidate-stop.stderr"))?;
+    if let Err(why) = h.wait_up(&mut plant) {
+        checks.add("stop_gives_final", false, why);
+    } else if h.offer(session(&robot, &scenario, 3000)?).is_ok_and(|r| r.accepted == 1) {
+        h.command(command_kind::START);
+        let mut controller = Controller::new(robot.clone(), scenario.clone(), law());
+        let ex =
+            drive(&h, &mut controller, &|k| if k >= 200 { Answer::Stop } else { Answer::Law }, Duration::from_secs(10));
+        let last = ex.states.last().copied();
+        let (passed, detail) = match last {
+            Some(f) if f.flags & state_flags::FINAL != 0 && f.flags & state_flags::TRIPPED == 0 && f.k <= 205 => {
+                (true, format!("FINAL at cycle {} after STOP at 200, not tripped", f.k))
+            }
+            Some(f) => (false, format!("last state k {} flags {:#x} (timed out: {})", f.k, f.flags, ex.timed_out)),
+            None => (false, "no state".into()),
+        };
+        checks.add("stop_gives_final", passed, detail);
+        h.command(command_kind::RELEASE);
+        let _ = plant.wait_exit(Duration::from_secs(5));
+    } else {
+        checks.add("stop_gives_final", false, "the session was not accepted");
+    }
+    drop(plant);
+    drop(h);
+
+    // 4. kill -9 mid-run, then a restart under the same prefix starts clean.
+    let prefix = format!("{base}-restart");
+    let (passed, detail) = restart_after_kill9(plant_cmd, &prefix, out, &robot, &scenario, &law)?;
+    checks.add("restart_after_kill9", passed, detail);
+    finish(plant_cmd, checks, out)
+}
+
+fn restart_after_kill9(
+    plant_cmd: &str,
+    prefix: &str,
+    out: &Path,
+    robot: &Robot,
+    scenario: &Scenario,
+    law: &dyn Fn() -> Law,
+) -> anyhow::Result<(bool, String)> {
+    {
+        let h = Harness::new(prefix)?;
+        let mut plant = Candidate::start(plant_cmd, prefix, &out.join("candidate-kill9.stderr"))?;
+        if let Err(why) = h.wait_up(&mut plant) {
+            return Ok((false, why));
+        }
+        if !h.offer(session(robot, scenario, 3000)?).is_ok_and(|r| r.accepted == 1) {
+            return Ok((false, "the first session was not accepted".into()));
+        }
+        h.command(command_kind::START);
+        let mut controller = Controller::new(robot.clone(), scenario.clone(), law());
+        drive(&h, &mut controller, &|_| Answer::Law, Duration::from_millis(300));
+        plant.kill9();
+    }
+    let cleaned = contract::clean_stale_resources();
+    let h = Harness::new(prefix)?;
+    let mut plant = Candidate::start(plant_cmd, prefix, &out.join("candidate-restart.stderr"))?;
+    if let Err(why) = h.wait_up(&mut plant) {
+        return Ok((false, format!("after kill -9: {why}")));
+    }
+    if !h.offer(session(robot, scenario, 200)?).is_ok_and(|r| r.accepted == 1) {
+        return Ok((false, "after kill -9 the session was not accepted".into()));
+    }
+    h.command(command_kind::START);
+    let mut controller = Controller::new(robot.clone(), scenario.clone(), law());
+    let ex = drive(&h, &mut controller, &|_| Answer::Law, Duration::from_secs(10));
+    h.command(command_kind::RELEASE);
+    let _ = plant.wait_exit(Duration::from_secs(5));
+    let ks: Vec<u64> = ex.states.iter().map(|s| s.k).collect();
+    let clean =
+        ks.first() == Some(&0) && ex.states.last().is_some_and(|s| s.k == 200 && s.flags & state_flags::FINAL != 0);
+    Ok((
+        clean,
+        format!(
+            "{cleaned} stale node(s) cleaned; the second run published k {}..={} {}",
+            ks.first().copied().unwrap_or(0),
+            ks.last().copied().unwrap_or(0),
+            if clean { "and ended FINAL at 200" } else { "and did not end cleanly" }
+        ),
+    ))
+}
+
+fn main_run_checks(checks: &mut Checks, ex: &Exchange, period_ns: u64) {
+    let s = &ex.states;
+    if s.is_empty() {
+        for name in [
+            "period_held",
+            "k_contiguous",
+            "applied_next_cycle",
+            "rejects_invalid",
+            "holds_when_withheld",
+            "trips_after_n",
+            "communication",
+        ] {
+            checks.add(name, false, "no state sample came");
+        }
+        return;
+    }
+    // The period: the plant's ideal starts step by T; its publications follow them.
+    let clocked: Vec<&StateSample> = s.iter().filter(|x| x.ideal_ns > 0 && x.skipped_before == 0).collect();
+    let mut steps: Vec<f64> =
+        clocked.windows(2).filter(|w| w[1].k == w[0].k + 1).map(|w| (w[1].ideal_ns - w[0].ideal_ns) as f64).collect();
+    steps.sort_by(f64::total_cmp);
+    let median = steps.get(steps.len() / 2).copied().unwrap_or(0.0);
+    let mut lateness: Vec<u64> = clocked.iter().map(|x| x.published_ns.saturating_sub(x.ideal_ns)).collect();
+    lateness.sort_unstable();
+    let p99 = lateness.get(lateness.len() * 99 / 100).copied().unwrap_or(0);
+    checks.add(
+        "period_held",
+        (median - period_ns as f64).abs() <= 0.001 * period_ns as f64 && p99 < period_ns,
+        format!(
+            "ideal step median {median:.0} ns (session {period_ns} ns); publication p99 {:.1} µs after the ideal start",
+            p99 as f64 / 1e3
+        ),
+    );
+    // k from 0 without gaps, but for announced skips.
+    let gaps: Vec<String> = s
+        .windows(2)
+        .filter(|w| w[1].k != w[0].k + 1 + u64::from(w[1].skipped_before))
+        .map(|w| format!("{} -> {}", w[0].k, w[1].k))
+        .take(5)
+        .collect();
+    checks.add(
+        "k_contiguous",
+        s[0].k == 0 && gaps.is_empty(),
+        if gaps.is_empty() {
+            format!("k 0..={} with announced skips only", s.last().map_or(0, |x| x.k))
+        } else {
+            format!("unannounced gaps: {}", gaps.join(", "))
+        },
+    );
+    let by_k: std::collections::BTreeMap<u64, &StateSample> = s.iter().map(|x| (x.k, x)).collect();
+    // The torque for k is what state k+1 reports as applied, whenever it was not missed.
+    let mut wrong = Vec::new();
+    let mut compared = 0;
+    for (&k, tau) in &ex.sent {
+        if let Some(next) = by_k.get(&(k + 1)) {
+            if next.flags & state_flags::MISSED == 0 && next.skipped_before == 0 && k < 299 {
+                compared += 1;
+                if next.tau_applied != *tau {
+                    wrong.push(k);
+                }
+            }
+        }
+    }
+    checks.add(
+        "applied_next_cycle",
+        compared > 100 && wrong.is_empty(),
+        format!(
+            "{compared} cycles compared bit for bit, {} differ{}",
+            wrong.len(),
+            if wrong.is_empty() { String::new() } else { format!(" (first at k {})", wrong[0]) }
+        ),
+    );
+    // NaN, inf and over the limit at 300..=302: rejected, flagged, the torque held into cycle
+    // 300 still held.
+    let held = by_k.get(&300).map(|x| x.tau_applied);
+    let rejected: Vec<bool> = (301..=303)
+        .map(|k| {
+            by_k.get(&k).is_some_and(|x| {
+                x.flags & state_flags::REJECTED != 0
+                    && x.flags & state_flags::MISSED != 0
+                    && Some(x.tau_applied) == held
+            })
+        })
+        .collect();
+    checks.add(
+        "rejects_invalid",
+        rejected.iter().all(|&r| r),
+        format!("NaN, inf, over-limit at k 300..=302: rejected and held {rejected:?}"),
+    );
+    // One withheld torque at 400: state 401 holds what state 400 had.
+    let hold = match (by_k.get(&400), by_k.get(&401)) {
+        (Some(a), Some(b)) => b.flags & state_flags::MISSED != 0 && b.tau_applied == a.tau_applied,
+        _ => false,
+    };
+    checks.add(
+        "holds_when_withheld",
+        hold,
+        if hold {
+            "state 401: MISSED, the torque of cycle 400 held".to_owned()
+        } else {
+            format!("state 401: {:?}", by_k.get(&401).map(|x| (x.flags, x.tau_applied)))
+        },
+    );
+    // Withheld from 600: the trip comes after exactly TRIP_AFTER misses in a row, at zero torque.
+    let trip = s.iter().find(|x| x.flags & state_flags::TRIPPED != 0);
+    let (passed, detail) = match trip {
+        Some(t) => {
+            let exact = t.misses_in_row == TRIP_AFTER
+                && by_k.get(&(t.k - 1)).is_some_and(|p| p.misses_in_row == TRIP_AFTER - 1)
+                && t.flags & state_flags::FINAL != 0
+                && t.tau_applied == [0.0, 0.0];
+            (
+                exact,
+                format!(
+                    "TRIPPED|FINAL at k {} after {} misses in a row, torque {:?}",
+                    t.k, t.misses_in_row, t.tau_applied
+                ),
+            )
+        }
+        None => (
+            false,
+            format!(
+                "no trip after {} withheld torques (last k {})",
+                s.last().map_or(0, |x| x.k).saturating_sub(600),
+                s.last().map_or(0, |x| x.k)
+            ),
+        ),
+    };
+    checks.add("trips_after_n", passed, detail);
+    // libfranka's figure: the share of the last 100 torques that were applied (here k 100..200).
+    let applied = (101..=200).filter(|k| by_k.get(k).is_some_and(|x| x.flags & state_flags::MISSED == 0)).count();
+    let share = applied as f64 / 100.0;
+    checks.add(
+        "communication",
+        true,
+        if share < 0.95 {
+            format!("warning: {share:.2} of 100 torques applied (below 0.95)")
+        } else {
+            format!("{share:.2} of 100 torques applied")
+        },
+    );
+}
+
+fn finish(plant_cmd: &str, checks: Checks, out: &Path) -> anyhow::Result<Conformance> {
+    let passed = checks.0.iter().all(|c| c.passed);
+    let report = Conformance { plant_cmd: plant_cmd.to_owned(), checks: checks.0, passed };
+    let path = out.join("conformance.json");
+    fs::write(&path, serde_json::to_string_pretty(&report)? + "\n")
+        .with_context(|| format!("writing {}", path.display()))?;
+    Ok(report)
+}
+
+/// The pass/fail table.
+pub fn table(c: &Conformance) -> String {
+    let mut s = format!(
+        "conformance of `{}`: {}\n\n| check | result | detail |\n|---|---|---|\n",
+        c.plant_cmd,
+        if c.passed { "PASS" } else { "FAIL" }
+    );
+    for check in &c.checks {
+        s += &format!("| {} | {} | {} |\n", check.name, if check.passed { "pass" } else { "FAIL" }, check.detail);
+    }
+    s
+}
