@@ -76,6 +76,15 @@ impl Session {
         if self.period_ns == 0 || self.cycles == 0 {
             return Err(format!("period {} ns and {} cycles: both must be positive", self.period_ns, self.cycles));
         }
+        if self.period_ns > 1_000_000_000 || self.period_ns.checked_mul(self.cycles.saturating_add(1)).is_none() {
+            return Err(format!("period {} ns x {} cycles is out of range", self.period_ns, self.cycles));
+        }
+        if !(self.q0_tolerance.is_finite() && self.q0_tolerance >= 0.0) {
+            return Err(format!("q0_tolerance must be finite and not negative, got {}", self.q0_tolerance));
+        }
+        if let Some(s) = self.switches().iter().find(|s| s.from_k > self.cycles) {
+            return Err(format!("a case switch at cycle {} lies beyond the run's {} cycles", s.from_k, self.cycles));
+        }
         if self.trip_after_misses == 0 {
             return Err("trip_after_misses must be at least 1".into());
         }

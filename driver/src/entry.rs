@@ -127,9 +127,7 @@ pub fn run_counting<D: Driver>(
     let report = realtime::set_up(role, args.core, args.fifo_priority, args.die_with_parent);
     report_line(&report);
     runtime::handle_termination_signals();
-    let mut config = args.config();
-    config.steady_from = 100;
-    match runtime::run(driver, &config, allocations) {
+    match runtime::run(driver, &args.config(), allocations) {
         Ok(outcome) => exit_for(&outcome),
         Err(e) => {
             eprintln!("{role}: {e}");

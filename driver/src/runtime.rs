@@ -137,8 +137,9 @@ impl<'a, D: Driver> SafeStop<'a, D> {
 
     pub fn stop(&mut self) {
         if self.stops == 0 {
-            self.driver.safe_stop();
+            // Counted first: a safe_stop that panics is not called again while unwinding.
             self.stops = 1;
+            self.driver.safe_stop();
         }
     }
 
@@ -159,7 +160,18 @@ pub fn run<D: Driver>(
     config: &RunConfig,
     allocations: Option<fn() -> u64>,
 ) -> Result<RunOutcome, RunError> {
+    let mut guard = SafeStop::new(driver);
+    let result = run_guarded(&mut guard, config, allocations);
+    // A stop request belongs to this run only.
     STOP_REQUESTED.store(false, Ordering::SeqCst);
+    result
+}
+
+fn run_guarded<D: Driver>(
+    guard: &mut SafeStop<'_, D>,
+    config: &RunConfig,
+    allocations: Option<fn() -> u64>,
+) -> Result<RunOutcome, RunError> {
     let node = contract::node("plant")?;
     let prefix = config.prefix.as_str();
     let state_pub =
@@ -182,8 +194,8 @@ pub fn run<D: Driver>(
     let torque_ready =
         ipc!(contract::event(&node, prefix, contract::topic::TORQUE_READY)?.listener_builder().create())?;
 
-    let mut guard = SafeStop::new(driver);
     let mut outcome = RunOutcome::default();
+    let mut released = false;
 
     // The session: what the run is. Refused sessions get their reason back.
     let by = Instant::now() + config.start_timeout;
@@ -237,6 +249,7 @@ pub fn run<D: Driver>(
                     return Ok(finish(guard, outcome));
                 }
                 command_kind::SET_CASE => queue_case(&mut pending_cases, cmd.from_k, cmd.case),
+                command_kind::RELEASE => released = true,
                 _ => {}
             }
         }
@@ -270,6 +283,7 @@ pub fn run<D: Driver>(
     let mut ideal_ns = 0u64;
     let mut skipped_before = 0u32;
     let mut taken: Option<Taken> = None;
+    let mut next_supervisor_check = 0u64;
     loop {
         // Commands: stop, or a case switch from a given cycle; a signal; a supervisor gone.
         let mut stop = false;
@@ -280,6 +294,7 @@ pub fn run<D: Driver>(
                     outcome.stopped_by_command = true;
                 }
                 command_kind::SET_CASE => queue_case(&mut pending_cases, cmd.from_k, cmd.case),
+                command_kind::RELEASE => released = true,
                 _ => {}
             }
         }
@@ -287,15 +302,17 @@ pub fn run<D: Driver>(
             stop = true;
             outcome.stopped_by_signal = true;
         }
-        if k.is_multiple_of(SUPERVISOR_CHECK_CYCLES) && command_service.dynamic_config().number_of_publishers() == 0 {
-            stop = true;
-            outcome.supervisor_gone = true;
-        }
-        for slot in pending_cases.iter_mut() {
-            if slot.0 <= k {
-                guard.driver().set_case(slot.1);
-                *slot = (u64::MAX, 0);
+        if k >= next_supervisor_check {
+            next_supervisor_check = k + SUPERVISOR_CHECK_CYCLES;
+            if command_service.dynamic_config().number_of_publishers() == 0 {
+                stop = true;
+                outcome.supervisor_gone = true;
             }
+        }
+        // Due case switches in the order of their cycles, so that the latest one holds.
+        while let Some(slot) = pending_cases.iter_mut().filter(|s| s.0 <= k).min_by_key(|s| s.0) {
+            guard.driver().set_case(slot.1);
+            *slot = (u64::MAX, 0);
         }
         let read = guard.driver().read();
         let (q, dq) = match read {
@@ -347,7 +364,7 @@ pub fn run<D: Driver>(
         }
         outcome.last_k = k;
         if last {
-            if !outcome.supervisor_gone {
+            if !outcome.supervisor_gone && !released {
                 contract::await_release(&command_sub, RELEASE_TIMEOUT);
             }
             break;
@@ -386,6 +403,8 @@ pub fn run<D: Driver>(
                 outcome.misses += 1;
                 flags |= state_flags::REJECTED | state_flags::MISSED;
             }
+            // A stop requested while waiting is a stop, not a miss.
+            None if STOP_REQUESTED.load(Ordering::Relaxed) => {}
             None => {
                 // In lockstep a missing torque means the controller is gone: trip at once.
                 misses_in_row = if matches!(config.mode, Mode::Lockstep(_)) {
@@ -433,7 +452,7 @@ pub fn run<D: Driver>(
     Ok(finish(guard, outcome))
 }
 
-fn finish<D: Driver>(mut guard: SafeStop<'_, D>, mut outcome: RunOutcome) -> RunOutcome {
+fn finish<D: Driver>(guard: &mut SafeStop<'_, D>, mut outcome: RunOutcome) -> RunOutcome {
     guard.stop();
     outcome.safe_stops = guard.stops;
     outcome
@@ -497,8 +516,9 @@ fn await_cycle(
     }
     let wake = wait_until(pacing, deadline_ns, period_ns);
     if taken.is_none() {
-        // It may have come in the last moments before the deadline.
-        taken = take_answer(sub, k)?;
+        // It may have come in the last moments before the deadline. One sent after the
+        // deadline (the plant itself woke late) is late, whatever the plant's wake-up.
+        taken = take_answer(sub, k)?.filter(|t| t.sample.sent_ns <= deadline_ns);
     }
     Ok((wake, taken))
 }

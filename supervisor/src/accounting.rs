@@ -188,6 +188,8 @@ pub struct CauseCount {
 #[derive(Debug, Clone)]
 pub struct Accounting {
     pub period_ns: u64,
+    /// The plant's t0 (ideal start of cycle 0's deadline period), where the run was clocked.
+    pub t0_ns: Option<u64>,
     /// One outcome per cycle k = 0 .. cycles-1 (every cycle whose deadline came).
     pub outcomes: Vec<Outcome>,
     pub episodes: Vec<Episode>,
@@ -243,8 +245,14 @@ impl Accounting {
         let states = timeline.states;
         let last_k = states.iter().rposition(Option::is_some).unwrap_or(0);
         // t0 from any state that woke on the clock.
-        let t0 = states.iter().flatten().find(|s| s.ideal_ns > 0).map(|s| s.ideal_ns - s.woke_for() * period);
-        let ideal = |j: u64| t0.map_or(0, |t0| t0 + j * period);
+        // t0 from the first state that woke on the clock; arithmetic that a foreign plant's
+        // garbage could overflow saturates instead.
+        let t0 = states
+            .iter()
+            .flatten()
+            .find(|s| s.ideal_ns > 0)
+            .and_then(|s| s.ideal_ns.checked_sub(s.woke_for().saturating_mul(period)));
+        let ideal = |j: u64| t0.map_or(0, |t0| t0.saturating_add(j.saturating_mul(period)));
 
         // For each cycle: whether it was skipped, and the state that reports on its torque
         // (the state published after the wake-up for cycle j+1).
@@ -256,13 +264,14 @@ impl Accounting {
             for flag in skipped.iter_mut().take(n).skip(woke_for) {
                 *flag = true;
             }
-            if woke_for >= 1 && woke_for <= last_k {
+            if woke_for >= 1 {
                 report_of[woke_for - 1] = Some(n);
             }
         }
 
         let mut acc = Accounting {
             period_ns: period,
+            t0_ns: t0,
             outcomes: Vec::with_capacity(last_k),
             episodes: Vec::new(),
             on_time: 0,
@@ -341,7 +350,8 @@ impl Accounting {
         self.late + self.unanswered + self.rejected
     }
 
-    /// Misses and skips in episodes that nothing in the host's record explains.
+    /// Misses and skips that the host does not explain: episodes with no evidence at all, and
+    /// those where another task of this machine held the core (`Preempted`).
     pub fn unexplained(&self) -> u64 {
         self.episodes.iter().filter(|e| !e.explanation.by_host()).map(|e| e.cycles).sum()
     }
@@ -385,7 +395,9 @@ fn outcome_of(
     deadline_ns: u64,
     clocked: bool,
 ) -> Outcome {
-    if report.flags & state_flags::MISSED == 0 {
+    // Applied, and (where the run is clocked) sent by the deadline: a plant that takes a
+    // torque sent after it, because it woke late itself, has not met the deadline.
+    if report.flags & state_flags::MISSED == 0 && !(clocked && report.torque_sent_ns > deadline_ns) {
         return Outcome::OnTime;
     }
     if report.flags & state_flags::REJECTED != 0 {
@@ -492,7 +504,10 @@ fn explain(e: &mut Episode, timeline: &Timeline) {
     e.steal_ns = roles.iter().map(|&r| steal(r)).max().unwrap_or(0);
     e.runq_wait_ns = roles.iter().map(|&r| runq(r)).max().unwrap_or(0);
     e.spin_gap_ns = roles.iter().map(|&r| gap(r)).max().unwrap_or(0);
-    e.explanation = if e.steal_ns > 0 {
+    // Steal explains an episode when it covers at least half of it (/proc/stat counts it in
+    // 10 ms ticks, so one tick covers any episode up to 20 ms).
+    let steal_needed = (e.length_ns(timeline.period_ns) / 2).max(1);
+    e.explanation = if e.steal_ns > 0 && e.steal_ns >= steal_needed {
         Explanation::HostSteal
     } else if roles.iter().any(|&r| gap(r) >= MIN_EVIDENCE_NS && runq(r) < gap(r) / 2) {
         Explanation::HostGap
@@ -683,6 +698,9 @@ mod tests {
             s.ideal_ns = T0 + from * T;
             s.start_ns = T0 + (from + n) * T + 1_000;
             s.skipped_before = n as u32;
+            // At that late wake-up it took the answer to cycle from - 1, sent in time.
+            s.torque_sent_ns = T0 + (from - 1) * T + 27_000;
+            s.torque_taken_ns = s.start_ns + 1_000;
         }
 
         fn account(&self) -> Accounting {
@@ -824,8 +842,8 @@ mod tests {
             t.missed(k as u64);
         }
         t.missed(1500); // transport
-                        // The host stole 4 ms of the plant's core during the stall, and nothing else.
-        t.steal_on(Role::Plant, T0 + 102 * T, 4_000_000);
+                        // The host stole a 10 ms tick of the plant's core during the stall, and nothing else.
+        t.steal_on(Role::Plant, T0 + 102 * T, 10_000_000);
         let acc = t.account();
         assert_eq!(acc.cycles(), 2000);
         assert_eq!((acc.skipped, acc.unanswered, acc.late, acc.on_time), (5, 3, 1, 1991));
@@ -868,5 +886,48 @@ mod tests {
         let acc = t.account();
         assert_eq!(acc.lost, 2, "cycle 50 has no state and cycle 49 no report");
         assert!(reasons(&acc).iter().any(|l| l.contains("2 cycles lost")));
+    }
+
+    #[test]
+    fn a_torque_sent_after_the_deadline_is_late_even_if_the_plant_applied_it() {
+        let mut t = Synth::new(1000);
+        // The plant woke 600 µs late for cycle 501 and took a torque sent 400 µs after the deadline.
+        let tel = t.telemetry[500].as_mut().unwrap();
+        tel.received_ns = T0 + 501 * T + 390_000;
+        tel.sent_ns = T0 + 501 * T + 400_000;
+        t.states[501].as_mut().unwrap().torque_sent_ns = T0 + 501 * T + 400_000;
+        let acc = t.account();
+        assert!(
+            matches!(acc.outcomes[500], Outcome::Late { cause: Cause::ControllerWake, lateness_ns: 400_000 }),
+            "{:?}",
+            acc.outcomes[500]
+        );
+    }
+
+    #[test]
+    fn lockstep_has_no_deadlines_and_no_jitter() {
+        let mut t = Synth::new(100);
+        for s in t.states.iter_mut().flatten() {
+            s.ideal_ns = 0;
+            s.start_ns = 0;
+        }
+        let acc = t.account();
+        assert_eq!((acc.on_time, acc.jitter.len()), (100, 0));
+        assert!(acc.t0_ns.is_none());
+    }
+
+    #[test]
+    fn garbage_from_a_foreign_plant_does_not_panic() {
+        let mut t = Synth::new(50);
+        for (i, s) in t.states.iter_mut().flatten().enumerate() {
+            s.ideal_ns = if i % 2 == 0 { u64::MAX } else { 1 };
+            s.start_ns = 0;
+            s.skipped_before = u32::MAX;
+            s.published_ns = u64::MAX - i as u64;
+            s.torque_taken_ns = 0;
+        }
+        let acc = t.account();
+        assert_eq!(acc.cycles(), 50, "every cycle still has an outcome");
+        let _ = verdict(&acc, &RunFacts::default(), &DeadlineBudget::default());
     }
 }

@@ -134,25 +134,35 @@ fn steal_since_boot() -> Vec<f64> {
 fn sample_gaps(core: usize, seconds: f64) -> anyhow::Result<(CoreNoise, Vec<u64>)> {
     let handle = std::thread::spawn(move || -> Result<(CoreNoise, Vec<u64>), String> {
         tightloop::realtime::pin_current_thread(core)?;
+        // The figures count every gap; only the list kept for the per-rate cost is capped
+        // (keeping the longest gaps, which cost the most).
         let mut gaps = Vec::with_capacity(100_000);
+        let (mut lost, mut count, mut over_1ms, mut longest) = (0u64, 0u64, 0u64, 0u64);
         let start = monotonic_ns();
         let end = start + (seconds * 1e9) as u64;
         let mut last = start;
         while last < end {
             let now = monotonic_ns();
             let gap = now - last;
-            if gap > GAP_THRESHOLD_NS && gaps.len() < gaps.capacity() {
-                gaps.push(gap);
+            if gap > GAP_THRESHOLD_NS {
+                lost += gap;
+                count += 1;
+                over_1ms += u64::from(gap > 1_000_000);
+                longest = longest.max(gap);
+                if gaps.len() < gaps.capacity() {
+                    gaps.push(gap);
+                } else if let Some(min) = gaps.iter_mut().min() {
+                    *min = (*min).max(gap);
+                }
             }
             last = now;
         }
-        let lost: u64 = gaps.iter().sum();
         let noise = CoreNoise {
             core,
             stolen_fraction: lost as f64 / (last - start) as f64,
-            max_gap_ns: gaps.iter().copied().max().unwrap_or(0),
-            gaps_over_1ms: gaps.iter().filter(|&&g| g > 1_000_000).count() as u64,
-            gaps: gaps.len() as u64,
+            max_gap_ns: longest,
+            gaps_over_1ms: over_1ms,
+            gaps: count,
         };
         Ok((noise, gaps))
     });
@@ -424,6 +434,9 @@ pub fn table(d: &Doctor) -> String {
 
 /// Runs the check with a time budget the caller can see.
 pub fn run(seconds: f64, out: Option<&Path>, json: bool) -> anyhow::Result<Doctor> {
+    if !(seconds.is_finite() && (0.1..=600.0).contains(&seconds)) {
+        bail!("--seconds: must be between 0.1 and 600, got {seconds}");
+    }
     if let Some(dir) = out {
         fs::create_dir_all(dir).with_context(|| format!("--out: cannot create {}", dir.display()))?;
         let probe = dir.join(".doctor-write-test");
@@ -440,8 +453,11 @@ pub fn run(seconds: f64, out: Option<&Path>, json: bool) -> anyhow::Result<Docto
     if let Some(dir) = out {
         save(&d, &dir.join("doctor.json"))?;
     }
-    // Kept for `run`'s warnings; a cache that cannot be written is not an error.
-    let _ = save(&d, &saved_path());
+    // Kept for `run`'s warnings (a check of a second or more); a cache that cannot be written
+    // is not an error.
+    if seconds >= 1.0 {
+        let _ = save(&d, &saved_path());
+    }
     if !quiet {
         eprintln!("doctor: done in {:.1} s", started.elapsed().as_secs_f64());
     }

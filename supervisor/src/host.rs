@@ -78,12 +78,16 @@ impl Sampler {
         let thread = std::thread::spawn(move || {
             let mut samples = Vec::with_capacity(expected);
             let tick = clock_tick_ns();
-            while !flag.load(Ordering::Relaxed) {
-                samples.push(read(&watched, tick));
+            let mut last = HostSample::default();
+            loop {
+                let stop = flag.load(Ordering::Relaxed);
+                last = read(&watched, tick, &last);
+                samples.push(last);
+                if stop {
+                    return samples;
+                }
                 std::thread::sleep(SAMPLE_INTERVAL);
             }
-            samples.push(read(&watched, tick));
-            samples
         });
         Self { stop, thread }
     }
@@ -94,13 +98,19 @@ impl Sampler {
     }
 }
 
-fn read(watched: &Watched, tick_ns: u64) -> HostSample {
+/// One reading; a value that cannot be read keeps the previous reading's, so that a failed
+/// read never looks like a counter that jumped.
+fn read(watched: &Watched, tick_ns: u64, previous: &HostSample) -> HostSample {
     let steal = fs::read_to_string("/proc/stat").map(|t| parse_steal(&t, tick_ns)).unwrap_or_default();
-    let mut sample = HostSample { t_ns: monotonic_ns(), ..HostSample::default() };
+    let mut sample = HostSample { t_ns: monotonic_ns(), ..*previous };
     for role in [Role::Controller, Role::Plant] {
         let i = role as usize;
-        sample.steal_ns[i] = steal.get(watched.cores[i]).copied().unwrap_or(0);
-        sample.runq_wait_ns[i] = watched.pids[i].and_then(runq_wait_ns).unwrap_or(0);
+        if let Some(&s) = steal.get(watched.cores[i]) {
+            sample.steal_ns[i] = s;
+        }
+        if let Some(w) = watched.pids[i].and_then(runq_wait_ns) {
+            sample.runq_wait_ns[i] = w;
+        }
     }
     sample
 }

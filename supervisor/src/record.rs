@@ -42,14 +42,15 @@ impl Recorder {
                 Some(slot) => {
                     self.duplicates += u64::from(slot.is_some());
                     *slot = Some(*s);
+                    if self.newest.is_none_or(|n| s.k > n.k) {
+                        self.newest = Some(*s);
+                    }
+                    if s.flags & state_flags::FINAL != 0 {
+                        self.final_state = Some(*s);
+                    }
                 }
+                // A k beyond the run is a contract violation, counted, never indexed.
                 None => self.out_of_range += 1,
-            }
-            if self.newest.is_none_or(|n| s.k > n.k) {
-                self.newest = Some(*s);
-            }
-            if s.flags & state_flags::FINAL != 0 {
-                self.final_state = Some(*s);
             }
         }
         while let Some(t) = telemetry.receive()? {

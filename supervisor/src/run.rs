@@ -222,18 +222,25 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
     let limit = Duration::from_secs_f64(scenario.duration_s * if options.lockstep { 50.0 } else { 2.0 } + 30.0);
     let mut plant_exit = None;
     let mut ended_by = None;
-    // A plant that stops publishing is gone: 100 ms of silence on the clock, 3 s in lockstep
-    // (where it waits for each torque), the plant's start timeout before its first state.
+    // A plant that stops publishing is gone: 100 ms of silence on the clock (a plant stalled
+    // that long is as good as gone for a 1 kHz loop), 3 s in lockstep (where it waits for each
+    // torque), and `plant_wait` before its first state.
     let silence = if options.lockstep { Duration::from_secs(3) } else { Duration::from_millis(100) };
     let mut last_progress = (None, Instant::now());
+    let mut interrupted_at = None;
     while recorder.final_state.is_none() && started.elapsed() < limit {
         if node.wait(Duration::from_millis(5)).is_err() {
             // Ctrl-C or SIGTERM: stop the plant by command, keep recording until its FINAL.
             if !interrupted {
                 interrupted = true;
+                interrupted_at = Some(Instant::now());
                 command_pub.send_copy(Command { kind: command_kind::STOP, case: 0, from_k: 0 })?;
             }
             std::thread::sleep(Duration::from_millis(5));
+        }
+        if interrupted_at.is_some_and(|at| at.elapsed() > Duration::from_secs(2)) {
+            ended_by = Some("no FINAL state within 2 s of the STOP that the interruption sent".into());
+            break;
         }
         recorder.drain(&state_sub, &telemetry_sub)?;
         if let (Some(bar), Some(last)) = (&progress, recorder.newest) {
@@ -363,12 +370,11 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
         report::write_hgrm(&out.join(format!("{name}.hgrm")), h)?;
     }
     report::jitter_png(&out.join("jitter.png"), &acc.jitter, scenario.rate_hz, period_ns)?;
-    let t0 = states.iter().flatten().find(|s| s.ideal_ns > 0).map(|s| s.ideal_ns - s.woke_for() * period_ns);
     report::timeline_png(
         &out.join("timeline.png"),
         &acc,
         &host_samples,
-        t0,
+        acc.t0_ns,
         &scenario.switch_cycles().collect::<Vec<_>>(),
     )?;
     report::tracking_png(out, &records)?;
@@ -423,7 +429,8 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
 pub(crate) fn session_of(scenario: &Scenario, robot: &Robot, scenario_hash: u64) -> anyhow::Result<Session> {
     let (q0, dq0) = scenario.initial_state(robot)?;
     let mut schedule = [ScheduledCase::default(); MAX_SCHEDULE];
-    let switches: Vec<_> = scenario.switch_cycles().collect();
+    // Switches after the end of the run (a scenario shortened with --duration) never apply.
+    let switches: Vec<_> = scenario.switch_cycles().filter(|&(k, _)| k <= scenario.cycles()).collect();
     if switches.len() > MAX_SCHEDULE {
         bail!("schedule: {} case switches, the session carries at most {MAX_SCHEDULE}", switches.len());
     }
@@ -453,7 +460,7 @@ fn rate_violation(states: &[Option<StateSample>], period_ns: u64) -> Option<Stri
     let clocked = || states.iter().flatten().filter(|s| s.ideal_ns > 0);
     let (first, last) = (clocked().next()?, clocked().next_back()?);
     let cycles = last.woke_for().checked_sub(first.woke_for()).filter(|&c| c >= 10)?;
-    let measured = (last.ideal_ns - first.ideal_ns) as f64 / cycles as f64;
+    let measured = last.ideal_ns.checked_sub(first.ideal_ns)? as f64 / cycles as f64;
     ((measured - period_ns as f64).abs() > 0.01 * period_ns as f64).then(|| {
         format!(
             "contract violation: the plant runs at {:.1} Hz (period {:.0} ns), the session at {:.1} Hz",

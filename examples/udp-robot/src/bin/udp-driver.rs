@@ -41,7 +41,8 @@ struct UdpRobot {
 
 impl UdpRobot {
     fn connect(device: &str, timeout: Duration, max_lost_in_a_row: u32) -> Result<Self, DriverError> {
-        let socket = UdpSocket::bind("127.0.0.1:0").map_err(|e| DriverError::Io(e.to_string()))?;
+        let any = if device.starts_with('[') { "[::]:0" } else { "0.0.0.0:0" };
+        let socket = UdpSocket::bind(any).map_err(|e| DriverError::Io(e.to_string()))?;
         socket.connect(device).map_err(|e| DriverError::Io(format!("{device}: {e}")))?;
         socket.set_nonblocking(true).map_err(|e| DriverError::Io(e.to_string()))?;
         Ok(Self {
@@ -93,6 +94,13 @@ fn wait_readable(socket: &UdpSocket, left: Duration) {
 
 impl Driver for UdpRobot {
     fn configure(&mut self, session: &Session) -> Result<(), DriverError> {
+        if Duration::from_nanos(session.period_ns) <= self.timeout {
+            return Err(DriverError::Refused(format!(
+                "a period of {} µs leaves no room for the robot's answer timeout of {} µs",
+                session.period_ns / 1000,
+                self.timeout.as_micros()
+            )));
+        }
         let request = Request::Configure {
             period_ns: session.period_ns,
             q0: session.q0,
@@ -114,6 +122,9 @@ impl Driver for UdpRobot {
 
     fn write(&mut self, tau: [f64; 2]) -> Result<(), DriverError> {
         match self.exchange(Request::Torque(tau), self.timeout) {
+            Ok(reply) if reply.status != 0 => {
+                Err(DriverError::Fault(format!("the robot reports status {}", reply.status)))
+            }
             Ok(reply) => {
                 self.state = (reply.q, reply.dq);
                 self.lost_in_a_row = 0;
