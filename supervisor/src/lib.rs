@@ -10,6 +10,7 @@ pub mod launch;
 pub mod lockstep;
 pub mod parallel;
 pub mod record;
+pub mod replay;
 pub mod report;
 pub mod robust;
 pub mod run;

@@ -123,6 +123,12 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Feeds a recorded run's states through the controller offline and compares each torque
+    /// with the recorded one, bit for bit; prints the first cycle that differs.
+    Replay {
+        /// The run's output folder (scenario.toml, trace.csv, report.json).
+        dir: PathBuf,
+    },
     /// Prints the nominal model at one state as JSON: M, C q̇, G, the end effector, φ.
     Model {
         /// Active joint angles θ1,θ2 in rad.
@@ -371,6 +377,27 @@ fn main() -> ExitCode {
         Command::Tune(args) => run_tune(args),
         Command::Model { q, dq, robot } => model(q, dq, robot),
         Command::Doctor { seconds, json, out } => doctor(seconds, json, out),
+        Command::Replay { dir } => match supervisor::replay::replay(&dir) {
+            Ok(r) => match r.first_difference {
+                None => {
+                    println!("replayed {} cycles of {}: every torque identical, bit for bit", r.cycles, dir.display());
+                    Ok(())
+                }
+                Some((k, recorded, replayed)) => {
+                    println!(
+                        "replayed {} cycles of {}: first difference at cycle {k}: recorded tau = [{:e}, {:e}], replayed tau = [{:e}, {:e}]",
+                        r.cycles,
+                        dir.display(),
+                        recorded[0],
+                        recorded[1],
+                        replayed[0],
+                        replayed[1]
+                    );
+                    return ExitCode::from(2);
+                }
+            },
+            Err(e) => Err(e),
+        },
         Command::Conformance { plant_cmd, out } => match supervisor::conformance::run(&plant_cmd, &out) {
             Ok(c) => {
                 print!("{}", supervisor::conformance::table(&c));

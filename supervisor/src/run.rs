@@ -398,6 +398,7 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
         "wait": options.wait,
         "pacing": options.pacing,
         "fifo_priority": options.fifo_priority,
+        "robot_file": options.robot_file,
         "phase": "done",
         "session": {"accepted": true, "q_plant": reply.q, "q0": session.q0, "period_ns": session.period_ns, "cycles": session.cycles, "scenario_hash": format!("{:016x}", session.scenario_hash)},
         "prefix": options.prefix,

@@ -88,23 +88,23 @@ fn change_percent(baseline: [f64; 2], proposed: [f64; 2]) -> [f64; 2] {
     [0, 1].map(|j| 100.0 * (proposed[j] - baseline[j]) / baseline[j])
 }
 
-/// Writes one run's trace: time, q, q_a, e, ė, τ, s, m̂0, F per cycle.
+/// Writes one run's trace: time, q, q̇, q_a, e, ė, τ, s, m̂0, F per cycle (floats in their
+/// shortest exact form, so that `replay` reads back the very bits).
 pub fn write_trace(path: &Path, run: &RunRecord) -> anyhow::Result<()> {
     let file = fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
     let mut w = BufWriter::new(file);
-    writeln!(
-        w,
-        "k,t,q1,q2,qa1,qa2,e1,e2,de1,de2,tau1,tau2,s1,s2,m0hat1,m0hat2,kphat1,kphat2,kdhat1,kdhat2,F1,F2,clamped"
-    )?;
+    writeln!(w, "{}", crate::replay::TRACE_HEADER)?;
     for c in &run.cycles {
         let (e, de) = (c.e(), c.de());
         writeln!(
             w,
-            "{},{},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{}",
+            "{},{},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{}",
             c.k,
             c.t,
             c.q[0],
             c.q[1],
+            c.dq[0],
+            c.dq[1],
             c.q_a[0],
             c.q_a[1],
             e[0],

@@ -1,0 +1,94 @@
+//! `tightloop replay DIR`: the controller is deterministic, so a recorded run's states fed
+//! through it offline must give the recorded torques bit for bit (as copper-rs replays its
+//! logs). The first cycle where they differ, if any, is where to look.
+
+use std::fs;
+use std::path::Path;
+
+use anyhow::{bail, Context};
+use controller::{Controller, Law, Preset};
+use tightloop::{Scenario, Vec2};
+
+/// The trace header this version writes and reads.
+pub const TRACE_HEADER: &str =
+    "k,t,q1,q2,dq1,dq2,qa1,qa2,e1,e2,de1,de2,tau1,tau2,s1,s2,m0hat1,m0hat2,kphat1,kphat2,kdhat1,kdhat2,F1,F2,clamped";
+
+/// One recorded cycle: what the controller saw and what it answered.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Recorded {
+    pub k: u64,
+    pub q: [f64; 2],
+    pub dq: [f64; 2],
+    pub tau: [f64; 2],
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Replay {
+    pub cycles: usize,
+    /// (k, recorded τ, replayed τ) of the first cycle that differs.
+    pub first_difference: Option<(u64, [f64; 2], [f64; 2])>,
+}
+
+/// Reads a run's trace.csv; a file of another version, or one cut short, is refused whole.
+pub fn read_trace(path: &Path) -> anyhow::Result<Vec<Recorded>> {
+    let text = fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let mut lines = text.lines();
+    match lines.next() {
+        Some(TRACE_HEADER) => {}
+        Some(_) => bail!("{}: not a trace of this version (its header differs from this tightloop's)", path.display()),
+        None => bail!("{}: empty", path.display()),
+    }
+    if !text.ends_with('\n') {
+        bail!("{}: truncated (the last line has no end)", path.display());
+    }
+    let fields = TRACE_HEADER.split(',').count();
+    let col = |name: &str| TRACE_HEADER.split(',').position(|c| c == name).expect("a trace column");
+    let (ck, cq, cdq, ctau) = (col("k"), col("q1"), col("dq1"), col("tau1"));
+    let mut out = Vec::new();
+    for (n, line) in lines.enumerate() {
+        let line_no = n + 2;
+        let v: Vec<&str> = line.split(',').collect();
+        if v.len() != fields {
+            bail!("{}: line {line_no} has {} fields, expected {fields} (truncated?)", path.display(), v.len());
+        }
+        let num = |i: usize| -> anyhow::Result<f64> {
+            v[i].parse::<f64>()
+                .with_context(|| format!("{}: line {line_no}: `{}` is not a number", path.display(), v[i]))
+        };
+        out.push(Recorded {
+            k: v[ck].parse().with_context(|| format!("{}: line {line_no}: bad k `{}`", path.display(), v[ck]))?,
+            q: [num(cq)?, num(cq + 1)?],
+            dq: [num(cdq)?, num(cdq + 1)?],
+            tau: [num(ctau)?, num(ctau + 1)?],
+        });
+    }
+    Ok(out)
+}
+
+/// Feeds every recorded state through a fresh controller of the run's scenario.
+pub fn replay(dir: &Path) -> anyhow::Result<Replay> {
+    if !dir.is_dir() {
+        bail!("{}: no such run folder", dir.display());
+    }
+    let scenario: Scenario = tightloop::config::from_toml_file(&dir.join("scenario.toml"))?;
+    let report: serde_json::Value = fs::read_to_string(dir.join("report.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok())
+        .unwrap_or_default();
+    let robot_file = report["robot_file"].as_str().map(std::path::PathBuf::from);
+    let robot = crate::load_robot(robot_file.as_deref())?;
+    let preset = Preset::load(&scenario.controller.preset, scenario.rate_hz)?;
+    let recorded = read_trace(&dir.join("trace.csv"))?;
+    let mut controller = Controller::new(robot, scenario.clone(), Law::from_preset(scenario.controller.law, &preset));
+    for r in &recorded {
+        let tau = match controller.step(r.k, Vec2::from(r.q), Vec2::from(r.dq)) {
+            Ok(step) => [step.tau[0], step.tau[1]],
+            // The process answers a state it cannot compute with zero torque, flagged FAULT.
+            Err(_) => [0.0, 0.0],
+        };
+        if tau.map(f64::to_bits) != r.tau.map(f64::to_bits) {
+            return Ok(Replay { cycles: recorded.len(), first_difference: Some((r.k, r.tau, tau)) });
+        }
+    }
+    Ok(Replay { cycles: recorded.len(), first_difference: None })
+}
