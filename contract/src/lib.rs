@@ -6,6 +6,7 @@
 //! when it opens the service, instead of misreading bytes. Times are CLOCK_MONOTONIC
 //! nanoseconds. The README spells the fields out for drivers written in C or C++.
 
+pub mod log;
 pub mod realtime;
 pub mod session;
 

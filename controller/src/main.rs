@@ -50,13 +50,15 @@ struct Outcome {
 fn main() -> ExitCode {
     let args = Args::parse();
     let report = tightloop::realtime::set_up("controller", args.process.core, args.process.fifo_priority, true);
+    tightloop::contract::log::init();
     match run(&args, &report) {
         Ok(outcome) => {
+            tracing::info!(event = "exit", answered = outcome.answered, faults = outcome.faults, ended_by = %outcome.ended_by);
             report_line(&outcome);
             ExitCode::SUCCESS
         }
         Err(e) => {
-            eprintln!("tightloop-controller: {e}");
+            tracing::error!(event = "exit", error = %e, "tightloop-controller: {e}");
             ExitCode::FAILURE
         }
     }
@@ -85,6 +87,8 @@ fn run(args: &Args, report: &tightloop::realtime::RealtimeReport) -> Result<Outc
         .create()?;
     // Ready: the supervisor reads this line, then starts the plant's clock.
     report_line(report);
+    tracing::info!(event = "start", role = "controller", prefix = %prefix, core = ?report.core, pinning = %report.pinning,
+        sched_fifo = %report.sched_fifo, mlockall = %report.mlockall, law = %scenario.controller.law, preset = %preset.name);
 
     let idle = Duration::from_secs_f64(args.idle_timeout);
     let mut outcome = Outcome::default();
@@ -149,7 +153,10 @@ fn run(args: &Args, report: &tightloop::realtime::RealtimeReport) -> Result<Outc
         let compute_ns = contract::monotonic_ns() - started;
         let (tau, flags, telemetry) = match result {
             Ok(step) => (step.tau, if step.clamped { torque_flags::CLAMPED } else { 0 }, Some(step)),
-            Err(_) => {
+            Err(e) => {
+                if outcome.faults == 0 {
+                    tracing::error!(event = "fault", k = state.k, error = %e, "the law could not compute a torque");
+                }
                 outcome.faults += 1;
                 (Vec2::zeros(), torque_flags::FAULT, None)
             }

@@ -126,11 +126,27 @@ pub fn run_counting<D: Driver>(
 ) -> ExitCode {
     let report = realtime::set_up(role, args.core, args.fifo_priority, args.die_with_parent);
     report_line(&report);
+    tightloop_contract::log::init();
+    tracing::info!(event = "start", role, prefix = %args.prefix, core = ?report.core, pinning = %report.pinning,
+        sched_fifo = %report.sched_fifo, mlockall = %report.mlockall);
     runtime::handle_termination_signals();
     match runtime::run(driver, &args.config(), allocations) {
-        Ok(outcome) => exit_for(&outcome),
+        Ok(outcome) => {
+            tracing::info!(
+                event = "exit",
+                last_k = outcome.last_k,
+                misses = outcome.misses,
+                skipped = outcome.skipped,
+                tripped = outcome.tripped,
+                stopped_by_command = outcome.stopped_by_command,
+                stopped_by_signal = outcome.stopped_by_signal,
+                supervisor_gone = outcome.supervisor_gone,
+                fault = outcome.fault.as_deref().unwrap_or("")
+            );
+            exit_for(&outcome)
+        }
         Err(e) => {
-            eprintln!("{role}: {e}");
+            tracing::error!(event = "exit", error = %e, "{role}: {e}");
             ExitCode::FAILURE
         }
     }

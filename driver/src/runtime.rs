@@ -218,6 +218,13 @@ fn run_guarded<D: Driver>(
     });
     match accepted {
         Ok((q, dq)) => {
+            tracing::info!(
+                event = "session",
+                accepted = true,
+                period_ns = session.period_ns,
+                cycles = session.cycles,
+                trip_after_misses = session.trip_after_misses
+            );
             ipc!(reply_pub.send_copy(SessionReply::accept(session.session_id, q, dq)))?;
         }
         Err(e) => {
@@ -225,6 +232,7 @@ fn run_guarded<D: Driver>(
                 DriverError::Refused(r) => r.clone(),
                 other => other.to_string(),
             };
+            tracing::warn!(event = "session", accepted = false, reason = %reason);
             ipc!(reply_pub.send_copy(SessionReply::refuse(session.session_id, &reason)))?;
             contract::await_release(&command_sub, RELEASE_TIMEOUT);
             return Err(RunError::Refused(reason));
@@ -266,6 +274,7 @@ fn run_guarded<D: Driver>(
         std::thread::sleep(Duration::from_millis(1));
     }
     guard.driver().activate()?;
+    tracing::info!(event = "started");
 
     let period_ns = session.period_ns;
     let cycles = session.cycles;
@@ -311,6 +320,7 @@ fn run_guarded<D: Driver>(
         }
         // Due case switches in the order of their cycles, so that the latest one holds.
         while let Some(slot) = pending_cases.iter_mut().filter(|s| s.0 <= k).min_by_key(|s| s.0) {
+            tracing::info!(event = "case_switch", k, case = slot.1);
             guard.driver().set_case(slot.1);
             *slot = (u64::MAX, 0);
         }
@@ -364,9 +374,22 @@ fn run_guarded<D: Driver>(
         }
         outcome.last_k = k;
         if last {
-            if !outcome.supervisor_gone && !released {
-                contract::await_release(&command_sub, RELEASE_TIMEOUT);
+            // Counted before the shut-down's own allocations (its log lines among them).
+            if let (Some(base), Some(count)) = (steady_base, allocations) {
+                outcome.steady_allocations = Some(count() - base);
             }
+            tracing::info!(
+                event = "final",
+                k,
+                tripped = outcome.tripped,
+                stopped_by_command = outcome.stopped_by_command,
+                stopped_by_signal = outcome.stopped_by_signal,
+                supervisor_gone = outcome.supervisor_gone
+            );
+            if !outcome.supervisor_gone && !released {
+                released = contract::await_release(&command_sub, RELEASE_TIMEOUT);
+            }
+            tracing::info!(event = "release", released);
             break;
         }
         if k == config.steady_from {
@@ -417,6 +440,7 @@ fn run_guarded<D: Driver>(
             }
         }
         if misses_in_row >= session.trip_after_misses && !config.never_trip {
+            tracing::error!(event = "trip", k, misses_in_row);
             guard.stop();
             held = [0.0; 2];
             outcome.tripped = true;
@@ -445,9 +469,6 @@ fn run_guarded<D: Driver>(
                 k += 1;
             }
         }
-    }
-    if let (Some(base), Some(count)) = (steady_base, allocations) {
-        outcome.steady_allocations = Some(count() - base);
     }
     Ok(finish(guard, outcome))
 }
@@ -502,7 +523,9 @@ fn await_cycle(
     let early_ns = deadline_ns.saturating_sub(HYBRID_MARGIN_NS.min(period_ns / 2));
     let mut taken;
     loop {
-        taken = take_answer(sub, k)?;
+        // A torque sent after the deadline is late even if the plant, stalled itself, takes it
+        // only now.
+        taken = take_answer(sub, k)?.filter(|t| t.sample.sent_ns <= deadline_ns);
         let now = contract::monotonic_ns();
         if taken.is_some() || now >= early_ns {
             break;

@@ -129,7 +129,7 @@ int main(int argc, char **argv) {
         ideal = t0 + (k + 1) * T;
         uint64_t early = ideal - (T / 2 < 80000 ? T / 2 : 80000);
         while (!have && tl_monotonic_ns() < early) {
-            have = tl_take_torque(p, k, &t, &at);
+            have = tl_take_torque(p, k, &t, &at) == 1 && t.sent_ns <= ideal; /* sent late is late */
             if (!have) tl_wait_torque_event(p, early);
         }
         tl_sleep_until(ideal);

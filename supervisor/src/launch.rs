@@ -18,7 +18,7 @@ pub fn spawn(bin: &str, args: &[String]) -> anyhow::Result<Child> {
         bail!("{} is missing: build the workspace with `cargo build --release`", path.display());
     }
     let mut cmd = Process::new(&path);
-    cmd.args(args).stdout(Stdio::piped()).stderr(Stdio::inherit()).stdin(Stdio::null());
+    cmd.args(args).stdout(Stdio::piped()).stderr(Stdio::piped()).stdin(Stdio::null());
     // Own process group: a Ctrl-C reaches the supervisor only, which then stops the plant
     // safely by command.
     std::os::unix::process::CommandExt::process_group(&mut cmd, 0);
@@ -34,9 +34,19 @@ pub struct Launched {
 }
 
 impl Launched {
-    /// Spawns `bin` and waits up to `timeout` for its start-up line.
-    pub fn start(bin: &str, args: &[String], timeout: Duration) -> anyhow::Result<Self> {
+    /// Spawns `bin` and waits up to `timeout` for its start-up line; its event log goes to
+    /// `events`.
+    pub fn start(
+        role: &'static str,
+        bin: &str,
+        args: &[String],
+        timeout: Duration,
+        events: &crate::events::Events,
+    ) -> anyhow::Result<Self> {
         let mut child = spawn(bin, args)?;
+        if let Some(stderr) = child.stderr.take() {
+            events.gather(role, stderr);
+        }
         let lines = read_lines(&mut child);
         let first = lines.recv_timeout(timeout).unwrap_or_default();
         if first.is_empty() {

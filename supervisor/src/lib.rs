@@ -4,6 +4,7 @@
 pub mod accounting;
 pub mod conformance;
 pub mod doctor;
+pub mod events;
 pub mod host;
 pub mod indices;
 pub mod launch;

@@ -367,6 +367,11 @@ fn run_supervised(
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    // The terminal shows warnings and errors as they happen; RUST_LOG chooses otherwise.
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
+    let _ =
+        tracing_subscriber::fmt().with_env_filter(filter).with_target(false).with_writer(std::io::stderr).try_init();
     let result = match cli.command {
         Command::Study { out, preset, rate, duration, robot, no_plots, robust } => run_study(
             StudyOptions { preset, rate_hz: rate, duration_s: duration, plots: !no_plots },

@@ -110,7 +110,10 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
     let patience = (plant_wait + Duration::from_secs(10)).as_secs_f64().to_string();
     let mut controller_args = process(controller_core).to_args();
     controller_args.extend(["--wait".into(), options.wait.clone(), "--idle-timeout".into(), patience.clone()]);
-    let mut controller = Launched::start("tightloop-controller", &controller_args, startup)?;
+    let mut events = crate::events::Events::default();
+    events.push("INFO", "start", json!({"prefix": prefix, "rate_hz": scenario.rate_hz, "cycles": scenario.cycles(),
+        "wait": options.wait, "pacing": options.pacing, "fifo_priority": options.fifo_priority, "plant": format!("{:?}", options.plant)}));
+    let mut controller = Launched::start("controller", "tightloop-controller", &controller_args, startup, &events)?;
     let mut plant = None;
     if options.plant == PlantKind::Sim {
         let mut plant_args = process(plant_core).to_args();
@@ -119,7 +122,7 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
         if options.lockstep {
             plant_args.push("--lockstep".into());
         }
-        match Launched::start("tightloop-plant", &plant_args, startup) {
+        match Launched::start("plant", "tightloop-plant", &plant_args, startup, &events) {
             Ok(p) => plant = Some(p),
             Err(e) => {
                 controller.finish(Duration::ZERO);
@@ -186,6 +189,11 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
             return early("session", reason, false, &mut controller, &mut plant);
         }
     };
+    events.push(
+        if reply.accepted == 1 { "INFO" } else { "ERROR" },
+        "session",
+        json!({"accepted": reply.accepted == 1, "reason": reply.reason_text(), "q_plant": reply.q, "q0": session.q0}),
+    );
     if reply.accepted != 1 {
         let reason = format!("the plant refused the session: {}", reply.reason_text());
         eprintln!("error: {reason}");
@@ -208,6 +216,7 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
     let expected_samples = (scenario.duration_s / host::SAMPLE_INTERVAL.as_secs_f64() * 1.2) as usize + 1000;
     let sampler = host::Sampler::start(watched, if options.lockstep { 1000 } else { expected_samples });
     command_pub.send_copy(Command { kind: command_kind::START, case: 0, from_k: 0 })?;
+    events.push("INFO", "started", json!({}));
 
     let progress = options.progress.then(|| {
         let bar = indicatif::ProgressBar::new(scenario.cycles());
@@ -228,12 +237,14 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
     let silence = if options.lockstep { Duration::from_secs(3) } else { Duration::from_millis(100) };
     let mut last_progress = (None, Instant::now());
     let mut interrupted_at = None;
+    let mut warned = (0u64, Instant::now() - Duration::from_secs(1));
     while recorder.final_state.is_none() && started.elapsed() < limit {
         if node.wait(Duration::from_millis(5)).is_err() {
             // Ctrl-C or SIGTERM: stop the plant by command, keep recording until its FINAL.
             if !interrupted {
                 interrupted = true;
                 interrupted_at = Some(Instant::now());
+                events.push("WARN", "interrupted", json!({"at_k": recorder.newest.map(|s| s.k)}));
                 command_pub.send_copy(Command { kind: command_kind::STOP, case: 0, from_k: 0 })?;
             }
             std::thread::sleep(Duration::from_millis(5));
@@ -243,6 +254,17 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
             break;
         }
         recorder.drain(&state_sub, &telemetry_sub)?;
+        // Misses and skips are shown as they happen, at most once a second.
+        if let Some(n) =
+            recorder.newest.filter(|n| n.misses + n.skipped > warned.0 && warned.1.elapsed() >= Duration::from_secs(1))
+        {
+            events.push(
+                "WARN",
+                "misses",
+                json!({"k": n.k, "misses": n.misses, "skipped": n.skipped, "misses_in_row": n.misses_in_row}),
+            );
+            warned = (n.misses + n.skipped, Instant::now());
+        }
         if let (Some(bar), Some(last)) = (&progress, recorder.newest) {
             bar.set_position(last.k);
             bar.set_message(format!("misses {}  skipped {}  case {}", last.misses, last.skipped, last.case));
@@ -290,6 +312,7 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
     }
     let host_samples = sampler.finish();
     command_pub.send_copy(Command { kind: command_kind::RELEASE, case: 0, from_k: 0 })?;
+    events.push("INFO", "release", json!({"final_k": recorder.final_state.map(|s| s.k), "ended_by": ended_by}));
     let (controller_exit, controller_outcome) = controller.finish(Duration::from_secs(5));
     let (plant_code, plant_outcome) = plant.as_mut().map_or((None, Value::Null), |p| p.finish(Duration::from_secs(5)));
     plant_exit = plant_exit.or(plant_code);
@@ -366,6 +389,14 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
         },
     )?;
     report::write_outcomes(&out.join("outcomes.csv"), &acc)?;
+    events.add_episodes(&acc);
+    events.push(
+        "INFO",
+        "exit",
+        json!({"verdict": if reasons.is_empty() { "pass" } else { "fail" }, "reasons": reasons,
+            "controller_exit": controller_exit, "plant_exit": plant_exit}),
+    );
+    events.write(&out.join("events.jsonl"))?;
     for (name, h) in [("jitter", &acc.jitter), ("latency", &acc.latency), ("compute", &acc.compute)] {
         report::write_hgrm(&out.join(format!("{name}.hgrm")), h)?;
     }

@@ -105,6 +105,22 @@ fn a_case_switch_is_injected_at_its_cycle() {
     assert!(output.status.success(), "{report}");
     assert_eq!(report["per_case"]["1"]["cycles"], 500, "{report}");
     assert_eq!(report["per_case"]["3"]["cycles"], 500, "{report}");
+    // The event log has the start, the switch at its cycle, and the end, in time order.
+    let events: Vec<Value> = std::fs::read_to_string(out.join("events.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).expect("one JSON object per line"))
+        .collect();
+    let find = |process: &str, event: &str| events.iter().position(|e| e["process"] == process && e["event"] == event);
+    let start = find("supervisor", "start").expect("start");
+    let switch = find("plant", "case_switch").expect("case switch");
+    let exit = find("supervisor", "exit").expect("exit");
+    assert!(start < switch && switch < exit, "{events:?}");
+    assert_eq!((events[switch]["k"].as_u64(), events[switch]["case"].as_u64()), (Some(500), Some(3)));
+    for e in ["session", "final", "release", "exit"] {
+        assert!(find("plant", e).is_some(), "the plant's {e} event: {events:?}");
+    }
+    assert!(find("controller", "exit").is_some(), "{events:?}");
     // The in-process run applies the same switch at the same cycle.
     let ipc = std::fs::read_to_string(out.join("trace.csv")).unwrap();
     let local = in_process_trace(&out.join("scenario.toml"), &out.join("in_process.csv"));

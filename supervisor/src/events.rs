@@ -1,0 +1,98 @@
+//! The run's event log: the supervisor's own events, the loop processes' (JSON lines they
+//! write to stderr with `tracing`, gathered as they come), and the episodes of misses from the
+//! accounting, written to DIR/events.jsonl in time order. Warnings and errors also reach the
+//! terminal as they happen (`RUST_LOG` filters what the processes log).
+
+use std::io::{BufRead, BufReader, Write};
+use std::sync::mpsc::{channel, Receiver, Sender};
+
+use serde_json::{json, Value};
+use tightloop::contract::monotonic_ns;
+
+use crate::accounting::Accounting;
+
+pub struct Events {
+    list: Vec<Value>,
+    tx: Sender<Value>,
+    rx: Receiver<Value>,
+}
+
+impl Default for Events {
+    fn default() -> Self {
+        let (tx, rx) = channel();
+        Self { list: Vec::new(), tx, rx }
+    }
+}
+
+impl Events {
+    /// The supervisor's own event; warnings and errors also go to the terminal.
+    pub fn push(&mut self, level: &str, event: &str, fields: Value) {
+        let mut e = json!({"t_ns": monotonic_ns(), "process": "supervisor", "level": level, "event": event});
+        if let (Some(map), Value::Object(extra)) = (e.as_object_mut(), fields) {
+            map.extend(extra);
+        }
+        match level {
+            "ERROR" => tracing::error!("{event}: {e}"),
+            "WARN" => tracing::warn!("{event}: {e}"),
+            _ => tracing::info!("{event}: {e}"),
+        }
+        self.list.push(e);
+    }
+
+    /// Gathers a child's stderr on a thread: JSON event lines into the log (warnings and
+    /// errors shown at once), anything else passed through to the terminal.
+    pub fn gather(&self, role: &'static str, stderr: std::process::ChildStderr) {
+        let tx = self.tx.clone();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+                match serde_json::from_str::<Value>(&line) {
+                    Ok(Value::Object(mut map)) => {
+                        map.insert("t_ns".into(), json!(monotonic_ns()));
+                        map.insert("process".into(), json!(role));
+                        map.remove("timestamp");
+                        let level = map.get("level").and_then(Value::as_str).unwrap_or("");
+                        if level == "WARN" || level == "ERROR" {
+                            let mut err = std::io::stderr().lock();
+                            let _ = writeln!(err, "{role}: {}", Value::Object(map.clone()));
+                        }
+                        if tx.send(Value::Object(map)).is_err() {
+                            break;
+                        }
+                    }
+                    _ => {
+                        let _ = writeln!(std::io::stderr().lock(), "{role}: {line}");
+                    }
+                }
+            }
+        });
+    }
+
+    /// The first and last cycle of every episode of misses or skips, as events.
+    pub fn add_episodes(&mut self, acc: &Accounting) {
+        for e in &acc.episodes {
+            let fields = json!({
+                "cause": e.cause.name(), "skipped": e.skipped, "first_k": e.first_k,
+                "last_k": e.first_k + e.cycles - 1, "cycles": e.cycles, "explanation": e.explanation,
+            });
+            for (at, event) in [(e.start_ns, "episode_begins"), (e.end_ns, "episode_ends")] {
+                let mut v = json!({"t_ns": at, "process": "supervisor", "level": "WARN", "event": event});
+                if let (Some(map), Value::Object(extra)) = (v.as_object_mut(), fields.clone()) {
+                    map.extend(extra);
+                }
+                self.list.push(v);
+            }
+        }
+    }
+
+    /// Takes what the children sent, sorts everything by time and writes one JSON object per
+    /// line.
+    pub fn write(&mut self, path: &std::path::Path) -> anyhow::Result<()> {
+        self.list.extend(self.rx.try_iter());
+        self.list.sort_by_key(|e| e["t_ns"].as_u64().unwrap_or(0));
+        let mut w = std::io::BufWriter::new(std::fs::File::create(path)?);
+        for e in &self.list {
+            writeln!(w, "{e}")?;
+        }
+        Ok(())
+    }
+}
