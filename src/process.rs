@@ -63,15 +63,7 @@ pub fn load_robot(path: Option<&Path>) -> Result<Robot, ConfigError> {
     Robot::new(params)
 }
 
-/// One JSON line to the supervisor on stdout. A supervisor that has gone is not an error
-/// for the child, so a closed pipe is ignored.
-pub fn report_line<T: serde::Serialize>(value: &T) {
-    use std::io::Write;
-    let line = serde_json::to_string(value).unwrap_or_default();
-    let mut out = std::io::stdout().lock();
-    let _ = writeln!(out, "{line}");
-    let _ = out.flush();
-}
+pub use tightloop_contract::report_line;
 
 /// Waits up to `grace` for a child to exit, then kills it. Returns its exit code (None when
 /// it was killed or died by a signal).

@@ -309,6 +309,16 @@ pub fn wait_event_until(
     Ok(false)
 }
 
+/// One JSON line to the supervisor on stdout (a process's start-up report, its outcome). A
+/// supervisor that has gone is not an error for the child, so a closed pipe is ignored.
+pub fn report_line<T: serde::Serialize>(value: &T) {
+    use std::io::Write;
+    let line = serde_json::to_string(value).unwrap_or_default();
+    let mut out = std::io::stdout().lock();
+    let _ = writeln!(out, "{line}");
+    let _ = out.flush();
+}
+
 /// CLOCK_MONOTONIC now, ns: one clock for all processes on the host.
 pub fn monotonic_ns() -> u64 {
     let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };

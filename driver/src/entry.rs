@@ -20,25 +20,11 @@
 use std::process::ExitCode;
 use std::time::Duration;
 
-use clap::ValueEnum;
 use tightloop_contract::realtime;
 
 use crate::pacing::Pacing;
 use crate::runtime::{self, Mode, RunConfig, RunOutcome, Wait};
 use crate::Driver;
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum PacingArg {
-    Sleep,
-    Hybrid,
-    Spin,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum WaitArg {
-    Spin,
-    Event,
-}
 
 /// The command line every plant takes.
 #[derive(Debug, Clone, clap::Parser)]
@@ -54,13 +40,13 @@ pub struct DriverArgs {
     pub fifo_priority: Option<i32>,
     /// How the plant paces its cycles.
     #[arg(long, value_enum, default_value = "sleep")]
-    pub pacing: PacingArg,
+    pub pacing: Pacing,
     /// Simulation only: step when each torque has arrived (no wall clock).
     #[arg(long)]
     pub lockstep: bool,
     /// How lockstep waits for a torque.
     #[arg(long, value_enum, default_value = "event")]
-    pub wait: WaitArg,
+    pub wait: Wait,
     /// Seconds to wait for the session and then for START.
     #[arg(long, default_value_t = 120.0)]
     pub start_timeout: f64,
@@ -76,16 +62,9 @@ pub struct DriverArgs {
 impl DriverArgs {
     pub fn mode(&self) -> Mode {
         if self.lockstep {
-            Mode::Lockstep(match self.wait {
-                WaitArg::Spin => Wait::Spin,
-                WaitArg::Event => Wait::Event,
-            })
+            Mode::Lockstep(self.wait)
         } else {
-            Mode::Realtime(match self.pacing {
-                PacingArg::Sleep => Pacing::Sleep,
-                PacingArg::Hybrid => Pacing::Hybrid,
-                PacingArg::Spin => Pacing::Spin,
-            })
+            Mode::Realtime(self.pacing)
         }
     }
 
@@ -101,14 +80,7 @@ impl DriverArgs {
     }
 }
 
-/// One JSON line to the supervisor on stdout; a closed pipe is not an error.
-pub fn report_line<T: serde::Serialize>(value: &T) {
-    use std::io::Write;
-    let line = serde_json::to_string(value).unwrap_or_default();
-    let mut out = std::io::stdout().lock();
-    let _ = writeln!(out, "{line}");
-    let _ = out.flush();
-}
+pub use tightloop_contract::report_line;
 
 /// Sets the process up, runs `driver` under the contract, prints the outcome line and
 /// returns the exit code: 0 for a run that ended normally or by command, 3 for a trip or a

@@ -4,7 +4,7 @@
 use tightloop_contract as contract;
 
 /// How the plant waits for the next cycle's absolute deadline.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum Pacing {
     /// clock_nanosleep(TIMER_ABSTIME) to the deadline.
     Sleep,

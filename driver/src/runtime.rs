@@ -17,7 +17,7 @@ use crate::pacing::{wait_until, Pacing, WakeUp, HYBRID_MARGIN_NS};
 use crate::{Driver, DriverError};
 
 /// How the plant waits for a torque in lockstep mode.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum Wait {
     Spin,
     Event,
