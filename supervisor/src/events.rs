@@ -84,11 +84,16 @@ impl Events {
         }
     }
 
-    /// Takes what the children sent, sorts everything by time and writes one JSON object per
-    /// line.
-    pub fn write(&mut self, path: &std::path::Path) -> anyhow::Result<()> {
+    /// Takes what the children sent and sorts everything by time.
+    pub fn collect(&mut self) -> &[Value] {
         self.list.extend(self.rx.try_iter());
         self.list.sort_by_key(|e| e["t_ns"].as_u64().unwrap_or(0));
+        &self.list
+    }
+
+    /// Writes the log, one JSON object per line, in time order.
+    pub fn write(&mut self, path: &std::path::Path) -> anyhow::Result<()> {
+        self.collect();
         let mut w = std::io::BufWriter::new(std::fs::File::create(path)?);
         for e in &self.list {
             writeln!(w, "{e}")?;

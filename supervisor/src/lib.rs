@@ -9,6 +9,7 @@ pub mod host;
 pub mod indices;
 pub mod launch;
 pub mod lockstep;
+pub mod mcap_out;
 pub mod parallel;
 pub mod record;
 pub mod replay;

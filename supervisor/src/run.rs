@@ -397,6 +397,7 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
             "controller_exit": controller_exit, "plant_exit": plant_exit}),
     );
     events.write(&out.join("events.jsonl"))?;
+    crate::mcap_out::write(&out.join("run.mcap"), states, telemetry, events.collect())?;
     for (name, h) in [("jitter", &acc.jitter), ("latency", &acc.latency), ("compute", &acc.compute)] {
         report::write_hgrm(&out.join(format!("{name}.hgrm")), h)?;
     }

@@ -121,6 +121,17 @@ fn a_case_switch_is_injected_at_its_cycle() {
         assert!(find("plant", e).is_some(), "the plant's {e} event: {events:?}");
     }
     assert!(find("controller", "exit").is_some(), "{events:?}");
+    // run.mcap parses, with one state message per cycle (k 0 ..= 1000) and every event.
+    let bytes = std::fs::read(out.join("run.mcap")).unwrap();
+    let mut per_topic = std::collections::BTreeMap::<String, usize>::new();
+    for message in mcap::MessageStream::new(&bytes).expect("an MCAP file") {
+        let message = message.expect("a well-formed message");
+        *per_topic.entry(message.channel.topic.clone()).or_default() += 1;
+        serde_json::from_slice::<Value>(&message.data).expect("JSON messages");
+    }
+    assert_eq!(per_topic.get("/state"), Some(&1001), "{per_topic:?}");
+    assert_eq!(per_topic.get("/torque"), Some(&1000), "{per_topic:?}");
+    assert_eq!(per_topic.get("/events"), Some(&events.len()), "{per_topic:?}");
     // The in-process run applies the same switch at the same cycle.
     let ipc = std::fs::read_to_string(out.join("trace.csv")).unwrap();
     let local = in_process_trace(&out.join("scenario.toml"), &out.join("in_process.csv"));
