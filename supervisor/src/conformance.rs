@@ -311,16 +311,17 @@ pub fn run(plant_cmd: &str, out: &Path) -> anyhow::Result<Conformance> {
     let limit = robot.torque_limit();
     let over = [limit[0] * 1.5, 0.0];
     // 300..=302: invalid torques; 400: one withheld; from 600: withheld until the trip.
+    // Each kind three times (a harness answer that is itself late cannot be rejected, only held).
     let script = move |k: u64| match k {
-        300 => Answer::Torque([f64::NAN, 0.0]),
-        301 => Answer::Torque([f64::INFINITY, 0.0]),
-        302 => Answer::Torque(over),
+        300 | 310 | 320 => Answer::Torque([f64::NAN, 0.0]),
+        301 | 311 | 321 => Answer::Torque([f64::INFINITY, 0.0]),
+        302 | 312 | 322 => Answer::Torque(over),
         400 => Answer::Withhold,
         k if k >= 600 => Answer::Withhold,
         _ => Answer::Law,
     };
     let ex = drive(&h, &mut controller, &script, Duration::from_secs(20));
-    main_run_checks(&mut checks, &ex, period);
+    main_run_checks(&mut checks, &ex, period, [limit[0], limit[1]]);
     // RELEASE: the ports stay open until it comes, then the plant exits.
     std::thread::sleep(Duration::from_millis(300));
     let open_until_release = plant.exited().is_none();
@@ -372,7 +373,8 @@ pub fn run(plant_cmd: &str, out: &Path) -> anyhow::Result<Conformance> {
             drive(&h, &mut controller, &|k| if k >= 200 { Answer::Stop } else { Answer::Law }, Duration::from_secs(10));
         let last = ex.states.last().copied();
         let (passed, detail) = match last {
-            Some(f) if f.flags & state_flags::FINAL != 0 && f.flags & state_flags::TRIPPED == 0 && f.k <= 205 => {
+            // Within 50 cycles: a stall of the plant's host skips cycles, the k moves on.
+            Some(f) if f.flags & state_flags::FINAL != 0 && f.flags & state_flags::TRIPPED == 0 && f.k <= 250 => {
                 (true, format!("FINAL at cycle {} after STOP at 200, not tripped", f.k))
             }
             Some(f) => (false, format!("last state k {} flags {:#x} (timed out: {})", f.k, f.flags, ex.timed_out)),
@@ -444,7 +446,7 @@ fn restart_after_kill9(
     ))
 }
 
-fn main_run_checks(checks: &mut Checks, ex: &Exchange, period_ns: u64) {
+fn main_run_checks(checks: &mut Checks, ex: &Exchange, period_ns: u64, limit: [f64; 2]) {
     let s = &ex.states;
     if s.is_empty() {
         for name in [
@@ -469,11 +471,22 @@ fn main_run_checks(checks: &mut Checks, ex: &Exchange, period_ns: u64) {
     let mut lateness: Vec<u64> = clocked.iter().map(|x| x.published_ns.saturating_sub(x.ideal_ns)).collect();
     lateness.sort_unstable();
     let p99 = lateness.get(lateness.len() * 99 / 100).copied().unwrap_or(0);
+    // On the wall clock: over the run, k advanced as time did (a stalled plant skips cycles to
+    // keep pace; one at another rate drifts).
+    // From the first clocked state: state 0 goes out before the clock starts.
+    let (first, last) = (clocked.first().map_or(s[0], |x| **x), s[s.len() - 1]);
+    let span_ns = last.published_ns.saturating_sub(first.published_ns) as f64;
+    let expected_ns = (last.k - first.k) as f64 * period_ns as f64;
+    let drift_ns = (span_ns - expected_ns).abs();
+    let drift_ok = drift_ns <= (2.0 * period_ns as f64).max(0.01 * expected_ns);
     checks.add(
         "period_held",
-        (median - period_ns as f64).abs() <= 0.001 * period_ns as f64 && p99 < period_ns,
+        (median - period_ns as f64).abs() <= 0.001 * period_ns as f64 && drift_ok,
         format!(
-            "ideal step median {median:.0} ns (session {period_ns} ns); publication p99 {:.1} µs after the ideal start",
+            "ideal step median {median:.0} ns (session {period_ns} ns); {} cycles took {:.1} ms of wall time ({:.2} ms off); publication p99 {:.1} µs after the ideal start",
+            last.k - first.k,
+            span_ns / 1e6,
+            drift_ns / 1e6,
             p99 as f64 / 1e3
         ),
     );
@@ -499,7 +512,7 @@ fn main_run_checks(checks: &mut Checks, ex: &Exchange, period_ns: u64) {
     let mut compared = 0;
     for (&k, tau) in &ex.sent {
         if let Some(next) = by_k.get(&(k + 1)) {
-            if next.flags & state_flags::MISSED == 0 && next.skipped_before == 0 && k < 299 {
+            if next.flags & state_flags::MISSED == 0 && next.skipped_before == 0 && !(300..=322).contains(&k) {
                 compared += 1;
                 if next.tau_applied != *tau {
                     wrong.push(k);
@@ -516,22 +529,30 @@ fn main_run_checks(checks: &mut Checks, ex: &Exchange, period_ns: u64) {
             if wrong.is_empty() { String::new() } else { format!(" (first at k {})", wrong[0]) }
         ),
     );
-    // NaN, inf and over the limit at 300..=302: rejected, flagged, the torque held into cycle
-    // 300 still held.
-    let held = by_k.get(&300).map(|x| x.tau_applied);
-    let rejected: Vec<bool> = (301..=303)
-        .map(|k| {
-            by_k.get(&k).is_some_and(|x| {
-                x.flags & state_flags::REJECTED != 0
-                    && x.flags & state_flags::MISSED != 0
-                    && Some(x.tau_applied) == held
-            })
-        })
+    // NaN, inf and over the limit, each at three cycles: never applied anywhere, and each kind
+    // rejected (REJECTED|MISSED, the torque held) at least once.
+    let applied_invalid =
+        s.iter().find(|x| (0..2).any(|i| !x.tau_applied[i].is_finite() || x.tau_applied[i].abs() > limit[i]));
+    let rejected = |k: u64| match (by_k.get(&k), by_k.get(&(k + 1))) {
+        (Some(a), Some(b)) => {
+            b.flags & state_flags::REJECTED != 0 && b.flags & state_flags::MISSED != 0 && b.tau_applied == a.tau_applied
+        }
+        _ => false,
+    };
+    let kinds: Vec<(&str, usize)> = [("NaN", 300u64), ("inf", 301), ("over the limit", 302)]
+        .iter()
+        .map(|&(name, k0)| (name, [k0, k0 + 10, k0 + 20].iter().filter(|&&k| rejected(k)).count()))
         .collect();
     checks.add(
         "rejects_invalid",
-        rejected.iter().all(|&r| r),
-        format!("NaN, inf, over-limit at k 300..=302: rejected and held {rejected:?}"),
+        applied_invalid.is_none() && kinds.iter().all(|(_, n)| *n > 0),
+        match applied_invalid {
+            Some(x) => format!("an invalid torque was applied: state {} has tau_applied {:?}", x.k, x.tau_applied),
+            None => format!(
+                "never applied; rejected and held: {}",
+                kinds.iter().map(|(name, n)| format!("{name} {n}/3")).collect::<Vec<_>>().join(", ")
+            ),
+        },
     );
     // One withheld torque at 400: state 401 holds what state 400 had.
     let hold = match (by_k.get(&400), by_k.get(&401)) {

@@ -50,6 +50,15 @@ pub fn runq_wait_ns(pid: u32) -> Option<u64> {
     text.split_ascii_whitespace().nth(1)?.parse().ok()
 }
 
+/// The CPU a process last ran on (field 39 of /proc/PID/stat), for a plant the supervisor did
+/// not pin itself.
+pub fn last_cpu(pid: u32) -> Option<usize> {
+    let text = fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    // The command name (field 2) may hold spaces; count the fields after its closing paren.
+    let rest = &text[text.rfind(')')? + 1..];
+    rest.split_ascii_whitespace().nth(36)?.parse().ok()
+}
+
 /// Voluntary and involuntary context switches of a process so far.
 pub fn context_switches(pid: u32) -> Option<(u64, u64)> {
     let text = fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
@@ -169,6 +178,12 @@ mod tests {
                     cpu1 15231 0 1520 4557 107 0 17 49 0 0\n\
                     intr 167844 0 0\n";
         assert_eq!(parse_steal(stat, 10_000_000), vec![550_000_000, 490_000_000]);
+    }
+
+    #[test]
+    fn the_cpu_a_process_last_ran_on_is_a_cpu_of_this_machine() {
+        let cpu = last_cpu(std::process::id()).expect("this process's stat");
+        assert!(cpu < tightloop::realtime::online_cores());
     }
 
     #[test]

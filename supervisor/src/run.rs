@@ -212,7 +212,12 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
     // Every cycle's record, and room for the host's readings, allocated before the clock starts.
     let mut recorder = Recorder::new(scenario.cycles());
     let plant_pid = plant.as_ref().map(Launched::pid).or(Some(reply.pid).filter(|&p| p != 0));
-    let watched = Watched { pids: [Some(controller.pid()), plant_pid], cores: cores() };
+    // An external plant pinned itself (or not): sample the core it runs on, not ours.
+    let plant_core = match plant {
+        Some(_) => plant_core,
+        None => plant_pid.and_then(host::last_cpu).unwrap_or(plant_core),
+    };
+    let watched = Watched { pids: [Some(controller.pid()), plant_pid], cores: [controller_core, plant_core] };
     let expected_samples = (scenario.duration_s / host::SAMPLE_INTERVAL.as_secs_f64() * 1.2) as usize + 1000;
     let sampler = host::Sampler::start(watched, if options.lockstep { 1000 } else { expected_samples });
     command_pub.send_copy(Command { kind: command_kind::START, case: 0, from_k: 0 })?;
