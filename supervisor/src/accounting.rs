@@ -487,19 +487,14 @@ fn explain(e: &mut Episode, timeline: &Timeline) {
     // The spin gaps the late process reported for the cycles of the episode and the one
     // after it (a stall shows in the sample published once it ends).
     let ks = e.first_k as usize..=(e.first_k + e.cycles) as usize;
-    let gap = |r: Role| match r {
-        Role::Plant => ks
-            .clone()
-            .filter_map(|k| timeline.states.get(k).copied().flatten())
-            .map(|s| s.wait_gap_ns)
+    let gap = |r: Role| {
+        ks.clone()
+            .filter_map(|k| match r {
+                Role::Plant => timeline.states.get(k).copied().flatten().map(|s| s.wait_gap_ns),
+                Role::Controller => timeline.telemetry.get(k).copied().flatten().map(|t| t.wait_gap_ns),
+            })
             .max()
-            .unwrap_or(0),
-        Role::Controller => ks
-            .clone()
-            .filter_map(|k| timeline.telemetry.get(k).copied().flatten())
-            .map(|t| t.wait_gap_ns)
-            .max()
-            .unwrap_or(0),
+            .unwrap_or(0)
     };
     e.steal_ns = roles.iter().map(|&r| steal(r)).max().unwrap_or(0);
     e.runq_wait_ns = roles.iter().map(|&r| runq(r)).max().unwrap_or(0);
