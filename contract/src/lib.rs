@@ -59,7 +59,7 @@ pub mod state_flags {
 /// cycles it skipped before this one, when the applied torque was sent and taken, and the
 /// longest gap the plant's own spin wait saw (the CPU taken away from it).
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, serde::Serialize, serde::Deserialize)]
 #[type_name("tightloop.StateSample.v2")]
 pub struct StateSample {
     /// Cycle number k, from 0.
@@ -72,12 +72,16 @@ pub struct StateSample {
     /// When the plant actually woke for that cycle; 0 where `ideal_ns` is 0.
     pub start_ns: u64,
     /// Active joint angles q, rad.
+    #[serde(with = "pair")]
     pub q: [f64; 2],
     /// Active joint rates q̇, rad/s.
+    #[serde(with = "pair")]
     pub dq: [f64; 2],
     /// The torque held over [t_k-1, t_k], N m.
+    #[serde(with = "pair")]
     pub tau_applied: [f64; 2],
     /// Total uncertainty F acting at t_k (simulation; NaN where unknown), N m.
+    #[serde(with = "pair")]
     pub uncertainty: [f64; 2],
     /// Deadline misses so far.
     pub misses: u64,
@@ -135,7 +139,7 @@ pub struct TorqueSample {
 
 /// What the controller computed for one state sample, controller -> supervisor.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, serde::Serialize, serde::Deserialize)]
 #[type_name("tightloop.Telemetry.v2")]
 pub struct Telemetry {
     pub k: u64,
@@ -147,14 +151,21 @@ pub struct Telemetry {
     pub sent_ns: u64,
     /// Time spent in the law (reference, model, law, clamp).
     pub compute_ns: u64,
+    #[serde(with = "pair")]
     pub tau: [f64; 2],
+    #[serde(with = "pair")]
     pub q_a: [f64; 2],
+    #[serde(with = "pair")]
     pub dq_a: [f64; 2],
     /// Sliding variable s (eq. 9).
+    #[serde(with = "pair")]
     pub s: [f64; 2],
     /// m̂0 (eq. 17); NFTSMC: its fixed m0.
+    #[serde(with = "pair")]
     pub adaptive_bound: [f64; 2],
+    #[serde(with = "pair")]
     pub kp_hat: [f64; 2],
+    #[serde(with = "pair")]
     pub kd_hat: [f64; 2],
     /// The longest gap between two polls while the controller spun for this state (0 with
     /// event wait): time the CPU was taken from a running controller.
@@ -351,5 +362,49 @@ mod tests {
         assert_eq!(std::mem::offset_of!(StateSample, skipped_before), 148);
         assert_eq!(std::mem::offset_of!(Telemetry, wait_gap_ns), 152);
         assert_eq!(std::mem::offset_of!(session::Session, schedule), 104);
+    }
+}
+
+/// A pair of f64 in JSON (the run's recording): a number where finite, else the string
+/// "NaN", "inf" or "-inf", so that an unknown F (NaN) or a faulted state survives the trip
+/// bit for bit in value.
+mod pair {
+    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+    #[derive(Serialize, Deserialize)]
+    #[serde(untagged)]
+    enum Value {
+        Number(f64),
+        Word(String),
+    }
+
+    fn to_value(v: f64) -> Value {
+        if v.is_finite() {
+            Value::Number(v)
+        } else if v.is_nan() {
+            Value::Word("NaN".into())
+        } else if v > 0.0 {
+            Value::Word("inf".into())
+        } else {
+            Value::Word("-inf".into())
+        }
+    }
+
+    pub fn serialize<S: Serializer>(v: &[f64; 2], s: S) -> Result<S::Ok, S::Error> {
+        [to_value(v[0]), to_value(v[1])].serialize(s)
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<[f64; 2], D::Error> {
+        let [a, b] = <[Value; 2]>::deserialize(d)?;
+        let f = |v: Value| match v {
+            Value::Number(x) => Ok(x),
+            Value::Word(w) => match w.as_str() {
+                "NaN" => Ok(f64::NAN),
+                "inf" => Ok(f64::INFINITY),
+                "-inf" => Ok(f64::NEG_INFINITY),
+                other => Err(serde::de::Error::custom(format!("`{other}` is not a number"))),
+            },
+        };
+        Ok([f(a)?, f(b)?])
     }
 }

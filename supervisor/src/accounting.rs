@@ -8,6 +8,8 @@
 //! the plant publishes after that wake-up says whether it did (`MISSED`, `REJECTED`), so the
 //! outcome of j is read from state j, its telemetry, and the first state published after it.
 
+use std::collections::{BTreeMap, VecDeque};
+
 use hdrhistogram::Histogram;
 use serde::Serialize;
 use tightloop::contract::{state_flags, torque_flags, StateSample, Telemetry};
@@ -121,7 +123,7 @@ pub enum Role {
 /// One reading of the host, taken by the supervisor every few milliseconds: steal on the
 /// core of each loop process (from /proc/stat) and the time each process waited on its
 /// run queue while runnable (from /proc/PID/schedstat), indexed by [`Role`].
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, serde::Deserialize)]
 pub struct HostSample {
     pub t_ns: u64,
     pub steal_ns: [u64; 2],
@@ -190,8 +192,8 @@ pub struct Accounting {
     pub period_ns: u64,
     /// The plant's t0 (ideal start of cycle 0's deadline period), where the run was clocked.
     pub t0_ns: Option<u64>,
-    /// One outcome per cycle k = 0 .. cycles-1 (every cycle whose deadline came).
-    pub outcomes: Vec<Outcome>,
+    /// Cycles with an outcome: k = 0 .. cycles-1 (every cycle whose deadline came).
+    pub cycles: u64,
     pub episodes: Vec<Episode>,
     pub on_time: u64,
     pub late: u64,
@@ -210,6 +212,11 @@ pub struct Accounting {
     pub compute: Histogram<u64>,
     /// Torques the controller flagged FAULT (it could not compute a law).
     pub controller_faults: u64,
+    /// Samples whose k had already arrived (kept: the first copy).
+    pub duplicates: u64,
+    /// Samples that arrived after their cycle was accounted (more than the resolution lag
+    /// behind the newest state); the cycle kept the outcome it had without them.
+    pub after_resolution: u64,
 }
 
 pub fn histogram() -> Histogram<u64> {
@@ -222,128 +229,336 @@ fn record(h: &mut Histogram<u64>, v: u64) {
     h.saturating_record(v.max(1));
 }
 
-/// What the accountant reads: the states and telemetry indexed by k (None where nothing
-/// arrived), up to and including the last state, and the host's record.
-pub struct Timeline<'a> {
-    pub states: &'a [Option<StateSample>],
-    pub telemetry: &'a [Option<Telemetry>],
-    pub host: &'a [HostSample],
-    pub period_ns: u64,
-}
-
 /// The tolerance around an episode within which steal counts: /proc/stat reports steal in
 /// 10 ms ticks, so an episode's steal can show up to a tick before or after it.
 const STEAL_TOLERANCE_NS: u64 = 10_000_000;
 /// The tolerance for run-queue waits and CPU gaps (the supervisor samples every few ms).
 const SAMPLE_TOLERANCE_NS: u64 = 3_000_000;
+/// Host readings kept while the run has no clock (8 s of them).
+pub const UNCLOCKED_HOST_READINGS: usize = 4096;
 /// A run-queue wait or CPU gap shorter than this does not explain a miss.
 const MIN_EVIDENCE_NS: u64 = 50_000;
 
-impl Accounting {
-    pub fn of(timeline: &Timeline) -> Self {
-        let period = timeline.period_ns;
-        let states = timeline.states;
-        let last_k = states.iter().rposition(Option::is_some).unwrap_or(0);
-        // t0 from any state that woke on the clock.
-        // t0 from the first state that woke on the clock; arithmetic that a foreign plant's
-        // garbage could overflow saturates instead.
-        let t0 = states
-            .iter()
-            .flatten()
-            .find(|s| s.ideal_ns > 0)
-            .and_then(|s| s.ideal_ns.checked_sub(s.woke_for().saturating_mul(period)));
-        let ideal = |j: u64| t0.map_or(0, |t0| t0.saturating_add(j.saturating_mul(period)));
+/// A cycle is accounted once the newest state is this far past it (at least 64 cycles and
+/// 100 ms), so that its telemetry and the state that reports on its torque have arrived.
+pub fn resolution_lag(period_ns: u64) -> u64 {
+    (100_000_000 / period_ns.max(1)).max(64)
+}
 
-        // For each cycle: whether it was skipped, and the state that reports on its torque
-        // (the state published after the wake-up for cycle j+1).
-        let mut skipped = vec![false; last_k + 1];
-        let mut report_of: Vec<Option<usize>> = vec![None; last_k + 1];
-        for (n, s) in states.iter().enumerate() {
-            let Some(s) = s else { continue };
-            let woke_for = s.woke_for() as usize;
-            for flag in skipped.iter_mut().take(n).skip(woke_for) {
-                *flag = true;
-            }
-            if woke_for >= 1 {
-                report_of[woke_for - 1] = Some(n);
-            }
-        }
+/// One accounted cycle, with the samples it was read from (for the trace and the figures).
+#[derive(Debug, Clone, Copy)]
+pub struct Resolved {
+    pub k: u64,
+    pub outcome: Outcome,
+    pub state: Option<StateSample>,
+    pub telemetry: Option<Telemetry>,
+    /// State k+1, which carries F and the torque applied in cycle k.
+    pub next_state: Option<StateSample>,
+}
 
-        let mut acc = Accounting {
-            period_ns: period,
-            t0_ns: t0,
-            outcomes: Vec::with_capacity(last_k),
-            episodes: Vec::new(),
-            on_time: 0,
-            late: 0,
-            unanswered: 0,
-            rejected: 0,
-            skipped: 0,
-            lost: 0,
-            max_misses_in_a_row: 0,
-            max_skipped_in_a_row: 0,
-            jitter: histogram(),
-            latency: histogram(),
-            latency_to_send: histogram(),
-            compute: histogram(),
-            controller_faults: 0,
-        };
-        for s in states.iter().flatten() {
-            if s.ideal_ns > 0 {
-                record(&mut acc.jitter, s.start_ns.saturating_sub(s.ideal_ns));
+#[derive(Debug, Clone, Copy, Default)]
+struct Slot {
+    state: Option<StateSample>,
+    telemetry: Option<Telemetry>,
+    /// The state published after the wake-up for cycle k+1: whether k's torque was taken.
+    report: Option<StateSample>,
+}
+
+/// An episode and the longest spin gap each process reported in it (plant from its states,
+/// controller from its telemetry), for the cycles of the episode and the one after it.
+#[derive(Debug, Clone, Copy)]
+struct Pending {
+    episode: Episode,
+    gaps: [u64; 2],
+}
+
+impl Pending {
+    fn see(&mut self, slot: Option<&Slot>) {
+        if let Some(slot) = slot {
+            if let Some(s) = slot.state {
+                self.gaps[Role::Plant as usize] = self.gaps[Role::Plant as usize].max(s.wait_gap_ns);
+            }
+            if let Some(t) = slot.telemetry {
+                self.gaps[Role::Controller as usize] = self.gaps[Role::Controller as usize].max(t.wait_gap_ns);
             }
         }
-        let (mut misses_in_row, mut skipped_in_row) = (0u64, 0u64);
-        for j in 0..last_k {
-            let telemetry = timeline.telemetry.get(j).copied().flatten();
-            if let Some(t) = telemetry {
-                record(&mut acc.compute, t.compute_ns);
-                if let Some(s) = states[j] {
-                    record(&mut acc.latency_to_send, t.sent_ns.saturating_sub(s.published_ns));
-                }
-                acc.controller_faults += u64::from(t.flags & torque_flags::FAULT != 0);
-            }
-            let outcome = if skipped[j] {
-                Outcome::Skipped
-            } else {
-                match (states[j], report_of[j].and_then(|n| states[n])) {
-                    (Some(state), Some(report)) => {
-                        let outcome =
-                            outcome_of(&state, &report, telemetry, ideal(j as u64), ideal(j as u64 + 1), t0.is_some());
-                        if outcome == Outcome::OnTime {
-                            record(&mut acc.latency, report.torque_taken_ns.saturating_sub(state.published_ns));
-                        }
-                        outcome
-                    }
-                    _ => Outcome::Lost,
-                }
-            };
-            match outcome {
-                Outcome::OnTime => acc.on_time += 1,
-                Outcome::Late { .. } => acc.late += 1,
-                Outcome::Unanswered => acc.unanswered += 1,
-                Outcome::Rejected => acc.rejected += 1,
-                Outcome::Skipped => acc.skipped += 1,
-                Outcome::Lost => acc.lost += 1,
-            }
-            // A skipped cycle neither counts as a miss in a row nor ends a run of them (the
-            // plant's own counter behaves the same); an applied torque ends both runs.
-            if outcome.is_miss() {
-                misses_in_row += 1;
-            } else if outcome == Outcome::OnTime {
-                misses_in_row = 0;
-            }
-            skipped_in_row = if outcome == Outcome::Skipped { skipped_in_row + 1 } else { 0 };
-            acc.max_misses_in_a_row = acc.max_misses_in_a_row.max(misses_in_row);
-            acc.max_skipped_in_a_row = acc.max_skipped_in_a_row.max(skipped_in_row);
-            acc.outcomes.push(outcome);
+    }
+}
+
+/// The accounting on the stream: states, telemetry and host readings are pushed as they
+/// arrive, cycles come out accounted [`resolution_lag`] states behind, and memory depends on
+/// the lag and the episodes, never on the run's length. The same pushes in the same order
+/// give the same accounting, which is what lets `tightloop report` rebuild a run's report
+/// from its recording.
+pub struct Accountant {
+    acc: Accounting,
+    lag: u64,
+    window: BTreeMap<u64, Slot>,
+    next_j: u64,
+    newest: Option<u64>,
+    /// Cycles [from, to) the plant never ran.
+    skips: Vec<(u64, u64)>,
+    host: VecDeque<HostSample>,
+    open: Option<Pending>,
+    closed: VecDeque<Pending>,
+    misses_in_row: u64,
+    skipped_in_row: u64,
+    finishing: bool,
+}
+
+impl Accountant {
+    pub fn new(period_ns: u64) -> Self {
+        Self {
+            acc: Accounting {
+                period_ns,
+                t0_ns: None,
+                cycles: 0,
+                episodes: Vec::new(),
+                on_time: 0,
+                late: 0,
+                unanswered: 0,
+                rejected: 0,
+                skipped: 0,
+                lost: 0,
+                max_misses_in_a_row: 0,
+                max_skipped_in_a_row: 0,
+                jitter: histogram(),
+                latency: histogram(),
+                latency_to_send: histogram(),
+                compute: histogram(),
+                controller_faults: 0,
+                duplicates: 0,
+                after_resolution: 0,
+            },
+            lag: resolution_lag(period_ns),
+            window: BTreeMap::new(),
+            next_j: 0,
+            newest: None,
+            skips: Vec::new(),
+            host: VecDeque::new(),
+            open: None,
+            closed: VecDeque::new(),
+            misses_in_row: 0,
+            skipped_in_row: 0,
+            finishing: false,
         }
-        acc.episodes = episodes(&acc.outcomes, timeline, &ideal);
-        acc
     }
 
+    fn ideal(&self, j: u64) -> u64 {
+        self.acc.t0_ns.map_or(0, |t0| t0.saturating_add(j.saturating_mul(self.acc.period_ns)))
+    }
+
+    pub fn push_state(&mut self, s: StateSample) {
+        if s.k < self.next_j || self.window.get(&s.k).is_some_and(|slot| slot.state.is_some()) {
+            if s.k < self.next_j {
+                self.acc.after_resolution += 1;
+            } else {
+                self.acc.duplicates += 1;
+            }
+            return;
+        }
+        // t0 from the first state that woke on the clock; arithmetic that a foreign plant's
+        // garbage could overflow saturates instead.
+        if self.acc.t0_ns.is_none() && s.ideal_ns > 0 {
+            self.acc.t0_ns = s.ideal_ns.checked_sub(s.woke_for().saturating_mul(self.acc.period_ns));
+        }
+        if s.ideal_ns > 0 {
+            record(&mut self.acc.jitter, s.start_ns.saturating_sub(s.ideal_ns));
+        }
+        let woke_for = s.woke_for();
+        if woke_for < s.k {
+            self.skips.push((woke_for, s.k));
+        }
+        if woke_for >= 1 && woke_for - 1 >= self.next_j {
+            self.window.entry(woke_for - 1).or_default().report = Some(s);
+        }
+        self.window.entry(s.k).or_default().state = Some(s);
+        self.newest = Some(self.newest.map_or(s.k, |n| n.max(s.k)));
+    }
+
+    pub fn push_telemetry(&mut self, t: Telemetry) {
+        if t.k < self.next_j {
+            self.acc.after_resolution += 1;
+            return;
+        }
+        let slot = self.window.entry(t.k).or_default();
+        if slot.telemetry.is_some() {
+            self.acc.duplicates += 1;
+        } else {
+            slot.telemetry = Some(t);
+        }
+    }
+
+    pub fn push_host(&mut self, h: HostSample) {
+        self.host.push_back(h);
+    }
+
+    /// The next accounted cycle, if one is due; call until None after every push.
+    pub fn pop(&mut self) -> Option<Resolved> {
+        let resolved = self.resolve();
+        self.explain_due();
+        resolved
+    }
+
+    fn resolve(&mut self) -> Option<Resolved> {
+        let newest = self.newest?;
+        let j = self.next_j;
+        if j >= newest || (!self.finishing && newest - j < self.lag) {
+            return None;
+        }
+        self.next_j += 1;
+        self.skips.retain(|&(_, to)| to > j);
+        let skipped = self.skips.iter().any(|&(from, to)| from <= j && j < to);
+        let slot = self.window.remove(&j).unwrap_or_default();
+        let (ideal, deadline, clocked) = (self.ideal(j), self.ideal(j + 1), self.acc.t0_ns.is_some());
+        let acc = &mut self.acc;
+        if let Some(t) = slot.telemetry {
+            record(&mut acc.compute, t.compute_ns);
+            if let Some(s) = slot.state {
+                record(&mut acc.latency_to_send, t.sent_ns.saturating_sub(s.published_ns));
+            }
+            acc.controller_faults += u64::from(t.flags & torque_flags::FAULT != 0);
+        }
+        let outcome = if skipped {
+            Outcome::Skipped
+        } else {
+            match (slot.state, slot.report) {
+                (Some(state), Some(report)) => {
+                    let outcome = outcome_of(&state, &report, slot.telemetry, ideal, deadline, clocked);
+                    if outcome == Outcome::OnTime {
+                        record(&mut acc.latency, report.torque_taken_ns.saturating_sub(state.published_ns));
+                    }
+                    outcome
+                }
+                _ => Outcome::Lost,
+            }
+        };
+        match outcome {
+            Outcome::OnTime => acc.on_time += 1,
+            Outcome::Late { .. } => acc.late += 1,
+            Outcome::Unanswered => acc.unanswered += 1,
+            Outcome::Rejected => acc.rejected += 1,
+            Outcome::Skipped => acc.skipped += 1,
+            Outcome::Lost => acc.lost += 1,
+        }
+        acc.cycles += 1;
+        // A skipped cycle neither counts as a miss in a row nor ends a run of them (the
+        // plant's own counter behaves the same); an applied torque ends both runs.
+        if outcome.is_miss() {
+            self.misses_in_row += 1;
+        } else if outcome == Outcome::OnTime {
+            self.misses_in_row = 0;
+        }
+        self.skipped_in_row = if outcome == Outcome::Skipped { self.skipped_in_row + 1 } else { 0 };
+        acc.max_misses_in_a_row = acc.max_misses_in_a_row.max(self.misses_in_row);
+        acc.max_skipped_in_a_row = acc.max_skipped_in_a_row.max(self.skipped_in_row);
+        self.episode_step(j, outcome, &slot);
+        let next_state = self.window.get(&(j + 1)).and_then(|s| s.state);
+        Some(Resolved { k: j, outcome, state: slot.state, telemetry: slot.telemetry, next_state })
+    }
+
+    /// Consecutive cycles with the same cause make one episode; the cycle after an episode
+    /// still counts for its spin gaps (a stall shows in the sample published once it ends).
+    fn episode_step(&mut self, j: u64, outcome: Outcome, slot: &Slot) {
+        let cause = outcome.cause();
+        let skipped = outcome == Outcome::Skipped;
+        let (start_ns, end_ns) = (self.ideal(j), self.ideal(j + 1));
+        if let Some(open) = self.open.as_mut() {
+            if Some(open.episode.cause) == cause && open.episode.skipped == skipped {
+                open.episode.cycles += 1;
+                open.episode.end_ns = end_ns;
+                open.see(Some(slot));
+                return;
+            }
+            open.see(Some(slot));
+            self.closed.extend(self.open.take());
+        }
+        if let Some(cause) = cause {
+            let mut p = Pending {
+                episode: Episode {
+                    cause,
+                    skipped,
+                    first_k: j,
+                    cycles: 1,
+                    start_ns,
+                    end_ns,
+                    explanation: Explanation::None,
+                    steal_ns: 0,
+                    spin_gap_ns: 0,
+                    runq_wait_ns: 0,
+                },
+                gaps: [0; 2],
+            };
+            p.see(Some(slot));
+            self.open = Some(p);
+        }
+    }
+
+    /// Explains the closed episodes whose window the host's record now covers, and forgets
+    /// the host readings that no episode can still need.
+    fn explain_due(&mut self) {
+        while let Some(p) = self.closed.front() {
+            let covered = p.episode.start_ns == 0
+                || self.finishing
+                || self.host.back().is_some_and(|h| h.t_ns >= p.episode.end_ns + STEAL_TOLERANCE_NS);
+            if !covered {
+                break;
+            }
+            let mut p = self.closed.pop_front().expect("a closed episode");
+            explain(&mut p, self.host.make_contiguous(), self.acc.period_ns);
+            self.acc.episodes.push(p.episode);
+        }
+        let oldest = [self.closed.front(), self.open.as_ref()]
+            .into_iter()
+            .flatten()
+            .map(|p| p.episode.start_ns)
+            .chain([self.ideal(self.next_j)])
+            .min()
+            .unwrap_or(0);
+        let keep_from = oldest.saturating_sub(STEAL_TOLERANCE_NS);
+        while self.host.len() >= 2 && self.host[1].t_ns <= keep_from {
+            self.host.pop_front();
+        }
+        // No clock (lockstep, or before the first clocked state): no episode is explained by
+        // the host, so only the latest readings are kept.
+        if self.acc.t0_ns.is_none() {
+            while self.host.len() > UNCLOCKED_HOST_READINGS {
+                self.host.pop_front();
+            }
+        }
+    }
+
+    /// The run is over: accounts every cycle up to the newest state (whose deadline came
+    /// with the state after it, or never) and explains every episode.
+    pub fn finish(&mut self) -> impl Iterator<Item = Resolved> + '_ {
+        self.finishing = true;
+        std::iter::from_fn(move || {
+            let r = self.resolve();
+            if r.is_none() {
+                if let Some(mut open) = self.open.take() {
+                    let after = self.window.get(&(open.episode.first_k + open.episode.cycles)).copied();
+                    open.see(after.as_ref());
+                    self.closed.push_back(open);
+                }
+            }
+            self.explain_due();
+            r
+        })
+    }
+
+    /// The accounting so far (complete once `finish` has been drained).
+    pub fn accounting(&self) -> &Accounting {
+        &self.acc
+    }
+
+    pub fn into_accounting(self) -> Accounting {
+        self.acc
+    }
+}
+
+impl Accounting {
     pub fn cycles(&self) -> u64 {
-        self.outcomes.len() as u64
+        self.cycles
     }
 
     pub fn deadline_misses(&self) -> u64 {
@@ -426,37 +641,6 @@ fn outcome_of(
     Outcome::Late { cause, lateness_ns }
 }
 
-fn episodes(outcomes: &[Outcome], timeline: &Timeline, ideal: &dyn Fn(u64) -> u64) -> Vec<Episode> {
-    let mut list: Vec<Episode> = Vec::new();
-    for (j, outcome) in outcomes.iter().enumerate() {
-        let Some(cause) = outcome.cause() else { continue };
-        let skipped = *outcome == Outcome::Skipped;
-        let j = j as u64;
-        match list.last_mut() {
-            Some(e) if e.cause == cause && e.skipped == skipped && e.first_k + e.cycles == j => {
-                e.cycles += 1;
-                e.end_ns = ideal(j + 1);
-            }
-            _ => list.push(Episode {
-                cause,
-                skipped,
-                first_k: j,
-                cycles: 1,
-                start_ns: ideal(j),
-                end_ns: ideal(j + 1),
-                explanation: Explanation::None,
-                steal_ns: 0,
-                spin_gap_ns: 0,
-                runq_wait_ns: 0,
-            }),
-        }
-    }
-    for e in &mut list {
-        explain(e, timeline);
-    }
-    list
-}
-
 /// Growth of a host counter over [from, to]: the reading at or before `from` to the reading
 /// at or after `to`.
 fn growth(host: &[HostSample], from: u64, to: u64, pick: impl Fn(&HostSample) -> u64) -> u64 {
@@ -468,40 +652,26 @@ fn growth(host: &[HostSample], from: u64, to: u64, pick: impl Fn(&HostSample) ->
     pick(&host[end]).saturating_sub(pick(&host[start]))
 }
 
-fn explain(e: &mut Episode, timeline: &Timeline) {
+fn explain(p: &mut Pending, host: &[HostSample], period_ns: u64) {
+    let e = &mut p.episode;
     if e.start_ns == 0 {
         return; // lockstep: no clock, no host to blame
     }
     let roles = e.cause.late_roles();
     let (from, to) = (e.start_ns, e.end_ns);
     let steal = |r: Role| {
-        growth(timeline.host, from.saturating_sub(STEAL_TOLERANCE_NS), to + STEAL_TOLERANCE_NS, |h| {
-            h.steal_ns[r as usize]
-        })
+        growth(host, from.saturating_sub(STEAL_TOLERANCE_NS), to + STEAL_TOLERANCE_NS, |h| h.steal_ns[r as usize])
     };
     let runq = |r: Role| {
-        growth(timeline.host, from.saturating_sub(SAMPLE_TOLERANCE_NS), to + SAMPLE_TOLERANCE_NS, |h| {
-            h.runq_wait_ns[r as usize]
-        })
+        growth(host, from.saturating_sub(SAMPLE_TOLERANCE_NS), to + SAMPLE_TOLERANCE_NS, |h| h.runq_wait_ns[r as usize])
     };
-    // The spin gaps the late process reported for the cycles of the episode and the one
-    // after it (a stall shows in the sample published once it ends).
-    let ks = e.first_k as usize..=(e.first_k + e.cycles) as usize;
-    let gap = |r: Role| {
-        ks.clone()
-            .filter_map(|k| match r {
-                Role::Plant => timeline.states.get(k).copied().flatten().map(|s| s.wait_gap_ns),
-                Role::Controller => timeline.telemetry.get(k).copied().flatten().map(|t| t.wait_gap_ns),
-            })
-            .max()
-            .unwrap_or(0)
-    };
+    let gap = |r: Role| p.gaps[r as usize];
     e.steal_ns = roles.iter().map(|&r| steal(r)).max().unwrap_or(0);
     e.runq_wait_ns = roles.iter().map(|&r| runq(r)).max().unwrap_or(0);
     e.spin_gap_ns = roles.iter().map(|&r| gap(r)).max().unwrap_or(0);
     // Steal explains an episode when it covers at least half of it (/proc/stat counts it in
     // 10 ms ticks, so one tick covers any episode up to 20 ms).
-    let steal_needed = (e.length_ns(timeline.period_ns) / 2).max(1);
+    let steal_needed = (e.length_ns(period_ns) / 2).max(1);
     e.explanation = if e.steal_ns > 0 && e.steal_ns >= steal_needed {
         Explanation::HostSteal
     } else if roles.iter().any(|&r| gap(r) >= MIN_EVIDENCE_NS && runq(r) < gap(r) / 2) {
@@ -698,19 +868,45 @@ mod tests {
             s.torque_taken_ns = s.start_ns + 1_000;
         }
 
-        fn account(&self) -> Accounting {
-            Accounting::of(&Timeline {
-                states: &self.states,
-                telemetry: &self.telemetry,
-                host: &self.host,
-                period_ns: T,
-            })
+        /// Pushed as the supervisor would see them: the host first (the order of host
+        /// readings against samples does not matter), then each cycle's state and telemetry.
+        fn account(&self) -> Batch {
+            let mut a = Accountant::new(T);
+            let mut outcomes = Vec::new();
+            for h in &self.host {
+                a.push_host(*h);
+            }
+            for (s, t) in self.states.iter().zip(&self.telemetry) {
+                if let Some(s) = s {
+                    a.push_state(*s);
+                }
+                if let Some(t) = t {
+                    a.push_telemetry(*t);
+                }
+                outcomes.extend(std::iter::from_fn(|| a.pop()).map(|r| r.outcome));
+            }
+            outcomes.extend(a.finish().map(|r| r.outcome));
+            assert_eq!(outcomes.len() as u64, a.accounting().cycles, "one outcome per cycle, in order");
+            Batch { acc: a.into_accounting(), outcomes }
         }
 
         fn steal_on(&mut self, role: Role, at_ns: u64, ns: u64) {
             for h in self.host.iter_mut().filter(|h| h.t_ns >= at_ns) {
                 h.steal_ns[role as usize] += ns;
             }
+        }
+    }
+
+    /// The accounting and every cycle's outcome, in k order.
+    struct Batch {
+        acc: Accounting,
+        outcomes: Vec<Outcome>,
+    }
+
+    impl std::ops::Deref for Batch {
+        type Target = Accounting;
+        fn deref(&self) -> &Accounting {
+            &self.acc
         }
     }
 

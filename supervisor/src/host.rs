@@ -4,6 +4,7 @@
 
 use std::fs;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{channel, Receiver};
 use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::Duration;
@@ -66,6 +67,14 @@ pub fn context_switches(pid: u32) -> Option<(u64, u64)> {
     Some((field("voluntary_ctxt_switches:")?, field("nonvoluntary_ctxt_switches:")?))
 }
 
+/// This process's peak resident set so far (VmHWM), bytes.
+pub fn peak_rss_bytes() -> Option<u64> {
+    let text = fs::read_to_string("/proc/self/status").ok()?;
+    let kb: u64 =
+        text.lines().find_map(|l| l.strip_prefix("VmHWM:"))?.trim().trim_end_matches("kB").trim().parse().ok()?;
+    Some(kb * 1024)
+}
+
 /// The processes and cores the sampler watches, indexed by [`Role`].
 #[derive(Debug, Clone, Copy)]
 pub struct Watched {
@@ -73,37 +82,44 @@ pub struct Watched {
     pub cores: [usize; 2],
 }
 
-/// A running sampler; `finish` stops it and returns its readings.
+/// A running sampler: its readings come through a channel as they are taken, so that memory
+/// does not grow with the run; `finish` stops it and hands over the last ones.
 pub struct Sampler {
     stop: Arc<AtomicBool>,
-    thread: JoinHandle<Vec<HostSample>>,
+    thread: JoinHandle<()>,
+    rx: Receiver<HostSample>,
 }
 
 impl Sampler {
-    /// Starts sampling, with room for `expected` readings allocated up front.
-    pub fn start(watched: Watched, expected: usize) -> Self {
+    pub fn start(watched: Watched) -> Self {
         let stop = Arc::new(AtomicBool::new(false));
         let flag = stop.clone();
+        let (tx, rx) = channel();
         let thread = std::thread::spawn(move || {
-            let mut samples = Vec::with_capacity(expected);
             let tick = clock_tick_ns();
             let mut last = HostSample::default();
             loop {
                 let stop = flag.load(Ordering::Relaxed);
                 last = read(&watched, tick, &last);
-                samples.push(last);
-                if stop {
-                    return samples;
+                if tx.send(last).is_err() || stop {
+                    return;
                 }
                 std::thread::sleep(SAMPLE_INTERVAL);
             }
         });
-        Self { stop, thread }
+        Self { stop, thread, rx }
     }
 
+    /// The readings taken since the last call.
+    pub fn take(&self) -> impl Iterator<Item = HostSample> + '_ {
+        self.rx.try_iter()
+    }
+
+    /// Stops the sampler after one last reading; returns the readings not yet taken.
     pub fn finish(self) -> Vec<HostSample> {
         self.stop.store(true, Ordering::Relaxed);
-        self.thread.join().unwrap_or_default()
+        let _ = self.thread.join();
+        self.rx.try_iter().collect()
     }
 }
 
@@ -140,23 +156,27 @@ pub struct HostReport {
 }
 
 impl HostReport {
-    pub fn of(samples: &[HostSample], watched: &Watched, switches: [Option<u64>; 2]) -> Self {
-        let (first, last) = match (samples.first(), samples.last()) {
-            (Some(a), Some(b)) => (*a, *b),
-            _ => (HostSample::default(), HostSample::default()),
-        };
+    /// From the first and last of `samples` readings, on the loop processes' `cores`.
+    pub fn of(
+        first: Option<HostSample>,
+        last: Option<HostSample>,
+        samples: usize,
+        cores: [usize; 2],
+        switches: [Option<u64>; 2],
+    ) -> Self {
+        let (first, last) = (first.unwrap_or_default(), last.unwrap_or_default());
         let wall = last.t_ns.saturating_sub(first.t_ns).max(1) as f64;
         let mut report = HostReport {
             steal_ns: Default::default(),
             steal_fraction: Default::default(),
             runq_wait_ns: Default::default(),
             involuntary_switches: Default::default(),
-            samples: samples.len(),
+            samples,
             sample_interval_ns: SAMPLE_INTERVAL.as_nanos() as u64,
         };
         for (role, name) in [(Role::Controller, "controller"), (Role::Plant, "plant")] {
             let i = role as usize;
-            let core = watched.cores[i].to_string();
+            let core = cores[i].to_string();
             let steal = last.steal_ns[i].saturating_sub(first.steal_ns[i]);
             report.steal_ns.insert(core.clone(), steal);
             report.steal_fraction.insert(core, steal as f64 / wall);

@@ -2,6 +2,7 @@
 //! process; `run` (the three-process service) launches them as children.
 
 pub mod accounting;
+pub mod analysis;
 pub mod conformance;
 pub mod doctor;
 pub mod events;
@@ -9,9 +10,9 @@ pub mod host;
 pub mod indices;
 pub mod launch;
 pub mod lockstep;
-pub mod mcap_out;
 pub mod parallel;
-pub mod record;
+pub mod rebuild;
+pub mod recording;
 pub mod replay;
 pub mod report;
 pub mod robust;

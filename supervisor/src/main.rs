@@ -123,6 +123,16 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Rebuilds a run's report.json, summary, trace, outcomes and figures from its recording
+    /// (run.mcap), with this tightloop's accounting.
+    Report {
+        /// The run's output folder.
+        dir: PathBuf,
+        /// Where to write the rebuilt files (default: the run folder itself; run.mcap is never
+        /// touched).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Feeds a recorded run's states through the controller offline and compares each torque
     /// with the recorded one, bit for bit; prints the first cycle that differs.
     Replay {
@@ -382,6 +392,14 @@ fn main() -> ExitCode {
         Command::Tune(args) => run_tune(args),
         Command::Model { q, dq, robot } => model(q, dq, robot),
         Command::Doctor { seconds, json, out } => doctor(seconds, json, out),
+        Command::Report { dir, out } => match supervisor::rebuild::rebuild(&dir, out.as_deref()) {
+            Ok(report) => {
+                print!("{}", supervisor::run::summary(&report));
+                println!("rebuilt from {}/{}", dir.display(), supervisor::recording::FILE);
+                Ok(())
+            }
+            Err(e) => Err(e),
+        },
         Command::Replay { dir } => match supervisor::replay::replay(&dir) {
             Ok(r) => match r.first_difference {
                 None => {

@@ -9,11 +9,10 @@ use std::path::Path;
 use hdrhistogram::Histogram;
 use serde::Serialize;
 use serde_json::{json, Value};
-use tightloop::contract::{state_flags, torque_flags, StateSample, Telemetry};
-use tightloop::{Scenario, Vec2};
+use tightloop::Vec2;
 
-use crate::accounting::{fmt_ns, Accounting, Explanation, HostSample, Outcome, Role};
-use crate::indices::Indices;
+use crate::accounting::{fmt_ns, Accounting, Explanation};
+use crate::analysis::TimelineBins;
 use crate::lockstep::CycleRecord;
 
 /// A percentile summary of one timing, ns.
@@ -59,56 +58,6 @@ pub fn write_hgrm(path: &Path, h: &Histogram<u64>) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The answered cycles as trace records (the study's trace format), with their case.
-pub fn cycle_records(
-    scenario: &Scenario,
-    states: &[Option<StateSample>],
-    telemetry: &[Option<Telemetry>],
-) -> Vec<(u32, CycleRecord)> {
-    let mut cycles = Vec::new();
-    for k in 0..states.len().saturating_sub(1) {
-        let (Some(s), Some(t)) = (states[k], telemetry.get(k).copied().flatten()) else { continue };
-        // F and the applied torque of cycle k travel with state k+1.
-        let next = states.get(k + 1).copied().flatten();
-        cycles.push((
-            s.case,
-            CycleRecord {
-                k: s.k,
-                t: s.k as f64 * scenario.period_s(),
-                q: Vec2::from(s.q),
-                dq: Vec2::from(s.dq),
-                q_a: Vec2::from(t.q_a),
-                dq_a: Vec2::from(t.dq_a),
-                tau: Vec2::from(t.tau),
-                s: Vec2::from(t.s),
-                adaptive_bound: Vec2::from(t.adaptive_bound),
-                kp_hat: Vec2::from(t.kp_hat),
-                kd_hat: Vec2::from(t.kd_hat),
-                uncertainty: next.map_or(Vec2::repeat(f64::NAN), |n| Vec2::from(n.uncertainty)),
-                clamped: t.flags & torque_flags::CLAMPED != 0,
-            },
-        ));
-    }
-    cycles
-}
-
-/// The tracking indices per case segment.
-pub fn per_case(scenario: &Scenario, cycles: &[(u32, CycleRecord)]) -> anyhow::Result<serde_json::Map<String, Value>> {
-    let mut per_case = serde_json::Map::new();
-    let mut cases: Vec<u32> = cycles.iter().map(|(c, _)| *c).collect();
-    cases.sort_unstable();
-    cases.dedup();
-    for case in cases {
-        let segment: Vec<CycleRecord> = cycles.iter().filter(|(c, _)| *c == case).map(|(_, r)| *r).collect();
-        let settle = segment.first().map_or(0.0, |c| c.t) + scenario.settle_s;
-        per_case.insert(
-            case.to_string(),
-            serde_json::to_value(Indices::of(&segment, settle, 1.0 / f64::from(scenario.rate_hz)))?,
-        );
-    }
-    Ok(per_case)
-}
-
 /// The accounting's fields of report.json.
 pub fn accounting_json(acc: &Accounting, max_episodes: usize) -> Value {
     let cycles = acc.cycles().max(1) as f64;
@@ -144,6 +93,7 @@ pub fn accounting_json(acc: &Accounting, max_episodes: usize) -> Value {
         "misses_by_explanation": explanations,
         "unexplained_misses": acc.unexplained(),
         "controller_faults": acc.controller_faults,
+        "samples_after_resolution": acc.after_resolution,
         "episodes_total": acc.episodes.len(),
         "episodes": acc.episodes.iter().take(max_episodes).collect::<Vec<_>>(),
         "jitter_ns": percentiles(&acc.jitter),
@@ -151,17 +101,6 @@ pub fn accounting_json(acc: &Accounting, max_episodes: usize) -> Value {
         "latency_to_send_ns": percentiles(&acc.latency_to_send),
         "compute_ns": percentiles(&acc.compute),
     })
-}
-
-/// One line per cycle: its outcome and cause.
-pub fn write_outcomes(path: &Path, acc: &Accounting) -> anyhow::Result<()> {
-    let mut w = BufWriter::new(fs::File::create(path)?);
-    writeln!(w, "k,outcome,cause,lateness_ns")?;
-    for (k, o) in acc.outcomes.iter().enumerate() {
-        let lateness = if let Outcome::Late { lateness_ns, .. } = o { *lateness_ns } else { 0 };
-        writeln!(w, "{k},{},{},{lateness}", o.name(), o.cause().map_or("", |c| c.name()))?;
-    }
-    Ok(())
 }
 
 /// The jitter histogram, uncapped, with the deadline (one period) drawn on it.
@@ -184,59 +123,30 @@ pub fn jitter_png(path: &Path, h: &Histogram<u64>, rate: u32, period_ns: u64) ->
     )
 }
 
-/// Misses, skips and host steal per 10 ms against time, with the case switches marked.
-pub fn timeline_png(
-    path: &Path,
-    acc: &Accounting,
-    host: &[HostSample],
-    t0_ns: Option<u64>,
-    switches: &[(u64, u8)],
-) -> anyhow::Result<()> {
-    const BIN_NS: u64 = 10_000_000;
-    let per_bin = (BIN_NS / acc.period_ns.max(1)).max(1) as usize;
-    let bins = acc.outcomes.len().div_ceil(per_bin).max(1);
-    let (mut misses, mut skips) = (vec![0.0; bins], vec![0.0; bins]);
-    for (k, o) in acc.outcomes.iter().enumerate() {
-        if o.is_miss() {
-            misses[k / per_bin] += 1.0;
-        } else if *o == Outcome::Skipped {
-            skips[k / per_bin] += 1.0;
-        }
-    }
-    let t = |i: usize| (i * per_bin) as f64 * acc.period_ns as f64 / 1e9;
+/// Misses, skips and host steal per time bin against time, with the case switches marked.
+pub fn timeline_png(path: &Path, bins: &TimelineBins, period_ns: u64, switches: &[(u64, u8)]) -> anyhow::Result<()> {
+    let t = |i: usize| i as f64 * bins.bin_ns as f64 / 1e9;
     let series = |label: &str, color, values: &[f64]| figures::Series {
         label: label.to_owned(),
         color,
         points: values.iter().enumerate().map(|(i, v)| (t(i), *v)).collect(),
     };
-    // Steal per 10 ms bin, as a fraction of the bin, on each loop core.
-    let mut steal = [vec![0.0; bins], vec![0.0; bins]];
-    if let Some(t0) = t0_ns {
-        for w in host.windows(2) {
-            let at = w[1].t_ns.saturating_sub(t0) / BIN_NS;
-            if let Some(slot) = usize::try_from(at).ok().filter(|&i| i < bins) {
-                for role in [Role::Controller, Role::Plant] {
-                    let r = role as usize;
-                    steal[r][slot] += w[1].steal_ns[r].saturating_sub(w[0].steal_ns[r]) as f64 / BIN_NS as f64;
-                }
-            }
-        }
-    }
+    let per = fmt_ns(bins.bin_ns);
     let panels = vec![
         figures::Panel {
-            y_label: "cycles per 10 ms".into(),
-            series: vec![series("misses", figures::RED, &misses), series("skipped", figures::ORANGE, &skips)],
+            y_label: format!("cycles per {per}"),
+            series: vec![series("misses", figures::RED, &bins.misses), series("skipped", figures::ORANGE, &bins.skips)],
         },
         figures::Panel {
             y_label: "steal (fraction)".into(),
             series: vec![
-                series("controller's core", figures::BLUE, &steal[0]),
-                series("plant's core", figures::GREEN, &steal[1]),
+                series("controller's core", figures::BLUE, &bins.steal[0]),
+                series("plant's core", figures::GREEN, &bins.steal[1]),
             ],
         },
     ];
     let markers: Vec<(f64, String)> =
-        switches.iter().map(|&(k, case)| (k as f64 * acc.period_ns as f64 / 1e9, format!("case {case}"))).collect();
+        switches.iter().map(|&(k, case)| (k as f64 * period_ns as f64 / 1e9, format!("case {case}"))).collect();
     figures::time_panels_marked(path, "Run timeline: misses, skips and host steal", "t (s)", &panels, &markers)
 }
 
@@ -266,11 +176,6 @@ pub fn tracking_png(out: &Path, records: &[CycleRecord]) -> anyhow::Result<()> {
         "t (s)",
         &panels,
     )
-}
-
-/// Whether any recorded state says the plant tripped.
-pub fn tripped(states: &[Option<StateSample>]) -> Option<u64> {
-    states.iter().flatten().find(|s| s.flags & state_flags::TRIPPED != 0).map(|s| s.k)
 }
 
 /// The text summary printed at the end.
@@ -397,4 +302,167 @@ pub fn summary(report: &Value) -> String {
         s += &format!("  warning: {}\n", w.as_str().unwrap_or(""));
     }
     s
+}
+
+/// What a run was, as its recording's `/run` message holds it.
+pub struct RunHeader {
+    pub scenario: tightloop::Scenario,
+    pub header: Value,
+}
+
+impl RunHeader {
+    pub fn from_json(header: &Value) -> anyhow::Result<Self> {
+        let text =
+            header["scenario_toml"].as_str().ok_or_else(|| anyhow::anyhow!("the /run header has no scenario"))?;
+        let scenario = tightloop::config::from_toml_str(text, "the recording's scenario")?;
+        Ok(Self { scenario, header: header.clone() })
+    }
+}
+
+/// report.json of a run, from what it was (`/run`), how it ended (`/run_end`) and its
+/// analysis. The live run and `tightloop report` both build it here, so that a rebuilt
+/// report equals the original where the accounting has not changed.
+pub fn assemble(run: &RunHeader, end: &Value, a: &crate::analysis::Analysed) -> anyhow::Result<Value> {
+    use crate::accounting::RunFacts;
+    use tightloop::contract::state_flags;
+    let (scenario, h) = (&run.scenario, &run.header);
+    let acc = &a.acc;
+    let seen = &a.seen;
+    let period_ns = scenario.period_ns();
+    let lockstep = h["mode"] == "lockstep";
+    let interrupted = end["interrupted"].as_bool().unwrap_or(false);
+    let last_k = seen.newest.map_or(0, |s| s.k);
+    let facts = RunFacts {
+        planned_cycles: scenario.cycles(),
+        completed: seen.final_state.is_some_and(|s| s.flags & state_flags::TRIPPED == 0) && last_k >= scenario.cycles(),
+        interrupted,
+        tripped_at: seen.tripped_at,
+        last_k,
+        lockstep,
+        duplicates: acc.duplicates,
+        ended_by: end["ended_by"].as_str().map(str::to_owned),
+    };
+    let mut reasons = crate::accounting::verdict(acc, &facts, &scenario.deadline);
+    if let Some(violation) = rate_violation(seen, period_ns) {
+        reasons.push(violation);
+    }
+    let plant_outcome = &end["processes"]["plant_outcome"];
+    if let Some(f) = seen.final_state.filter(|f| f.flags & state_flags::FAULT != 0) {
+        let said = plant_outcome["fault"].as_str().map(|f| format!(": {f}")).unwrap_or_default();
+        reasons.push(format!("the plant faulted at cycle {}{said}", f.k));
+    }
+    if let Some(f) = seen.final_state {
+        let by = f.flags & (state_flags::TRIPPED | state_flags::FAULT) != 0 || interrupted;
+        if f.k != scenario.cycles() && !by && plant_outcome["stopped_by_signal"] != true {
+            reasons.push(format!(
+                "contract violation: the plant ended at cycle {} of the session's {}",
+                f.k,
+                scenario.cycles()
+            ));
+        }
+    }
+    if seen.out_of_range > 0 {
+        reasons.push(format!(
+            "contract violation: {} samples with k beyond the run's {} cycles",
+            seen.out_of_range,
+            scenario.cycles()
+        ));
+    }
+    let cores = [h["cores"][0].as_u64().unwrap_or(0) as usize, h["cores"][1].as_u64().unwrap_or(0) as usize];
+    let switches = [end["switches"][0].as_u64(), end["switches"][1].as_u64()];
+    let host = crate::host::HostReport::of(seen.host_first, seen.host_last, seen.host_samples, cores, switches);
+    let trip = facts.tripped_at.map(|k| {
+        let last_good = seen.last_on_time_before_trip.unwrap_or(0);
+        json!({"at_k": k, "periods_after_last_good_torque": k - last_good.min(k)})
+    });
+    let per_case: serde_json::Map<String, Value> = a
+        .per_case
+        .iter()
+        .map(|(case, i)| Ok((case.to_string(), serde_json::to_value(i)?)))
+        .collect::<anyhow::Result<_>>()?;
+    let mut report = json!({
+        "scenario": scenario.name,
+        "law": scenario.controller.law,
+        "preset": scenario.controller.preset,
+        // What `preset` resolved to (`tuned` names one preset per rate).
+        "preset_name": h["preset_name"],
+        "rate_hz": scenario.rate_hz,
+        "duration_s": scenario.duration_s,
+        "mode": h["mode"],
+        "wait": h["wait"],
+        "pacing": h["pacing"],
+        "fifo_priority": h["fifo_priority"],
+        "robot_file": h["robot_file"],
+        "phase": "done",
+        "session": h["session"],
+        "prefix": h["prefix"],
+        "planned_cycles": scenario.cycles(),
+        "last_k": last_k,
+        "lost_samples": acc.lost,
+        "duplicate_samples": acc.duplicates,
+        "out_of_range_samples": seen.out_of_range,
+        "trips": u64::from(facts.tripped_at.is_some()),
+        "trip": trip,
+        "interrupted": interrupted,
+        "verdict": if reasons.is_empty() { "pass" } else { "fail" },
+        "verdict_reasons": reasons,
+        "budget": budget_json(&scenario.deadline, period_ns),
+        "host": host,
+        "obtained": end["obtained"],
+        "per_case": per_case,
+        "warnings": h["warnings"],
+        "processes": end["processes"],
+        "recording": {"file": crate::recording::FILE, "supervisor_peak_rss_bytes": end["supervisor_peak_rss_bytes"]},
+    });
+    if let (Some(map), Value::Object(acc_fields)) = (report.as_object_mut(), accounting_json(acc, 200)) {
+        map.extend(acc_fields);
+    }
+    Ok(report)
+}
+
+/// The files made from the analysis at the end: percentiles, figures and report.json
+/// (trace.csv and outcomes.csv were written as the run went).
+pub fn write_files(out: &Path, run: &RunHeader, a: &crate::analysis::Analysed, report: &Value) -> anyhow::Result<()> {
+    let scenario = &run.scenario;
+    let acc = &a.acc;
+    for (name, h) in [("jitter", &acc.jitter), ("latency", &acc.latency), ("compute", &acc.compute)] {
+        write_hgrm(&out.join(format!("{name}.hgrm")), h)?;
+    }
+    jitter_png(&out.join("jitter.png"), &acc.jitter, scenario.rate_hz, scenario.period_ns())?;
+    timeline_png(
+        &out.join("timeline.png"),
+        &a.timeline,
+        scenario.period_ns(),
+        &scenario.switch_cycles().collect::<Vec<_>>(),
+    )?;
+    tracking_png(out, &a.tracking)?;
+    fs::write(out.join("report.json"), serde_json::to_string_pretty(report)? + "\n")?;
+    Ok(())
+}
+
+/// A plant that paces at another period than the session's: read from its own ideal starts.
+fn rate_violation(seen: &crate::analysis::Seen, period_ns: u64) -> Option<String> {
+    let (first, last) = (seen.first_clocked?, seen.last_clocked?);
+    let cycles = last.woke_for().checked_sub(first.woke_for()).filter(|&c| c >= 10)?;
+    let measured = last.ideal_ns.checked_sub(first.ideal_ns)? as f64 / cycles as f64;
+    ((measured - period_ns as f64).abs() > 0.01 * period_ns as f64).then(|| {
+        format!(
+            "contract violation: the plant runs at {:.1} Hz (period {:.0} ns), the session at {:.1} Hz",
+            1e9 / measured,
+            measured,
+            1e9 / period_ns as f64
+        )
+    })
+}
+
+pub fn budget_json(b: &tightloop::scenario::DeadlineBudget, period_ns: u64) -> Value {
+    json!({
+        "max_miss_ratio": b.max_miss_ratio,
+        "max_misses_in_a_row": b.max_misses_in_a_row,
+        "max_skipped_ratio": b.max_skipped_ratio,
+        "max_skipped_in_a_row": b.max_skipped_in_a_row,
+        "trip_after_misses": b.trip_after_misses,
+        "latency_percentile": b.latency_percentile,
+        "latency_bound_ns": (b.latency_bound_fraction * period_ns as f64) as u64,
+    })
 }

@@ -14,10 +14,10 @@ use tightloop::contract::session::{fnv1a, ScheduledCase, Session, SessionReply, 
 use tightloop::contract::{self, command_kind, Command, StateSample, Telemetry};
 use tightloop::{Robot, Scenario};
 
-use crate::accounting::{Accounting, RunFacts, Timeline};
+use crate::analysis::Analysis;
 use crate::host::{self, Watched};
 use crate::launch::Launched;
-use crate::record::Recorder;
+use crate::recording::{Item, Writer};
 use crate::report;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -209,17 +209,36 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
         eprintln!("error: {reason}");
         return early("session", reason, false, &mut controller, &mut plant);
     }
-    // Every cycle's record, and room for the host's readings, allocated before the clock starts.
-    let mut recorder = Recorder::new(scenario.cycles());
     let plant_pid = plant.as_ref().map(Launched::pid).or(Some(reply.pid).filter(|&p| p != 0));
     // An external plant pinned itself (or not): sample the core it runs on, not ours.
     let plant_core = match plant {
         Some(_) => plant_core,
         None => plant_pid.and_then(host::last_cpu).unwrap_or(plant_core),
     };
+    // What the run is, first in the recording: `tightloop report` rebuilds the report from it.
+    let header = json!({
+        "scenario_toml": scenario_text,
+        "preset_name": preset.name,
+        "mode": if options.lockstep { "lockstep" } else { "realtime" },
+        "wait": options.wait,
+        "pacing": options.pacing,
+        "fifo_priority": options.fifo_priority,
+        "robot_file": options.robot_file,
+        "prefix": options.prefix,
+        "warnings": options.warnings,
+        "cores": [controller_core, plant_core],
+        "session": {"accepted": true, "q_plant": reply.q, "q0": session.q0, "period_ns": session.period_ns,
+            "cycles": session.cycles, "scenario_hash": format!("{:016x}", session.scenario_hash)},
+    });
+    let run_header = report::RunHeader::from_json(&header)?;
+    let mut recording = Writer::create(&options.out.join(crate::recording::FILE), &header, contract::monotonic_ns())?;
+    let mut analysis = Analysis::new(&run_header.scenario, &options.out)?;
+    let take = |item: Item, recording: &mut Writer, analysis: &mut Analysis| -> anyhow::Result<()> {
+        recording.item(&item)?;
+        analysis.push(&item)
+    };
     let watched = Watched { pids: [Some(controller.pid()), plant_pid], cores: [controller_core, plant_core] };
-    let expected_samples = (scenario.duration_s / host::SAMPLE_INTERVAL.as_secs_f64() * 1.2) as usize + 1000;
-    let sampler = host::Sampler::start(watched, if options.lockstep { 1000 } else { expected_samples });
+    let sampler = host::Sampler::start(watched);
     command_pub.send_copy(Command { kind: command_kind::START, case: 0, from_k: 0 })?;
     events.push("INFO", "started", json!({}));
 
@@ -243,13 +262,26 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
     let mut last_progress = (None, Instant::now());
     let mut interrupted_at = None;
     let mut warned = (0u64, Instant::now() - Duration::from_secs(1));
-    while recorder.final_state.is_none() && started.elapsed() < limit {
+    // Everything the subscribers and the sampler hold, in one order: states, telemetry, host.
+    let drain = |recording: &mut Writer, analysis: &mut Analysis| -> anyhow::Result<()> {
+        while let Some(s) = state_sub.receive()? {
+            take(Item::State(*s), recording, analysis)?;
+        }
+        while let Some(t) = telemetry_sub.receive()? {
+            take(Item::Telemetry(*t), recording, analysis)?;
+        }
+        for h in sampler.take() {
+            take(Item::Host(h), recording, analysis)?;
+        }
+        Ok(())
+    };
+    while analysis.seen.final_state.is_none() && started.elapsed() < limit {
         if node.wait(Duration::from_millis(5)).is_err() {
             // Ctrl-C or SIGTERM: stop the plant by command, keep recording until its FINAL.
             if !interrupted {
                 interrupted = true;
                 interrupted_at = Some(Instant::now());
-                events.push("WARN", "interrupted", json!({"at_k": recorder.newest.map(|s| s.k)}));
+                events.push("WARN", "interrupted", json!({"at_k": analysis.newest().map(|s| s.k)}));
                 command_pub.send_copy(Command { kind: command_kind::STOP, case: 0, from_k: 0 })?;
             }
             std::thread::sleep(Duration::from_millis(5));
@@ -258,10 +290,11 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
             ended_by = Some("no FINAL state within 2 s of the STOP that the interruption sent".into());
             break;
         }
-        recorder.drain(&state_sub, &telemetry_sub)?;
+        drain(&mut recording, &mut analysis)?;
         // Misses and skips are shown as they happen, at most once a second.
-        if let Some(n) =
-            recorder.newest.filter(|n| n.misses + n.skipped > warned.0 && warned.1.elapsed() >= Duration::from_secs(1))
+        if let Some(n) = analysis
+            .newest()
+            .filter(|n| n.misses + n.skipped > warned.0 && warned.1.elapsed() >= Duration::from_secs(1))
         {
             events.push(
                 "WARN",
@@ -270,11 +303,11 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
             );
             warned = (n.misses + n.skipped, Instant::now());
         }
-        if let (Some(bar), Some(last)) = (&progress, recorder.newest) {
+        if let (Some(bar), Some(last)) = (&progress, analysis.newest()) {
             bar.set_position(last.k);
             bar.set_message(format!("misses {}  skipped {}  case {}", last.misses, last.skipped, last.case));
         }
-        let newest = recorder.newest.map(|n| n.k);
+        let newest = analysis.newest().map(|n| n.k);
         if newest != last_progress.0 {
             last_progress = (newest, Instant::now());
         } else if let Some(k) = newest.filter(|_| last_progress.1.elapsed() > silence && !interrupted) {
@@ -292,12 +325,12 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
                     Some(code) => format!("the plant exited with code {code} before its final sample"),
                     None => "the plant was killed before its final sample".to_owned(),
                 });
-                recorder.drain(&state_sub, &telemetry_sub)?;
+                drain(&mut recording, &mut analysis)?;
                 break;
             }
         }
     }
-    if recorder.final_state.is_none() && ended_by.is_none() && started.elapsed() >= limit {
+    if analysis.seen.final_state.is_none() && ended_by.is_none() && started.elapsed() >= limit {
         ended_by = Some(format!("no final sample within the time limit of {:.0} s", limit.as_secs_f64()));
     }
     if let Some(bar) = progress {
@@ -306,7 +339,7 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
     // The controller publishes its last telemetry before the plant's FINAL sample; give it a
     // moment, take everything, then release the peers, which keep their ports open until now.
     std::thread::sleep(Duration::from_millis(20));
-    recorder.drain(&state_sub, &telemetry_sub)?;
+    drain(&mut recording, &mut analysis)?;
     let switches = [
         host::context_switches(controller.pid()).map(|(_, involuntary)| involuntary),
         plant_pid.and_then(host::context_switches).map(|(_, involuntary)| involuntary),
@@ -315,54 +348,16 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
         // The plant is gone or hung: the controller is stopped, not left waiting.
         command_pub.send_copy(Command { kind: command_kind::STOP, case: 0, from_k: 0 })?;
     }
-    let host_samples = sampler.finish();
+    for h in sampler.finish() {
+        take(Item::Host(h), &mut recording, &mut analysis)?;
+    }
     command_pub.send_copy(Command { kind: command_kind::RELEASE, case: 0, from_k: 0 })?;
-    events.push("INFO", "release", json!({"final_k": recorder.final_state.map(|s| s.k), "ended_by": ended_by}));
+    events.push("INFO", "release", json!({"final_k": analysis.seen.final_state.map(|s| s.k), "ended_by": ended_by}));
     let (controller_exit, controller_outcome) = controller.finish(Duration::from_secs(5));
     let (plant_code, plant_outcome) = plant.as_mut().map_or((None, Value::Null), |p| p.finish(Duration::from_secs(5)));
     plant_exit = plant_exit.or(plant_code);
+    let analysed = analysis.finish()?;
 
-    let (states, telemetry) = recorder.recorded();
-    let period_ns = scenario.period_ns();
-    let acc = Accounting::of(&Timeline { states, telemetry, host: &host_samples, period_ns });
-    let last_k = recorder.newest.map_or(0, |s| s.k);
-    let facts = RunFacts {
-        planned_cycles: scenario.cycles(),
-        completed: recorder.final_state.is_some_and(|s| s.flags & contract::state_flags::TRIPPED == 0)
-            && last_k >= scenario.cycles(),
-        interrupted,
-        tripped_at: report::tripped(states),
-        last_k,
-        lockstep: options.lockstep,
-        duplicates: recorder.duplicates,
-        ended_by,
-    };
-    let mut reasons = crate::accounting::verdict(&acc, &facts, &scenario.deadline);
-    if let Some(violation) = rate_violation(states, period_ns) {
-        reasons.push(violation);
-    }
-    if let Some(f) = recorder.final_state.filter(|f| f.flags & contract::state_flags::FAULT != 0) {
-        let said = plant_outcome["fault"].as_str().map(|f| format!(": {f}")).unwrap_or_default();
-        reasons.push(format!("the plant faulted at cycle {}{said}", f.k));
-    }
-    if let Some(f) = recorder.final_state {
-        let by = f.flags & (contract::state_flags::TRIPPED | contract::state_flags::FAULT) != 0 || interrupted;
-        if f.k != scenario.cycles() && !by && !matches!(&plant_outcome, v if v["stopped_by_signal"] == true) {
-            reasons.push(format!(
-                "contract violation: the plant ended at cycle {} of the session's {}",
-                f.k,
-                scenario.cycles()
-            ));
-        }
-    }
-    if recorder.out_of_range > 0 {
-        reasons.push(format!(
-            "contract violation: {} samples with k beyond the run's {} cycles",
-            recorder.out_of_range,
-            scenario.cycles()
-        ));
-    }
-    let host_report = host::HostReport::of(&host_samples, &watched, switches);
     let processes = json!({
         "stale_nodes_cleaned": cleaned,
         "controller": controller.report,
@@ -379,87 +374,29 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
             obtained.insert(role.to_owned(), json!({"core": r["core"], "pinning": r["pinning"], "sched_fifo": r["sched_fifo"], "mlockall": r["mlockall"]}));
         }
     }
-
-    // Files: trace, outcomes, histograms, figures, then the report.
-    let out = &options.out;
-    let cycles = report::cycle_records(scenario, states, telemetry);
-    let records: Vec<_> = cycles.iter().map(|(_, c)| *c).collect();
-    crate::study::write_trace(
-        &out.join("trace.csv"),
-        &crate::lockstep::RunRecord {
-            law: scenario.controller.law,
-            scenario: scenario.clone(),
-            cycles: records.clone(),
-            diverged: None,
-        },
-    )?;
-    report::write_outcomes(&out.join("outcomes.csv"), &acc)?;
-    events.add_episodes(&acc);
+    // How the run ended, last in the recording.
+    let end = json!({
+        "interrupted": interrupted,
+        "ended_by": ended_by,
+        "processes": processes,
+        "obtained": obtained,
+        "switches": switches,
+        "supervisor_peak_rss_bytes": host::peak_rss_bytes(),
+    });
+    let report = report::assemble(&run_header, &end, &analysed)?;
+    events.add_episodes(&analysed.acc);
     events.push(
         "INFO",
         "exit",
-        json!({"verdict": if reasons.is_empty() { "pass" } else { "fail" }, "reasons": reasons,
+        json!({"verdict": report["verdict"], "reasons": report["verdict_reasons"],
             "controller_exit": controller_exit, "plant_exit": plant_exit}),
     );
-    events.write(&out.join("events.jsonl"))?;
-    crate::mcap_out::write(&out.join("run.mcap"), states, telemetry, events.collect())?;
-    for (name, h) in [("jitter", &acc.jitter), ("latency", &acc.latency), ("compute", &acc.compute)] {
-        report::write_hgrm(&out.join(format!("{name}.hgrm")), h)?;
+    for e in events.collect() {
+        recording.event(e)?;
     }
-    report::jitter_png(&out.join("jitter.png"), &acc.jitter, scenario.rate_hz, period_ns)?;
-    report::timeline_png(
-        &out.join("timeline.png"),
-        &acc,
-        &host_samples,
-        acc.t0_ns,
-        &scenario.switch_cycles().collect::<Vec<_>>(),
-    )?;
-    report::tracking_png(out, &records)?;
-
-    let trip = facts.tripped_at.map(|k| {
-        let last_good = (0..k as usize)
-            .rev()
-            .find(|&j| acc.outcomes.get(j).is_some_and(|o| *o == crate::accounting::Outcome::OnTime))
-            .unwrap_or(0) as u64;
-        json!({"at_k": k, "periods_after_last_good_torque": k - last_good})
-    });
-    let mut report = json!({
-        "scenario": scenario.name,
-        "law": scenario.controller.law,
-        "preset": scenario.controller.preset,
-        // What `preset` resolved to (`tuned` names one preset per rate).
-        "preset_name": preset.name,
-        "rate_hz": scenario.rate_hz,
-        "duration_s": scenario.duration_s,
-        "mode": if options.lockstep { "lockstep" } else { "realtime" },
-        "wait": options.wait,
-        "pacing": options.pacing,
-        "fifo_priority": options.fifo_priority,
-        "robot_file": options.robot_file,
-        "phase": "done",
-        "session": {"accepted": true, "q_plant": reply.q, "q0": session.q0, "period_ns": session.period_ns, "cycles": session.cycles, "scenario_hash": format!("{:016x}", session.scenario_hash)},
-        "prefix": options.prefix,
-        "planned_cycles": scenario.cycles(),
-        "last_k": last_k,
-        "lost_samples": acc.lost,
-        "duplicate_samples": recorder.duplicates,
-        "out_of_range_samples": recorder.out_of_range,
-        "trips": u64::from(facts.tripped_at.is_some()),
-        "trip": trip,
-        "interrupted": interrupted,
-        "verdict": if reasons.is_empty() { "pass" } else { "fail" },
-        "verdict_reasons": reasons,
-        "budget": budget_json(&scenario.deadline, period_ns),
-        "host": host_report,
-        "obtained": obtained,
-        "per_case": report::per_case(scenario, &cycles)?,
-        "warnings": options.warnings,
-        "processes": processes,
-    });
-    if let (Some(map), Value::Object(acc_fields)) = (report.as_object_mut(), report::accounting_json(&acc, 200)) {
-        map.extend(acc_fields);
-    }
-    fs::write(out.join("report.json"), serde_json::to_string_pretty(&report)? + "\n")?;
+    recording.finish(&end, contract::monotonic_ns())?;
+    events.write(&options.out.join("events.jsonl"))?;
+    report::write_files(&options.out, &run_header, &analysed, &report)?;
     Ok(report)
 }
 
@@ -490,22 +427,6 @@ pub(crate) fn session_of(scenario: &Scenario, robot: &Robot, scenario_hash: u64)
         dq0: dq0.into(),
         q0_tolerance: scenario.initial.tolerance,
         schedule,
-    })
-}
-
-/// A plant that paces at another period than the session's: read from its own ideal starts.
-fn rate_violation(states: &[Option<StateSample>], period_ns: u64) -> Option<String> {
-    let clocked = || states.iter().flatten().filter(|s| s.ideal_ns > 0);
-    let (first, last) = (clocked().next()?, clocked().next_back()?);
-    let cycles = last.woke_for().checked_sub(first.woke_for()).filter(|&c| c >= 10)?;
-    let measured = last.ideal_ns.checked_sub(first.ideal_ns)? as f64 / cycles as f64;
-    ((measured - period_ns as f64).abs() > 0.01 * period_ns as f64).then(|| {
-        format!(
-            "contract violation: the plant runs at {:.1} Hz (period {:.0} ns), the session at {:.1} Hz",
-            1e9 / measured,
-            measured,
-            1e9 / period_ns as f64
-        )
     })
 }
 
@@ -541,18 +462,6 @@ fn early_report(
     });
     fs::write(options.out.join("report.json"), serde_json::to_string_pretty(&report)? + "\n")?;
     Ok(report)
-}
-
-fn budget_json(b: &tightloop::scenario::DeadlineBudget, period_ns: u64) -> Value {
-    json!({
-        "max_miss_ratio": b.max_miss_ratio,
-        "max_misses_in_a_row": b.max_misses_in_a_row,
-        "max_skipped_ratio": b.max_skipped_ratio,
-        "max_skipped_in_a_row": b.max_skipped_in_a_row,
-        "trip_after_misses": b.trip_after_misses,
-        "latency_percentile": b.latency_percentile,
-        "latency_bound_ns": (b.latency_bound_fraction * period_ns as f64) as u64,
-    })
 }
 
 pub use crate::report::summary;

@@ -12,7 +12,7 @@ use serde::Serialize;
 use tightloop::{LawKind, Robot, Scenario};
 
 use crate::indices::Indices;
-use crate::lockstep::{self, RunRecord};
+use crate::lockstep::{self, CycleRecord, RunRecord};
 use crate::parallel;
 use figures::{self as plots, Panel, Series};
 
@@ -91,13 +91,31 @@ fn change_percent(baseline: [f64; 2], proposed: [f64; 2]) -> [f64; 2] {
 /// Writes one run's trace: time, q, q̇, q_a, e, ė, τ, s, m̂0, F per cycle (floats in their
 /// shortest exact form, so that `replay` reads back the very bits).
 pub fn write_trace(path: &Path, run: &RunRecord) -> anyhow::Result<()> {
-    let file = fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
-    let mut w = BufWriter::new(file);
-    writeln!(w, "{}", crate::replay::TRACE_HEADER)?;
+    let mut w = TraceWriter::create(path)?;
     for c in &run.cycles {
+        w.push(c)?;
+    }
+    w.finish()
+}
+
+/// trace.csv, one cycle at a time: unique column names and one increasing time column `t`
+/// (what PlotJuggler needs); floats written so that they read back bit for bit.
+pub struct TraceWriter {
+    w: BufWriter<fs::File>,
+}
+
+impl TraceWriter {
+    pub fn create(path: &Path) -> anyhow::Result<Self> {
+        let file = fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
+        let mut w = BufWriter::new(file);
+        writeln!(w, "{}", crate::replay::TRACE_HEADER)?;
+        Ok(Self { w })
+    }
+
+    pub fn push(&mut self, c: &CycleRecord) -> anyhow::Result<()> {
         let (e, de) = (c.e(), c.de());
         writeln!(
-            w,
+            self.w,
             "{},{},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{}",
             c.k,
             c.t,
@@ -125,9 +143,13 @@ pub fn write_trace(path: &Path, run: &RunRecord) -> anyhow::Result<()> {
             c.uncertainty[1],
             u8::from(c.clamped)
         )?;
+        Ok(())
     }
-    w.flush()?;
-    Ok(())
+
+    pub fn finish(mut self) -> anyhow::Result<()> {
+        self.w.flush()?;
+        Ok(())
+    }
 }
 
 fn law_color(law: LawKind) -> plots::RGBColor {

@@ -268,15 +268,18 @@ fn ctrl_c_stops_the_run_safely_and_still_writes_the_report() {
     assert!(last_k > 100 && last_k < 20_000, "stopped mid-run at {last_k}");
 }
 
-/// The report's episode of `cause` that begins within `window` of `at_ns`.
+/// The longest of the report's episodes of `cause` that begin within `window` of `at_ns`. The
+/// longest, not the first: on a noisy host a one-cycle episode of the same cause can come just
+/// before the one the test provoked.
 fn episode_near(report: &Value, cause: &str, at_ns: u64, window: std::ops::Range<i64>) -> Option<Value> {
     report["episodes"]
         .as_array()?
         .iter()
-        .find(|e| {
+        .filter(|e| {
             let start = e["start_ns"].as_u64().unwrap_or(0) as i64 - at_ns as i64;
             e["cause"] == cause && window.contains(&start)
         })
+        .max_by_key(|e| e["cycles"].as_u64().unwrap_or(0))
         .cloned()
 }
 

@@ -1,0 +1,252 @@
+//! The run analysed as it streams: every sample goes through the accounting, each cycle
+//! accounted goes on to outcomes.csv and trace.csv, the tracking indices per case, and the
+//! figures' bounded series. The live run and `tightloop report` feed it the same recorded
+//! stream in the same order, so both give the same report.
+
+use std::collections::BTreeMap;
+use std::fs;
+use std::io::{BufWriter, Write};
+use std::path::Path;
+
+use anyhow::Context;
+use tightloop::contract::{state_flags, torque_flags, StateSample};
+use tightloop::{Scenario, Vec2};
+
+use crate::accounting::{Accountant, Accounting, HostSample, Outcome, Resolved};
+use crate::indices::{Indices, IndicesAcc};
+use crate::lockstep::CycleRecord;
+use crate::recording::Item;
+use crate::study::TraceWriter;
+
+/// Points kept for the tracking figure: every cycle up to this many, then every 2nd, 4th, ...
+const TRACKING_POINTS: usize = 16_384;
+/// Bins of the timeline figure, at most (and never narrower than 10 ms).
+const TIMELINE_BINS: u64 = 4_000;
+
+/// Misses, skips and steal per time bin, for the timeline figure.
+#[derive(Debug, Clone)]
+pub struct TimelineBins {
+    pub bin_ns: u64,
+    pub cycles_per_bin: u64,
+    pub misses: Vec<f64>,
+    pub skips: Vec<f64>,
+    /// Steal per bin as a fraction of the bin, per loop process's core.
+    pub steal: [Vec<f64>; 2],
+}
+
+impl TimelineBins {
+    fn new(period_ns: u64, planned_cycles: u64) -> Self {
+        let duration = period_ns.saturating_mul(planned_cycles + 1);
+        let bin_ns = (duration / TIMELINE_BINS).max(10_000_000);
+        let cycles_per_bin = (bin_ns / period_ns.max(1)).max(1);
+        let bins = (planned_cycles + 1).div_ceil(cycles_per_bin) as usize;
+        Self {
+            bin_ns: cycles_per_bin * period_ns,
+            cycles_per_bin,
+            misses: vec![0.0; bins],
+            skips: vec![0.0; bins],
+            steal: [vec![0.0; bins], vec![0.0; bins]],
+        }
+    }
+
+    fn outcome(&mut self, k: u64, o: Outcome) {
+        let i = (k / self.cycles_per_bin) as usize;
+        if o.is_miss() {
+            self.misses.get_mut(i).into_iter().for_each(|v| *v += 1.0);
+        } else if o == Outcome::Skipped {
+            self.skips.get_mut(i).into_iter().for_each(|v| *v += 1.0);
+        }
+    }
+
+    fn steal(&mut self, t0: u64, before: &HostSample, now: &HostSample) {
+        let i = (now.t_ns.saturating_sub(t0) / self.bin_ns) as usize;
+        for r in 0..2 {
+            if let Some(slot) = self.steal[r].get_mut(i) {
+                *slot += now.steal_ns[r].saturating_sub(before.steal_ns[r]) as f64 / self.bin_ns as f64;
+            }
+        }
+    }
+}
+
+/// What the run's samples say, beside the accounting.
+#[derive(Debug, Clone, Default)]
+pub struct Seen {
+    /// The state with the highest k.
+    pub newest: Option<StateSample>,
+    pub final_state: Option<StateSample>,
+    pub tripped_at: Option<u64>,
+    /// The last cycle before the trip whose torque was applied on time.
+    pub last_on_time_before_trip: Option<u64>,
+    pub first_clocked: Option<StateSample>,
+    pub last_clocked: Option<StateSample>,
+    /// Samples whose k lies outside the run (a plant that runs longer than the run).
+    pub out_of_range: u64,
+    pub host_first: Option<HostSample>,
+    pub host_last: Option<HostSample>,
+    pub host_samples: usize,
+}
+
+pub struct Analysis {
+    scenario: Scenario,
+    accountant: Accountant,
+    trace: TraceWriter,
+    outcomes: BufWriter<fs::File>,
+    per_case: BTreeMap<u32, IndicesAcc>,
+    tracking: Vec<CycleRecord>,
+    tracking_stride: u64,
+    timeline: TimelineBins,
+    /// Host readings before the clock started, held for the timeline until t0 is known.
+    early_host: std::collections::VecDeque<HostSample>,
+    pub seen: Seen,
+}
+
+/// The analysis of a whole run.
+pub struct Analysed {
+    pub acc: Accounting,
+    pub per_case: BTreeMap<u32, Indices>,
+    pub tracking: Vec<CycleRecord>,
+    pub timeline: TimelineBins,
+    pub seen: Seen,
+}
+
+impl Analysis {
+    /// Writes trace.csv and outcomes.csv into `out` as cycles are accounted.
+    pub fn new(scenario: &Scenario, out: &Path) -> anyhow::Result<Self> {
+        let outcomes_path = out.join("outcomes.csv");
+        let mut outcomes = BufWriter::new(
+            fs::File::create(&outcomes_path).with_context(|| format!("creating {}", outcomes_path.display()))?,
+        );
+        writeln!(outcomes, "k,outcome,cause,lateness_ns")?;
+        Ok(Self {
+            scenario: scenario.clone(),
+            accountant: Accountant::new(scenario.period_ns()),
+            trace: TraceWriter::create(&out.join("trace.csv"))?,
+            outcomes,
+            per_case: BTreeMap::new(),
+            tracking: Vec::new(),
+            tracking_stride: 1,
+            timeline: TimelineBins::new(scenario.period_ns(), scenario.cycles()),
+            early_host: Default::default(),
+            seen: Seen::default(),
+        })
+    }
+
+    pub fn push(&mut self, item: &Item) -> anyhow::Result<()> {
+        let planned = self.scenario.cycles();
+        match *item {
+            Item::State(s) if s.k > planned => self.seen.out_of_range += 1,
+            Item::Telemetry(t) if t.k > planned => self.seen.out_of_range += 1,
+            Item::State(s) => {
+                let seen = &mut self.seen;
+                if seen.newest.is_none_or(|n| s.k > n.k) {
+                    seen.newest = Some(s);
+                }
+                if s.flags & state_flags::FINAL != 0 {
+                    seen.final_state = Some(s);
+                }
+                if s.flags & state_flags::TRIPPED != 0 && seen.tripped_at.is_none() {
+                    seen.tripped_at = Some(s.k);
+                }
+                if s.ideal_ns > 0 {
+                    seen.first_clocked.get_or_insert(s);
+                    seen.last_clocked = Some(s);
+                }
+                self.accountant.push_state(s);
+            }
+            Item::Telemetry(t) => self.accountant.push_telemetry(t),
+            Item::Host(h) => {
+                self.seen.host_first.get_or_insert(h);
+                let before = self.seen.host_last.replace(h);
+                self.seen.host_samples += 1;
+                match (self.accountant.accounting().t0_ns, before) {
+                    (Some(t0), Some(before)) => self.timeline.steal(t0, &before, &h),
+                    (None, _) => {
+                        if self.early_host.len() == crate::accounting::UNCLOCKED_HOST_READINGS {
+                            self.early_host.pop_front();
+                        }
+                        self.early_host.push_back(h);
+                    }
+                    _ => {}
+                }
+                self.accountant.push_host(h);
+            }
+        }
+        if let (Some(t0), false) = (self.accountant.accounting().t0_ns, self.early_host.is_empty()) {
+            let early = std::mem::take(&mut self.early_host);
+            for (before, now) in early.iter().zip(early.iter().skip(1)) {
+                self.timeline.steal(t0, before, now);
+            }
+        }
+        while let Some(r) = self.accountant.pop() {
+            self.take(&r)?;
+        }
+        Ok(())
+    }
+
+    fn take(&mut self, r: &Resolved) -> anyhow::Result<()> {
+        let lateness = if let Outcome::Late { lateness_ns, .. } = r.outcome { lateness_ns } else { 0 };
+        writeln!(
+            self.outcomes,
+            "{},{},{},{lateness}",
+            r.k,
+            r.outcome.name(),
+            r.outcome.cause().map_or("", |c| c.name())
+        )?;
+        self.timeline.outcome(r.k, r.outcome);
+        if r.outcome == Outcome::OnTime && self.seen.tripped_at.is_none_or(|trip| r.k < trip) {
+            self.seen.last_on_time_before_trip = Some(r.k);
+        }
+        let (Some(s), Some(t)) = (r.state, r.telemetry) else { return Ok(()) };
+        // F and the applied torque of cycle k travel with state k+1.
+        let record = CycleRecord {
+            k: s.k,
+            t: s.k as f64 * self.scenario.period_s(),
+            q: Vec2::from(s.q),
+            dq: Vec2::from(s.dq),
+            q_a: Vec2::from(t.q_a),
+            dq_a: Vec2::from(t.dq_a),
+            tau: Vec2::from(t.tau),
+            s: Vec2::from(t.s),
+            adaptive_bound: Vec2::from(t.adaptive_bound),
+            kp_hat: Vec2::from(t.kp_hat),
+            kd_hat: Vec2::from(t.kd_hat),
+            uncertainty: r.next_state.map_or(Vec2::repeat(f64::NAN), |n| Vec2::from(n.uncertainty)),
+            clamped: t.flags & torque_flags::CLAMPED != 0,
+        };
+        self.trace.push(&record)?;
+        let (settle_s, period) = (self.scenario.settle_s, self.scenario.period_s());
+        self.per_case.entry(s.case).or_insert_with(|| IndicesAcc::new(record.t + settle_s, period)).push(&record);
+        if record.k % self.tracking_stride == 0 {
+            if self.tracking.len() == TRACKING_POINTS {
+                self.tracking_stride *= 2;
+                let stride = self.tracking_stride;
+                self.tracking.retain(|c| c.k % stride == 0);
+            }
+            if record.k % self.tracking_stride == 0 {
+                self.tracking.push(record);
+            }
+        }
+        Ok(())
+    }
+
+    /// The newest state so far (for the progress line).
+    pub fn newest(&self) -> Option<StateSample> {
+        self.seen.newest
+    }
+
+    pub fn finish(mut self) -> anyhow::Result<Analysed> {
+        let rest: Vec<Resolved> = self.accountant.finish().collect();
+        for r in &rest {
+            self.take(r)?;
+        }
+        self.trace.finish()?;
+        self.outcomes.flush()?;
+        Ok(Analysed {
+            acc: self.accountant.into_accounting(),
+            per_case: self.per_case.iter().map(|(c, i)| (*c, i.finish())).collect(),
+            tracking: self.tracking,
+            timeline: self.timeline,
+            seen: self.seen,
+        })
+    }
+}

@@ -1,0 +1,70 @@
+//! `tightloop report DIR`: the report rebuilt from a run's recording (run.mcap), through the
+//! accounting of this tightloop, so that an old run can be re-analysed with a newer one. The
+//! files are made in a scratch folder and moved into place only when the whole recording
+//! has been read: a recording that is cut off or of another version gets one error and
+//! leaves the folder as it was.
+
+use std::fs;
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use serde_json::Value;
+
+use crate::analysis::Analysis;
+use crate::recording;
+use crate::report::{self, RunHeader};
+
+/// The files `report` makes, all of them derived from the recording.
+pub const FILES: [&str; 9] = [
+    "report.json",
+    "trace.csv",
+    "outcomes.csv",
+    "jitter.hgrm",
+    "latency.hgrm",
+    "compute.hgrm",
+    "jitter.png",
+    "timeline.png",
+    "tracking.png",
+];
+
+/// Rebuilds the report of the run in `dir` into `out` (the run folder itself by default).
+pub fn rebuild(dir: &Path, out: Option<&Path>) -> anyhow::Result<Value> {
+    let out = out.unwrap_or(dir);
+    fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let scratch: PathBuf = out.join(format!(".report-{}", std::process::id()));
+    fs::create_dir_all(&scratch).with_context(|| format!("creating {}", scratch.display()))?;
+    let result = rebuild_into(dir, &scratch);
+    if result.is_ok() {
+        for name in FILES {
+            fs::rename(scratch.join(name), out.join(name))
+                .with_context(|| format!("moving {name} into {}", out.display()))?;
+        }
+    }
+    let _ = fs::remove_dir_all(&scratch);
+    result
+}
+
+fn rebuild_into(dir: &Path, scratch: &Path) -> anyhow::Result<Value> {
+    // The header is the recording's first message; the analysis starts once it is read.
+    let state: std::cell::RefCell<Option<(RunHeader, Analysis)>> = std::cell::RefCell::new(None);
+    let recording = recording::read_with_header(
+        dir,
+        |header| {
+            let h = RunHeader::from_json(header)?;
+            let analysis = Analysis::new(&h.scenario, scratch)?;
+            *state.borrow_mut() = Some((h, analysis));
+            Ok(())
+        },
+        |item| match state.borrow_mut().as_mut() {
+            Some((_, analysis)) => analysis.push(&item),
+            None => anyhow::bail!("{}: samples before the recording's /run header", dir.display()),
+        },
+    )?;
+    let Some((run, analysis)) = state.into_inner() else {
+        anyhow::bail!("{}: the recording has no /run header", dir.display());
+    };
+    let analysed = analysis.finish()?;
+    let report = report::assemble(&run, &recording.end, &analysed)?;
+    report::write_files(scratch, &run, &analysed, &report)?;
+    Ok(report)
+}

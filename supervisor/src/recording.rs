@@ -1,0 +1,270 @@
+//! run.mcap, the run's recording: every state, torque, telemetry and host sample as the
+//! supervisor took them, the event log, and what the run was (`/run`) and how it ended
+//! (`/run_end`). JSON messages with JSON schemas, so that Foxglove and PlotJuggler open it;
+//! full samples in arrival order, so that `tightloop report` feeds them through the same
+//! accounting again. Written as the run goes (zstd chunks), read back as a stream: memory
+//! depends on neither the run's length nor the file's.
+
+use std::collections::{BTreeMap, HashMap};
+use std::fs::File;
+use std::io::{BufWriter, Read};
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context};
+use serde::Serialize;
+use serde_json::{json, Value};
+use tightloop::contract::{StateSample, Telemetry};
+
+use crate::accounting::HostSample;
+
+/// The recording's own version: what `/run` and `/run_end` hold and how the samples read.
+pub const RECORDING_VERSION: u64 = 1;
+pub const FILE: &str = "run.mcap";
+
+/// One sample of the stream the accounting reads.
+#[derive(Debug, Clone, Copy)]
+pub enum Item {
+    State(StateSample),
+    Telemetry(Telemetry),
+    Host(HostSample),
+}
+
+const TOPICS: [&str; 7] = ["/run", "/state", "/torque", "/telemetry", "/host", "/events", "/run_end"];
+const RUN: usize = 0;
+const STATE: usize = 1;
+const TORQUE: usize = 2;
+const TELEMETRY: usize = 3;
+const HOST: usize = 4;
+const EVENTS: usize = 5;
+const RUN_END: usize = 6;
+
+fn schema(name: &str) -> Value {
+    let number = json!({"type": "number"});
+    let integer = json!({"type": "integer"});
+    let pair = json!({"type": "array", "items": {"type": ["number", "string"]}, "minItems": 2, "maxItems": 2});
+    let ints = json!({"type": "array", "items": {"type": "integer"}});
+    let props = |fields: &[(&str, &Value)]| -> Value {
+        let map: serde_json::Map<String, Value> = fields.iter().map(|(k, v)| ((*k).to_owned(), (*v).clone())).collect();
+        json!({"type": "object", "properties": map})
+    };
+    match name {
+        "/state" => {
+            let mut fields = vec![("t", &number)];
+            for f in ["k", "published_ns", "ideal_ns", "start_ns", "misses", "skipped", "torque_sent_ns"] {
+                fields.push((f, &integer));
+            }
+            for f in ["torque_taken_ns", "wait_gap_ns", "misses_in_row", "flags", "case", "skipped_before"] {
+                fields.push((f, &integer));
+            }
+            for f in ["q", "dq", "tau_applied", "uncertainty"] {
+                fields.push((f, &pair));
+            }
+            props(&fields)
+        }
+        "/telemetry" => {
+            let mut fields = vec![("t", &number)];
+            for f in ["k", "state_ns", "received_ns", "sent_ns", "compute_ns", "wait_gap_ns", "flags", "reserved"] {
+                fields.push((f, &integer));
+            }
+            for f in ["tau", "q_a", "dq_a", "s", "adaptive_bound", "kp_hat", "kd_hat"] {
+                fields.push((f, &pair));
+            }
+            props(&fields)
+        }
+        "/torque" => props(&[("t", &number), ("k", &integer), ("tau", &pair), ("flags", &integer)]),
+        "/host" => props(&[("t", &number), ("t_ns", &integer), ("steal_ns", &ints), ("runq_wait_ns", &ints)]),
+        _ => json!({"type": "object"}),
+    }
+}
+
+/// A sample with its time in seconds from the run's origin, for the plots.
+#[derive(Serialize)]
+struct Stamped<'a, T: Serialize> {
+    t: f64,
+    #[serde(flatten)]
+    sample: &'a T,
+}
+
+pub struct Writer {
+    w: mcap::Writer<BufWriter<File>>,
+    channels: [u16; 7],
+    sequence: [u32; 7],
+    origin_ns: u64,
+    path: PathBuf,
+}
+
+impl Writer {
+    /// Starts the recording with what the run is (`header`, the `/run` message); times in the
+    /// messages' `t` count from `origin_ns`.
+    pub fn create(path: &Path, header: &Value, origin_ns: u64) -> anyhow::Result<Self> {
+        let file = File::create(path).with_context(|| format!("creating {}", path.display()))?;
+        let options = mcap::WriteOptions::new()
+            .compression(Some(mcap::Compression::Zstd))
+            .compression_level(1)
+            .compression_threads(0)
+            .profile("");
+        let mut w = options.create(BufWriter::new(file)).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        let mut channels = [0u16; 7];
+        for (i, topic) in TOPICS.iter().enumerate() {
+            let schema_name = format!("tightloop{}", topic.replace('/', "."));
+            let schema = w
+                .add_schema(&schema_name, "jsonschema", &serde_json::to_vec(&schema(topic))?)
+                .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+            channels[i] = w
+                .add_channel(schema, topic, "json", &BTreeMap::new())
+                .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        }
+        let mut writer = Self { w, channels, sequence: [0; 7], origin_ns, path: path.to_owned() };
+        let mut header = header.clone();
+        header["recording_version"] = json!(RECORDING_VERSION);
+        header["contract_version"] = json!(tightloop::contract::session::CONTRACT_VERSION);
+        header["tightloop_version"] = json!(env!("CARGO_PKG_VERSION"));
+        writer.put(RUN, origin_ns, &header)?;
+        Ok(writer)
+    }
+
+    fn put(&mut self, topic: usize, at_ns: u64, message: &impl Serialize) -> anyhow::Result<()> {
+        let header = mcap::records::MessageHeader {
+            channel_id: self.channels[topic],
+            sequence: self.sequence[topic],
+            log_time: at_ns,
+            publish_time: at_ns,
+        };
+        self.sequence[topic] = self.sequence[topic].wrapping_add(1);
+        let bytes = serde_json::to_vec(message)?;
+        self.w.write_to_known_channel(&header, &bytes).map_err(|e| anyhow::anyhow!("{}: {e}", self.path.display()))
+    }
+
+    fn t(&self, ns: u64) -> f64 {
+        (ns as i128 - self.origin_ns as i128) as f64 / 1e9
+    }
+
+    pub fn item(&mut self, item: &Item) -> anyhow::Result<()> {
+        match item {
+            Item::State(s) => self.put(STATE, s.published_ns, &Stamped { t: self.t(s.published_ns), sample: s }),
+            Item::Telemetry(x) => {
+                let t = self.t(x.sent_ns);
+                let torque = json!({"t": t, "k": x.k, "tau": [x.tau[0], x.tau[1]], "flags": x.flags});
+                self.put(TORQUE, x.sent_ns, &torque)?;
+                self.put(TELEMETRY, x.sent_ns, &Stamped { t, sample: x })
+            }
+            Item::Host(h) => self.put(HOST, h.t_ns, &Stamped { t: self.t(h.t_ns), sample: h }),
+        }
+    }
+
+    pub fn event(&mut self, e: &Value) -> anyhow::Result<()> {
+        self.put(EVENTS, e["t_ns"].as_u64().unwrap_or(self.origin_ns), e)
+    }
+
+    /// Ends the recording with how the run ended (`/run_end`); a recording without it was
+    /// cut off.
+    pub fn finish(mut self, end: &Value, at_ns: u64) -> anyhow::Result<()> {
+        self.put(RUN_END, at_ns, end)?;
+        self.w.finish().map_err(|e| anyhow::anyhow!("{}: {e}", self.path.display()))?;
+        Ok(())
+    }
+}
+
+/// What a recording says about its run, beside the samples.
+#[derive(Debug, Clone)]
+pub struct Recording {
+    pub header: Value,
+    pub end: Value,
+}
+
+/// Reads a run folder's recording, handing every sample to `on_item` in the order it was
+/// recorded. A file that is not a recording of this version, or one cut short, is refused
+/// with one error, and `on_item` must then be taken to have seen a partial stream.
+pub fn read(dir: &Path, on_item: impl FnMut(Item) -> anyhow::Result<()>) -> anyhow::Result<Recording> {
+    read_with_header(dir, |_| Ok(()), on_item)
+}
+
+/// As [`read`], with the `/run` header handed to `on_header` before any sample.
+pub fn read_with_header(
+    dir: &Path,
+    mut on_header: impl FnMut(&Value) -> anyhow::Result<()>,
+    mut on_item: impl FnMut(Item) -> anyhow::Result<()>,
+) -> anyhow::Result<Recording> {
+    if !dir.is_dir() {
+        bail!("{}: no such run folder", dir.display());
+    }
+    let path = dir.join(FILE);
+    let mut file = File::open(&path).with_context(|| {
+        format!(
+            "{}: no {FILE} in this folder (not a run folder, or a run of a tightloop before recordings)",
+            dir.display()
+        )
+    })?;
+    let bad = |why: String| anyhow::anyhow!("{}: {why}", path.display());
+    let mut reader = mcap::sans_io::linear_reader::LinearReader::new();
+    let mut topics: HashMap<u16, usize> = HashMap::new();
+    let (mut header, mut end) = (None::<Value>, None::<Value>);
+    let mut messages = 0u64;
+    while let Some(event) = reader.next_event() {
+        let event = event.map_err(|e| bad(format!("not a readable MCAP file ({e}); truncated?")))?;
+        match event {
+            mcap::sans_io::linear_reader::LinearReadEvent::ReadRequest(need) => {
+                // 0 bytes is the end of the file, which the reader reports as an error if
+                // it comes mid-record (cut off).
+                let n = file.read(reader.insert(need)).map_err(|e| bad(e.to_string()))?;
+                reader.notify_read(n);
+            }
+            mcap::sans_io::linear_reader::LinearReadEvent::Record { opcode, data } => {
+                let record = mcap::parse_record(opcode, data).map_err(|e| bad(format!("a bad record ({e})")))?;
+                match record {
+                    mcap::records::Record::Channel(c) => {
+                        if let Some(i) = TOPICS.iter().position(|t| *t == c.topic) {
+                            topics.insert(c.id, i);
+                        }
+                    }
+                    mcap::records::Record::Message { header: h, data } => {
+                        messages += 1;
+                        let Some(&topic) = topics.get(&h.channel_id) else { continue };
+                        let at = || format!("message {messages} on {}", TOPICS[topic]);
+                        let json = || -> anyhow::Result<Value> {
+                            serde_json::from_slice(&data).map_err(|e| bad(format!("{}: {e}", at())))
+                        };
+                        match topic {
+                            RUN => {
+                                let h = json()?;
+                                check_version(&h).map_err(|e| bad(e.to_string()))?;
+                                on_header(&h)?;
+                                header = Some(h);
+                            }
+                            RUN_END => end = Some(json()?),
+                            STATE | TELEMETRY | HOST if header.is_none() => {
+                                bail!(bad("samples before the /run header: not a tightloop recording".into()))
+                            }
+                            STATE => on_item(Item::State(
+                                serde_json::from_slice(&data).map_err(|e| bad(format!("{}: {e}", at())))?,
+                            ))?,
+                            TELEMETRY => on_item(Item::Telemetry(
+                                serde_json::from_slice(&data).map_err(|e| bad(format!("{}: {e}", at())))?,
+                            ))?,
+                            HOST => on_item(Item::Host(
+                                serde_json::from_slice(&data).map_err(|e| bad(format!("{}: {e}", at())))?,
+                            ))?,
+                            _ => {}
+                        }
+                    }
+                    _ => {}
+                }
+            }
+        }
+    }
+    let header = header.ok_or_else(|| bad("no /run header: not a tightloop recording".into()))?;
+    let end = end.ok_or_else(|| bad("no /run_end: the recording was cut off before the run ended".into()))?;
+    Ok(Recording { header, end })
+}
+
+fn check_version(header: &Value) -> anyhow::Result<()> {
+    let version = header["recording_version"].as_u64();
+    if version != Some(RECORDING_VERSION) {
+        bail!(
+            "a recording of version {} (written by tightloop {}); this tightloop reads version {RECORDING_VERSION}",
+            version.map_or("unknown".into(), |v| v.to_string()),
+            header["tightloop_version"].as_str().unwrap_or("?")
+        );
+    }
+    Ok(())
+}
