@@ -4,9 +4,11 @@
 //! - [`round_trip`]: state -> controller -> torque between two pinned processes, by transport;
 //! - [`timing`]: the timer floor of each pacing method, and the full loop's jitter;
 //! - [`compute`]: controller step and plant period (criterion);
+//! - [`soak`]: one long run, the processes' memory, fds and /dev/shm sampled for trends;
 //! - [`report`]: bench.json, bench.md and the plots.
 
 pub mod compute;
 pub mod report;
 pub mod round_trip;
+pub mod soak;
 pub mod timing;

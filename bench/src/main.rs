@@ -7,7 +7,7 @@ use std::time::Instant;
 use anyhow::Context;
 use bench::report::{BenchReport, Machine, Settings};
 use bench::round_trip::{self, RoundTripSettings, Transport};
-use bench::{compute, timing};
+use bench::{compute, soak, timing};
 use clap::{Args, Parser, Subcommand};
 
 #[derive(Parser)]
@@ -73,6 +73,19 @@ enum Part {
         #[arg(long, default_value_t = 1000)]
         rate: u32,
     },
+    /// A long supervised run with the three processes' RSS, open fds and /dev/shm sampled once
+    /// a second, and a trend per metric: flat or growing. Writes DIR/soak.csv, soak.json, soak.png.
+    Soak {
+        /// Output folder (the run's own files go to DIR/run).
+        #[arg(long, default_value = "target/soak")]
+        out: PathBuf,
+        /// Seconds to run.
+        #[arg(long, default_value_t = 3600.0, value_parser = positive_seconds)]
+        duration: f64,
+        /// Control rate, Hz (the range `tightloop run` accepts).
+        #[arg(long, default_value_t = 1000, value_parser = clap::value_parser!(u32).range(1000..=10000))]
+        rate: u32,
+    },
     /// Internal: the echo side of a socket or bare iceoryx2 round trip.
     #[command(hide = true)]
     Echo {
@@ -103,6 +116,26 @@ fn service_binary(name: &str) -> anyhow::Result<PathBuf> {
     Ok(path)
 }
 
+fn positive_seconds(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v.is_finite() && v > 0.0 => Ok(v),
+        _ => Err(format!("{s:?} is not a positive number of seconds")),
+    }
+}
+
+/// A service binary beside this one, as built: the soak must not rebuild the workspace
+/// (another build may hold the target folder), so a missing one is an error.
+fn binary_beside(name: &str) -> anyhow::Result<PathBuf> {
+    let exe = std::env::current_exe()?;
+    let path = exe.parent().context("the bench binary has a folder")?.join(name);
+    anyhow::ensure!(
+        path.exists(),
+        "{} not found: build it with `cargo build --release -p supervisor -p controller -p plant`",
+        path.display()
+    );
+    Ok(path)
+}
+
 fn validate(c: &Common) -> anyhow::Result<()> {
     let cores = tightloop::realtime::online_cores();
     for (flag, core) in [("--measuring-core", c.measuring_core), ("--echo-core", c.echo_core)] {
@@ -129,7 +162,7 @@ fn run(part: &Part, c: &Common) -> anyhow::Result<BenchReport> {
         Part::TimerFloor(_) => (false, true, false, false),
         Part::Loop(_) => (false, true, true, false),
         Part::Compute(_) => (false, false, false, true),
-        Part::Echo { .. } | Part::Deadline { .. } => unreachable!("no benchmark report"),
+        Part::Echo { .. } | Part::Deadline { .. } | Part::Soak { .. } => unreachable!("no benchmark report"),
     };
     let prefix = format!("tl-bench-{}", std::process::id());
     tightloop::contract::quiet_logs();
@@ -201,6 +234,14 @@ fn main() -> ExitCode {
         Part::Deadline { out, cycles, rate } => {
             service_binary("tightloop").and_then(|exe| timing::deadline(&exe, out, *cycles, *rate))
         }
+        Part::Soak { out, duration, rate } => binary_beside("tightloop").and_then(|exe| {
+            soak::soak(&soak::SoakSettings {
+                tightloop_exe: exe,
+                out: out.clone(),
+                duration_s: *duration,
+                rate_hz: *rate,
+            })
+        }),
         Part::All(c) | Part::RoundTrip(c) | Part::TimerFloor(c) | Part::Loop(c) | Part::Compute(c) => {
             run(&cli.command, c).map(|report| print!("{}", report.markdown()))
         }

@@ -369,7 +369,7 @@ impl Accountant {
         if woke_for < s.k {
             self.skips.push((woke_for, s.k));
         }
-        if woke_for >= 1 && woke_for - 1 >= self.next_j {
+        if woke_for > self.next_j {
             self.window.entry(woke_for - 1).or_default().report = Some(s);
         }
         self.window.entry(s.k).or_default().state = Some(s);
@@ -1120,5 +1120,79 @@ mod tests {
         let acc = t.account();
         assert_eq!(acc.cycles(), 50, "every cycle still has an outcome");
         let _ = verdict(&acc, &RunFacts::default(), &DeadlineBudget::default());
+    }
+
+    #[test]
+    fn the_accounting_on_the_stream_does_not_depend_on_how_the_samples_come_in() {
+        let mut t = Synth::new(3000);
+        t.plant_stall(400, 30);
+        t.missed(1200);
+        t.telemetry[2000] = None;
+        t.steal_on(Role::Plant, T0 + 400 * T, 25 * T);
+        let one_by_one = t.account();
+        // As the supervisor drains them: a batch of states, then their telemetry, with the
+        // host's readings last of all.
+        let mut a = Accountant::new(T);
+        let mut outcomes = Vec::new();
+        let ks: Vec<usize> = (0..t.states.len()).collect();
+        for batch in ks.chunks(97) {
+            for &k in batch {
+                if let Some(s) = t.states[k] {
+                    a.push_state(s);
+                }
+                outcomes.extend(std::iter::from_fn(|| a.pop()).map(|r| r.outcome));
+            }
+            for &k in batch {
+                if let Some(x) = t.telemetry[k] {
+                    a.push_telemetry(x);
+                }
+                outcomes.extend(std::iter::from_fn(|| a.pop()).map(|r| r.outcome));
+            }
+        }
+        for h in &t.host {
+            a.push_host(*h);
+        }
+        outcomes.extend(a.finish().map(|r| r.outcome));
+        let batched = a.into_accounting();
+        assert_eq!(outcomes, one_by_one.outcomes);
+        assert_eq!(batched.episodes, one_by_one.episodes);
+        assert_eq!(batched.episodes[0].explanation, Explanation::HostSteal, "{:?}", batched.episodes);
+        assert_eq!((batched.after_resolution, batched.duplicates), (0, 0));
+        assert_eq!(batched.jitter, one_by_one.jitter);
+        assert_eq!(batched.compute, one_by_one.compute);
+    }
+
+    #[test]
+    fn memory_is_bounded_by_the_lag_not_by_the_run() {
+        let t = Synth::new(20_000);
+        let mut a = Accountant::new(T);
+        let mut most = 0;
+        for (s, x) in t.states.iter().zip(&t.telemetry) {
+            a.push_state(s.unwrap());
+            if let Some(x) = x {
+                a.push_telemetry(*x);
+            }
+            while a.pop().is_some() {}
+            most = most.max(a.window.len());
+        }
+        assert!(most as u64 <= resolution_lag(T) + 2, "{most} cycles held");
+        assert_eq!(a.finish().count() as u64, resolution_lag(T) - 1, "the rest, accounted at the end");
+    }
+
+    #[test]
+    fn a_sample_that_comes_after_its_cycle_was_accounted_is_counted_not_lost() {
+        let t = Synth::new(1000);
+        let mut a = Accountant::new(T);
+        for s in t.states.iter().flatten() {
+            a.push_state(*s);
+            while a.pop().is_some() {}
+        }
+        // The telemetry of cycle 0 arrives 1000 states late.
+        a.push_telemetry(t.telemetry[0].unwrap());
+        a.push_state(t.states[5].unwrap());
+        let rest = a.finish().count();
+        let acc = a.into_accounting();
+        assert_eq!(acc.after_resolution, 2, "a late telemetry and a duplicate state of an accounted cycle");
+        assert_eq!(acc.cycles, 1000, "{rest}");
     }
 }

@@ -216,13 +216,13 @@ impl Analysis {
         self.trace.push(&record)?;
         let (settle_s, period) = (self.scenario.settle_s, self.scenario.period_s());
         self.per_case.entry(s.case).or_insert_with(|| IndicesAcc::new(record.t + settle_s, period)).push(&record);
-        if record.k % self.tracking_stride == 0 {
+        if record.k.is_multiple_of(self.tracking_stride) {
             if self.tracking.len() == TRACKING_POINTS {
                 self.tracking_stride *= 2;
                 let stride = self.tracking_stride;
-                self.tracking.retain(|c| c.k % stride == 0);
+                self.tracking.retain(|c| c.k.is_multiple_of(stride));
             }
-            if record.k % self.tracking_stride == 0 {
+            if record.k.is_multiple_of(self.tracking_stride) {
                 self.tracking.push(record);
             }
         }

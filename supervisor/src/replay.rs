@@ -3,6 +3,7 @@
 //! logs). The first cycle where they differ, if any, is where to look.
 
 use std::fs;
+use std::io::{BufRead, BufReader};
 use std::path::Path;
 
 use anyhow::{bail, Context};
@@ -24,30 +25,40 @@ pub struct Recorded {
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct Replay {
+    /// Cycles replayed (up to and including the first that differs).
     pub cycles: usize,
     /// (k, recorded τ, replayed τ) of the first cycle that differs.
     pub first_difference: Option<(u64, [f64; 2], [f64; 2])>,
 }
 
-/// Reads a run's trace.csv; a file of another version, or one cut short, is refused whole.
-pub fn read_trace(path: &Path) -> anyhow::Result<Vec<Recorded>> {
-    let text = fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
-    let mut lines = text.lines();
-    match lines.next() {
-        Some(TRACE_HEADER) => {}
-        Some(_) => bail!("{}: not a trace of this version (its header differs from this tightloop's)", path.display()),
-        None => bail!("{}: empty", path.display()),
+/// Reads a run's trace.csv line by line (a run of hours is never in memory), handing each
+/// cycle to `on_cycle` until it returns false. A file of another version, or one cut short, is
+/// refused with one error.
+pub fn read_trace(path: &Path, mut on_cycle: impl FnMut(Recorded) -> bool) -> anyhow::Result<()> {
+    let file = fs::File::open(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let mut reader = BufReader::new(file);
+    let mut line = String::new();
+    let mut read = |line: &mut String| -> anyhow::Result<bool> {
+        line.clear();
+        let n = reader.read_line(line).with_context(|| format!("cannot read {}", path.display()))?;
+        if n > 0 && !line.ends_with('\n') {
+            bail!("{}: truncated (the last line has no end)", path.display());
+        }
+        Ok(n > 0)
+    };
+    if !read(&mut line)? {
+        bail!("{}: empty", path.display());
     }
-    if !text.ends_with('\n') {
-        bail!("{}: truncated (the last line has no end)", path.display());
+    if line.trim_end() != TRACE_HEADER {
+        bail!("{}: not a trace of this version (its header differs from this tightloop's)", path.display());
     }
     let fields = TRACE_HEADER.split(',').count();
     let col = |name: &str| TRACE_HEADER.split(',').position(|c| c == name).expect("a trace column");
     let (ck, cq, cdq, ctau) = (col("k"), col("q1"), col("dq1"), col("tau1"));
-    let mut out = Vec::new();
-    for (n, line) in lines.enumerate() {
-        let line_no = n + 2;
-        let v: Vec<&str> = line.split(',').collect();
+    let mut line_no = 1;
+    while read(&mut line)? {
+        line_no += 1;
+        let v: Vec<&str> = line.trim_end().split(',').collect();
         if v.len() != fields {
             bail!("{}: line {line_no} has {} fields, expected {fields} (truncated?)", path.display(), v.len());
         }
@@ -55,14 +66,17 @@ pub fn read_trace(path: &Path) -> anyhow::Result<Vec<Recorded>> {
             v[i].parse::<f64>()
                 .with_context(|| format!("{}: line {line_no}: `{}` is not a number", path.display(), v[i]))
         };
-        out.push(Recorded {
+        let cycle = Recorded {
             k: v[ck].parse().with_context(|| format!("{}: line {line_no}: bad k `{}`", path.display(), v[ck]))?,
             q: [num(cq)?, num(cq + 1)?],
             dq: [num(cdq)?, num(cdq + 1)?],
             tau: [num(ctau)?, num(ctau + 1)?],
-        });
+        };
+        if !on_cycle(cycle) {
+            break;
+        }
     }
-    Ok(out)
+    Ok(())
 }
 
 /// Feeds every recorded state through a fresh controller of the run's scenario.
@@ -78,17 +92,19 @@ pub fn replay(dir: &Path) -> anyhow::Result<Replay> {
     let robot_file = report["robot_file"].as_str().map(std::path::PathBuf::from);
     let robot = crate::load_robot(robot_file.as_deref())?;
     let preset = Preset::load(&scenario.controller.preset, scenario.rate_hz)?;
-    let recorded = read_trace(&dir.join("trace.csv"))?;
     let mut controller = Controller::new(robot, scenario.clone(), Law::from_preset(scenario.controller.law, &preset));
-    for r in &recorded {
+    let (mut cycles, mut first_difference) = (0, None);
+    read_trace(&dir.join("trace.csv"), |r| {
+        cycles += 1;
         let tau = match controller.step(r.k, Vec2::from(r.q), Vec2::from(r.dq)) {
             Ok(step) => [step.tau[0], step.tau[1]],
             // The process answers a state it cannot compute with zero torque, flagged FAULT.
             Err(_) => [0.0, 0.0],
         };
         if tau.map(f64::to_bits) != r.tau.map(f64::to_bits) {
-            return Ok(Replay { cycles: recorded.len(), first_difference: Some((r.k, r.tau, tau)) });
+            first_difference = Some((r.k, r.tau, tau));
         }
-    }
-    Ok(Replay { cycles: recorded.len(), first_difference: None })
+        first_difference.is_none()
+    })?;
+    Ok(Replay { cycles, first_difference })
 }

@@ -262,13 +262,30 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
     let mut last_progress = (None, Instant::now());
     let mut interrupted_at = None;
     let mut warned = (0u64, Instant::now() - Duration::from_secs(1));
-    // Everything the subscribers and the sampler hold, in one order: states, telemetry, host.
-    let drain = |recording: &mut Writer, analysis: &mut Analysis| -> anyhow::Result<()> {
+    // Everything the subscribers and the sampler hold, states and telemetry merged by k (state
+    // k, its telemetry, state k+1, ...), then the host's readings: however far the supervisor
+    // fell behind (lockstep runs faster than the clock), a cycle's telemetry is taken before
+    // the states that would have it accounted without it.
+    let (mut states, mut answers) =
+        (Vec::with_capacity(contract::MAX_BUFFER), Vec::with_capacity(contract::MAX_BUFFER));
+    let mut drain = |recording: &mut Writer, analysis: &mut Analysis| -> anyhow::Result<()> {
+        states.clear();
+        answers.clear();
         while let Some(s) = state_sub.receive()? {
-            take(Item::State(*s), recording, analysis)?;
+            states.push(*s);
         }
         while let Some(t) = telemetry_sub.receive()? {
-            take(Item::Telemetry(*t), recording, analysis)?;
+            answers.push(*t);
+        }
+        let (mut s, mut t) = (states.iter().peekable(), answers.iter().peekable());
+        loop {
+            let item = match (s.peek(), t.peek()) {
+                (Some(a), Some(b)) if a.k <= b.k => Item::State(*s.next().expect("peeked")),
+                (_, Some(_)) => Item::Telemetry(*t.next().expect("peeked")),
+                (Some(_), None) => Item::State(*s.next().expect("peeked")),
+                (None, None) => break,
+            };
+            take(item, recording, analysis)?;
         }
         for h in sampler.take() {
             take(Item::Host(h), recording, analysis)?;

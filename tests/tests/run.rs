@@ -64,6 +64,9 @@ fn lockstep_over_ipc_is_bit_identical_to_the_in_process_study() {
     assert_eq!(report["cycles"], 1500);
     assert_eq!(report["lost_samples"], 0);
     assert_eq!(report["duplicate_samples"], 0);
+    // Lockstep runs faster than the clock: the supervisor falls behind by many cycles, and
+    // still takes each cycle's telemetry before accounting it.
+    assert_eq!(report["samples_after_resolution"], 0, "{report}");
     assert_eq!(report["verdict"], "pass");
     assert_eq!(report["preset"], "tuned");
     assert_eq!(report["preset_name"], "tuned-1khz", "the default resolves to the preset for 1 kHz");

@@ -1,0 +1,132 @@
+//! `tightloop report DIR`: a real run's recording (run.mcap) rebuilds a report equal to the
+//! original; the supervisor's memory does not grow with the run's length; recordings that
+//! are missing, cut short or of another version get one clear error and leave no files.
+
+use std::path::Path;
+use std::process::Output;
+
+use serde_json::Value;
+use tests::{prefix, scratch, serial, tightloop};
+
+fn report(dir: &Path, out: &Path) -> Output {
+    tightloop().arg("report").arg(dir).arg("--out").arg(out).output().unwrap()
+}
+
+fn read_json(path: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+/// The summary lines of a run's or a report's stdout (all but the last line, which says
+/// where the files went).
+fn summary(stdout: &[u8]) -> String {
+    let text = String::from_utf8_lossy(stdout);
+    let lines: Vec<&str> = text.lines().collect();
+    lines[..lines.len().saturating_sub(1)].join("\n")
+}
+
+/// Files the rebuild writes, beside report.json.
+const SAME_BYTES: [&str; 5] = ["trace.csv", "outcomes.csv", "jitter.hgrm", "latency.hgrm", "compute.hgrm"];
+
+#[test]
+fn the_report_rebuilt_from_a_real_runs_recording_equals_the_original() {
+    let _guard = serial();
+    let out = scratch("report_run");
+    // A real-time run: on this host it has misses and skips now and then, which the
+    // rebuilt report must account for in the same way.
+    let run = tightloop()
+        .args(["run", "--duration", "1.5", "--quiet", "--prefix", &prefix("report"), "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(matches!(run.status.code(), Some(0 | 2)), "{}", String::from_utf8_lossy(&run.stderr));
+    let original = read_json(&out.join("report.json"));
+    assert_eq!(original["recording"]["file"], "run.mcap");
+
+    let rebuilt_dir = scratch("report_rebuilt");
+    let rebuilt = report(&out, &rebuilt_dir);
+    assert!(rebuilt.status.success(), "{}", String::from_utf8_lossy(&rebuilt.stderr));
+    assert_eq!(read_json(&rebuilt_dir.join("report.json")), original);
+    for name in SAME_BYTES {
+        assert_eq!(std::fs::read(out.join(name)).unwrap(), std::fs::read(rebuilt_dir.join(name)).unwrap(), "{name}");
+    }
+    for figure in ["jitter.png", "timeline.png", "tracking.png"] {
+        assert!(std::fs::metadata(rebuilt_dir.join(figure)).unwrap().len() > 1000, "{figure}");
+    }
+    assert_eq!(summary(&rebuilt.stdout), summary(&run.stdout));
+
+    // In place (the default), the recording untouched and the report the same.
+    let mcap = std::fs::read(out.join("run.mcap")).unwrap();
+    let in_place = tightloop().arg("report").arg(&out).output().unwrap();
+    assert!(in_place.status.success(), "{}", String::from_utf8_lossy(&in_place.stderr));
+    assert_eq!(read_json(&out.join("report.json")), original);
+    assert_eq!(std::fs::read(out.join("run.mcap")).unwrap(), mcap);
+
+    // The recording cut short: one error, and nothing written where the rebuild would go.
+    let cut = scratch("report_cut");
+    std::fs::write(cut.join("run.mcap"), &mcap[..mcap.len() * 3 / 5]).unwrap();
+    let target = scratch("report_cut_out");
+    let output = report(&cut, &target);
+    let err = String::from_utf8_lossy(&output.stderr).into_owned();
+    assert!(!output.status.success() && err.contains("truncated"), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
+    assert!(
+        output.stdout.is_empty(),
+        "no partial report passed off as whole: {}",
+        String::from_utf8_lossy(&output.stdout)
+    );
+    assert_eq!(std::fs::read_dir(&target).unwrap().count(), 0, "no files left behind");
+}
+
+#[test]
+fn the_supervisors_memory_does_not_grow_with_the_run() {
+    let _guard = serial();
+    // Lockstep at 10 kHz: 50 000 cycles, then 400 000. A whole-run record (as before the
+    // streaming recorder) grew by about 350 B a cycle: 120 MB more for the long run.
+    let mut peaks = Vec::new();
+    for seconds in ["5", "40"] {
+        let out = scratch(&format!("report_memory_{seconds}"));
+        let status = tightloop()
+            .args(["run", "--lockstep", "--rate", "10000", "--duration", seconds, "--quiet"])
+            .args(["--prefix", &prefix(&format!("memory{seconds}")), "--out"])
+            .arg(&out)
+            .status()
+            .unwrap();
+        assert!(status.success(), "{status}");
+        let r = read_json(&out.join("report.json"));
+        assert_eq!(r["cycles"].as_f64().unwrap(), seconds.parse::<f64>().unwrap() * 10_000.0, "{r}");
+        peaks.push(r["recording"]["supervisor_peak_rss_bytes"].as_u64().expect("the supervisor's peak RSS"));
+    }
+    let mib = |b: u64| b as f64 / (1 << 20) as f64;
+    assert!(peaks.iter().all(|&p| p < 64 << 20), "peaks {:.1} and {:.1} MiB", mib(peaks[0]), mib(peaks[1]));
+    assert!(peaks[1] <= peaks[0] + (8 << 20), "5 s: {:.1} MiB, 40 s: {:.1} MiB", mib(peaks[0]), mib(peaks[1]));
+}
+
+#[test]
+fn bad_folders_and_recordings_get_one_clear_error() {
+    let target = scratch("report_bad_out");
+    let check = |dir: &Path, expect: &str| {
+        let output = report(dir, &target);
+        let err = String::from_utf8_lossy(&output.stderr).into_owned();
+        assert!(!output.status.success() && err.contains(expect), "expected `{expect}`: {err}");
+        assert!(!err.contains("panicked"), "{err}");
+        assert_eq!(err.lines().filter(|l| l.starts_with("error")).count(), 1, "one error: {err}");
+        assert_eq!(std::fs::read_dir(&target).unwrap().count(), 0, "no files left behind");
+    };
+    check(&scratch("report_missing").join("nothing-here"), "no such run folder");
+    let empty = scratch("report_empty");
+    check(&empty, "no run.mcap");
+    std::fs::write(empty.join("run.mcap"), b"not an mcap file at all").unwrap();
+    check(&empty, "not a readable MCAP file");
+
+    // A recording of another version: a well-formed MCAP whose /run header says so.
+    let other = scratch("report_other_version");
+    let file = std::fs::File::create(other.join("run.mcap")).unwrap();
+    let mut w = mcap::Writer::new(std::io::BufWriter::new(file)).unwrap();
+    let channel = w.add_channel(0, "/run", "json", &Default::default()).unwrap();
+    let header = serde_json::json!({"recording_version": 99, "tightloop_version": "9.9.9"});
+    let message = mcap::records::MessageHeader { channel_id: channel, sequence: 0, log_time: 0, publish_time: 0 };
+    w.write_to_known_channel(&message, header.to_string().as_bytes()).unwrap();
+    w.finish().unwrap();
+    drop(w);
+    check(&other, "a recording of version 99 (written by tightloop 9.9.9)");
+}
