@@ -194,7 +194,9 @@ pub struct Accounting {
     pub t0_ns: Option<u64>,
     /// Cycles with an outcome: k = 0 .. cycles-1 (every cycle whose deadline came).
     pub cycles: u64,
+    /// The first [`KEPT_EPISODES`] episodes.
     pub episodes: Vec<Episode>,
+    pub tally: EpisodeTally,
     pub on_time: u64,
     pub late: u64,
     pub unanswered: u64,
@@ -314,6 +316,7 @@ impl Accountant {
                 t0_ns: None,
                 cycles: 0,
                 episodes: Vec::new(),
+                tally: EpisodeTally::default(),
                 on_time: 0,
                 late: 0,
                 unanswered: 0,
@@ -506,7 +509,10 @@ impl Accountant {
             }
             let mut p = self.closed.pop_front().expect("a closed episode");
             explain(&mut p, self.host.make_contiguous(), self.acc.period_ns);
-            self.acc.episodes.push(p.episode);
+            self.acc.tally.add(&p.episode, self.acc.period_ns);
+            if self.acc.episodes.len() < KEPT_EPISODES {
+                self.acc.episodes.push(p.episode);
+            }
         }
         let oldest = [self.closed.front(), self.open.as_ref()]
             .into_iter()
@@ -568,16 +574,12 @@ impl Accounting {
     /// Misses and skips that the host does not explain: episodes with no evidence at all, and
     /// those where another task of this machine held the core (`Preempted`).
     pub fn unexplained(&self) -> u64 {
-        self.episodes.iter().filter(|e| !e.explanation.by_host()).map(|e| e.cycles).sum()
+        self.tally.explained.iter().filter(|(e, _)| !e.by_host()).map(|(_, n)| n).sum()
     }
 
     /// Misses and skips per explanation.
-    pub fn by_explanation(&self) -> std::collections::BTreeMap<Explanation, u64> {
-        let mut map = std::collections::BTreeMap::new();
-        for e in &self.episodes {
-            *map.entry(e.explanation).or_insert(0) += e.cycles;
-        }
-        map
+    pub fn by_explanation(&self) -> BTreeMap<Explanation, u64> {
+        self.tally.explained.clone()
     }
 
     /// Misses and skips per cause.
@@ -585,20 +587,50 @@ impl Accounting {
         self.count_causes(|_| true)
     }
 
-    /// Per cause, only the episodes `pick` keeps.
-    pub fn count_causes(&self, pick: impl Fn(&Episode) -> bool) -> Vec<(Cause, CauseCount)> {
+    /// Per cause, only the episodes whose `skipped` `pick` keeps.
+    pub fn count_causes(&self, pick: impl Fn(bool) -> bool) -> Vec<(Cause, CauseCount)> {
         Cause::ALL
             .iter()
             .map(|&cause| {
                 let mut c = CauseCount::default();
-                for e in self.episodes.iter().filter(|e| e.cause == cause && pick(e)) {
-                    c.count += e.cycles;
-                    c.episodes += 1;
-                    c.longest_ns = c.longest_ns.max(e.length_ns(self.period_ns));
+                for skipped in [false, true].into_iter().filter(|&s| pick(s)) {
+                    if let Some(n) = self.tally.causes.get(&(cause, skipped)) {
+                        c.count += n.count;
+                        c.episodes += n.episodes;
+                        c.longest_ns = c.longest_ns.max(n.longest_ns);
+                    }
                 }
                 (cause, c)
             })
             .collect()
+    }
+
+    /// Every episode, counted (the list keeps the first [`KEPT_EPISODES`]).
+    pub fn episodes_total(&self) -> u64 {
+        self.tally.total
+    }
+}
+
+/// Episodes kept in the list; the tally counts every one, so memory stays bounded on a host
+/// that misses all the time.
+pub const KEPT_EPISODES: usize = 1000;
+
+/// Every episode, summed by cause (and whether skipped) and by explanation.
+#[derive(Debug, Clone, Default)]
+pub struct EpisodeTally {
+    pub causes: BTreeMap<(Cause, bool), CauseCount>,
+    pub explained: BTreeMap<Explanation, u64>,
+    pub total: u64,
+}
+
+impl EpisodeTally {
+    fn add(&mut self, e: &Episode, period_ns: u64) {
+        let c = self.causes.entry((e.cause, e.skipped)).or_default();
+        c.count += e.cycles;
+        c.episodes += 1;
+        c.longest_ns = c.longest_ns.max(e.length_ns(period_ns));
+        *self.explained.entry(e.explanation).or_insert(0) += e.cycles;
+        self.total += 1;
     }
 }
 
@@ -714,7 +746,7 @@ pub fn verdict(acc: &Accounting, facts: &RunFacts, budget: &DeadlineBudget) -> V
     let miss_ratio = acc.deadline_misses() as f64 / cycles;
     if miss_ratio > budget.max_miss_ratio {
         let causes = acc
-            .count_causes(|e| !e.skipped)
+            .count_causes(|skipped| !skipped)
             .into_iter()
             .filter(|(_, n)| n.count > 0)
             .map(|(c, n)| format!("{} {} (longest {})", c.name(), n.count, fmt_ns(n.longest_ns)))
@@ -727,7 +759,7 @@ pub fn verdict(acc: &Accounting, facts: &RunFacts, budget: &DeadlineBudget) -> V
     }
     let skip_ratio = acc.skipped as f64 / cycles;
     if skip_ratio > budget.max_skipped_ratio {
-        let longest = acc.episodes.iter().filter(|e| e.skipped).map(|e| e.length_ns(acc.period_ns)).max().unwrap_or(0);
+        let longest = acc.tally.causes.get(&(Cause::PlantStall, true)).map_or(0, |c| c.longest_ns);
         reasons.push(format!(
             "{} skipped cycles, ratio {skip_ratio:.2e} > {:.2e}: plant_stall, longest {}",
             acc.skipped,
@@ -1194,5 +1226,20 @@ mod tests {
         let acc = a.into_accounting();
         assert_eq!(acc.after_resolution, 2, "a late telemetry and a duplicate state of an accounted cycle");
         assert_eq!(acc.cycles, 1000, "{rest}");
+    }
+
+    #[test]
+    fn a_host_that_misses_all_the_time_is_counted_in_full_with_a_bounded_list() {
+        let mut t = Synth::new(6000);
+        for k in (0..6000).step_by(3) {
+            t.missed(k);
+        }
+        let acc = t.account();
+        assert_eq!(acc.deadline_misses(), 2000);
+        assert_eq!(acc.episodes_total(), 2000);
+        assert_eq!(acc.episodes.len(), KEPT_EPISODES);
+        let c = cause(&acc, Cause::Transport);
+        assert_eq!((c.count, c.episodes), (2000, 2000));
+        assert_eq!(acc.unexplained(), 2000);
     }
 }

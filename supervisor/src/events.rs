@@ -67,8 +67,13 @@ impl Events {
         });
     }
 
-    /// The first and last cycle of every episode of misses or skips, as events.
+    /// The first and last cycle of every episode of misses or skips the accounting kept, as
+    /// events, and how many more there were.
     pub fn add_episodes(&mut self, acc: &Accounting) {
+        let more = acc.episodes_total().saturating_sub(acc.episodes.len() as u64);
+        if more > 0 {
+            self.push("WARN", "more_episodes", json!({"kept": acc.episodes.len(), "not_listed": more}));
+        }
         for e in &acc.episodes {
             let fields = json!({
                 "cause": e.cause.name(), "skipped": e.skipped, "first_k": e.first_k,

@@ -94,7 +94,7 @@ pub fn accounting_json(acc: &Accounting, max_episodes: usize) -> Value {
         "unexplained_misses": acc.unexplained(),
         "controller_faults": acc.controller_faults,
         "samples_after_resolution": acc.after_resolution,
-        "episodes_total": acc.episodes.len(),
+        "episodes_total": acc.episodes_total(),
         "episodes": acc.episodes.iter().take(max_episodes).collect::<Vec<_>>(),
         "jitter_ns": percentiles(&acc.jitter),
         "latency_ns": percentiles(&acc.latency),
