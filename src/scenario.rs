@@ -251,6 +251,101 @@ pub struct Scenario {
     /// Disturbance cases injected during a run, in time order.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub schedule: Vec<CaseSwitch>,
+    /// Faults injected on purpose during a supervised run (`[[drill]]`, or `--drill`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub drill: Vec<Drill>,
+}
+
+/// A fault injected on purpose at `at_s` (a drill), to rehearse how the loop meets it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Drill {
+    /// One of [`Drill::KINDS`].
+    pub kind: String,
+    pub at_s: f64,
+    /// `stop-controller` and `stop-supervisor`: ms stopped; `delay-controller`: µs of delay.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub arg: Option<f64>,
+    /// `delay-controller`: how many cycles are delayed (1 if not given).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cycles: Option<u32>,
+}
+
+impl Drill {
+    /// The kinds, with the argument each needs (None: none) and its unit.
+    pub const KINDS: [(&'static str, Option<&'static str>); 7] = [
+        ("kill-controller", None),
+        ("stop-controller", Some("ms")),
+        ("delay-controller", Some("us")),
+        ("nan-torque", None),
+        ("limit-torque", None),
+        ("kill-plant", None),
+        ("stop-supervisor", Some("ms")),
+    ];
+
+    /// `KIND@T[:ARG]`, e.g. `stop-controller@2:10` (10 ms at t = 2 s) or
+    /// `delay-controller@1.5:800x5` (800 µs on 5 cycles).
+    pub fn parse(text: &str) -> Result<Self, ConfigError> {
+        let bad = |why: String| ConfigError::field("--drill", format!("`{text}`: {why}"));
+        let (kind, rest) = text.split_once('@').ok_or_else(|| bad("expected KIND@T[:ARG]".into()))?;
+        let (at, arg) = match rest.split_once(':') {
+            Some((at, arg)) => (at, Some(arg)),
+            None => (rest, None),
+        };
+        let at_s: f64 = at.parse().map_err(|_| bad(format!("`{at}` is not a time in s")))?;
+        let (arg, cycles) = match arg {
+            None => (None, None),
+            Some(a) => {
+                let (value, cycles) = match a.split_once('x') {
+                    Some((v, n)) => {
+                        (v, Some(n.parse::<u32>().map_err(|_| bad(format!("`{n}` is not a cycle count")))?))
+                    }
+                    None => (a, None),
+                };
+                (Some(value.parse::<f64>().map_err(|_| bad(format!("`{value}` is not a number")))?), cycles)
+            }
+        };
+        let drill = Drill { kind: kind.to_owned(), at_s, arg, cycles };
+        drill.check().map_err(bad)?;
+        Ok(drill)
+    }
+
+    fn check(&self) -> Result<(), String> {
+        let Some((_, unit)) = Self::KINDS.iter().find(|(k, _)| *k == self.kind) else {
+            let kinds: Vec<&str> = Self::KINDS.iter().map(|(k, _)| *k).collect();
+            return Err(format!("unknown drill `{}` (one of {})", self.kind, kinds.join(", ")));
+        };
+        if !(self.at_s.is_finite() && self.at_s > 0.0) {
+            return Err(format!("the time must be a positive number of seconds, got {}", self.at_s));
+        }
+        match (unit, self.arg) {
+            (None, Some(_)) => return Err(format!("`{}` takes no argument", self.kind)),
+            (Some(unit), None) => return Err(format!("`{}` needs an argument in {unit}", self.kind)),
+            (Some(unit), Some(a)) if !(a.is_finite() && a > 0.0 && a <= 1e7) => {
+                return Err(format!("the argument must be between 0 and 1e7 {unit}, got {a}"))
+            }
+            _ => {}
+        }
+        if self.cycles.is_some() && self.kind != "delay-controller" {
+            return Err(format!("only delay-controller takes a cycle count (`x N`), not `{}`", self.kind));
+        }
+        if self.cycles == Some(0) {
+            return Err("the cycle count must be at least 1".into());
+        }
+        Ok(())
+    }
+
+    /// As on the command line.
+    pub fn label(&self) -> String {
+        let mut s = format!("{}@{}", self.kind, self.at_s);
+        if let Some(a) = self.arg {
+            s += &format!(":{a}");
+        }
+        if let Some(n) = self.cycles {
+            s += &format!("x{n}");
+        }
+        s
+    }
 }
 
 /// What a supervised run must meet to pass (architecture.md, "What the supervisor measures").
@@ -382,6 +477,15 @@ impl Validate for Scenario {
                 ));
             }
             last = switch.at_s;
+        }
+        for (n, drill) in self.drill.iter().enumerate() {
+            drill.check().map_err(|why| ConfigError::field(format!("drill[{n}]"), why))?;
+            if drill.at_s >= self.duration_s {
+                return Err(ConfigError::field(
+                    format!("drill[{n}].at_s"),
+                    format!("{} s is not within the {} s run", drill.at_s, self.duration_s),
+                ));
+            }
         }
         Ok(())
     }

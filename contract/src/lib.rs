@@ -187,6 +187,15 @@ pub mod command_kind {
     /// then they keep them open, since the samples of a publisher that is gone can no
     /// longer be read.
     pub const RELEASE: u32 = 4;
+    /// Drill, for the controller (a plant ignores it): wait `case` µs before answering each
+    /// state from cycle `from_k` on, until a `DRILL_DELAY_END`.
+    pub const DRILL_DELAY: u32 = 5;
+    /// Drill: answer normally again from cycle `from_k` on.
+    pub const DRILL_DELAY_END: u32 = 6;
+    /// Drill: answer cycle `from_k` with a NaN torque (unflagged: the plant must reject it).
+    pub const DRILL_NAN_TORQUE: u32 = 7;
+    /// Drill: answer cycle `from_k` with twice the torque limit (unflagged).
+    pub const DRILL_LIMIT_TORQUE: u32 = 8;
 }
 
 /// Supervisor -> plant.

@@ -94,6 +94,11 @@ pub struct Controller {
 }
 
 impl Controller {
+    /// The actuators' torque limit the answers are clamped to, N m.
+    pub fn torque_limit(&self) -> Vec2 {
+        self.robot.torque_limit()
+    }
+
     pub fn new(robot: Robot, scenario: Scenario, law: Law) -> Self {
         let period = scenario.period_s();
         let torque_limit = robot.torque_limit();

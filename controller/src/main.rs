@@ -91,6 +91,8 @@ fn run(args: &Args, report: &tightloop::realtime::RealtimeReport) -> Result<Outc
         sched_fifo = %report.sched_fifo, mlockall = %report.mlockall, law = %scenario.controller.law, preset = %preset.name);
 
     let idle = Duration::from_secs_f64(args.idle_timeout);
+    let limit = controller.torque_limit();
+    let mut drills = Drills::default();
     let mut outcome = Outcome::default();
     let mut last_seen = Instant::now();
     let mut steady_base = None;
@@ -133,6 +135,7 @@ fn run(args: &Args, report: &tightloop::realtime::RealtimeReport) -> Result<Outc
                         outcome.ended_by = "stopped by the supervisor".into();
                         return Ok(outcome);
                     }
+                    drills.take(&cmd);
                 }
             }
         }
@@ -161,6 +164,8 @@ fn run(args: &Args, report: &tightloop::realtime::RealtimeReport) -> Result<Outc
                 (Vec2::zeros(), torque_flags::FAULT, None)
             }
         };
+        // A drill the supervisor scheduled for this cycle: a late answer, or a bad torque.
+        let tau = drills.apply(state.k, tau, limit);
         let sent_ns = contract::monotonic_ns();
         let before_sends = CountingAllocator::count();
         torque_pub
@@ -193,5 +198,50 @@ fn run(args: &Args, report: &tightloop::realtime::RealtimeReport) -> Result<Outc
         if outcome.answered == 100 {
             steady_base = Some(CountingAllocator::count());
         }
+    }
+}
+
+/// Drills the supervisor scheduled (command kinds DRILL_*): real behaviour of this process,
+/// so that a user can rehearse how the plant and the supervisor meet a slow or a wrong answer.
+#[derive(Default)]
+struct Drills {
+    /// (from k, until k (exclusive), delay µs).
+    delays: Vec<(u64, u64, u32)>,
+    nan_at: Vec<u64>,
+    limit_at: Vec<u64>,
+}
+
+impl Drills {
+    fn take(&mut self, cmd: &Command) {
+        match cmd.kind {
+            command_kind::DRILL_DELAY => self.delays.push((cmd.from_k, u64::MAX, cmd.case)),
+            command_kind::DRILL_DELAY_END => {
+                for d in self.delays.iter_mut().filter(|d| d.0 < cmd.from_k && d.1 == u64::MAX) {
+                    d.1 = cmd.from_k;
+                }
+            }
+            command_kind::DRILL_NAN_TORQUE => self.nan_at.push(cmd.from_k),
+            command_kind::DRILL_LIMIT_TORQUE => self.limit_at.push(cmd.from_k),
+            _ => {}
+        }
+    }
+
+    fn apply(&self, k: u64, tau: Vec2, limit: Vec2) -> Vec2 {
+        if let Some(&(_, _, us)) = self.delays.iter().find(|d| d.0 <= k && k < d.1) {
+            // Spin, not sleep: the delay is what the drill says, not what the timer gives.
+            let until = contract::monotonic_ns() + u64::from(us) * 1000;
+            while contract::monotonic_ns() < until {
+                std::hint::spin_loop();
+            }
+        }
+        if self.nan_at.contains(&k) {
+            tracing::warn!(event = "drill", drill = "nan-torque", k);
+            return Vec2::repeat(f64::NAN);
+        }
+        if self.limit_at.contains(&k) {
+            tracing::warn!(event = "drill", drill = "limit-torque", k);
+            return limit * 2.0;
+        }
+        tau
     }
 }

@@ -98,6 +98,7 @@ pub struct Analysis {
     /// Host readings before the clock started, held for the timeline until t0 is known.
     early_host: std::collections::VecDeque<HostSample>,
     pub seen: Seen,
+    drills: crate::drills::Tracks,
 }
 
 /// The analysis of a whole run.
@@ -107,6 +108,7 @@ pub struct Analysed {
     pub tracking: Vec<CycleRecord>,
     pub timeline: TimelineBins,
     pub seen: Seen,
+    pub drills: crate::drills::Tracks,
 }
 
 impl Analysis {
@@ -128,6 +130,7 @@ impl Analysis {
             timeline: TimelineBins::new(scenario.period_ns(), scenario.cycles()),
             early_host: Default::default(),
             seen: Seen::default(),
+            drills: crate::drills::Tracks::new(scenario.drill.len()),
         })
     }
 
@@ -154,6 +157,7 @@ impl Analysis {
                 self.accountant.push_state(s);
             }
             Item::Telemetry(t) => self.accountant.push_telemetry(t),
+            Item::Drill(m) => self.drills.mark(&m),
             Item::Host(h) => {
                 self.seen.host_first.get_or_insert(h);
                 let before = self.seen.host_last.replace(h);
@@ -193,6 +197,7 @@ impl Analysis {
             r.outcome.cause().map_or("", |c| c.name())
         )?;
         self.timeline.outcome(r.k, r.outcome);
+        self.drills.outcome(r.k, r.outcome);
         if r.outcome == Outcome::OnTime && self.seen.tripped_at.is_none_or(|trip| r.k < trip) {
             self.seen.last_on_time_before_trip = Some(r.k);
         }
@@ -247,6 +252,7 @@ impl Analysis {
             tracking: self.tracking,
             timeline: self.timeline,
             seen: self.seen,
+            drills: self.drills,
         })
     }
 }

@@ -1,6 +1,6 @@
 //! The run's event log: the supervisor's own events, the loop processes' (JSON lines they
 //! write to stderr with `tracing`, gathered as they come), and the episodes of misses from the
-//! accounting, written to DIR/events.jsonl in time order. Warnings and errors also reach the
+//! accounting, written to DIR/events.jsonl as they come (in time order within each batch). Warnings and errors also reach the
 //! terminal as they happen (`RUST_LOG` filters what the processes log).
 
 use std::io::{BufRead, BufReader, Write};
@@ -89,20 +89,34 @@ impl Events {
         }
     }
 
-    /// Takes what the children sent and sorts everything by time.
-    pub fn collect(&mut self) -> &[Value] {
+    /// The events since the last call (the supervisor's and what the children sent), in time
+    /// order; the run writes them out as it goes, so that the log never grows in memory.
+    pub fn take(&mut self) -> Vec<Value> {
         self.list.extend(self.rx.try_iter());
         self.list.sort_by_key(|e| e["t_ns"].as_u64().unwrap_or(0));
-        &self.list
+        std::mem::take(&mut self.list)
+    }
+}
+
+/// DIR/events.jsonl, one JSON object per line, written as events come.
+pub struct EventLog {
+    w: std::io::BufWriter<std::fs::File>,
+}
+
+impl EventLog {
+    pub fn create(path: &std::path::Path) -> anyhow::Result<Self> {
+        use anyhow::Context;
+        let file = std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
+        Ok(Self { w: std::io::BufWriter::new(file) })
     }
 
-    /// Writes the log, one JSON object per line, in time order.
-    pub fn write(&mut self, path: &std::path::Path) -> anyhow::Result<()> {
-        self.collect();
-        let mut w = std::io::BufWriter::new(std::fs::File::create(path)?);
-        for e in &self.list {
-            writeln!(w, "{e}")?;
-        }
+    pub fn write(&mut self, e: &Value) -> anyhow::Result<()> {
+        writeln!(self.w, "{e}")?;
+        Ok(())
+    }
+
+    pub fn finish(mut self) -> anyhow::Result<()> {
+        self.w.flush()?;
         Ok(())
     }
 }

@@ -5,6 +5,7 @@ pub mod accounting;
 pub mod analysis;
 pub mod conformance;
 pub mod doctor;
+pub mod drills;
 pub mod events;
 pub mod host;
 pub mod indices;

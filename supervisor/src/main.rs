@@ -94,6 +94,11 @@ enum Command {
         /// Robot description file; default: the shipped five-bar.
         #[arg(long)]
         robot: Option<PathBuf>,
+        /// A fault on purpose, KIND@T[:ARG], repeatable: kill-controller@T,
+        /// stop-controller@T:MS, delay-controller@T:US[xN], nan-torque@T, limit-torque@T,
+        /// kill-plant@T, stop-supervisor@T:MS (also `[[drill]]` in a scenario).
+        #[arg(long = "drill", value_name = "KIND@T[:ARG]")]
+        drills: Vec<String>,
         /// Output folder.
         #[arg(long, default_value = "out/run")]
         out: PathBuf,
@@ -302,6 +307,7 @@ struct Overrides {
     duration: Option<f64>,
     law: Option<String>,
     preset: Option<String>,
+    drills: Vec<String>,
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -345,6 +351,12 @@ fn run_supervised(
     }
     if let Some(p) = o.preset {
         s.controller.preset = p;
+    }
+    for d in &o.drills {
+        s.drill.push(tightloop::scenario::Drill::parse(d)?);
+    }
+    if lockstep && !s.drill.is_empty() {
+        anyhow::bail!("--drill: drills need the clock; a lockstep run has none");
     }
     s.validate().map_err(|e| anyhow::anyhow!("{e}")).context("the scenario with the command-line flags")?;
     let robot = supervisor::load_robot(robot_file.as_deref())?;
@@ -446,10 +458,11 @@ fn main() -> ExitCode {
             prefix,
             fifo_priority,
             robot,
+            drills,
             out,
             quiet,
         } => {
-            let overrides = Overrides { case, rate, duration, law, preset };
+            let overrides = Overrides { case, rate, duration, law, preset, drills };
             match run_supervised(
                 &scenario,
                 overrides,

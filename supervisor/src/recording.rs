@@ -2,7 +2,7 @@
 //! supervisor took them, the event log, and what the run was (`/run`) and how it ended
 //! (`/run_end`). JSON messages with JSON schemas, so that Foxglove and PlotJuggler open it;
 //! full samples in arrival order, so that `tightloop report` feeds them through the same
-//! accounting again. Written as the run goes (zstd chunks), read back as a stream: memory
+//! accounting again. Written as the run goes (zstd chunks of 4 MiB), read back as a stream: memory
 //! depends on neither the run's length nor the file's.
 
 use std::collections::{BTreeMap, HashMap};
@@ -27,9 +27,10 @@ pub enum Item {
     State(StateSample),
     Telemetry(Telemetry),
     Host(HostSample),
+    Drill(crate::drills::DrillMark),
 }
 
-const TOPICS: [&str; 7] = ["/run", "/state", "/torque", "/telemetry", "/host", "/events", "/run_end"];
+const TOPICS: [&str; 8] = ["/run", "/state", "/torque", "/telemetry", "/host", "/events", "/run_end", "/drill"];
 const RUN: usize = 0;
 const STATE: usize = 1;
 const TORQUE: usize = 2;
@@ -37,6 +38,7 @@ const TELEMETRY: usize = 3;
 const HOST: usize = 4;
 const EVENTS: usize = 5;
 const RUN_END: usize = 6;
+const DRILL: usize = 7;
 
 fn schema(name: &str) -> Value {
     let number = json!({"type": "number"});
@@ -73,6 +75,13 @@ fn schema(name: &str) -> Value {
         }
         "/torque" => props(&[("t", &number), ("k", &integer), ("tau", &pair), ("flags", &integer)]),
         "/host" => props(&[("t", &number), ("t_ns", &integer), ("steal_ns", &ints), ("runq_wait_ns", &ints)]),
+        "/drill" => props(&[
+            ("t", &number),
+            ("index", &integer),
+            ("mark", &json!({"type": "string"})),
+            ("k", &integer),
+            ("t_ns", &integer),
+        ]),
         _ => json!({"type": "object"}),
     }
 }
@@ -87,8 +96,8 @@ struct Stamped<'a, T: Serialize> {
 
 pub struct Writer {
     w: mcap::Writer<BufWriter<File>>,
-    channels: [u16; 7],
-    sequence: [u32; 7],
+    channels: [u16; 8],
+    sequence: [u32; 8],
     origin_ns: u64,
     path: PathBuf,
 }
@@ -102,9 +111,12 @@ impl Writer {
             .compression(Some(mcap::Compression::Zstd))
             .compression_level(1)
             .compression_threads(0)
+            // The writer keeps one index entry per chunk until the end: 4 MiB chunks keep that
+            // to about 100 kB an hour at 1 kHz.
+            .chunk_size(Some(4 << 20))
             .profile("");
         let mut w = options.create(BufWriter::new(file)).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-        let mut channels = [0u16; 7];
+        let mut channels = [0u16; 8];
         for (i, topic) in TOPICS.iter().enumerate() {
             let schema_name = format!("tightloop{}", topic.replace('/', "."));
             let schema = w
@@ -114,7 +126,7 @@ impl Writer {
                 .add_channel(schema, topic, "json", &BTreeMap::new())
                 .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
         }
-        let mut writer = Self { w, channels, sequence: [0; 7], origin_ns, path: path.to_owned() };
+        let mut writer = Self { w, channels, sequence: [0; 8], origin_ns, path: path.to_owned() };
         let mut header = header.clone();
         header["recording_version"] = json!(RECORDING_VERSION);
         header["contract_version"] = json!(tightloop::contract::session::CONTRACT_VERSION);
@@ -149,6 +161,11 @@ impl Writer {
                 self.put(TELEMETRY, x.sent_ns, &Stamped { t, sample: x })
             }
             Item::Host(h) => self.put(HOST, h.t_ns, &Stamped { t: self.t(h.t_ns), sample: h }),
+            Item::Drill(d) => self.put(
+                DRILL,
+                d.t_ns.max(self.origin_ns),
+                &Stamped { t: self.t(d.t_ns.max(self.origin_ns)), sample: d },
+            ),
         }
     }
 
@@ -232,7 +249,7 @@ pub fn read_with_header(
                                 header = Some(h);
                             }
                             RUN_END => end = Some(json()?),
-                            STATE | TELEMETRY | HOST if header.is_none() => {
+                            STATE | TELEMETRY | HOST | DRILL if header.is_none() => {
                                 bail!(bad("samples before the /run header: not a tightloop recording".into()))
                             }
                             STATE => on_item(Item::State(
@@ -242,6 +259,9 @@ pub fn read_with_header(
                                 serde_json::from_slice(&data).map_err(|e| bad(format!("{}: {e}", at())))?,
                             ))?,
                             HOST => on_item(Item::Host(
+                                serde_json::from_slice(&data).map_err(|e| bad(format!("{}: {e}", at())))?,
+                            ))?,
+                            DRILL => on_item(Item::Drill(
                                 serde_json::from_slice(&data).map_err(|e| bad(format!("{}: {e}", at())))?,
                             ))?,
                             _ => {}

@@ -293,6 +293,21 @@ pub fn summary(report: &Value) -> String {
             );
         }
     }
+    for d in report["drills"].as_array().into_iter().flatten() {
+        let detect =
+            d["detect_ns"].as_u64().map_or("not detected".to_owned(), |ns| format!("detected in {}", fmt_ns(ns)));
+        s += &format!(
+            "  drill {}: at k {}, {detect} (k {}), {}; misses {}, skipped {}, rejected {}, lost {}\n",
+            d["spec"].as_str().unwrap_or(""),
+            d["at_k"],
+            d["detected_k"],
+            d["outcome"].as_str().unwrap_or(""),
+            d["misses"],
+            d["skipped"],
+            d["rejected"],
+            d["lost_samples"]
+        );
+    }
     if let Some(reasons) = report["verdict_reasons"].as_array() {
         for r in reasons {
             s += &format!("  fail: {}\n", r.as_str().unwrap_or(""));
@@ -412,6 +427,7 @@ pub fn assemble(run: &RunHeader, end: &Value, a: &crate::analysis::Analysed) -> 
         "per_case": per_case,
         "warnings": h["warnings"],
         "processes": end["processes"],
+        "drills": crate::drills::report(scenario, &a.drills, seen.tripped_at, acc.t0_ns, period_ns),
         "recording": {"file": crate::recording::FILE, "supervisor_peak_rss_bytes": end["supervisor_peak_rss_bytes"]},
     });
     if let (Some(map), Value::Object(acc_fields)) = (report.as_object_mut(), accounting_json(acc, 200)) {

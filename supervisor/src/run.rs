@@ -233,6 +233,14 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
     let run_header = report::RunHeader::from_json(&header)?;
     let mut recording = Writer::create(&options.out.join(crate::recording::FILE), &header, contract::monotonic_ns())?;
     let mut analysis = Analysis::new(&run_header.scenario, &options.out)?;
+    let mut event_log = crate::events::EventLog::create(&options.out.join("events.jsonl"))?;
+    let log_events = |events: &mut crate::events::Events, log: &mut crate::events::EventLog, recording: &mut Writer| {
+        for e in events.take() {
+            recording.event(&e)?;
+            log.write(&e)?;
+        }
+        anyhow::Ok(())
+    };
     let take = |item: Item, recording: &mut Writer, analysis: &mut Analysis| -> anyhow::Result<()> {
         recording.item(&item)?;
         analysis.push(&item)
@@ -241,6 +249,18 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
     let sampler = host::Sampler::start(watched);
     command_pub.send_copy(Command { kind: command_kind::START, case: 0, from_k: 0 })?;
     events.push("INFO", "started", json!({}));
+    // Drills: the controller's are commands it acts on at their cycle; signals go out as the
+    // run reaches theirs.
+    let mut drills = crate::drills::Runner::new(scenario);
+    let drill_pids = crate::drills::Pids { controller: controller.pid(), plant: plant_pid };
+    let (drill_commands, drill_marks) = drills.commands();
+    for c in drill_commands {
+        command_pub.send_copy(c)?;
+    }
+    for m in drill_marks {
+        drill_event(&mut events, scenario, &m);
+        take(Item::Drill(m), &mut recording, &mut analysis)?;
+    }
 
     let progress = options.progress.then(|| {
         let bar = indicatif::ProgressBar::new(scenario.cycles());
@@ -308,6 +328,13 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
             break;
         }
         drain(&mut recording, &mut analysis)?;
+        log_events(&mut events, &mut event_log, &mut recording)?;
+        if let Some(newest) = analysis.newest() {
+            for m in drills.step(newest.k, &drill_pids) {
+                drill_event(&mut events, scenario, &m);
+                take(Item::Drill(m), &mut recording, &mut analysis)?;
+            }
+        }
         // Misses and skips are shown as they happen, at most once a second.
         if let Some(n) = analysis
             .newest()
@@ -329,6 +356,10 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
             last_progress = (newest, Instant::now());
         } else if let Some(k) = newest.filter(|_| last_progress.1.elapsed() > silence && !interrupted) {
             ended_by = Some(format!("plant gone at cycle {k}: no state sample for {} ms", silence.as_millis()));
+            for m in drills.plant_gone(k) {
+                drill_event(&mut events, scenario, &m);
+                take(Item::Drill(m), &mut recording, &mut analysis)?;
+            }
             break;
         } else if newest.is_none() && last_progress.1.elapsed() > plant_wait {
             ended_by = Some(format!("the plant sent no state within {} s of START", plant_wait.as_secs()));
@@ -343,6 +374,10 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
                     None => "the plant was killed before its final sample".to_owned(),
                 });
                 drain(&mut recording, &mut analysis)?;
+                for m in drills.plant_gone(analysis.newest().map_or(0, |n| n.k)) {
+                    drill_event(&mut events, scenario, &m);
+                    take(Item::Drill(m), &mut recording, &mut analysis)?;
+                }
                 break;
             }
         }
@@ -408,13 +443,17 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
         json!({"verdict": report["verdict"], "reasons": report["verdict_reasons"],
             "controller_exit": controller_exit, "plant_exit": plant_exit}),
     );
-    for e in events.collect() {
-        recording.event(e)?;
-    }
+    log_events(&mut events, &mut event_log, &mut recording)?;
+    event_log.finish()?;
     recording.finish(&end, contract::monotonic_ns())?;
-    events.write(&options.out.join("events.jsonl"))?;
     report::write_files(&options.out, &run_header, &analysed, &report)?;
     Ok(report)
+}
+
+/// A drill's injection or detection, in the event log and on the terminal.
+fn drill_event(events: &mut crate::events::Events, scenario: &Scenario, m: &crate::drills::DrillMark) {
+    let spec = scenario.drill.get(m.index as usize).map(|d| d.label());
+    events.push("WARN", "drill", json!({"drill": spec, "mark": m.mark, "k": m.k}));
 }
 
 /// What the run is, for the plant.

@@ -1,0 +1,298 @@
+//! Drills: faults injected on purpose during a supervised run, so that a user can rehearse how
+//! the loop meets them. Signals (kill or stop a process) are sent when the run reaches the
+//! drill's cycle; a slow or a bad answer is a command the controller acts on at that cycle.
+//! Each injection, and each detection the supervisor makes itself (a plant gone, its own
+//! stop), is a mark in the recorded stream, so that `tightloop report` tracks the drills as
+//! the run did.
+
+use std::time::Duration;
+
+use serde::{Deserialize, Serialize};
+use serde_json::{json, Value};
+use tightloop::contract::{command_kind, Command};
+use tightloop::scenario::Drill;
+use tightloop::Scenario;
+
+use crate::accounting::Outcome;
+
+/// What happened to a drill, in the recorded stream.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Mark {
+    /// Sent (a signal) or due (a command the controller acts on at `k`).
+    Injected,
+    /// The supervisor saw the effect itself: the plant gone, or its own stop over.
+    Detected,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct DrillMark {
+    pub index: u32,
+    pub mark: Mark,
+    /// The cycle: the one a command acts on, or the newest state when a signal was sent.
+    pub k: u64,
+    pub t_ns: u64,
+}
+
+/// The cycle a drill is due at.
+pub fn due_k(scenario: &Scenario, d: &Drill) -> u64 {
+    (d.at_s * f64::from(scenario.rate_hz)).round() as u64
+}
+
+/// Is the drill a command to the controller (acted on at its exact cycle)?
+fn command_of(d: &Drill, k: u64) -> Vec<Command> {
+    let c = |kind, case, from_k| Command { kind, case, from_k };
+    match d.kind.as_str() {
+        "delay-controller" => {
+            let us = d.arg.unwrap_or(0.0).round() as u32;
+            let n = u64::from(d.cycles.unwrap_or(1));
+            vec![c(command_kind::DRILL_DELAY, us, k), c(command_kind::DRILL_DELAY_END, 0, k + n)]
+        }
+        "nan-torque" => vec![c(command_kind::DRILL_NAN_TORQUE, 0, k)],
+        "limit-torque" => vec![c(command_kind::DRILL_LIMIT_TORQUE, 0, k)],
+        _ => Vec::new(),
+    }
+}
+
+/// The drills of a live run.
+pub struct Runner {
+    drills: Vec<(u64, Drill)>,
+    /// Signal drills not yet sent, by index.
+    pending: Vec<usize>,
+    /// kill-plant drills sent and not yet seen to take effect.
+    awaiting_plant_gone: Vec<usize>,
+}
+
+pub struct Pids {
+    pub controller: u32,
+    pub plant: Option<u32>,
+}
+
+impl Runner {
+    pub fn new(scenario: &Scenario) -> Self {
+        let drills: Vec<(u64, Drill)> = scenario.drill.iter().map(|d| (due_k(scenario, d), d.clone())).collect();
+        let pending = (0..drills.len()).filter(|&i| command_of(&drills[i].1, 0).is_empty()).collect();
+        Self { drills, pending, awaiting_plant_gone: Vec::new() }
+    }
+
+    /// The controller's drills, to send with START (the controller acts on them at their
+    /// cycle), each with its mark.
+    pub fn commands(&self) -> (Vec<Command>, Vec<DrillMark>) {
+        let (mut commands, mut marks) = (Vec::new(), Vec::new());
+        for (i, (k, d)) in self.drills.iter().enumerate() {
+            let c = command_of(d, *k);
+            if !c.is_empty() {
+                commands.extend(c);
+                marks.push(DrillMark { index: i as u32, mark: Mark::Injected, k: *k, t_ns: 0 });
+            }
+        }
+        (commands, marks)
+    }
+
+    /// Sends the signals whose cycle the run has reached (`newest`), returning their marks;
+    /// `stop-supervisor` stops this process and returns once it runs again.
+    pub fn step(&mut self, newest: u64, pids: &Pids) -> Vec<DrillMark> {
+        let mut marks = Vec::new();
+        let due: Vec<usize> = self.pending.iter().copied().filter(|&i| self.drills[i].0 <= newest).collect();
+        self.pending.retain(|i| !due.contains(i));
+        for i in due {
+            let d = &self.drills[i].1;
+            let at = tightloop::contract::monotonic_ns();
+            marks.push(DrillMark { index: i as u32, mark: Mark::Injected, k: newest, t_ns: at });
+            let ms = d.arg.unwrap_or(0.0);
+            match d.kind.as_str() {
+                "kill-controller" => signal(pids.controller, libc::SIGKILL),
+                "kill-plant" => {
+                    if let Some(p) = pids.plant {
+                        signal(p, libc::SIGKILL);
+                        self.awaiting_plant_gone.push(i);
+                    }
+                }
+                "stop-controller" => {
+                    let pid = pids.controller;
+                    signal(pid, libc::SIGSTOP);
+                    std::thread::spawn(move || {
+                        std::thread::sleep(Duration::from_secs_f64(ms / 1e3));
+                        signal(pid, libc::SIGCONT);
+                    });
+                }
+                "stop-supervisor" => {
+                    // A stopped process cannot wake itself: a shell sends the SIGCONT.
+                    let me = std::process::id();
+                    let waker = std::process::Command::new("sh")
+                        .args(["-c", &format!("sleep {}; kill -CONT {me}", ms / 1e3)])
+                        .spawn();
+                    if let Ok(mut waker) = waker {
+                        signal(me, libc::SIGSTOP);
+                        let _ = waker.wait();
+                        let back = tightloop::contract::monotonic_ns();
+                        marks.push(DrillMark { index: i as u32, mark: Mark::Detected, k: newest, t_ns: back });
+                    }
+                }
+                _ => {}
+            }
+        }
+        marks
+    }
+
+    /// The plant is gone: the marks of the kill-plant drills that did it.
+    pub fn plant_gone(&mut self, newest: u64) -> Vec<DrillMark> {
+        let at = tightloop::contract::monotonic_ns();
+        self.awaiting_plant_gone
+            .drain(..)
+            .map(|i| DrillMark { index: i as u32, mark: Mark::Detected, k: newest, t_ns: at })
+            .collect()
+    }
+}
+
+fn signal(pid: u32, sig: i32) {
+    // SAFETY: signalling a process of this run (or this process); a pid that is gone gives
+    // ESRCH, which is what a drill on a dead process should do: nothing.
+    unsafe {
+        libc::kill(pid as i32, sig);
+    }
+}
+
+/// A drill followed through the accounted cycles.
+#[derive(Debug, Clone, Default)]
+pub struct Track {
+    pub injected: Option<DrillMark>,
+    pub detected_by_supervisor: Option<DrillMark>,
+    pub detected_k: Option<u64>,
+    pub misses: u64,
+    pub skipped: u64,
+    pub rejected: u64,
+    pub lost: u64,
+    /// Lost cycles before the drill (the trace up to the fault is intact when 0).
+    pub lost_before: u64,
+    pub on_time_after_detection: bool,
+}
+
+/// The drills of a run, as the analysis follows them.
+#[derive(Debug, Clone, Default)]
+pub struct Tracks {
+    pub tracks: Vec<Track>,
+}
+
+impl Tracks {
+    pub fn new(n: usize) -> Self {
+        Self { tracks: vec![Track::default(); n] }
+    }
+
+    pub fn mark(&mut self, m: &DrillMark) {
+        if let Some(t) = self.tracks.get_mut(m.index as usize) {
+            match m.mark {
+                Mark::Injected => t.injected = Some(*m),
+                Mark::Detected => t.detected_by_supervisor = t.detected_by_supervisor.or(Some(*m)),
+            }
+        }
+    }
+
+    /// Cycle k's outcome counts for the latest drill injected at or before k.
+    pub fn outcome(&mut self, k: u64, o: Outcome) {
+        let latest = self
+            .tracks
+            .iter()
+            .enumerate()
+            .filter_map(|(i, t)| t.injected.filter(|m| m.k <= k).map(|m| (m.k, i)))
+            .max()
+            .map(|(_, i)| i);
+        for t in self.tracks.iter_mut().filter(|t| t.injected.is_none_or(|m| m.k > k)) {
+            t.lost_before += u64::from(o == Outcome::Lost);
+        }
+        let Some(i) = latest else { return };
+        let t = &mut self.tracks[i];
+        if o != Outcome::OnTime && o != Outcome::Lost && t.detected_k.is_none() {
+            t.detected_k = Some(k);
+        }
+        t.misses += u64::from(o.is_miss());
+        t.skipped += u64::from(o == Outcome::Skipped);
+        t.rejected += u64::from(o == Outcome::Rejected);
+        t.lost += u64::from(o == Outcome::Lost);
+        if o == Outcome::OnTime && t.detected_k.is_some() {
+            t.on_time_after_detection = true;
+        }
+    }
+}
+
+/// The report's `drills`: kind, at_k, detected_k, detect_ns and outcome (held, rejected,
+/// tripped, recovered), with what else was seen.
+pub fn report(
+    scenario: &Scenario,
+    tracks: &Tracks,
+    tripped_at: Option<u64>,
+    t0_ns: Option<u64>,
+    period_ns: u64,
+) -> Value {
+    let drills: Vec<Value> = scenario
+        .drill
+        .iter()
+        .zip(&tracks.tracks)
+        .enumerate()
+        .map(|(i, (d, t))| {
+            let at_k = t.injected.map(|m| m.k);
+            // The next drill's cycle ends this one's window (a trip counts for the drill
+            // before it).
+            let window_end = tracks.tracks.iter().filter_map(|x| x.injected.map(|m| m.k)).filter(|&k| at_k.is_some_and(|a| k > a)).min();
+            let tripped = match (at_k, tripped_at) {
+                (Some(a), Some(trip)) => trip >= a && window_end.is_none_or(|e| trip < e),
+                _ => false,
+            };
+            // Injected at: the signal's time, or the ideal start of the cycle a command
+            // acted on.
+            let injected_ns = t.injected.map(|m| {
+                if m.t_ns > 0 {
+                    m.t_ns
+                } else {
+                    t0_ns.map_or(0, |t0| t0 + m.k * period_ns)
+                }
+            });
+            // The plant detects a missing or bad torque at its wake-up for the deadline.
+            let by_plant = t.detected_k.map(|k| t0_ns.map_or(0, |t0| t0 + (k + 1) * period_ns));
+            let by_supervisor = t.detected_by_supervisor.map(|m| m.t_ns);
+            let (detected_k, detected_ns) = match (t.detected_k, by_plant, t.detected_by_supervisor, by_supervisor) {
+                (Some(k), Some(p), Some(m), Some(s)) => {
+                    if s < p {
+                        (Some(m.k), Some(s))
+                    } else {
+                        (Some(k), Some(p))
+                    }
+                }
+                (Some(k), p, _, _) => (Some(k), p),
+                (None, _, Some(m), s) => (Some(m.k), s),
+                _ => (None, None),
+            };
+            let outcome = if d.kind == "kill-plant" && t.detected_by_supervisor.is_some() {
+                // The plant process is gone: the supervisor stops the controller and ends the
+                // run. A robot needs its own watchdog for this case.
+                "tripped"
+            } else if tripped {
+                "tripped"
+            } else if t.rejected > 0 {
+                "rejected"
+            } else if (t.detected_k.is_some() && t.on_time_after_detection)
+                || (d.kind == "stop-supervisor" && t.detected_by_supervisor.is_some() && t.lost == 0)
+            {
+                "recovered"
+            } else {
+                "held"
+            };
+            json!({
+                "kind": d.kind,
+                "spec": d.label(),
+                "index": i,
+                "planned_k": due_k(scenario, d),
+                "at_k": at_k,
+                "detected_k": detected_k,
+                "detect_ns": match (injected_ns, detected_ns) { (Some(a), Some(b)) => Some(b.saturating_sub(a)), _ => None },
+                "outcome": outcome,
+                "misses": t.misses,
+                "skipped": t.skipped,
+                "rejected": t.rejected,
+                "lost_samples": t.lost,
+                "trace_intact": t.injected.is_some() && t.lost_before == 0,
+            })
+        })
+        .collect();
+    Value::Array(drills)
+}

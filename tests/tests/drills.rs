@@ -1,0 +1,132 @@
+//! Drills through the real processes: each kind injected on purpose, detected, and reported
+//! with the outcome the plant met it with; bad drill specs refused before anything starts.
+
+use serde_json::Value;
+use tests::{prefix, scratch, serial, tightloop};
+
+fn run_with(drills: &[&str], duration: &str, name: &str) -> Value {
+    let out = scratch(name);
+    let mut cmd = tightloop();
+    cmd.args(["run", "--duration", duration, "--quiet", "--prefix", &prefix(name), "--out"]).arg(&out);
+    for d in drills {
+        cmd.args(["--drill", d]);
+    }
+    let output = cmd.output().unwrap();
+    assert!(matches!(output.status.code(), Some(0 | 2)), "{}", String::from_utf8_lossy(&output.stderr));
+    let report: Value = serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    // The drills are in the recording: the rebuilt report has them the same.
+    let rebuilt = scratch(&format!("{name}_rebuilt"));
+    let status = tightloop().arg("report").arg(&out).arg("--out").arg(&rebuilt).output().unwrap();
+    assert!(status.status.success(), "{}", String::from_utf8_lossy(&status.stderr));
+    let again: Value = serde_json::from_str(&std::fs::read_to_string(rebuilt.join("report.json")).unwrap()).unwrap();
+    assert_eq!(again["drills"], report["drills"]);
+    report
+}
+
+fn drill<'a>(report: &'a Value, kind: &str) -> &'a Value {
+    report["drills"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|d| d["kind"] == kind)
+        .unwrap_or_else(|| panic!("{kind}: {report}"))
+}
+
+/// Injected at (about) its cycle, detected after it within `within_ms`, no samples lost.
+fn check(d: &Value, outcome: &str, within_ms: f64) {
+    let (planned, at) = (d["planned_k"].as_u64().unwrap(), d["at_k"].as_u64().unwrap());
+    // Signals go out when the supervisor sees the cycle (it drains every 5 ms or so).
+    assert!((planned..planned + 60).contains(&at), "{d}");
+    let detected = d["detected_k"].as_u64().unwrap_or_else(|| panic!("not detected: {d}"));
+    assert!(detected >= at, "{d}");
+    let ms = d["detect_ns"].as_f64().unwrap() / 1e6;
+    assert!(ms <= within_ms, "detected in {ms} ms: {d}");
+    assert_eq!(d["outcome"], outcome, "{d}");
+    assert_eq!(d["lost_samples"], 0, "{d}");
+    assert_eq!(d["trace_intact"], true, "{d}");
+}
+
+#[test]
+fn faults_the_loop_survives_are_detected_and_recovered_from() {
+    let _guard = serial();
+    let r = run_with(
+        &[
+            "stop-controller@1:10",
+            "nan-torque@1.5",
+            "limit-torque@2",
+            "delay-controller@2.5:3000x2",
+            "stop-supervisor@3:50",
+        ],
+        "4",
+        "drills_survived",
+    );
+    assert_eq!(r["trips"], 0, "{r}");
+    // A stopped controller: the plant holds the last torque from the next deadline on, and
+    // the controller answers again after 10 ms.
+    let stop = drill(&r, "stop-controller");
+    check(stop, "recovered", 20.0);
+    assert!(stop["misses"].as_u64().unwrap() >= 5, "{stop}");
+    // A NaN and an over-limit torque: rejected at the deadline of the cycle they answer.
+    for kind in ["nan-torque", "limit-torque"] {
+        let d = drill(&r, kind);
+        check(d, "rejected", 5.0);
+        assert_eq!(d["detected_k"], d["at_k"], "{d}");
+        assert!(d["rejected"].as_u64().unwrap() >= 1, "{d}");
+    }
+    // 3 ms of delay on two cycles at 1 kHz: both answers late.
+    let delay = drill(&r, "delay-controller");
+    check(delay, "recovered", 5.0);
+    assert!(delay["misses"].as_u64().unwrap() >= 2, "{delay}");
+    // The supervisor stopped for 50 ms: it reads the buffered samples on, none lost.
+    let sup = drill(&r, "stop-supervisor");
+    check(sup, "recovered", 1000.0);
+    assert!(sup["detect_ns"].as_u64().unwrap() >= 45_000_000, "{sup}");
+    assert_eq!(r["lost_cycles"], 0, "{r}");
+    assert_eq!(r["cycles"], 4000, "{r}");
+}
+
+#[test]
+fn a_killed_controller_trips_the_plant_and_a_killed_plant_ends_the_run() {
+    let _guard = serial();
+    let r = run_with(&["kill-controller@1"], "3", "drills_kill_controller");
+    let d = drill(&r, "kill-controller");
+    check(d, "tripped", 10.0);
+    assert_eq!(r["trips"], 1, "{r}");
+    assert!(d["misses"].as_u64().unwrap() >= 20, "trips after 20 misses in a row: {d}");
+
+    let r = run_with(&["kill-plant@1"], "3", "drills_kill_plant");
+    let d = drill(&r, "kill-plant");
+    // Seen by the supervisor (the child exited, or 100 ms of silence).
+    check(d, "tripped", 250.0);
+    assert_eq!(r["verdict"], "fail");
+    assert!(r["verdict_reasons"].to_string().contains("the plant was killed"), "{r}");
+}
+
+#[test]
+fn bad_drills_get_one_clear_error() {
+    for (spec, expect) in [
+        ("foo@1", "unknown drill `foo`"),
+        ("stop-controller@1", "needs an argument in ms"),
+        ("kill-plant@1:5", "takes no argument"),
+        ("nan-torque@9", "not within the 2 s run"),
+        ("nan-torque", "expected KIND@T[:ARG]"),
+        ("delay-controller@1:500x0", "at least 1"),
+        ("stop-controller@abc:5", "not a time"),
+    ] {
+        let output = tightloop()
+            .args(["run", "--duration", "2", "--quiet", "--drill", spec, "--out"])
+            .arg(scratch("drills_bad"))
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&output.stderr).into_owned();
+        assert_eq!(output.status.code(), Some(1), "{spec}: {err}");
+        assert!(err.contains(expect), "{spec}: expected `{expect}` in {err}");
+        assert!(!err.contains("panicked"), "{err}");
+    }
+    let output = tightloop()
+        .args(["run", "--lockstep", "--drill", "nan-torque@1", "--quiet", "--out"])
+        .arg(scratch("drills_bad"))
+        .output()
+        .unwrap();
+    assert!(String::from_utf8_lossy(&output.stderr).contains("drills need the clock"));
+}
