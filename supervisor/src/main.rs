@@ -99,6 +99,10 @@ enum Command {
         /// kill-plant@T, stop-supervisor@T:MS (also `[[drill]]` in a scenario).
         #[arg(long = "drill", value_name = "KIND@T[:ARG]")]
         drills: Vec<String>,
+        /// Check the scenario with the flags and the robot, print what would run, and exit
+        /// (nothing is launched, nothing written).
+        #[arg(long)]
+        dry_run: bool,
         /// Output folder.
         #[arg(long, default_value = "out/run")]
         out: PathBuf,
@@ -308,6 +312,7 @@ struct Overrides {
     law: Option<String>,
     preset: Option<String>,
     drills: Vec<String>,
+    dry_run: bool,
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -360,6 +365,23 @@ fn run_supervised(
     }
     s.validate().map_err(|e| anyhow::anyhow!("{e}")).context("the scenario with the command-line flags")?;
     let robot = supervisor::load_robot(robot_file.as_deref())?;
+    if o.dry_run {
+        s.check_workspace(&robot)?;
+        controller::Preset::load(&s.controller.preset, s.rate_hz)?;
+        println!(
+            "ok: {} at {} Hz for {} s ({} cycles), case {}, law {:?}, preset {}, {} case switches, {} drills",
+            s.name,
+            s.rate_hz,
+            s.duration_s,
+            s.cycles(),
+            s.case,
+            s.controller.law,
+            s.controller.preset,
+            s.schedule.len(),
+            s.drill.len()
+        );
+        return Ok(true);
+    }
     let warnings = if lockstep { Vec::new() } else { supervisor::doctor::warnings_for(s.rate_hz, &s.deadline) };
     let options = supervisor::run::RunOptions {
         scenario: s,
@@ -459,10 +481,11 @@ fn main() -> ExitCode {
             fifo_priority,
             robot,
             drills,
+            dry_run,
             out,
             quiet,
         } => {
-            let overrides = Overrides { case, rate, duration, law, preset, drills };
+            let overrides = Overrides { case, rate, duration, law, preset, drills, dry_run };
             match run_supervised(
                 &scenario,
                 overrides,
