@@ -339,3 +339,71 @@ fn a_stalled_plant_and_a_stalled_controller_are_each_attributed_to_their_cause()
         assert!(report["misses_by_cause"][cause]["longest_ns"].as_u64().unwrap() >= 7_000_000, "{cause}: {report}");
     }
 }
+
+/// The probe binary of this package, run as `uid` (None: as this user).
+fn probe(prefix: &str, uid: Option<u32>) -> Value {
+    let exe = env!("CARGO_BIN_EXE_probe");
+    let output = match uid {
+        Some(uid) => Command::new("setpriv")
+            .args(["--reuid", &uid.to_string(), "--regid", &uid.to_string(), "--clear-groups", exe, prefix, "0.5"])
+            .output()
+            .unwrap(),
+        None => Command::new(exe).args([prefix, "0.5"]).output().unwrap(),
+    };
+    let text = String::from_utf8_lossy(&output.stdout);
+    serde_json::from_str(text.trim())
+        .unwrap_or_else(|_| panic!("probe: {text} {}", String::from_utf8_lossy(&output.stderr)))
+}
+
+#[test]
+fn another_user_cannot_read_a_run_and_a_killed_run_does_not_leak_into_another() {
+    let _guard = serial();
+    // SAFETY: getuid only reads this process's uid.
+    if unsafe { libc::getuid() } != 0 || Command::new("setpriv").arg("--version").output().is_err() {
+        // Switching to a throwaway uid needs root and util-linux's setpriv; CI has both.
+        eprintln!("skipped: needs root and setpriv to act as another user");
+        return;
+    }
+    let (a_out, b_out) = (scratch("isolation_a"), scratch("isolation_b"));
+    let (pa, pb) = (prefix("iso-a"), prefix("iso-b"));
+    let (mut a, a_pids) = start_realtime_run(&a_out, &pa, "30", Duration::from_millis(300));
+    let (b, _) = start_realtime_run(&b_out, &pb, "3", Duration::from_millis(300));
+
+    // This user reads run B's states, and only B's (k counts up from B's start).
+    let own = probe(&pb, None);
+    assert_eq!(own["opened"], true, "{own}");
+    assert!(own["samples"].as_u64().unwrap() > 100, "{own}");
+    // A uid that exists nowhere on this machine cannot open the service at all.
+    let other = probe(&pb, Some(54_321));
+    assert_eq!(other["opened"], false, "another user opened the run's services: {other}");
+    // Owner-only: every file of the runs in /dev/shm is rw for its owner alone. iceoryx2's
+    // one exception is its 16-byte node-id counter (`..._node.0_10_0.global_mgmt`), shared by
+    // all users on purpose; it holds no samples (docs/contract.md, "Isolation").
+    for entry in std::fs::read_dir("/dev/shm").unwrap().flatten() {
+        let name = entry.file_name().to_string_lossy().into_owned();
+        if name.starts_with("iox2_") && !name.ends_with(".global_mgmt") {
+            use std::os::unix::fs::PermissionsExt;
+            let mode = entry.metadata().map(|m| m.permissions().mode() & 0o077).unwrap_or(0);
+            assert_eq!(mode, 0, "{name} is open to group or others");
+        }
+    }
+
+    // kill -9 of run A, all three processes, while B runs on.
+    for role in ["supervisor", "controller", "plant"] {
+        // SAFETY: killing a process of the run we started.
+        unsafe { libc::kill(a_pids[role].as_i64().unwrap() as i32, libc::SIGKILL) };
+    }
+    let _ = a.wait();
+    let output = b.wait_with_output().unwrap();
+    let report: Value = serde_json::from_str(&std::fs::read_to_string(b_out.join("report.json")).unwrap()).unwrap();
+    assert!(matches!(output.status.code(), Some(0 | 2)), "{report}");
+    assert_eq!(report["last_k"], 3000, "{report}");
+    assert_eq!(report["lost_samples"], 0, "{report}");
+    assert_eq!(report["duplicate_samples"], 0, "{report}");
+    assert_eq!(report["out_of_range_samples"], 0, "{report}");
+    // A's prefix is clean for the next run.
+    let again = scratch("isolation_a_again");
+    let (output, report) = run(&["--lockstep", "--duration", "0.5", "--prefix", &pa], &again);
+    assert!(output.status.success(), "{report}");
+    assert_eq!(report["cycles"], 500);
+}
