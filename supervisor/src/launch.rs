@@ -48,11 +48,18 @@ impl Launched {
             events.gather(role, stderr);
         }
         let lines = read_lines(&mut child);
-        let first = lines.recv_timeout(timeout).unwrap_or_default();
-        if first.is_empty() {
-            stop_child(&mut child, Duration::ZERO);
-            bail!("{bin} did not start within {} s", timeout.as_secs());
-        }
+        let first = match lines.recv_timeout(timeout) {
+            Ok(line) if !line.is_empty() => line,
+            Err(std::sync::mpsc::RecvTimeoutError::Disconnected) | Ok(_) => {
+                // Its output closed: it exited (its error is on the terminal, as `role: ...`).
+                let code = stop_child(&mut child, Duration::from_millis(500));
+                bail!("{bin} exited before it was ready (exit code {code:?}); its error is above");
+            }
+            Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {
+                stop_child(&mut child, Duration::ZERO);
+                bail!("{bin} did not start within {} s", timeout.as_secs());
+            }
+        };
         Ok(Self { child, lines, report: parse(&first) })
     }
 
