@@ -87,7 +87,10 @@ fn apply(text: &str, m: &Mutation) -> String {
         }
         Mutation::DuplicateLine(n) => {
             let lines: Vec<&str> = text.lines().collect();
-            let at = n % lines.len().max(1);
+            if lines.is_empty() {
+                return text.to_owned();
+            }
+            let at = n % lines.len();
             let mut out: Vec<&str> = lines.clone();
             out.insert(at, lines[at]);
             out.join("\n")

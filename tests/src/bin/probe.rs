@@ -11,7 +11,8 @@ fn main() {
     let prefix = args.next().unwrap_or_else(|| "tightloop".into());
     let seconds: f64 = args.next().and_then(|s| s.parse().ok()).unwrap_or(0.5);
     contract::quiet_logs();
-    let result = (|| -> Result<(u64, Option<u64>, Option<u64>), Box<dyn std::error::Error>> {
+    type Got = (u64, Option<u64>, Option<u64>);
+    let result = (|| -> Result<Got, Box<dyn std::error::Error>> {
         let node = contract::node("probe")?;
         let sub =
             contract::pubsub::<StateSample>(&node, &prefix, contract::topic::STATE)?.subscriber_builder().create()?;
