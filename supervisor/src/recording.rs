@@ -252,18 +252,12 @@ pub fn read_with_header(
                             STATE | TELEMETRY | HOST | DRILL if header.is_none() => {
                                 bail!(bad("samples before the /run header: not a tightloop recording".into()))
                             }
-                            STATE => on_item(Item::State(
-                                serde_json::from_slice(&data).map_err(|e| bad(format!("{}: {e}", at())))?,
-                            ))?,
-                            TELEMETRY => on_item(Item::Telemetry(
-                                serde_json::from_slice(&data).map_err(|e| bad(format!("{}: {e}", at())))?,
-                            ))?,
-                            HOST => on_item(Item::Host(
-                                serde_json::from_slice(&data).map_err(|e| bad(format!("{}: {e}", at())))?,
-                            ))?,
-                            DRILL => on_item(Item::Drill(
-                                serde_json::from_slice(&data).map_err(|e| bad(format!("{}: {e}", at())))?,
-                            ))?,
+                            STATE => on_item(Item::State(parse(&data).map_err(|e| bad(format!("{}: {e}", at())))?))?,
+                            TELEMETRY => {
+                                on_item(Item::Telemetry(parse(&data).map_err(|e| bad(format!("{}: {e}", at())))?))?
+                            }
+                            HOST => on_item(Item::Host(parse(&data).map_err(|e| bad(format!("{}: {e}", at())))?))?,
+                            DRILL => on_item(Item::Drill(parse(&data).map_err(|e| bad(format!("{}: {e}", at())))?))?,
                             _ => {}
                         }
                     }
@@ -275,6 +269,10 @@ pub fn read_with_header(
     let header = header.ok_or_else(|| bad("no /run header: not a tightloop recording".into()))?;
     let end = end.ok_or_else(|| bad("no /run_end: the recording was cut off before the run ended".into()))?;
     Ok(Recording { header, end })
+}
+
+fn parse<T: serde::de::DeserializeOwned>(data: &[u8]) -> serde_json::Result<T> {
+    serde_json::from_slice(data)
 }
 
 fn check_version(header: &Value) -> anyhow::Result<()> {
