@@ -85,6 +85,11 @@ enum Part {
         /// Control rate, Hz (the range `tightloop run` accepts).
         #[arg(long, default_value_t = 1000, value_parser = clap::value_parser!(u32).range(1000..=10000))]
         rate: u32,
+        /// The scenario the run uses (a file or a shipped name). The shipped bench/soak.toml
+        /// trips after 1000 misses in a row instead of 20, so that a burst of host steal is
+        /// counted and reported but does not end an hour of measuring memory.
+        #[arg(long, default_value = "bench/soak.toml")]
+        scenario: String,
     },
     /// Internal: the echo side of a socket or bare iceoryx2 round trip.
     #[command(hide = true)]
@@ -234,12 +239,13 @@ fn main() -> ExitCode {
         Part::Deadline { out, cycles, rate } => {
             service_binary("tightloop").and_then(|exe| timing::deadline(&exe, out, *cycles, *rate))
         }
-        Part::Soak { out, duration, rate } => binary_beside("tightloop").and_then(|exe| {
+        Part::Soak { out, duration, rate, scenario } => binary_beside("tightloop").and_then(|exe| {
             soak::soak(&soak::SoakSettings {
                 tightloop_exe: exe,
                 out: out.clone(),
                 duration_s: *duration,
                 rate_hz: *rate,
+                scenario: scenario.clone(),
             })
         }),
         Part::All(c) | Part::RoundTrip(c) | Part::TimerFloor(c) | Part::Loop(c) | Part::Compute(c) => {

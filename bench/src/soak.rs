@@ -69,6 +69,7 @@ pub struct SoakSettings {
     pub out: PathBuf,
     pub duration_s: f64,
     pub rate_hz: u32,
+    pub scenario: String,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -139,7 +140,8 @@ pub fn soak(s: &SoakSettings) -> anyhow::Result<()> {
     // The supervisor's stdout is its own summary; kept in a file so that ours is the table.
     let stdout = fs::File::create(s.out.join("run.stdout.txt"))?;
     let mut child = Command::new(&s.tightloop_exe)
-        .args(["run", "--rate", &s.rate_hz.to_string(), "--duration", &s.duration_s.to_string(), "--quiet"])
+        .args(["run", "--scenario", &s.scenario, "--rate", &s.rate_hz.to_string()])
+        .args(["--duration", &s.duration_s.to_string(), "--quiet"])
         .args(["--prefix", &format!("soak{}", std::process::id()), "--out"])
         .arg(&run_dir)
         .stdout(stdout)
@@ -192,6 +194,7 @@ pub fn soak(s: &SoakSettings) -> anyhow::Result<()> {
         "settings": {
             "duration_s": s.duration_s,
             "rate_hz": s.rate_hz,
+            "scenario": s.scenario,
             "sample_period_s": SAMPLE_EVERY.as_secs_f64(),
             "warmup_s": WARMUP_S,
         },
