@@ -226,7 +226,7 @@ impl Drills {
         }
     }
 
-    fn apply(&self, k: u64, tau: Vec2, limit: Vec2) -> Vec2 {
+    fn apply(&mut self, k: u64, tau: Vec2, limit: Vec2) -> Vec2 {
         if let Some(&(_, _, us)) = self.delays.iter().find(|d| d.0 <= k && k < d.1) {
             // Spin, not sleep: the delay is what the drill says, not what the timer gives.
             let until = contract::monotonic_ns() + u64::from(us) * 1000;
@@ -234,11 +234,15 @@ impl Drills {
                 std::hint::spin_loop();
             }
         }
-        if self.nan_at.contains(&k) {
+        // At the drill's cycle, or the first answered after it (the controller answers the
+        // newest state, so it may pass over one), once.
+        if let Some(i) = self.nan_at.iter().position(|&at| at <= k) {
+            self.nan_at.swap_remove(i);
             tracing::warn!(event = "drill", drill = "nan-torque", k);
             return Vec2::repeat(f64::NAN);
         }
-        if self.limit_at.contains(&k) {
+        if let Some(i) = self.limit_at.iter().position(|&at| at <= k) {
+            self.limit_at.swap_remove(i);
             tracing::warn!(event = "drill", drill = "limit-torque", k);
             return limit * 2.0;
         }

@@ -503,7 +503,7 @@ impl Accountant {
         while let Some(p) = self.closed.front() {
             let covered = p.episode.start_ns == 0
                 || self.finishing
-                || self.host.back().is_some_and(|h| h.t_ns >= p.episode.end_ns + STEAL_TOLERANCE_NS);
+                || self.host.back().is_some_and(|h| h.t_ns >= p.episode.end_ns.saturating_add(STEAL_TOLERANCE_NS));
             if !covered {
                 break;
             }
@@ -692,10 +692,14 @@ fn explain(p: &mut Pending, host: &[HostSample], period_ns: u64) {
     let roles = e.cause.late_roles();
     let (from, to) = (e.start_ns, e.end_ns);
     let steal = |r: Role| {
-        growth(host, from.saturating_sub(STEAL_TOLERANCE_NS), to + STEAL_TOLERANCE_NS, |h| h.steal_ns[r as usize])
+        growth(host, from.saturating_sub(STEAL_TOLERANCE_NS), to.saturating_add(STEAL_TOLERANCE_NS), |h| {
+            h.steal_ns[r as usize]
+        })
     };
     let runq = |r: Role| {
-        growth(host, from.saturating_sub(SAMPLE_TOLERANCE_NS), to + SAMPLE_TOLERANCE_NS, |h| h.runq_wait_ns[r as usize])
+        growth(host, from.saturating_sub(SAMPLE_TOLERANCE_NS), to.saturating_add(SAMPLE_TOLERANCE_NS), |h| {
+            h.runq_wait_ns[r as usize]
+        })
     };
     let gap = |r: Role| p.gaps[r as usize];
     e.steal_ns = roles.iter().map(|&r| steal(r)).max().unwrap_or(0);
@@ -779,6 +783,12 @@ pub fn verdict(acc: &Accounting, facts: &RunFacts, budget: &DeadlineBudget) -> V
     }
     if acc.lost > 0 {
         reasons.push(format!("{} cycles lost from the record", acc.lost));
+    }
+    if acc.after_resolution > 0 {
+        reasons.push(format!(
+            "{} samples arrived after their cycle was accounted (the supervisor fell behind by more than the resolution lag)",
+            acc.after_resolution
+        ));
     }
     if facts.duplicates > 0 {
         reasons.push(format!("{} samples arrived twice", facts.duplicates));

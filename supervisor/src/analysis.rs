@@ -18,6 +18,8 @@ use crate::lockstep::CycleRecord;
 use crate::recording::Item;
 use crate::study::TraceWriter;
 
+/// How far past the newest state a sample's k may be (twice the subscribers' buffer).
+const MAX_JUMP: u64 = 2 * tightloop::contract::MAX_BUFFER as u64;
 /// Points kept for the tracking figure: every cycle up to this many, then every 2nd, 4th, ...
 const TRACKING_POINTS: usize = 16_384;
 /// Bins of the timeline figure, at most (and never narrower than 10 ms).
@@ -130,15 +132,23 @@ impl Analysis {
             timeline: TimelineBins::new(scenario.period_ns(), scenario.cycles()),
             early_host: Default::default(),
             seen: Seen::default(),
-            drills: crate::drills::Tracks::new(scenario.drill.len()),
+            drills: crate::drills::Tracks::new(scenario),
         })
     }
 
     pub fn push(&mut self, item: &Item) -> anyhow::Result<()> {
         let planned = self.scenario.cycles();
+        // A state may jump ahead by the cycles it says were skipped, or by samples lost from a
+        // full buffer; further than that, its k is garbage that would have every cycle up to
+        // it accounted as lost. Telemetry answers a state the supervisor has (nearly) seen.
+        let newest = self.seen.newest.map(|n| n.k);
+        let state_too_far = |s: &StateSample| {
+            newest.is_some_and(|n| s.k > n.saturating_add(u64::from(s.skipped_before)).saturating_add(MAX_JUMP))
+        };
+        let telemetry_too_far = |k: u64| k > newest.unwrap_or(0).saturating_add(MAX_JUMP);
         match *item {
-            Item::State(s) if s.k > planned => self.seen.out_of_range += 1,
-            Item::Telemetry(t) if t.k > planned => self.seen.out_of_range += 1,
+            Item::State(s) if s.k > planned || state_too_far(&s) => self.seen.out_of_range += 1,
+            Item::Telemetry(t) if t.k > planned || telemetry_too_far(t.k) => self.seen.out_of_range += 1,
             Item::State(s) => {
                 let seen = &mut self.seen;
                 if seen.newest.is_none_or(|n| s.k > n.k) {
@@ -222,8 +232,8 @@ impl Analysis {
         let (settle_s, period) = (self.scenario.settle_s, self.scenario.period_s());
         self.per_case.entry(s.case).or_insert_with(|| IndicesAcc::new(record.t + settle_s, period)).push(&record);
         if record.k.is_multiple_of(self.tracking_stride) {
-            if self.tracking.len() == TRACKING_POINTS {
-                self.tracking_stride *= 2;
+            while self.tracking.len() >= TRACKING_POINTS {
+                self.tracking_stride = self.tracking_stride.saturating_mul(2);
                 let stride = self.tracking_stride;
                 self.tracking.retain(|c| c.k.is_multiple_of(stride));
             }

@@ -117,11 +117,14 @@ impl Runner {
                     });
                 }
                 "stop-supervisor" => {
-                    // A stopped process cannot wake itself: a shell sends the SIGCONT.
+                    // A stopped process cannot wake itself: a shell sends the SIGCONT, once it
+                    // has seen this process stopped (it must not send it before the stop).
                     let me = std::process::id();
-                    let waker = std::process::Command::new("sh")
-                        .args(["-c", &format!("sleep {}; kill -CONT {me}", ms / 1e3)])
-                        .spawn();
+                    let script = format!(
+                        "while ! grep -q '^State:.*(stopped)' /proc/{me}/status; do sleep 0.001; done; sleep {}; kill -CONT {me}",
+                        ms / 1e3
+                    );
+                    let waker = std::process::Command::new("sh").args(["-c", &script]).spawn();
                     if let Ok(mut waker) = waker {
                         signal(me, libc::SIGSTOP);
                         let _ = waker.wait();
@@ -156,6 +159,9 @@ fn signal(pid: u32, sig: i32) {
 /// A drill followed through the accounted cycles.
 #[derive(Debug, Clone, Default)]
 pub struct Track {
+    /// Cycles after the injection in which a miss is the drill's doing (its detection and
+    /// its counts); later ones are the host's. None: only the supervisor detects it.
+    pub horizon: Option<u64>,
     pub injected: Option<DrillMark>,
     pub detected_by_supervisor: Option<DrillMark>,
     pub detected_k: Option<u64>,
@@ -175,8 +181,28 @@ pub struct Tracks {
 }
 
 impl Tracks {
-    pub fn new(n: usize) -> Self {
-        Self { tracks: vec![Track::default(); n] }
+    pub fn new(scenario: &Scenario) -> Self {
+        let cycles = |ms: f64| (ms * f64::from(scenario.rate_hz) / 1e3).ceil() as u64;
+        let tracks = scenario
+            .drill
+            .iter()
+            .map(|d| {
+                let horizon = match d.kind.as_str() {
+                    // Until the run ends: the plant trips, or the run is cut.
+                    "kill-controller" => Some(u64::MAX),
+                    // The stop, and 25 periods for the SIGCONT and the catch-up.
+                    "stop-controller" => Some(cycles(d.arg.unwrap_or(0.0)) + 25),
+                    "delay-controller" => {
+                        Some(u64::from(d.cycles.unwrap_or(1)) + cycles(d.arg.unwrap_or(0.0) / 1e3) + 5)
+                    }
+                    "nan-torque" | "limit-torque" => Some(5),
+                    // The supervisor sees these itself (the plant gone; its own stop over).
+                    _ => None,
+                };
+                Track { horizon, ..Track::default() }
+            })
+            .collect();
+        Self { tracks }
     }
 
     pub fn mark(&mut self, m: &DrillMark) {
@@ -202,21 +228,27 @@ impl Tracks {
         }
         let Some(i) = latest else { return };
         let t = &mut self.tracks[i];
+        // Lost cycles count for every drill; misses only within its horizon.
+        t.lost += u64::from(o == Outcome::Lost);
+        if o == Outcome::OnTime && t.detected_k.is_some() {
+            t.on_time_after_detection = true;
+        }
+        let at = t.injected.map_or(0, |m| m.k);
+        if !t.horizon.is_some_and(|h| k - at <= h) {
+            return;
+        }
         if o != Outcome::OnTime && o != Outcome::Lost && t.detected_k.is_none() {
             t.detected_k = Some(k);
         }
         t.misses += u64::from(o.is_miss());
         t.skipped += u64::from(o == Outcome::Skipped);
         t.rejected += u64::from(o == Outcome::Rejected);
-        t.lost += u64::from(o == Outcome::Lost);
-        if o == Outcome::OnTime && t.detected_k.is_some() {
-            t.on_time_after_detection = true;
-        }
     }
 }
 
 /// The report's `drills`: kind, at_k, detected_k, detect_ns and outcome (held, rejected,
-/// tripped, recovered), with what else was seen.
+/// tripped, recovered), with the misses, skips and rejections within the drill's horizon and
+/// the cycles lost up to the next drill.
 pub fn report(
     scenario: &Scenario,
     tracks: &Tracks,
@@ -244,11 +276,11 @@ pub fn report(
                 if m.t_ns > 0 {
                     m.t_ns
                 } else {
-                    t0_ns.map_or(0, |t0| t0 + m.k * period_ns)
+                    t0_ns.map_or(0, |t0| t0.saturating_add(m.k.saturating_mul(period_ns)))
                 }
             });
             // The plant detects a missing or bad torque at its wake-up for the deadline.
-            let by_plant = t.detected_k.map(|k| t0_ns.map_or(0, |t0| t0 + (k + 1) * period_ns));
+            let by_plant = t.detected_k.map(|k| t0_ns.map_or(0, |t0| t0.saturating_add((k + 1).saturating_mul(period_ns))));
             let by_supervisor = t.detected_by_supervisor.map(|m| m.t_ns);
             let (detected_k, detected_ns) = match (t.detected_k, by_plant, t.detected_by_supervisor, by_supervisor) {
                 (Some(k), Some(p), Some(m), Some(s)) => {
@@ -289,6 +321,7 @@ pub fn report(
                 "misses": t.misses,
                 "skipped": t.skipped,
                 "rejected": t.rejected,
+                "horizon_cycles": t.horizon.filter(|&h| h != u64::MAX),
                 "lost_samples": t.lost,
                 "trace_intact": t.injected.is_some() && t.lost_before == 0,
             })

@@ -33,13 +33,13 @@ pub fn rebuild(dir: &Path, out: Option<&Path>) -> anyhow::Result<Value> {
     fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let scratch: PathBuf = out.join(format!(".report-{}", std::process::id()));
     fs::create_dir_all(&scratch).with_context(|| format!("creating {}", scratch.display()))?;
-    let result = rebuild_into(dir, &scratch);
-    if result.is_ok() {
+    let result = rebuild_into(dir, &scratch).and_then(|report| {
         for name in FILES {
             fs::rename(scratch.join(name), out.join(name))
-                .with_context(|| format!("moving {name} into {}", out.display()))?;
+                .with_context(|| format!("moving {name} into {} (the files before it were replaced)", out.display()))?;
         }
-    }
+        Ok(report)
+    });
     let _ = fs::remove_dir_all(&scratch);
     result
 }

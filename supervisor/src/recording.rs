@@ -213,7 +213,12 @@ pub fn read_with_header(
         )
     })?;
     let bad = |why: String| anyhow::anyhow!("{}: {why}", path.display());
-    let mut reader = mcap::sans_io::linear_reader::LinearReader::new();
+    // A record longer than this is not one this tightloop wrote (its chunks are 4 MiB): a
+    // garbage length must be an error, not an allocation of whatever it says.
+    let options = mcap::sans_io::linear_reader::LinearReaderOptions::default()
+        .with_record_length_limit(256 << 20)
+        .with_validate_chunk_crcs(true);
+    let mut reader = mcap::sans_io::linear_reader::LinearReader::new_with_options(options);
     let mut topics: HashMap<u16, usize> = HashMap::new();
     let (mut header, mut end) = (None::<Value>, None::<Value>);
     let mut messages = 0u64;

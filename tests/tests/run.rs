@@ -373,9 +373,25 @@ fn another_user_cannot_read_a_run_and_a_killed_run_does_not_leak_into_another() 
     let own = probe(&pb, None);
     assert_eq!(own["opened"], true, "{own}");
     assert!(own["samples"].as_u64().unwrap() > 100, "{own}");
-    // A uid that exists nowhere on this machine cannot open the service at all.
+    // A uid that exists nowhere on this machine cannot open the service at all: iceoryx2's
+    // own directory (/tmp/iceoryx2) is its owner's alone, so it cannot even make a node.
     let other = probe(&pb, Some(54_321));
     assert_eq!(other["opened"], false, "another user opened the run's services: {other}");
+    // Nor can it read a segment directly, past iceoryx2.
+    let mut segments = 0;
+    for entry in std::fs::read_dir("/dev/shm").unwrap().flatten() {
+        let name = entry.file_name().to_string_lossy().into_owned();
+        if name.starts_with("iox2_") && name.ends_with(".data") {
+            segments += 1;
+            let read = Command::new("setpriv")
+                .args(["--reuid", "54321", "--regid", "54321", "--clear-groups", "head", "-c", "1"])
+                .arg(entry.path())
+                .output()
+                .unwrap();
+            assert!(!read.status.success(), "another user read {name}");
+        }
+    }
+    assert!(segments > 0, "the runs' segments are in /dev/shm");
     // Owner-only: every file of the runs in /dev/shm is rw for its owner alone. iceoryx2's
     // one exception is its 16-byte node-id counter (`..._node.0_10_0.global_mgmt`), shared by
     // all users on purpose; it holds no samples (docs/contract.md, "Isolation").
