@@ -234,7 +234,7 @@ impl Tracks {
             t.on_time_after_detection = true;
         }
         let at = t.injected.map_or(0, |m| m.k);
-        if !t.horizon.is_some_and(|h| k - at <= h) {
+        if t.horizon.is_none_or(|h| k - at > h) {
             return;
         }
         if o != Outcome::OnTime && o != Outcome::Lost && t.detected_k.is_none() {
