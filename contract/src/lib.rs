@@ -4,7 +4,7 @@
 //! Every payload is `#[repr(C)]`, fixed-size and `ZeroCopySend`, with a type name that
 //! carries its layout version: a peer built against another layout is refused by iceoryx2
 //! when it opens the service, instead of misreading bytes. Times are CLOCK_MONOTONIC
-//! nanoseconds. The README spells the fields out for drivers written in C or C++.
+//! nanoseconds. docs/contract.md spells the fields out for drivers written in C or C++.
 
 pub mod log;
 pub mod realtime;
@@ -360,7 +360,7 @@ mod tests {
             assert_eq!(Telemetry::type_name(), "tightloop.Telemetry.v2");
             assert_eq!(Command::type_name(), "tightloop.Command.v1");
         }
-        // The README documents these sizes for drivers in other languages.
+        // docs/contract.md documents these sizes for drivers in other languages.
         assert_eq!(std::mem::size_of::<StateSample>(), 152);
         assert_eq!(std::mem::size_of::<TorqueSample>(), 40);
         assert_eq!(std::mem::size_of::<Telemetry>(), 168);

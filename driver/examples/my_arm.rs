@@ -1,4 +1,4 @@
-//! The README's driver, compiled by the workspace so that it stays true.
+//! The driver of docs/driver.md, compiled by the workspace so that it stays true.
 
 use clap::Parser;
 use tightloop_driver::{Driver, DriverArgs, DriverError, Session};
