@@ -378,7 +378,7 @@ pub fn assemble(run: &RunHeader, end: &Value, a: &crate::analysis::Analysed) -> 
     }
     if seen.out_of_range > 0 {
         reasons.push(format!(
-            "contract violation: {} samples with k beyond the run's {} cycles",
+            "contract violation: {} samples with k out of sequence (beyond the run's {} cycles, or far ahead of the newest state)",
             seen.out_of_range,
             scenario.cycles()
         ));
