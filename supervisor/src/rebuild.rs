@@ -29,6 +29,10 @@ pub const FILES: [&str; 9] = [
 
 /// Rebuilds the report of the run in `dir` into `out` (the run folder itself by default).
 pub fn rebuild(dir: &Path, out: Option<&Path>) -> anyhow::Result<Value> {
+    // Checked before OUT is made: by default OUT is DIR, and a mistyped DIR must not appear.
+    if !dir.is_dir() {
+        anyhow::bail!("{}: no such run folder", dir.display());
+    }
     let out = out.unwrap_or(dir);
     fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let scratch: PathBuf = out.join(format!(".report-{}", std::process::id()));
