@@ -112,7 +112,12 @@ fn bad_folders_and_recordings_get_one_clear_error() {
         assert_eq!(err.lines().filter(|l| l.starts_with("error")).count(), 1, "one error: {err}");
         assert_eq!(std::fs::read_dir(&target).unwrap().count(), 0, "no files left behind");
     };
-    check(&scratch("report_missing").join("nothing-here"), "no such run folder");
+    let missing = scratch("report_missing").join("nothing-here");
+    check(&missing, "no such run folder");
+    // In place (no --out), a mistyped folder is not made either.
+    let output = tightloop().arg("report").arg(&missing).output().unwrap();
+    assert!(String::from_utf8_lossy(&output.stderr).contains("no such run folder"));
+    assert!(!missing.exists(), "report made the folder it was given");
     let empty = scratch("report_empty");
     check(&empty, "no run.mcap");
     std::fs::write(empty.join("run.mcap"), b"not an mcap file at all").unwrap();
