@@ -193,6 +193,18 @@ struct TuneArgs {
     /// Seconds per simulation; default: the scenarios' 10.
     #[arg(long)]
     duration: Option<f64>,
+    /// RK4 steps per control period in the searched simulations; default: the scenarios'
+    /// (10). The study of the result always uses the scenarios' own.
+    #[arg(long)]
+    substeps: Option<u32>,
+    /// The factor either way a log-scaled gain may move from the start preset.
+    #[arg(long, default_value_t = supervisor::tune::LOG_SPAN)]
+    span: f64,
+    /// CPU seconds of search per law (all cores together): no generation starts after it
+    /// is spent (whichever of this and --budget comes first). One law per run; the record
+    /// says how many evaluations were made, so `--budget` reproduces the search.
+    #[arg(long)]
+    cpu_budget: Option<f64>,
     /// Objective penalty, rad per unit fraction of cycles the torque clamp bound.
     #[arg(long, default_value_t = supervisor::tune::Weights::default().clamp)]
     clamp_weight: f64,
@@ -291,6 +303,9 @@ fn run_tune(args: TuneArgs) -> anyhow::Result<()> {
         start: args.start,
         name: args.name,
         duration_s: args.duration,
+        substeps: args.substeps,
+        span: args.span,
+        cpu_budget_s: args.cpu_budget,
         weights: supervisor::tune::Weights { clamp: args.clamp_weight, chattering: args.chattering_weight },
         progress: !args.quiet && std::io::IsTerminal::is_terminal(&std::io::stderr()),
     };

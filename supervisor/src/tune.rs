@@ -37,8 +37,12 @@ use figures::{self as plots, Panel, Series};
 /// The objective of a candidate whose run diverged, rad: far above any tracking error.
 pub const REJECTED: f64 = 1.0e3;
 
-/// How far a log-scaled gain may move from its start value, as a factor either way.
+/// How far a log-scaled gain may move from its start value, as a factor either way
+/// (the default of `--span`).
 pub const LOG_SPAN: f64 = 1000.0;
+
+/// A best gain within this fraction of its box's width from an edge is reported as on the bound.
+pub const ON_BOUND: f64 = 0.01;
 
 /// The surface exponents r = a/b the search may choose from: a, b odd, 1 < a/b < 2, sorted.
 pub const SURFACE_RATIOS: [(u32, u32); 7] = [(11, 9), (9, 7), (7, 5), (13, 9), (11, 7), (5, 3), (9, 5)];
@@ -50,7 +54,7 @@ const PHI_MARGIN: (f64, f64) = (0.02, 2.0);
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Scale {
-    /// ln(value), within LOG_SPAN of the start.
+    /// ln(value), within the span (a factor either way) of the start.
     Log,
     /// ln(value) within fixed bounds.
     LogBounded(f64, f64),
@@ -163,7 +167,8 @@ pub struct SearchSpace {
 }
 
 impl SearchSpace {
-    pub fn around(law: LawKind, start: &Preset) -> Self {
+    /// The box around `start`; log-scaled gains may move a factor `span` either way.
+    pub fn around(law: LawKind, start: &Preset, span: f64) -> Self {
         let dimensions = gain_names(law)
             .iter()
             .zip(gains_of(law, start))
@@ -172,7 +177,7 @@ impl SearchSpace {
                 let (lower, upper) = match scale {
                     Scale::Log => {
                         let centre = value.max(1e-9).ln();
-                        (centre - LOG_SPAN.ln(), centre + LOG_SPAN.ln())
+                        (centre - span.ln(), centre + span.ln())
                     }
                     Scale::LogBounded(lo, hi) => (lo.ln(), hi.ln()),
                     Scale::Linear(lo, hi) => (lo, hi),
@@ -183,6 +188,27 @@ impl SearchSpace {
             })
             .collect();
         Self { law, dimensions }
+    }
+
+    /// The names of the gains of `gains` (natural units) that sit within ON_BOUND of an edge
+    /// of the box, with the edge: a best on a bound says the box, not the law, may have set it.
+    pub fn on_bound(&self, gains: &[f64]) -> Vec<String> {
+        let x = self.encode(gains);
+        self.dimensions
+            .iter()
+            .zip(x)
+            .filter(|(d, _)| d.scale != Scale::SurfaceRatio)
+            .filter_map(|(d, x)| {
+                let margin = ON_BOUND * (d.upper - d.lower);
+                if x <= d.lower + margin {
+                    Some(format!("{} (lower)", d.name))
+                } else if x >= d.upper - margin {
+                    Some(format!("{} (upper)", d.name))
+                } else {
+                    None
+                }
+            })
+            .collect()
     }
 
     pub fn bounds(&self) -> (Vec<f64>, Vec<f64>) {
@@ -310,6 +336,14 @@ pub struct TuneOptions {
     pub start: String,
     pub name: Option<String>,
     pub duration_s: Option<f64>,
+    /// RK4 steps per control period in the searched simulations; None keeps the scenarios'.
+    pub substeps: Option<u32>,
+    /// The factor either way a log-scaled gain may move from the start.
+    pub span: f64,
+    /// Stop each law's search before a generation once it has used this many CPU seconds
+    /// (all threads together). CPU time, not wall-clock, so that two laws searched on a
+    /// shared machine get the same compute whatever else ran beside them.
+    pub cpu_budget_s: Option<f64>,
     pub weights: Weights,
     pub progress: bool,
 }
@@ -320,6 +354,15 @@ impl TuneOptions {
         anyhow::ensure!(self.budget >= 2, "--budget must be at least 2 evaluations, got {}", self.budget);
         anyhow::ensure!(self.particles >= 2, "--particles must be at least 2, got {}", self.particles);
         anyhow::ensure!(!self.cases.is_empty(), "--cases must name at least one case");
+        anyhow::ensure!(self.span.is_finite() && self.span > 1.0, "--span must be a factor above 1, got {}", self.span);
+        if let Some(w) = self.cpu_budget_s {
+            anyhow::ensure!(w.is_finite() && w > 0.0, "--cpu-budget must be a positive number of seconds, got {w}");
+            // The record's --budget then reproduces the search, which needs one law per run.
+            anyhow::ensure!(self.laws.len() == 1, "--cpu-budget tunes one law per run: use --law nftsmc or anftsmc");
+        }
+        if let Some(n) = self.substeps {
+            anyhow::ensure!((1..=1000).contains(&n), "--substeps must be between 1 and 1000, got {n}");
+        }
         for &c in &self.cases {
             anyhow::ensure!((1..=3).contains(&c), "--cases: case {c} does not exist; the cases are 1, 2, 3");
         }
@@ -353,6 +396,12 @@ impl TuneOptions {
         if let Some(d) = self.duration_s {
             let _ = write!(cmd, " --duration {d}");
         }
+        if let Some(n) = self.substeps {
+            let _ = write!(cmd, " --substeps {n}");
+        }
+        if self.span != LOG_SPAN {
+            let _ = write!(cmd, " --span {}", self.span);
+        }
         let w = self.weights;
         if w != Weights::default() {
             let _ = write!(cmd, " --clamp-weight {} --chattering-weight {}", w.clamp, w.chattering);
@@ -371,6 +420,28 @@ struct Candidates<'a> {
     log: &'a Mutex<Vec<Evaluation>>,
     generation: AtomicUsize,
     bar: &'a ProgressBar,
+    /// The process CPU time at which no further generation starts.
+    cpu_limit_s: Option<f64>,
+}
+
+/// The error a generation returns instead of starting once the CPU budget is spent.
+#[derive(Debug)]
+struct CpuBudgetSpent;
+
+impl std::fmt::Display for CpuBudgetSpent {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("the CPU budget is spent")
+    }
+}
+
+impl std::error::Error for CpuBudgetSpent {}
+
+/// CPU seconds this process has used, all threads together.
+pub fn process_cpu_s() -> f64 {
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: a valid clock id and a valid pointer to a timespec.
+    unsafe { libc::clock_gettime(libc::CLOCK_PROCESS_CPUTIME_ID, &mut ts) };
+    ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
 }
 
 impl Candidates<'_> {
@@ -428,6 +499,9 @@ impl CostFunction for Candidates<'_> {
         f64: argmin::core::SendAlias,
         Self: argmin::core::SyncAlias,
     {
+        if self.cpu_limit_s.is_some_and(|limit| process_cpu_s() >= limit) {
+            return Err(CpuBudgetSpent.into());
+        }
         let xs: Vec<Vec<f64>> = params.iter().map(|p| p.borrow().clone()).collect();
         Ok(self.evaluate(&xs))
     }
@@ -440,6 +514,13 @@ pub struct LawSearch {
     pub space: SearchSpace,
     pub start: Evaluation,
     pub best: Evaluation,
+    /// Gains of the best that sit on an edge of the box (see ON_BOUND).
+    pub best_on_bound: Vec<String>,
+    /// Evaluations made (whole generations), and what ended the search: `budget` or `cpu_budget`.
+    pub evaluated: usize,
+    pub stopped_by: &'static str,
+    /// CPU seconds the search used, all threads together.
+    pub cpu_s: f64,
     #[serde(skip)]
     pub evaluations: Vec<Evaluation>,
     pub elapsed_s: f64,
@@ -456,7 +537,8 @@ pub fn search(
     bar: &ProgressBar,
 ) -> anyhow::Result<LawSearch> {
     let started = Instant::now();
-    let space = SearchSpace::around(law, start);
+    let cpu_at_start = process_cpu_s();
+    let space = SearchSpace::around(law, start, options.span);
     let (lower, upper) = space.bounds();
     let (particles, generations) = options.swarm();
     let log = Mutex::new(Vec::new());
@@ -469,6 +551,7 @@ pub fn search(
         log: &log,
         generation: AtomicUsize::new(0),
         bar,
+        cpu_limit_s: options.cpu_budget_s.map(|b| process_cpu_s() + b),
     };
 
     // The initial swarm: the start, then uniform draws in the box; velocities as argmin's own.
@@ -488,11 +571,14 @@ pub fn search(
 
     let solver = ParticleSwarm::new((lower, upper), particles)
         .with_rng_generator(StdRng::seed_from_u64(options.seed.wrapping_add(0x9e37_79b9_7f4a_7c15)));
-    let result = Executor::new(candidates, solver)
-        .configure(|state| state.population(population).max_iters(generations))
-        .run()
-        .map_err(|e| anyhow::anyhow!("the particle swarm stopped: {e}"))?;
-    let swarm_best = result.state().get_best_cost();
+    let result =
+        Executor::new(candidates, solver).configure(|state| state.population(population).max_iters(generations)).run();
+    let stopped_by = match result {
+        Ok(_) => "budget",
+        // The log holds every whole generation evaluated before the budget ran out.
+        Err(e) if e.downcast_ref::<CpuBudgetSpent>().is_some() => "cpu_budget",
+        Err(e) => anyhow::bail!("the particle swarm stopped: {e}"),
+    };
 
     let evaluations = log.into_inner().unwrap_or_else(|p| p.into_inner());
     let best = evaluations
@@ -500,9 +586,21 @@ pub fn search(
         .min_by(|a, b| a.objective.total_cmp(&b.objective).then(a.index.cmp(&b.index)))
         .cloned()
         .context("the search made no evaluation")?;
-    debug_assert!(best.objective <= swarm_best);
     let start_eval = evaluations[0].clone();
-    Ok(LawSearch { law, space, start: start_eval, best, evaluations, elapsed_s: started.elapsed().as_secs_f64() })
+    let best_on_bound = space.on_bound(&best.gains);
+    let evaluated = evaluations.len();
+    Ok(LawSearch {
+        law,
+        space,
+        start: start_eval,
+        best,
+        best_on_bound,
+        evaluated,
+        stopped_by,
+        cpu_s: process_cpu_s() - cpu_at_start,
+        evaluations,
+        elapsed_s: started.elapsed().as_secs_f64(),
+    })
 }
 
 fn write_evaluations(path: &Path, search: &LawSearch) -> anyhow::Result<()> {
@@ -620,8 +718,16 @@ pub fn tune(robot: &Robot, options: &TuneOptions, out: &Path) -> anyhow::Result<
         duration_s: options.duration_s,
         plots: false,
     };
-    let scenarios: Vec<Scenario> =
-        study::scenarios(robot, &study_options)?.into_iter().filter(|s| options.cases.contains(&s.case)).collect();
+    let scenarios: Vec<Scenario> = study::scenarios(robot, &study_options)?
+        .into_iter()
+        .filter(|s| options.cases.contains(&s.case))
+        .map(|mut s| {
+            if let Some(n) = options.substeps {
+                s.substeps = n;
+            }
+            s
+        })
+        .collect();
     fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
 
     let runs_per_law = options.swarm().0 as u64 * (options.swarm().1 + 1) * scenarios.len() as u64;
@@ -647,6 +753,13 @@ pub fn tune(robot: &Robot, options: &TuneOptions, out: &Path) -> anyhow::Result<
     bar.finish_and_clear();
     tightloop::config::Validate::validate(&tuned).map_err(|e| anyhow::anyhow!("the tuned preset is invalid: {e}"))?;
 
+    // A search stopped by the clock is reproduced by its evaluation count.
+    let mut options = options.clone();
+    if options.cpu_budget_s.is_some() {
+        options.budget = searches.iter().map(|s| s.evaluated).max().unwrap_or(options.budget);
+        options.cpu_budget_s = None;
+    }
+    let options = &options;
     let study = study_figures(robot, &tuned, options.rate_hz, options.duration_s)?;
     tuned.provenance = Some(Provenance {
         command: options.command(),
@@ -741,7 +854,7 @@ mod tests {
     fn coordinates_round_trip_the_start_gains_for_both_laws() {
         let paper = Preset::load("paper", 1000).expect("shipped");
         for law in LawKind::ALL {
-            let space = SearchSpace::around(law, &paper);
+            let space = SearchSpace::around(law, &paper, LOG_SPAN);
             let gains = gains_of(law, &paper);
             assert_eq!(space.dimensions.len(), gains.len());
             let back = space.decode(&space.encode(&gains));
@@ -759,7 +872,7 @@ mod tests {
     fn every_point_of_the_box_is_a_valid_preset() {
         let paper = Preset::load("paper", 1000).expect("shipped");
         for law in LawKind::ALL {
-            let space = SearchSpace::around(law, &paper);
+            let space = SearchSpace::around(law, &paper, LOG_SPAN);
             let (lower, upper) = space.bounds();
             for corner in [&lower, &upper] {
                 let p = with_gains(law, &paper, &space.decode(corner));
