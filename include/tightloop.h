@@ -12,7 +12,7 @@
 /**
  * The version of the contract this library speaks (`Session.contract_version`).
  */
-#define TL_CONTRACT_VERSION 2
+#define TL_CONTRACT_VERSION 3
 
 /**
  * `StateSample.flags` bits.
@@ -116,6 +116,13 @@ typedef struct tl_session {
    */
   double q0_tolerance;
   struct tl_scheduled_case schedule[TL_MAX_SCHEDULE];
+  /**
+   * 0: one controller. N > 0: a hot standby answers too ([`crate::sender::STANDBY`]), and
+   * the plant takes it over once the primary has missed N cycles in a row (N below
+   * `trip_after_misses`, so that the takeover comes before the trip).
+   */
+  uint32_t takeover_after_misses;
+  uint32_t reserved;
 } tl_session;
 
 /**
@@ -213,7 +220,9 @@ typedef struct tl_state {
 } tl_state;
 
 /**
- * One torque sample per state sample, controller -> plant.
+ * One torque sample per state sample and controller, controller -> plant. v2 names its
+ * sender: with a hot standby, two controllers answer each state and the plant applies the
+ * active one's answer only.
  */
 typedef struct tl_torque {
   /**
@@ -232,7 +241,10 @@ typedef struct tl_torque {
    * [`torque_flags`] bits.
    */
   uint32_t flags;
-  uint32_t reserved;
+  /**
+   * [`sender`]: which controller answered.
+   */
+  uint32_t sender;
 } tl_torque;
 
 #ifdef __cplusplus
@@ -297,8 +309,10 @@ int32_t tl_supervisor_present(struct tl_plant *p);
 int32_t tl_publish_state(struct tl_plant *p, const struct tl_state *state);
 
 /**
- * Drains the torque subscriber and returns the sample that answers `k`, if it came, with
- * the time it was taken in `taken_ns` (may be NULL). Older answers are dropped.
+ * Drains the torque subscriber and returns the primary controller's sample that answers
+ * `k`, if it came, with the time it was taken in `taken_ns` (may be NULL). Older answers are
+ * dropped, and so are a standby's: this API does not take a standby over, so a plant built
+ * on it refuses a session whose `takeover_after_misses` is not 0.
  */
 int32_t tl_take_torque(struct tl_plant *p, uint64_t k, struct tl_torque *out, uint64_t *taken_ns);
 

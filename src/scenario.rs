@@ -254,6 +254,33 @@ pub struct Scenario {
     /// Faults injected on purpose during a supervised run (`[[drill]]`, or `--drill`).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub drill: Vec<Drill>,
+    /// A hot-standby controller (`[standby]`, or `--standby`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub standby: Option<Standby>,
+}
+
+/// A second controller that shadows the primary on the same states; the plant takes it over
+/// once the primary has missed `takeover_after_misses` cycles in a row.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Standby {
+    /// M: below `deadline.trip_after_misses`, so that the takeover comes before the trip.
+    #[serde(default = "Standby::default_takeover")]
+    pub takeover_after_misses: u32,
+}
+
+impl Standby {
+    pub const DEFAULT_TAKEOVER: u32 = 3;
+
+    fn default_takeover() -> u32 {
+        Self::DEFAULT_TAKEOVER
+    }
+}
+
+impl Default for Standby {
+    fn default() -> Self {
+        Self { takeover_after_misses: Self::DEFAULT_TAKEOVER }
+    }
 }
 
 /// A fault injected on purpose at `at_s` (a drill), to rehearse how the loop meets it.
@@ -484,6 +511,15 @@ impl Validate for Scenario {
                 return Err(ConfigError::field(
                     format!("drill[{n}].at_s"),
                     format!("{} s is not within the {} s run", drill.at_s, self.duration_s),
+                ));
+            }
+        }
+        if let Some(standby) = self.standby {
+            let (m, trip) = (standby.takeover_after_misses, self.deadline.trip_after_misses);
+            if m == 0 || m >= trip {
+                return Err(ConfigError::field(
+                    "standby.takeover_after_misses",
+                    format!("must be at least 1 and below deadline.trip_after_misses ({trip}), got {m}"),
                 ));
             }
         }

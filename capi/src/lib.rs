@@ -24,7 +24,7 @@ use tightloop_contract::session::{Session, SessionReply};
 use tightloop_contract::{self as contract, Command, Ipc, StateSample, TorqueSample};
 
 /// The version of the contract this library speaks (`Session.contract_version`).
-pub const TL_CONTRACT_VERSION: u32 = 2;
+pub const TL_CONTRACT_VERSION: u32 = 3;
 /// `StateSample.flags` bits.
 pub const TL_STATE_MISSED: u32 = 1;
 pub const TL_STATE_TRIPPED: u32 = 2;
@@ -254,15 +254,17 @@ pub extern "C" fn tl_publish_state(p: *mut tl_plant, state: *const StateSample) 
     p.state_ready.notify().map_or_else(|e| fail(format!("state-ready: {e:?}"), -1), |_| 1)
 }
 
-/// Drains the torque subscriber and returns the sample that answers `k`, if it came, with
-/// the time it was taken in `taken_ns` (may be NULL). Older answers are dropped.
+/// Drains the torque subscriber and returns the primary controller's sample that answers
+/// `k`, if it came, with the time it was taken in `taken_ns` (may be NULL). Older answers are
+/// dropped, and so are a standby's: this API does not take a standby over, so a plant built
+/// on it refuses a session whose `takeover_after_misses` is not 0.
 #[no_mangle]
 pub extern "C" fn tl_take_torque(p: *mut tl_plant, k: u64, out: *mut TorqueSample, taken_ns: *mut u64) -> i32 {
     let (Some(p), false) = (plant(p), out.is_null()) else { return fail("tl_take_torque: NULL argument", -1) };
     let mut found = 0;
     loop {
         match p.torques.receive() {
-            Ok(Some(t)) if t.k == k => {
+            Ok(Some(t)) if t.k == k && t.sender == contract::sender::PRIMARY => {
                 // SAFETY: `out` checked for NULL; `taken_ns` NULL or writable.
                 unsafe {
                     out.write(*t);

@@ -50,6 +50,19 @@ pub mod state_flags {
     pub const REJECTED: u32 = 1 << 3;
     /// The simulation met a singular configuration or left the workspace.
     pub const FAULT: u32 = 1 << 4;
+    /// The standby controller is the active one: the plant took it over after the primary
+    /// was silent for the session's `takeover_after_misses`, and from this state on accepts
+    /// torques from [`sender::STANDBY`] only.
+    pub const STANDBY_ACTIVE: u32 = 1 << 5;
+}
+
+/// Who sent a torque or telemetry sample ([`TorqueSample::sender`], [`Telemetry::sender`]).
+pub mod sender {
+    /// The controller a run starts with: the plant accepts its torques until a takeover.
+    pub const PRIMARY: u32 = 1;
+    /// The hot standby: it shadows the primary on the same states, and its torques are
+    /// applied only after a takeover.
+    pub const STANDBY: u32 = 2;
 }
 
 /// One state sample per cycle, plant -> controller and supervisor.
@@ -121,10 +134,12 @@ pub mod torque_flags {
     pub const FAULT: u32 = 1 << 1;
 }
 
-/// One torque sample per state sample, controller -> plant.
+/// One torque sample per state sample and controller, controller -> plant. v2 names its
+/// sender: with a hot standby, two controllers answer each state and the plant applies the
+/// active one's answer only.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("tightloop.TorqueSample.v1")]
+#[type_name("tightloop.TorqueSample.v2")]
 pub struct TorqueSample {
     /// The k of the state sample this torque answers.
     pub k: u64,
@@ -134,13 +149,16 @@ pub struct TorqueSample {
     pub tau: [f64; 2],
     /// [`torque_flags`] bits.
     pub flags: u32,
-    pub reserved: u32,
+    /// [`sender`]: which controller answered.
+    pub sender: u32,
 }
 
-/// What the controller computed for one state sample, controller -> supervisor.
+/// What the controller computed for one state sample, controller -> supervisor. v3 names
+/// its sender, so that the supervisor can compare a standby's adaptive state with the
+/// primary's.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, serde::Serialize, serde::Deserialize)]
-#[type_name("tightloop.Telemetry.v2")]
+#[type_name("tightloop.Telemetry.v3")]
 pub struct Telemetry {
     pub k: u64,
     /// The state sample's `published_ns`.
@@ -172,7 +190,8 @@ pub struct Telemetry {
     pub wait_gap_ns: u64,
     /// [`torque_flags`] bits.
     pub flags: u32,
-    pub reserved: u32,
+    /// [`sender`]: which controller computed it.
+    pub sender: u32,
 }
 
 /// Command kinds.
@@ -356,8 +375,8 @@ mod tests {
         // SAFETY: type_name only returns the attribute's string.
         unsafe {
             assert_eq!(StateSample::type_name(), "tightloop.StateSample.v2");
-            assert_eq!(TorqueSample::type_name(), "tightloop.TorqueSample.v1");
-            assert_eq!(Telemetry::type_name(), "tightloop.Telemetry.v2");
+            assert_eq!(TorqueSample::type_name(), "tightloop.TorqueSample.v2");
+            assert_eq!(Telemetry::type_name(), "tightloop.Telemetry.v3");
             assert_eq!(Command::type_name(), "tightloop.Command.v1");
         }
         // docs/contract.md documents these sizes for drivers in other languages.
@@ -366,7 +385,10 @@ mod tests {
         assert_eq!(std::mem::size_of::<Telemetry>(), 168);
         assert_eq!(std::mem::size_of::<Command>(), 16);
         // docs/contract.md gives these sizes and the offsets behind them.
-        assert_eq!(std::mem::size_of::<session::Session>(), 360);
+        assert_eq!(std::mem::size_of::<session::Session>(), 368);
+        assert_eq!(std::mem::offset_of!(TorqueSample, sender), 36);
+        assert_eq!(std::mem::offset_of!(Telemetry, sender), 164);
+        assert_eq!(std::mem::offset_of!(session::Session, takeover_after_misses), 360);
         assert_eq!(std::mem::size_of::<session::SessionReply>(), 240);
         assert_eq!(std::mem::offset_of!(StateSample, skipped_before), 148);
         assert_eq!(std::mem::offset_of!(Telemetry, wait_gap_ns), 152);

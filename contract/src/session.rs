@@ -6,7 +6,7 @@ use iceoryx2::prelude::*;
 
 /// The version of the whole contract (payload layouts and protocol). A session of another
 /// version is refused.
-pub const CONTRACT_VERSION: u32 = 2;
+pub const CONTRACT_VERSION: u32 = 3;
 /// Case switches a session carries at most.
 pub const MAX_SCHEDULE: usize = 16;
 /// Bytes of a refusal's reason.
@@ -25,7 +25,7 @@ pub struct ScheduledCase {
 /// What the run is, supervisor -> plant, published once the plant has subscribed to commands.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("tightloop.Session.v1")]
+#[type_name("tightloop.Session.v2")]
 pub struct Session {
     /// Names this session; the reply carries it back.
     pub session_id: u64,
@@ -53,6 +53,11 @@ pub struct Session {
     /// rad, on each joint.
     pub q0_tolerance: f64,
     pub schedule: [ScheduledCase; MAX_SCHEDULE],
+    /// 0: one controller. N > 0: a hot standby answers too ([`crate::sender::STANDBY`]), and
+    /// the plant takes it over once the primary has missed N cycles in a row (N below
+    /// `trip_after_misses`, so that the takeover comes before the trip).
+    pub takeover_after_misses: u32,
+    pub reserved: u32,
 }
 
 impl Session {
@@ -87,6 +92,12 @@ impl Session {
         }
         if self.trip_after_misses == 0 {
             return Err("trip_after_misses must be at least 1".into());
+        }
+        if self.takeover_after_misses >= self.trip_after_misses {
+            return Err(format!(
+                "takeover_after_misses {} must be below trip_after_misses {}: the takeover comes before the trip",
+                self.takeover_after_misses, self.trip_after_misses
+            ));
         }
         if self.schedule_len as usize > MAX_SCHEDULE {
             return Err(format!("{} case switches, at most {MAX_SCHEDULE}", self.schedule_len));
@@ -178,8 +189,13 @@ mod tests {
             dq0: [0.0; 2],
             q0_tolerance: 0.05,
             schedule: [ScheduledCase::default(); MAX_SCHEDULE],
+            takeover_after_misses: 3,
+            reserved: 0,
         };
         assert!(s.check().is_ok());
+        s.takeover_after_misses = 20;
+        assert!(s.check().unwrap_err().contains("below trip_after_misses 20"));
+        s.takeover_after_misses = 0;
         s.contract_version = 1;
         assert!(s.check().unwrap_err().contains("contract version 1"));
         s.contract_version = CONTRACT_VERSION;

@@ -16,6 +16,9 @@ use tightloop::Vec2;
 #[global_allocator]
 static ALLOCATOR: CountingAllocator = CountingAllocator;
 
+/// States the subscriber holds: a stall shorter than this many periods loses none.
+const STATE_BUFFER: usize = 64;
+
 #[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
 enum WaitArg {
     /// Busy-poll the state subscriber.
@@ -34,11 +37,40 @@ struct Args {
     /// Exit when no state sample came for this long, s.
     #[arg(long, default_value_t = 30.0)]
     idle_timeout: f64,
+    /// Who this controller is: `primary`, or the hot `standby` that shadows it on the same
+    /// states (its torques are applied only after the plant takes it over). Drills act on
+    /// the primary only.
+    #[arg(long, value_enum, default_value = "primary")]
+    role: RoleArg,
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum RoleArg {
+    Primary,
+    Standby,
+}
+
+impl RoleArg {
+    fn sender(self) -> u32 {
+        match self {
+            Self::Primary => contract::sender::PRIMARY,
+            Self::Standby => contract::sender::STANDBY,
+        }
+    }
+
+    fn name(self) -> &'static str {
+        match self {
+            Self::Primary => "controller",
+            Self::Standby => "standby",
+        }
+    }
 }
 
 #[derive(serde::Serialize, Default)]
 struct Outcome {
     answered: u64,
+    /// States integrated but not answered, because a newer one was waiting.
+    passed_over: u64,
     faults: u64,
     /// Allocations after the 100th answered cycle (counting allocator), all of them.
     steady_allocations: u64,
@@ -49,7 +81,7 @@ struct Outcome {
 
 fn main() -> ExitCode {
     let args = Args::parse();
-    let report = tightloop::realtime::set_up("controller", args.process.core, args.process.fifo_priority, true);
+    let report = tightloop::realtime::set_up(args.role.name(), args.process.core, args.process.fifo_priority, true);
     tightloop::contract::log::init();
     match run(&args, &report) {
         Ok(outcome) => {
@@ -69,11 +101,13 @@ fn run(args: &Args, report: &tightloop::realtime::RealtimeReport) -> Result<Outc
     let preset = Preset::load(&scenario.controller.preset, scenario.rate_hz)?;
     let mut controller = Controller::new(robot, scenario.clone(), Law::from_preset(scenario.controller.law, &preset));
 
-    let node = contract::node("controller")?;
+    let node = contract::node(args.role.name())?;
+    let sender = args.role.sender();
     let prefix = &args.process.prefix;
+    // 64 periods of states: a controller stalled for less than that integrates every one.
     let state_sub = contract::pubsub::<StateSample>(&node, prefix, contract::topic::STATE)?
         .subscriber_builder()
-        .buffer_size(4)
+        .buffer_size(STATE_BUFFER)
         .create()?;
     let torque_pub =
         contract::pubsub::<TorqueSample>(&node, prefix, contract::topic::TORQUE)?.publisher_builder().create()?;
@@ -87,7 +121,7 @@ fn run(args: &Args, report: &tightloop::realtime::RealtimeReport) -> Result<Outc
         .create()?;
     // Ready: the supervisor reads this line, then starts the plant's clock.
     report_line(report);
-    tracing::info!(event = "start", role = "controller", prefix = %prefix, core = ?report.core, pinning = %report.pinning,
+    tracing::info!(event = "start", role = args.role.name(), prefix = %prefix, core = ?report.core, pinning = %report.pinning,
         sched_fifo = %report.sched_fifo, mlockall = %report.mlockall, law = %scenario.controller.law, preset = %preset.name);
 
     let idle = Duration::from_secs_f64(args.idle_timeout);
@@ -105,7 +139,16 @@ fn run(args: &Args, report: &tightloop::realtime::RealtimeReport) -> Result<Outc
         let mut last_poll = contract::monotonic_ns();
         while newest.is_none() {
             while let Some(sample) = state_sub.receive()? {
-                newest = Some(*sample);
+                // A state passed over (this process woke late) is still integrated, in order,
+                // so that the adaptive state has seen every sample the plant published, as in
+                // lockstep, and a standby that shadows the primary stays bit-identical to it.
+                // Only the newest is answered: an answer to an older one would come too late.
+                if let Some(older) = newest.replace(*sample) {
+                    if older.flags & (state_flags::FINAL | state_flags::TRIPPED) == 0 {
+                        let _ = controller.step(older.k, Vec2::from(older.q), Vec2::from(older.dq));
+                        outcome.passed_over += 1;
+                    }
+                }
             }
             if newest.is_some() {
                 break;
@@ -135,7 +178,9 @@ fn run(args: &Args, report: &tightloop::realtime::RealtimeReport) -> Result<Outc
                         outcome.ended_by = "stopped by the supervisor".into();
                         return Ok(outcome);
                     }
-                    drills.take(&cmd);
+                    if sender == contract::sender::PRIMARY {
+                        drills.take(&cmd);
+                    }
                 }
             }
         }
@@ -170,7 +215,7 @@ fn run(args: &Args, report: &tightloop::realtime::RealtimeReport) -> Result<Outc
         let before_sends = CountingAllocator::count();
         torque_pub
             .loan_uninit()?
-            .write_payload(TorqueSample { k: state.k, sent_ns, tau: tau.into(), flags, reserved: 0 })
+            .write_payload(TorqueSample { k: state.k, sent_ns, tau: tau.into(), flags, sender })
             .send()?;
         torque_ready.notify()?;
         let zero = [0.0; 2];
@@ -189,7 +234,7 @@ fn run(args: &Args, report: &tightloop::realtime::RealtimeReport) -> Result<Outc
             kd_hat: telemetry.map_or(zero, |s| s.telemetry.kd_hat.into()),
             wait_gap_ns,
             flags,
-            reserved: 0,
+            sender,
         })?;
         if steady_base.is_some() {
             outcome.steady_allocations_in_iceoryx2_send += CountingAllocator::count() - before_sends;

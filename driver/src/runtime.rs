@@ -71,6 +71,8 @@ pub struct RunOutcome {
     pub steady_allocations: Option<u64>,
     /// Of those, the ones made inside iceoryx2's publish and notify calls.
     pub steady_allocations_in_iceoryx2_send: u64,
+    /// The first state from which the standby's torques were applied (a takeover).
+    pub took_over_at: Option<u64>,
 }
 
 /// Why a run could not be done.
@@ -293,6 +295,7 @@ fn run_guarded<D: Driver>(
     let mut skipped_before = 0u32;
     let mut taken: Option<Taken> = None;
     let mut next_supervisor_check = 0u64;
+    let mut arbiter = Arbiter::new(&session);
     loop {
         // Commands: stop, or a case switch from a given cycle; a signal; a supervisor gone.
         let mut stop = false;
@@ -399,7 +402,8 @@ fn run_guarded<D: Driver>(
         // Cycle k+1 starts: take the torque that answers k, if it is in time.
         taken = match config.mode {
             Mode::Realtime(_) if k == 0 => {
-                let first = lockstep_answer(&torque_sub, &torque_ready, Wait::Event, 0, config.start_timeout)?;
+                let first =
+                    lockstep_answer(&torque_sub, &torque_ready, Wait::Event, 0, config.start_timeout, &mut arbiter)?;
                 t0 = contract::monotonic_ns();
                 ideal_ns = t0 + period_ns;
                 wake = wait_until(Pacing::Sleep, ideal_ns, period_ns);
@@ -407,11 +411,14 @@ fn run_guarded<D: Driver>(
             }
             Mode::Realtime(pacing) => {
                 ideal_ns = t0 + (k + 1) * period_ns;
-                let (woke, answer) = await_cycle(pacing, ideal_ns, period_ns, &torque_sub, &torque_ready, k)?;
+                let (woke, answer) =
+                    await_cycle(pacing, ideal_ns, period_ns, &torque_sub, &torque_ready, k, &mut arbiter)?;
                 wake = woke;
                 answer
             }
-            Mode::Lockstep(wait) => lockstep_answer(&torque_sub, &torque_ready, wait, k, config.lockstep_timeout)?,
+            Mode::Lockstep(wait) => {
+                lockstep_answer(&torque_sub, &torque_ready, wait, k, config.lockstep_timeout, &mut arbiter)?
+            }
         };
         flags = 0;
         skipped_before = 0;
@@ -437,7 +444,14 @@ fn run_guarded<D: Driver>(
                 };
                 outcome.misses += 1;
                 flags |= state_flags::MISSED;
+                if arbiter.after_miss(k, misses_in_row) {
+                    outcome.took_over_at = Some(k + 1);
+                    tracing::warn!(event = "takeover", k = k + 1, misses_in_row, "the standby controller takes over");
+                }
             }
+        }
+        if arbiter.standby_active() {
+            flags |= state_flags::STANDBY_ACTIVE;
         }
         if misses_in_row >= session.trip_after_misses && !config.never_trip {
             tracing::error!(event = "trip", k, misses_in_row);
@@ -496,12 +510,62 @@ fn valid(t: &TorqueSample, limit: [f64; 2]) -> bool {
     t.flags & torque_flags::FAULT == 0 && (0..2).all(|i| t.tau[i].is_finite() && t.tau[i].abs() <= limit[i])
 }
 
-/// Drains the torque buffer; returns the sample answering k, if there is one, with the time
-/// it was taken. Older answers arrived too late and are dropped.
-fn take_answer(sub: &Subscriber<Ipc, TorqueSample, ()>, k: u64) -> Result<Option<Taken>, RunError> {
+/// Which controller's torques the plant applies. With a hot standby in the session, both
+/// controllers answer every state; the plant applies the primary's until the primary has
+/// missed `takeover_after_misses` cycles in a row while the standby answers, then the
+/// standby's for the rest of the run.
+#[derive(Debug, Clone, Copy)]
+struct Arbiter {
+    active: u32,
+    takeover_after_misses: u32,
+    /// The newest k the standby answered (it is alive when it answered recently).
+    standby_newest: Option<u64>,
+}
+
+impl Arbiter {
+    fn new(session: &Session) -> Self {
+        Self {
+            active: contract::sender::PRIMARY,
+            takeover_after_misses: session.takeover_after_misses,
+            standby_newest: None,
+        }
+    }
+
+    fn standby_active(&self) -> bool {
+        self.active == contract::sender::STANDBY
+    }
+
+    /// After the answer to k was missed `misses_in_row` times in a row: take the standby
+    /// over if the session has one, the primary is the active one, and the standby answered
+    /// a cycle of this silence. Returns whether it took over.
+    fn after_miss(&mut self, k: u64, misses_in_row: u32) -> bool {
+        let standby_alive = self.standby_newest.is_some_and(|n| n + u64::from(misses_in_row) > k);
+        if self.takeover_after_misses > 0
+            && self.active == contract::sender::PRIMARY
+            && misses_in_row >= self.takeover_after_misses
+            && standby_alive
+        {
+            self.active = contract::sender::STANDBY;
+            return true;
+        }
+        false
+    }
+}
+
+/// Drains the torque buffer; returns the active controller's sample answering k, if there
+/// is one, with the time it was taken. Older answers arrived too late and are dropped, and
+/// the other controller's are only noted (the standby's newest k).
+fn take_answer(
+    sub: &Subscriber<Ipc, TorqueSample, ()>,
+    k: u64,
+    arbiter: &mut Arbiter,
+) -> Result<Option<Taken>, RunError> {
     let mut answer = None;
     while let Some(sample) = ipc!(sub.receive())? {
-        if sample.k == k {
+        if sample.sender == contract::sender::STANDBY {
+            arbiter.standby_newest = Some(arbiter.standby_newest.map_or(sample.k, |n| n.max(sample.k)));
+        }
+        if sample.k == k && sample.sender == arbiter.active {
             answer = Some(Taken { sample: *sample, at_ns: contract::monotonic_ns() });
         }
     }
@@ -519,13 +583,14 @@ fn await_cycle(
     sub: &Subscriber<Ipc, TorqueSample, ()>,
     listener: &Listener<Ipc>,
     k: u64,
+    arbiter: &mut Arbiter,
 ) -> Result<(WakeUp, Option<Taken>), RunError> {
     let early_ns = deadline_ns.saturating_sub(HYBRID_MARGIN_NS.min(period_ns / 2));
     let mut taken;
     loop {
         // A torque sent after the deadline is late even if the plant, stalled itself, takes it
         // only now.
-        taken = take_answer(sub, k)?.filter(|t| t.sample.sent_ns <= deadline_ns);
+        taken = take_answer(sub, k, arbiter)?.filter(|t| t.sample.sent_ns <= deadline_ns);
         let now = contract::monotonic_ns();
         if taken.is_some() || now >= early_ns {
             break;
@@ -541,7 +606,7 @@ fn await_cycle(
     if taken.is_none() {
         // It may have come in the last moments before the deadline. One sent after the
         // deadline (the plant itself woke late) is late, whatever the plant's wake-up.
-        taken = take_answer(sub, k)?.filter(|t| t.sample.sent_ns <= deadline_ns);
+        taken = take_answer(sub, k, arbiter)?.filter(|t| t.sample.sent_ns <= deadline_ns);
     }
     Ok((wake, taken))
 }
@@ -552,10 +617,11 @@ fn lockstep_answer(
     wait: Wait,
     k: u64,
     timeout: Duration,
+    arbiter: &mut Arbiter,
 ) -> Result<Option<Taken>, RunError> {
     let deadline = Instant::now() + timeout;
     loop {
-        if let Some(answer) = take_answer(sub, k)? {
+        if let Some(answer) = take_answer(sub, k, arbiter)? {
             return Ok(Some(answer));
         }
         if Instant::now() > deadline || STOP_REQUESTED.load(Ordering::Relaxed) {

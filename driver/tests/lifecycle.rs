@@ -145,6 +145,8 @@ fn session(cycles: u64) -> Session {
         dq0: [0.0; 2],
         q0_tolerance: 0.05,
         schedule: [ScheduledCase::default(); MAX_SCHEDULE],
+        takeover_after_misses: 0,
+        reserved: 0,
     }
 }
 
@@ -152,13 +154,14 @@ fn command(p: &Peers, kind: u32) {
     p.commands.as_ref().unwrap().send_copy(Command { kind, case: 0, from_k: 0 }).unwrap();
 }
 
+type PlantThread = std::thread::JoinHandle<std::thread::Result<Result<RunOutcome, RunError>>>;
+
 /// Starts the runtime on a thread with `driver`, does the session, and (if accepted) START.
-fn start(
-    prefix: &str,
-    mut driver: Recording,
-    mode: Mode,
-    cycles: u64,
-) -> (Peers, SessionReply, std::thread::JoinHandle<std::thread::Result<Result<RunOutcome, RunError>>>) {
+fn start(prefix: &str, driver: Recording, mode: Mode, cycles: u64) -> (Peers, SessionReply, PlantThread) {
+    start_with(prefix, driver, mode, session(cycles))
+}
+
+fn start_with(prefix: &str, mut driver: Recording, mode: Mode, session: Session) -> (Peers, SessionReply, PlantThread) {
     let p = peers(prefix);
     let config = RunConfig {
         prefix: prefix.to_owned(),
@@ -174,7 +177,7 @@ fn start(
         assert!(Instant::now() < by, "the plant never subscribed");
         std::thread::sleep(Duration::from_millis(1));
     }
-    p.session.send_copy(session(cycles)).unwrap();
+    p.session.send_copy(session).unwrap();
     let reply = loop {
         if let Some(r) = p.replies.receive().unwrap() {
             break *r;
@@ -213,7 +216,7 @@ fn drive(p: &mut Peers, answer: impl Fn(u64) -> bool, mut at: impl FnMut(&mut Pe
                     sent_ns: contract::monotonic_ns(),
                     tau: [0.1; 2],
                     flags: 0,
-                    reserved: 0,
+                    sender: contract::sender::PRIMARY,
                 })
                 .unwrap();
             p.torque_ready.notify().unwrap();
@@ -222,7 +225,7 @@ fn drive(p: &mut Peers, answer: impl Fn(u64) -> bool, mut at: impl FnMut(&mut Pe
     }
 }
 
-fn outcome(plant: std::thread::JoinHandle<std::thread::Result<Result<RunOutcome, RunError>>>) -> RunOutcome {
+fn outcome(plant: PlantThread) -> RunOutcome {
     plant.join().unwrap().expect("no panic").expect("the run ends without an error")
 }
 
@@ -305,7 +308,15 @@ fn a_panicking_driver_is_still_stopped_once() {
     let by = Instant::now() + Duration::from_secs(5);
     while !plant.is_finished() && Instant::now() < by {
         while let Some(s) = p.states.receive().unwrap().map(|s| *s) {
-            p.torques.send_copy(TorqueSample { k: s.k, sent_ns: 0, tau: [0.1; 2], flags: 0, reserved: 0 }).unwrap();
+            p.torques
+                .send_copy(TorqueSample {
+                    k: s.k,
+                    sent_ns: 0,
+                    tau: [0.1; 2],
+                    flags: 0,
+                    sender: contract::sender::PRIMARY,
+                })
+                .unwrap();
             p.torque_ready.notify().unwrap();
         }
         std::thread::sleep(Duration::from_millis(1));
@@ -368,4 +379,58 @@ fn a_refused_session_is_answered_with_its_reason_and_stops_once() {
     let result = plant.join().unwrap().expect("no panic");
     assert!(matches!(result, Err(RunError::Refused(ref r)) if r.contains("1000 Hz")), "{result:?}");
     assert_eq!(calls.list(), ["configure", "safe_stop"]);
+}
+
+#[test]
+fn the_plant_applies_the_active_controllers_torques_and_takes_the_standby_over_after_m_misses() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let m = 4;
+    // A trip rule far above M, so that a stall of this test's own thread cannot trip it.
+    let mut s = session(400);
+    (s.trip_after_misses, s.takeover_after_misses) = (200, m);
+    let (p, reply, plant) = start_with(&prefix("standby"), Recording::default(), Mode::Realtime(Pacing::Sleep), s);
+    assert_eq!(reply.accepted, 1);
+    // Both controllers answer every state, with torques that tell them apart; the primary
+    // falls silent from cycle 100 on.
+    let (primary, standby) = ([0.1; 2], [0.2; 2]);
+    let mut states = Vec::new();
+    let by = Instant::now() + Duration::from_secs(20);
+    loop {
+        assert!(Instant::now() < by, "no FINAL state: {:?}", states.last());
+        let Some(st) = p.states.receive().unwrap().map(|s| *s) else {
+            std::thread::yield_now();
+            continue;
+        };
+        states.push(st);
+        if st.flags & state_flags::FINAL != 0 {
+            command(&p, command_kind::RELEASE);
+            break;
+        }
+        for (from, tau) in [(contract::sender::PRIMARY, primary), (contract::sender::STANDBY, standby)] {
+            if from == contract::sender::STANDBY || st.k < 100 {
+                let t = TorqueSample { k: st.k, sent_ns: contract::monotonic_ns(), tau, flags: 0, sender: from };
+                p.torques.send_copy(t).unwrap();
+            }
+        }
+        p.torque_ready.notify().unwrap();
+    }
+    let o = outcome(plant);
+    assert!(!o.tripped, "{o:?}");
+    let took = o.took_over_at.expect("the standby took over");
+    let first_flagged = states.iter().find(|s| s.flags & state_flags::STANDBY_ACTIVE != 0).expect("a flagged state");
+    assert_eq!(first_flagged.k, took);
+    // M misses in a row from cycle 100 on, then the takeover (later if this thread was slow).
+    assert!(took > 100 + u64::from(m) - 1, "took over at {took}");
+    assert!(first_flagged.misses_in_row >= m, "{first_flagged:?}");
+    for st in &states {
+        if st.k <= took {
+            // Before the takeover a standby's torque is never applied.
+            assert_ne!(st.tau_applied, standby, "k {}: the standby's torque before the takeover", st.k);
+        } else {
+            // Once it is active, every state says so.
+            assert_ne!(st.flags & state_flags::STANDBY_ACTIVE, 0, "k {}", st.k);
+        }
+    }
+    // After the takeover the standby's torques are applied.
+    assert!(states.iter().any(|s| s.tau_applied == standby), "the standby's torque was never applied");
 }

@@ -68,6 +68,15 @@ int main(int argc, char **argv) {
         tl_plant_close(p);
         return 1;
     }
+    if (s.takeover_after_misses != 0) {
+        /* tl_take_torque applies the primary's torques only: no takeover, so no standby. */
+        const char *reason = "this plant does not take a standby controller over";
+        tl_reply_session(p, s.session_id, 0, NULL, NULL, reason);
+        fprintf(stderr, "c-plant: refused the session: %s\n", reason);
+        tl_await_release(p, 3 * SECOND);
+        tl_plant_close(p);
+        return 1;
+    }
     memcpy(q, s.q0, sizeof q);
     memcpy(dq, s.dq0, sizeof dq);
     tl_reply_session(p, s.session_id, 1, q, dq, NULL);

@@ -869,7 +869,7 @@ mod tests {
             kd_hat: [0.0; 2],
             wait_gap_ns: 0,
             flags: 0,
-            reserved: 0,
+            sender: tightloop::contract::sender::PRIMARY,
         }
     }
 

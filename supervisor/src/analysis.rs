@@ -101,6 +101,7 @@ pub struct Analysis {
     early_host: std::collections::VecDeque<HostSample>,
     pub seen: Seen,
     drills: crate::drills::Tracks,
+    shadow: crate::standby::Shadow,
 }
 
 /// The analysis of a whole run.
@@ -111,6 +112,7 @@ pub struct Analysed {
     pub timeline: TimelineBins,
     pub seen: Seen,
     pub drills: crate::drills::Tracks,
+    pub shadow: crate::standby::Shadow,
 }
 
 impl Analysis {
@@ -133,6 +135,10 @@ impl Analysis {
             early_host: Default::default(),
             seen: Seen::default(),
             drills: crate::drills::Tracks::new(scenario),
+            shadow: crate::standby::Shadow::new(
+                scenario.standby.map(|s| s.takeover_after_misses),
+                (scenario.settle_s / scenario.period_s()).ceil() as u64,
+            ),
         })
     }
 
@@ -164,9 +170,15 @@ impl Analysis {
                     seen.first_clocked.get_or_insert(s);
                     seen.last_clocked = Some(s);
                 }
+                self.shadow.state(&s);
                 self.accountant.push_state(s);
             }
-            Item::Telemetry(t) => self.accountant.push_telemetry(t),
+            // The active controller's answer is accounted; the other is the shadow.
+            Item::Telemetry(t) => {
+                if self.shadow.telemetry(&t) {
+                    self.accountant.push_telemetry(t);
+                }
+            }
             Item::Drill(m) => self.drills.mark(&m),
             Item::Host(h) => {
                 self.seen.host_first.get_or_insert(h);
@@ -211,6 +223,11 @@ impl Analysis {
         if r.outcome == Outcome::OnTime && self.seen.tripped_at.is_none_or(|trip| r.k < trip) {
             self.seen.last_on_time_before_trip = Some(r.k);
         }
+        let e = match (r.state, r.telemetry) {
+            (Some(s), Some(t)) => Some([s.q[0] - t.q_a[0], s.q[1] - t.q_a[1]]),
+            _ => None,
+        };
+        self.shadow.cycle(r.k, r.outcome, e);
         let (Some(s), Some(t)) = (r.state, r.telemetry) else { return Ok(()) };
         // F and the applied torque of cycle k travel with state k+1.
         let record = CycleRecord {
@@ -263,6 +280,7 @@ impl Analysis {
             timeline: self.timeline,
             seen: self.seen,
             drills: self.drills,
+            shadow: self.shadow,
         })
     }
 }

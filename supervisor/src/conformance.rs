@@ -190,7 +190,7 @@ fn drive(h: &Harness, controller: &mut Controller, script: &dyn Fn(u64) -> Answe
                 sent_ns: contract::monotonic_ns(),
                 tau,
                 flags: 0,
-                reserved: 0,
+                sender: contract::sender::PRIMARY,
             });
             let _ = h.torque_ready.notify();
             ex.sent.insert(s.k, tau);

@@ -247,12 +247,13 @@ impl Tracks {
 }
 
 /// The report's `drills`: kind, at_k, detected_k, detect_ns and outcome (held, rejected,
-/// tripped, recovered), with the misses, skips and rejections within the drill's horizon and
+/// tripped, recovered, took_over), with the misses, skips and rejections within the drill's horizon and
 /// the cycles lost up to the next drill.
 pub fn report(
     scenario: &Scenario,
     tracks: &Tracks,
     tripped_at: Option<u64>,
+    takeover_k: Option<u64>,
     t0_ns: Option<u64>,
     period_ns: u64,
 ) -> Value {
@@ -266,10 +267,11 @@ pub fn report(
             // The next drill's cycle ends this one's window (a trip counts for the drill
             // before it).
             let window_end = tracks.tracks.iter().filter_map(|x| x.injected.map(|m| m.k)).filter(|&k| at_k.is_some_and(|a| k > a)).min();
-            let tripped = match (at_k, tripped_at) {
-                (Some(a), Some(trip)) => trip >= a && window_end.is_none_or(|e| trip < e),
+            let within = |k: Option<u64>| match (at_k, k) {
+                (Some(a), Some(k)) => k >= a && window_end.is_none_or(|e| k < e),
                 _ => false,
             };
+            let (tripped, took_over) = (within(tripped_at), within(takeover_k));
             // Injected at: the signal's time, or the ideal start of the cycle a command
             // acted on.
             let injected_ns = t.injected.map(|m| {
@@ -300,6 +302,9 @@ pub fn report(
                 "tripped"
             } else if tripped {
                 "tripped"
+            } else if took_over {
+                // The plant applies the standby's torques from here on.
+                "took_over"
             } else if t.rejected > 0 {
                 "rejected"
             } else if (t.detected_k.is_some() && t.on_time_after_detection)

@@ -80,6 +80,9 @@ pub fn peak_rss_bytes() -> Option<u64> {
 pub struct Watched {
     pub pids: [Option<u32>; 2],
     pub cores: [usize; 2],
+    /// A hot-standby controller: its run-queue wait counts for the controller's role (the
+    /// primary's stops growing once it is gone).
+    pub standby: Option<u32>,
 }
 
 /// A running sampler: its readings come through a channel as they are taken, so that memory
@@ -98,9 +101,10 @@ impl Sampler {
         let thread = std::thread::spawn(move || {
             let tick = clock_tick_ns();
             let mut last = HostSample::default();
+            let mut per_pid = [0u64; 3];
             loop {
                 let stop = flag.load(Ordering::Relaxed);
-                last = read(&watched, tick, &last);
+                last = read(&watched, tick, &last, &mut per_pid);
                 if tx.send(last).is_err() || stop {
                     return;
                 }
@@ -124,19 +128,23 @@ impl Sampler {
 }
 
 /// One reading; a value that cannot be read keeps the previous reading's, so that a failed
-/// read never looks like a counter that jumped.
-fn read(watched: &Watched, tick_ns: u64, previous: &HostSample) -> HostSample {
+/// read (or a process that is gone) never looks like a counter that jumped. `per_pid` holds
+/// the last run-queue wait read of controller, plant and standby.
+fn read(watched: &Watched, tick_ns: u64, previous: &HostSample, per_pid: &mut [u64; 3]) -> HostSample {
     let steal = fs::read_to_string("/proc/stat").map(|t| parse_steal(&t, tick_ns)).unwrap_or_default();
     let mut sample = HostSample { t_ns: monotonic_ns(), ..*previous };
+    for (slot, pid) in [watched.pids[0], watched.pids[1], watched.standby].into_iter().enumerate() {
+        if let Some(w) = pid.and_then(runq_wait_ns) {
+            per_pid[slot] = w;
+        }
+    }
     for role in [Role::Controller, Role::Plant] {
         let i = role as usize;
         if let Some(&s) = steal.get(watched.cores[i]) {
             sample.steal_ns[i] = s;
         }
-        if let Some(w) = watched.pids[i].and_then(runq_wait_ns) {
-            sample.runq_wait_ns[i] = w;
-        }
     }
+    sample.runq_wait_ns = [per_pid[0] + per_pid[2], per_pid[1]];
     sample
 }
 

@@ -18,6 +18,7 @@ pub mod replay;
 pub mod report;
 pub mod robust;
 pub mod run;
+pub mod standby;
 pub mod study;
 pub mod tune;
 

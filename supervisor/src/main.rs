@@ -99,6 +99,15 @@ enum Command {
         /// kill-plant@T, stop-supervisor@T:MS (also `[[drill]]` in a scenario).
         #[arg(long = "drill", value_name = "KIND@T[:ARG]")]
         drills: Vec<String>,
+        /// A hot-standby controller beside the primary (also `[standby]` in a scenario): it
+        /// answers the same states, its law state is checked against the primary's on every
+        /// cycle, and the plant takes it over when the primary misses M cycles in a row.
+        #[arg(long)]
+        standby: bool,
+        /// M, the primary's misses in a row before the takeover (implies --standby); below
+        /// the trip rule's N.
+        #[arg(long, value_name = "M")]
+        takeover_after: Option<u32>,
         /// Check the scenario with the flags and the robot, print what would run, and exit
         /// (nothing is launched, nothing written).
         #[arg(long)]
@@ -327,6 +336,8 @@ struct Overrides {
     law: Option<String>,
     preset: Option<String>,
     drills: Vec<String>,
+    standby: bool,
+    takeover_after: Option<u32>,
     dry_run: bool,
 }
 
@@ -378,13 +389,23 @@ fn run_supervised(
     if lockstep && !s.drill.is_empty() {
         anyhow::bail!("--drill: drills need the clock; a lockstep run has none");
     }
+    if o.standby || o.takeover_after.is_some() {
+        let mut standby = s.standby.unwrap_or_default();
+        if let Some(m) = o.takeover_after {
+            standby.takeover_after_misses = m;
+        }
+        s.standby = Some(standby);
+    }
+    if lockstep && s.standby.is_some() {
+        anyhow::bail!("--standby: a takeover is decided by missed deadlines, and a lockstep run has none");
+    }
     s.validate().map_err(|e| anyhow::anyhow!("{e}")).context("the scenario with the command-line flags")?;
     let robot = supervisor::load_robot(robot_file.as_deref())?;
     if o.dry_run {
         s.check_workspace(&robot)?;
         controller::Preset::load(&s.controller.preset, s.rate_hz)?;
         println!(
-            "ok: {} at {} Hz for {} s ({} cycles), case {}, law {:?}, preset {}, {} case switches, {} drills",
+            "ok: {} at {} Hz for {} s ({} cycles), case {}, law {:?}, preset {}, {} case switches, {} drills{}",
             s.name,
             s.rate_hz,
             s.duration_s,
@@ -393,7 +414,8 @@ fn run_supervised(
             s.controller.law,
             s.controller.preset,
             s.schedule.len(),
-            s.drill.len()
+            s.drill.len(),
+            s.standby.map(|st| format!(", standby after {} misses", st.takeover_after_misses)).unwrap_or_default()
         );
         return Ok(true);
     }
@@ -496,11 +518,13 @@ fn main() -> ExitCode {
             fifo_priority,
             robot,
             drills,
+            standby,
+            takeover_after,
             dry_run,
             out,
             quiet,
         } => {
-            let overrides = Overrides { case, rate, duration, law, preset, drills, dry_run };
+            let overrides = Overrides { case, rate, duration, law, preset, drills, standby, takeover_after, dry_run };
             match run_supervised(
                 &scenario,
                 overrides,

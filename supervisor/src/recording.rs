@@ -18,7 +18,7 @@ use tightloop::contract::{StateSample, Telemetry};
 use crate::accounting::HostSample;
 
 /// The recording's own version: what `/run` and `/run_end` hold and how the samples read.
-pub const RECORDING_VERSION: u64 = 1;
+pub const RECORDING_VERSION: u64 = 2;
 pub const FILE: &str = "run.mcap";
 
 /// One sample of the stream the accounting reads.
@@ -65,7 +65,7 @@ fn schema(name: &str) -> Value {
         }
         "/telemetry" => {
             let mut fields = vec![("t", &number)];
-            for f in ["k", "state_ns", "received_ns", "sent_ns", "compute_ns", "wait_gap_ns", "flags", "reserved"] {
+            for f in ["k", "state_ns", "received_ns", "sent_ns", "compute_ns", "wait_gap_ns", "flags", "sender"] {
                 fields.push((f, &integer));
             }
             for f in ["tau", "q_a", "dq_a", "s", "adaptive_bound", "kp_hat", "kd_hat"] {

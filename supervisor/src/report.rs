@@ -293,6 +293,31 @@ pub fn summary(report: &Value) -> String {
             );
         }
     }
+    let standby = &report["standby"];
+    if standby.is_object() {
+        let shadow = &standby["shadow"];
+        s += &format!(
+            "  standby: {}; shadow compared on {} cycles, {} divergent\n",
+            match standby["takeover_k"].as_u64() {
+                Some(k) => format!(
+                    "took over at k {k} after {} misses ({}), settled RMSE after/before {}",
+                    standby["misses_before_takeover"],
+                    standby["takeover_ns"].as_u64().map_or("?".to_owned(), fmt_ns),
+                    standby["rmse_after_over_before"]
+                        .as_array()
+                        .map(|r| r
+                            .iter()
+                            .map(|v| format!("{:.2}", v.as_f64().unwrap_or(f64::NAN)))
+                            .collect::<Vec<_>>()
+                            .join(", "))
+                        .unwrap_or_else(|| "?".into())
+                ),
+                None => "no takeover".to_owned(),
+            },
+            shadow["compared_cycles"],
+            shadow["divergent_cycles"]
+        );
+    }
     for d in report["drills"].as_array().into_iter().flatten() {
         let detect =
             d["detect_ns"].as_u64().map_or("not detected".to_owned(), |ns| format!("detected in {}", fmt_ns(ns)));
@@ -383,6 +408,14 @@ pub fn assemble(run: &RunHeader, end: &Value, a: &crate::analysis::Analysed) -> 
             scenario.cycles()
         ));
     }
+    let standby = a.shadow.report(acc.t0_ns, period_ns);
+    if let Some(n) = standby["shadow"]["divergent_cycles"].as_u64().filter(|&n| n > 0) {
+        let d = &standby["shadow"]["first_divergence"];
+        reasons.push(format!(
+            "the standby's law state differed from the primary's on {n} cycles (first at k {}, {}): a takeover would not continue the primary's control",
+            d["k"], d["field"].as_str().unwrap_or("")
+        ));
+    }
     let cores = [h["cores"][0].as_u64().unwrap_or(0) as usize, h["cores"][1].as_u64().unwrap_or(0) as usize];
     let switches = [end["switches"][0].as_u64(), end["switches"][1].as_u64()];
     let host = crate::host::HostReport::of(seen.host_first, seen.host_last, seen.host_samples, cores, switches);
@@ -427,7 +460,8 @@ pub fn assemble(run: &RunHeader, end: &Value, a: &crate::analysis::Analysed) -> 
         "per_case": per_case,
         "warnings": h["warnings"],
         "processes": end["processes"],
-        "drills": crate::drills::report(scenario, &a.drills, seen.tripped_at, acc.t0_ns, period_ns),
+        "drills": crate::drills::report(scenario, &a.drills, seen.tripped_at, a.shadow.takeover_k(), acc.t0_ns, period_ns),
+        "standby": standby,
         "recording": {"file": crate::recording::FILE, "supervisor_peak_rss_bytes": end["supervisor_peak_rss_bytes"]},
     });
     if let (Some(map), Value::Object(acc_fields)) = (report.as_object_mut(), accounting_json(acc, 200)) {

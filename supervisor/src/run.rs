@@ -114,6 +114,25 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
     events.push("INFO", "start", json!({"prefix": prefix, "rate_hz": scenario.rate_hz, "cycles": scenario.cycles(),
         "wait": options.wait, "pacing": options.pacing, "fifo_priority": options.fifo_priority, "plant": format!("{:?}", options.plant)}));
     let mut controller = Launched::start("controller", "tightloop-controller", &controller_args, startup, &events)?;
+    // The standby shares the primary's core one FIFO priority below it, so that the primary
+    // always answers first and the standby computes in the rest of the period.
+    let mut standby = None;
+    if scenario.standby.is_some() {
+        let mut args = tightloop::process::ProcessArgs {
+            fifo_priority: options.fifo_priority.map(|p| (p - 1).max(1)),
+            ..process(controller_core)
+        }
+        .to_args();
+        args.extend(["--wait".into(), options.wait.clone(), "--idle-timeout".into(), patience.clone()]);
+        args.extend(["--role".into(), "standby".into()]);
+        match Launched::start("standby", "tightloop-controller", &args, startup, &events) {
+            Ok(s) => standby = Some(s),
+            Err(e) => {
+                controller.finish(Duration::ZERO);
+                return Err(e);
+            }
+        }
+    }
     let mut plant = None;
     if options.plant == PlantKind::Sim {
         let mut plant_args = process(plant_core).to_args();
@@ -126,6 +145,9 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
             Ok(p) => plant = Some(p),
             Err(e) => {
                 controller.finish(Duration::ZERO);
+                if let Some(s) = standby.as_mut() {
+                    s.finish(Duration::ZERO);
+                }
                 return Err(e);
             }
         }
@@ -133,6 +155,7 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
     let pids = json!({
         "supervisor": std::process::id(),
         "controller": controller.pid(),
+        "standby": standby.as_ref().map(Launched::pid),
         "plant": plant.as_ref().map(Launched::pid),
     });
     fs::write(options.out.join("pids.json"), pids.to_string())?;
@@ -140,31 +163,46 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
     // Controller and plant (simulated or external) subscribe to commands once they are
     // ready; there is no history, so wait for both before the session and the start. A
     // Ctrl-C or SIGTERM ends every wait, and the report says how far the run came.
-    let early =
-        |phase: &str, reason: String, interrupted: bool, controller: &mut Launched, plant: &mut Option<Launched>| {
-            let _ = command_pub.send_copy(Command { kind: command_kind::STOP, case: 0, from_k: 0 });
-            std::thread::sleep(Duration::from_millis(20));
-            let _ = command_pub.send_copy(Command { kind: command_kind::RELEASE, case: 0, from_k: 0 });
-            let (controller_exit, _) = controller.finish(Duration::from_secs(2));
-            let plant_exit = plant.as_mut().map(|p| p.finish(Duration::from_secs(2)).0);
-            early_report(
-                options,
-                &preset.name,
-                phase,
-                reason,
-                interrupted,
-                json!({"controller_exit": controller_exit, "plant_exit": plant_exit}),
-            )
-        };
+    let early = |phase: &str,
+                 reason: String,
+                 interrupted: bool,
+                 controller: &mut Launched,
+                 plant: &mut Option<Launched>,
+                 standby: &mut Option<Launched>| {
+        let _ = command_pub.send_copy(Command { kind: command_kind::STOP, case: 0, from_k: 0 });
+        std::thread::sleep(Duration::from_millis(20));
+        let _ = command_pub.send_copy(Command { kind: command_kind::RELEASE, case: 0, from_k: 0 });
+        let (controller_exit, _) = controller.finish(Duration::from_secs(2));
+        if let Some(s) = standby.as_mut() {
+            s.finish(Duration::from_secs(2));
+        }
+        let plant_exit = plant.as_mut().map(|p| p.finish(Duration::from_secs(2)).0);
+        early_report(
+            options,
+            &preset.name,
+            phase,
+            reason,
+            interrupted,
+            json!({"controller_exit": controller_exit, "plant_exit": plant_exit}),
+        )
+    };
     let waiting = format!("waiting for a plant on {prefix}/command");
     let ready_by = Instant::now() + plant_wait;
-    while command_service.dynamic_config().number_of_subscribers() < 2 {
+    let peers = 2 + usize::from(standby.is_some());
+    while command_service.dynamic_config().number_of_subscribers() < peers {
         if node.wait(Duration::from_millis(2)).is_err() {
-            return early(&waiting, format!("interrupted while {waiting}"), true, &mut controller, &mut plant);
+            return early(
+                &waiting,
+                format!("interrupted while {waiting}"),
+                true,
+                &mut controller,
+                &mut plant,
+                &mut standby,
+            );
         }
         if Instant::now() > ready_by {
             let reason = format!("no plant subscribed to {prefix}/command within {} s", plant_wait.as_secs());
-            return early(&waiting, reason, false, &mut controller, &mut plant);
+            return early(&waiting, reason, false, &mut controller, &mut plant, &mut standby);
         }
     }
     // The session: the plant accepts what the run is, or refuses it with its reason.
@@ -182,11 +220,12 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
                 true,
                 &mut controller,
                 &mut plant,
+                &mut standby,
             );
         }
         if Instant::now() > ready_by + Duration::from_secs(5) {
             let reason = "the plant did not answer the session (a plant of an older contract?)".to_owned();
-            return early("session", reason, false, &mut controller, &mut plant);
+            return early("session", reason, false, &mut controller, &mut plant, &mut standby);
         }
     };
     events.push(
@@ -197,7 +236,7 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
     if reply.accepted != 1 {
         let reason = format!("the plant refused the session: {}", reply.reason_text());
         eprintln!("error: {reason}");
-        return early("session", reason, false, &mut controller, &mut plant);
+        return early("session", reason, false, &mut controller, &mut plant, &mut standby);
     }
     // A NaN position fails the check too.
     let at_start = (0..2).all(|i| (reply.q[i] - session.q0[i]).abs() <= session.q0_tolerance);
@@ -207,7 +246,7 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
             reply.q[0], reply.q[1], session.q0[0], session.q0[1], session.q0_tolerance
         );
         eprintln!("error: {reason}");
-        return early("session", reason, false, &mut controller, &mut plant);
+        return early("session", reason, false, &mut controller, &mut plant, &mut standby);
     }
     let plant_pid = plant.as_ref().map(Launched::pid).or(Some(reply.pid).filter(|&p| p != 0));
     // An external plant pinned itself (or not): sample the core it runs on, not ours.
@@ -245,7 +284,11 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
         recording.item(&item)?;
         analysis.push(&item)
     };
-    let watched = Watched { pids: [Some(controller.pid()), plant_pid], cores: [controller_core, plant_core] };
+    let watched = Watched {
+        pids: [Some(controller.pid()), plant_pid],
+        cores: [controller_core, plant_core],
+        standby: standby.as_ref().map(Launched::pid),
+    };
     let sampler = host::Sampler::start(watched);
     command_pub.send_copy(Command { kind: command_kind::START, case: 0, from_k: 0 })?;
     events.push("INFO", "started", json!({}));
@@ -406,6 +449,8 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
     command_pub.send_copy(Command { kind: command_kind::RELEASE, case: 0, from_k: 0 })?;
     events.push("INFO", "release", json!({"final_k": analysis.seen.final_state.map(|s| s.k), "ended_by": ended_by}));
     let (controller_exit, controller_outcome) = controller.finish(Duration::from_secs(5));
+    let (standby_exit, standby_outcome) =
+        standby.as_mut().map_or((None, Value::Null), |s| s.finish(Duration::from_secs(5)));
     let (plant_code, plant_outcome) = plant.as_mut().map_or((None, Value::Null), |p| p.finish(Duration::from_secs(5)));
     plant_exit = plant_exit.or(plant_code);
     let analysed = analysis.finish()?;
@@ -418,6 +463,9 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
         "plant_outcome": plant_outcome,
         "controller_exit": controller_exit,
         "plant_exit": plant_exit,
+        "standby": standby.as_ref().map_or(Value::Null, |s| s.report.clone()),
+        "standby_outcome": standby_outcome,
+        "standby_exit": standby_exit,
     });
     let mut obtained = serde_json::Map::new();
     for (role, r) in [("controller", &controller.report), ("plant", plant.as_ref().map_or(&Value::Null, |p| &p.report))]
@@ -483,6 +531,8 @@ pub(crate) fn session_of(scenario: &Scenario, robot: &Robot, scenario_hash: u64)
         dq0: dq0.into(),
         q0_tolerance: scenario.initial.tolerance,
         schedule,
+        takeover_after_misses: scenario.standby.map_or(0, |s| s.takeover_after_misses),
+        reserved: 0,
     })
 }
 

@@ -5,6 +5,10 @@ use serde_json::Value;
 use tests::{prefix, scratch, serial, tightloop};
 
 fn run_with(drills: &[&str], duration: &str, name: &str, trip_after: u32) -> Value {
+    run_with_flags(drills, &[], duration, name, trip_after)
+}
+
+fn run_with_flags(drills: &[&str], flags: &[&str], duration: &str, name: &str, trip_after: u32) -> Value {
     let out = scratch(name);
     let scenario = scratch(&format!("{name}_cfg")).join("s.toml");
     let text = std::fs::read_to_string(tests::workspace_root().join("config/scenarios/default.toml")).unwrap();
@@ -12,7 +16,7 @@ fn run_with(drills: &[&str], duration: &str, name: &str, trip_after: u32) -> Val
         .unwrap();
     let mut cmd = tightloop();
     cmd.args(["run", "--duration", duration, "--quiet", "--prefix", &prefix(name), "--scenario"]).arg(&scenario);
-    cmd.arg("--out").arg(&out);
+    cmd.arg("--out").arg(&out).args(flags);
     for d in drills {
         cmd.args(["--drill", d]);
     }
@@ -25,6 +29,7 @@ fn run_with(drills: &[&str], duration: &str, name: &str, trip_after: u32) -> Val
     assert!(status.status.success(), "{}", String::from_utf8_lossy(&status.stderr));
     let again: Value = serde_json::from_str(&std::fs::read_to_string(rebuilt.join("report.json")).unwrap()).unwrap();
     assert_eq!(again["drills"], report["drills"]);
+    assert_eq!(again["standby"], report["standby"]);
     report
 }
 
@@ -113,6 +118,35 @@ fn a_killed_controller_trips_the_plant_and_a_killed_plant_ends_the_run() {
 }
 
 #[test]
+fn a_hot_standby_takes_over_from_a_killed_primary_without_a_trip() {
+    let _guard = serial();
+    // The trip rule is 1000 misses in a row here, so that a 20 ms stall of the host cannot
+    // trip the run; a kill at 2 s of a 5 s run without a standby still trips it (3000
+    // cycles of silence), which the takeover must prevent.
+    let m = 3;
+    let r = run_with_flags(&["kill-controller@2"], &["--takeover-after", "3"], "5", "standby_takeover", 1000);
+    let s = &r["standby"];
+    assert_eq!(r["trips"], 0, "{r}");
+    assert_eq!(r["lost_samples"], 0, "{r}");
+    assert_eq!(s["took_over"], true, "{s}");
+    let d = drill(&r, "kill-controller");
+    check(d, "took_over", 10.0);
+    // The takeover comes after exactly M of the primary's misses in a row, after the kill.
+    let (at, takeover) = (d["at_k"].as_u64().unwrap(), s["takeover_k"].as_u64().unwrap());
+    assert!(takeover > at && takeover <= at + 60, "{s} {d}");
+    assert_eq!(s["misses_before_takeover"], m, "{s}");
+    // The shadow answered the same states as the primary with the same law state, bit for
+    // bit, on (nearly) every cycle before the kill.
+    assert_eq!(s["shadow"]["divergent_cycles"], 0, "{s}");
+    assert!(s["shadow"]["compared_cycles"].as_u64().unwrap() >= at * 8 / 10, "{s}");
+    // The standby continues the primary's control: the tracking error after the takeover
+    // stays within twice the settled error before it, on each joint.
+    for (j, ratio) in s["rmse_after_over_before"].as_array().unwrap().iter().enumerate() {
+        assert!(ratio.as_f64().unwrap() <= 2.0, "joint {}: {s}", j + 1);
+    }
+}
+
+#[test]
 fn bad_drills_get_one_clear_error() {
     for (spec, expect) in [
         ("foo@1", "unknown drill `foo`"),
@@ -139,4 +173,15 @@ fn bad_drills_get_one_clear_error() {
         .output()
         .unwrap();
     assert!(String::from_utf8_lossy(&output.stderr).contains("drills need the clock"));
+    for (flags, expect) in [
+        (&["--lockstep", "--standby"][..], "a lockstep run has none"),
+        (&["--takeover-after", "20"][..], "below deadline.trip_after_misses (20)"),
+        (&["--takeover-after", "0"][..], "must be at least 1"),
+    ] {
+        let output =
+            tightloop().args(["run", "--quiet", "--out"]).arg(scratch("drills_bad")).args(flags).output().unwrap();
+        let err = String::from_utf8_lossy(&output.stderr).into_owned();
+        assert_eq!(output.status.code(), Some(1), "{flags:?}: {err}");
+        assert!(err.contains(expect), "{flags:?}: expected `{expect}` in {err}");
+    }
 }

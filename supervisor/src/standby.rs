@@ -1,0 +1,294 @@
+//! The hot standby as the supervisor follows it. Both controllers answer every state; the
+//! accounting takes the telemetry of the controller the plant applies (the primary, then the
+//! standby from the state flagged STANDBY_ACTIVE on), and the other one's is the shadow.
+//! The law is deterministic, so the two adaptive states (eq. 17's m̂0, K̂p, K̂d) and the
+//! surfaces (eq. 9) must agree bit for bit on every cycle both answered; any cycle where they
+//! do not is a divergence, and the first one is named.
+
+use std::collections::BTreeMap;
+
+use serde_json::{json, Value};
+use tightloop::contract::{sender, state_flags, StateSample, Telemetry};
+
+use crate::accounting::Outcome;
+
+/// Unpaired telemetry kept for its partner, per sender, at most (a controller silent longer
+/// than this has no partner to compare with).
+const UNPAIRED: usize = 4096;
+
+/// Settled tracking error accumulated over a window of cycles.
+#[derive(Debug, Clone, Copy, Default)]
+struct ErrorWindow {
+    sum_sq: [f64; 2],
+    cycles: u64,
+}
+
+impl ErrorWindow {
+    fn push(&mut self, e: [f64; 2]) {
+        if e.iter().all(|v| v.is_finite()) {
+            self.sum_sq[0] += e[0] * e[0];
+            self.sum_sq[1] += e[1] * e[1];
+            self.cycles += 1;
+        }
+    }
+
+    fn rmse(&self) -> Option<[f64; 2]> {
+        (self.cycles > 0).then(|| {
+            let n = self.cycles as f64;
+            [(self.sum_sq[0] / n).sqrt(), (self.sum_sq[1] / n).sqrt()]
+        })
+    }
+}
+
+/// The first cycle on which the standby's law state differed from the primary's.
+#[derive(Debug, Clone, Copy)]
+struct Divergence {
+    k: u64,
+    field: &'static str,
+    primary: [f64; 2],
+    standby: [f64; 2],
+}
+
+#[derive(Debug, Clone)]
+pub struct Shadow {
+    enabled: bool,
+    takeover_after_misses: u32,
+    settle_cycles: u64,
+    active: u32,
+    takeover: Option<StateSample>,
+    unpaired: [BTreeMap<u64, Telemetry>; 2],
+    compared: u64,
+    divergent: u64,
+    first_divergence: Option<Divergence>,
+    /// Misses in a row, as the accounting resolves them (a skipped cycle is neither a miss
+    /// nor an answer, as for the plant's own count).
+    misses_in_row: u64,
+    misses_before_takeover: Option<u64>,
+    misses_after_takeover: u64,
+    before: ErrorWindow,
+    after: ErrorWindow,
+}
+
+impl Shadow {
+    /// `takeover_after_misses` None: no standby, every telemetry sample is the active one's.
+    pub fn new(takeover_after_misses: Option<u32>, settle_cycles: u64) -> Self {
+        Self {
+            enabled: takeover_after_misses.is_some(),
+            takeover_after_misses: takeover_after_misses.unwrap_or(0),
+            settle_cycles,
+            active: sender::PRIMARY,
+            takeover: None,
+            unpaired: Default::default(),
+            compared: 0,
+            divergent: 0,
+            first_divergence: None,
+            misses_in_row: 0,
+            misses_before_takeover: None,
+            misses_after_takeover: 0,
+            before: ErrorWindow::default(),
+            after: ErrorWindow::default(),
+        }
+    }
+
+    /// The cycle of the first state the standby answered as the active controller.
+    pub fn takeover_k(&self) -> Option<u64> {
+        self.takeover.map(|s| s.k)
+    }
+
+    pub fn state(&mut self, s: &StateSample) {
+        if self.enabled && s.flags & state_flags::STANDBY_ACTIVE != 0 && self.takeover.is_none() {
+            self.takeover = Some(*s);
+            self.active = sender::STANDBY;
+        }
+    }
+
+    /// Whether the accounting takes `t` (the active controller's); either way it is compared
+    /// with the other controller's answer to the same state.
+    pub fn telemetry(&mut self, t: &Telemetry) -> bool {
+        if !self.enabled {
+            return true;
+        }
+        let (mine, other) = if t.sender == sender::STANDBY { (1, 0) } else { (0, 1) };
+        if let Some(partner) = self.unpaired[other].remove(&t.k) {
+            let (primary, standby) = if mine == 0 { (t, &partner) } else { (&partner, t) };
+            self.compare(primary, standby);
+        } else {
+            let queue = &mut self.unpaired[mine];
+            queue.insert(t.k, *t);
+            while queue.len() > UNPAIRED {
+                queue.pop_first();
+            }
+        }
+        t.sender == self.active
+    }
+
+    fn compare(&mut self, primary: &Telemetry, standby: &Telemetry) {
+        self.compared += 1;
+        let fields = [
+            ("adaptive_bound", primary.adaptive_bound, standby.adaptive_bound),
+            ("kp_hat", primary.kp_hat, standby.kp_hat),
+            ("kd_hat", primary.kd_hat, standby.kd_hat),
+            ("s", primary.s, standby.s),
+        ];
+        let differs = |a: [f64; 2], b: [f64; 2]| a[0].to_bits() != b[0].to_bits() || a[1].to_bits() != b[1].to_bits();
+        if let Some(&(field, p, s)) = fields.iter().find(|(_, p, s)| differs(*p, *s)) {
+            self.divergent += 1;
+            if self.first_divergence.is_none_or(|d| primary.k < d.k) {
+                self.first_divergence = Some(Divergence { k: primary.k, field, primary: p, standby: s });
+            }
+        }
+    }
+
+    /// A cycle as the accounting resolved it, with its tracking error where it is known.
+    pub fn cycle(&mut self, k: u64, outcome: Outcome, e: Option<[f64; 2]>) {
+        if !self.enabled {
+            return;
+        }
+        let takeover = self.takeover_k();
+        if takeover == Some(k) {
+            self.misses_before_takeover = Some(self.misses_in_row);
+        }
+        let after = takeover.is_some_and(|t| k >= t);
+        if after {
+            self.misses_after_takeover += u64::from(outcome.is_miss());
+        }
+        match outcome {
+            Outcome::Skipped | Outcome::Lost => {}
+            o if o.is_miss() => self.misses_in_row += 1,
+            _ => self.misses_in_row = 0,
+        }
+        if let Some(e) = e {
+            match after {
+                true => self.after.push(e),
+                false if k >= self.settle_cycles => self.before.push(e),
+                false => {}
+            }
+        }
+    }
+
+    /// The report's `standby` (null without one).
+    pub fn report(&self, t0_ns: Option<u64>, period_ns: u64) -> Value {
+        if !self.enabled {
+            return Value::Null;
+        }
+        let (before, after) = (self.before.rmse(), self.after.rmse());
+        let ratio = match (before, after) {
+            (Some(b), Some(a)) => Some([a[0] / b[0], a[1] / b[1]]),
+            _ => None,
+        };
+        // From the deadline of the last cycle answered on time to the takeover state.
+        let takeover_ns = match (self.takeover, self.misses_before_takeover, t0_ns) {
+            (Some(s), Some(m), Some(t0)) => {
+                let last_good_deadline = t0 + (s.k.saturating_sub(m)) * period_ns;
+                Some(s.published_ns.saturating_sub(last_good_deadline))
+            }
+            _ => None,
+        };
+        json!({
+            "takeover_after_misses": self.takeover_after_misses,
+            "took_over": self.takeover.is_some(),
+            "takeover_k": self.takeover_k(),
+            "misses_before_takeover": self.misses_before_takeover,
+            "takeover_ns": takeover_ns,
+            "misses_after_takeover": self.misses_after_takeover,
+            "shadow": {
+                "compared_cycles": self.compared,
+                "divergent_cycles": self.divergent,
+                "first_divergence": self.first_divergence.map(|d| json!({
+                    "k": d.k, "field": d.field, "primary": d.primary, "standby": d.standby,
+                })),
+            },
+            "rmse_before": before,
+            "rmse_after": after,
+            "rmse_after_over_before": ratio,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn telemetry(k: u64, from: u32, bound: f64) -> Telemetry {
+        Telemetry {
+            k,
+            state_ns: 0,
+            received_ns: 0,
+            sent_ns: 0,
+            compute_ns: 0,
+            tau: [0.0; 2],
+            q_a: [0.0; 2],
+            dq_a: [0.0; 2],
+            s: [0.0; 2],
+            adaptive_bound: [bound; 2],
+            kp_hat: [1.0; 2],
+            kd_hat: [1.0; 2],
+            wait_gap_ns: 0,
+            flags: 0,
+            sender: from,
+        }
+    }
+
+    fn state(k: u64, flags: u32) -> StateSample {
+        StateSample {
+            k,
+            published_ns: 0,
+            ideal_ns: 0,
+            start_ns: 0,
+            q: [0.0; 2],
+            dq: [0.0; 2],
+            tau_applied: [0.0; 2],
+            uncertainty: [0.0; 2],
+            misses: 0,
+            skipped: 0,
+            torque_sent_ns: 0,
+            torque_taken_ns: 0,
+            wait_gap_ns: 0,
+            misses_in_row: 0,
+            flags,
+            case: 1,
+            skipped_before: 0,
+        }
+    }
+
+    #[test]
+    fn the_active_controller_feeds_the_accounting_and_a_divergence_is_named() {
+        let mut s = Shadow::new(Some(3), 0);
+        assert!(s.telemetry(&telemetry(0, sender::PRIMARY, 1.0)));
+        assert!(!s.telemetry(&telemetry(0, sender::STANDBY, 1.0)));
+        // The standby's answer may come first; it still waits for its partner.
+        assert!(!s.telemetry(&telemetry(1, sender::STANDBY, 2.0)));
+        assert!(s.telemetry(&telemetry(1, sender::PRIMARY, 2.5)));
+        let r = s.report(None, 1_000_000);
+        assert_eq!(r["shadow"]["compared_cycles"], 2);
+        assert_eq!(r["shadow"]["divergent_cycles"], 1);
+        assert_eq!(r["shadow"]["first_divergence"]["k"], 1);
+        assert_eq!(r["shadow"]["first_divergence"]["field"], "adaptive_bound");
+        // From the flagged state on, the standby is the one accounted.
+        s.state(&state(2, state_flags::STANDBY_ACTIVE));
+        assert!(s.telemetry(&telemetry(2, sender::STANDBY, 3.0)));
+        assert_eq!(s.takeover_k(), Some(2));
+    }
+
+    #[test]
+    fn misses_before_the_takeover_and_the_error_on_each_side_are_reported() {
+        let mut s = Shadow::new(Some(2), 1);
+        s.state(&state(5, state_flags::STANDBY_ACTIVE));
+        for (k, o) in [(0, Outcome::OnTime), (1, Outcome::OnTime), (2, Outcome::OnTime)] {
+            s.cycle(k, o, Some([1e-3, 2e-3]));
+        }
+        s.cycle(3, Outcome::Unanswered, Some([1e-3, 2e-3]));
+        s.cycle(4, Outcome::Unanswered, Some([1e-3, 2e-3]));
+        s.cycle(5, Outcome::OnTime, Some([2e-3, 2e-3]));
+        s.cycle(6, Outcome::OnTime, Some([2e-3, 2e-3]));
+        let r = s.report(Some(1_000), 1_000);
+        assert_eq!(r["misses_before_takeover"], 2);
+        assert_eq!(r["misses_after_takeover"], 0);
+        let ratio = r["rmse_after_over_before"].as_array().expect("both windows have cycles");
+        assert!((ratio[0].as_f64().unwrap() - 2.0).abs() < 1e-12 && (ratio[1].as_f64().unwrap() - 1.0).abs() < 1e-12);
+        // Without a standby there is nothing to report and every sample is accounted.
+        let mut none = Shadow::new(None, 0);
+        assert!(none.telemetry(&telemetry(0, sender::STANDBY, 1.0)));
+        assert!(none.report(None, 1).is_null());
+    }
+}
