@@ -8,6 +8,7 @@
 //! - [`report`]: bench.json, bench.md and the plots.
 
 pub mod compute;
+pub mod convergence;
 pub mod report;
 pub mod round_trip;
 pub mod soak;

@@ -7,7 +7,7 @@ use std::time::Instant;
 use anyhow::Context;
 use bench::report::{BenchReport, Machine, Settings};
 use bench::round_trip::{self, RoundTripSettings, Transport};
-use bench::{compute, soak, timing};
+use bench::{compute, convergence, soak, timing};
 use clap::{Args, Parser, Subcommand};
 
 #[derive(Parser)]
@@ -91,6 +91,20 @@ enum Part {
         #[arg(long, default_value = "bench/soak.toml")]
         scenario: String,
     },
+    /// Issue 14's tuning campaign (bench/convergence/run.sh) summarised: the best objective
+    /// per law over seeds, the convergence curves, the settled RMSE per case and joint, and
+    /// the paper's claim tested (exact Mann-Whitney U). Reads only; simulates nothing.
+    Convergence {
+        /// The campaign's folder.
+        #[arg(default_value = "out/convergence")]
+        dir: PathBuf,
+        /// The summary to write.
+        #[arg(long, default_value = "bench/results-convergence.json")]
+        json: PathBuf,
+        /// Where the figures go (convergence-1khz.png, convergence-10khz.png).
+        #[arg(long, default_value = "docs/figures")]
+        figures: PathBuf,
+    },
     /// Internal: the echo side of a socket or bare iceoryx2 round trip.
     #[command(hide = true)]
     Echo {
@@ -167,7 +181,9 @@ fn run(part: &Part, c: &Common) -> anyhow::Result<BenchReport> {
         Part::TimerFloor(_) => (false, true, false, false),
         Part::Loop(_) => (false, true, true, false),
         Part::Compute(_) => (false, false, false, true),
-        Part::Echo { .. } | Part::Deadline { .. } | Part::Soak { .. } => unreachable!("no benchmark report"),
+        Part::Echo { .. } | Part::Deadline { .. } | Part::Soak { .. } | Part::Convergence { .. } => {
+            unreachable!("no benchmark report")
+        }
     };
     let prefix = format!("tl-bench-{}", std::process::id());
     tightloop::contract::quiet_logs();
@@ -247,6 +263,9 @@ fn main() -> ExitCode {
                 rate_hz: *rate,
                 scenario: scenario.clone(),
             })
+        }),
+        Part::Convergence { dir, json, figures } => convergence::run(dir, json, figures).map(|report| {
+            println!("{}", serde_json::to_string_pretty(&report["rates"]).unwrap_or_default());
         }),
         Part::All(c) | Part::RoundTrip(c) | Part::TimerFloor(c) | Part::Loop(c) | Part::Compute(c) => {
             run(&cli.command, c).map(|report| print!("{}", report.markdown()))
