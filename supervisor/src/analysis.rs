@@ -228,7 +228,32 @@ impl Analysis {
             _ => None,
         };
         self.shadow.cycle(r.k, r.outcome, e);
-        let (Some(s), Some(t)) = (r.state, r.telemetry) else { return Ok(()) };
+        let uncertainty = r.next_state.map_or(Vec2::repeat(f64::NAN), |n| Vec2::from(n.uncertainty));
+        let (s, t) = match (r.state, r.telemetry) {
+            (Some(s), Some(t)) => (s, t),
+            (Some(s), None) => {
+                // A state with no answer: the controller may still have integrated it (it
+                // passed over it), so the trace keeps it, unanswered, for the replay.
+                let nan = Vec2::repeat(f64::NAN);
+                let record = CycleRecord {
+                    k: s.k,
+                    t: s.k as f64 * self.scenario.period_s(),
+                    q: Vec2::from(s.q),
+                    dq: Vec2::from(s.dq),
+                    q_a: nan,
+                    dq_a: nan,
+                    tau: nan,
+                    s: nan,
+                    adaptive_bound: nan,
+                    kp_hat: nan,
+                    kd_hat: nan,
+                    uncertainty,
+                    clamped: false,
+                };
+                return self.trace.push(&record, false);
+            }
+            _ => return Ok(()),
+        };
         // F and the applied torque of cycle k travel with state k+1.
         let record = CycleRecord {
             k: s.k,
@@ -242,10 +267,10 @@ impl Analysis {
             adaptive_bound: Vec2::from(t.adaptive_bound),
             kp_hat: Vec2::from(t.kp_hat),
             kd_hat: Vec2::from(t.kd_hat),
-            uncertainty: r.next_state.map_or(Vec2::repeat(f64::NAN), |n| Vec2::from(n.uncertainty)),
+            uncertainty,
             clamped: t.flags & torque_flags::CLAMPED != 0,
         };
-        self.trace.push(&record)?;
+        self.trace.push(&record, true)?;
         let (settle_s, period) = (self.scenario.settle_s, self.scenario.period_s());
         self.per_case.entry(s.case).or_insert_with(|| IndicesAcc::new(record.t + settle_s, period)).push(&record);
         if record.k.is_multiple_of(self.tracking_stride) {

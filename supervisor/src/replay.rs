@@ -12,7 +12,7 @@ use tightloop::{Scenario, Vec2};
 
 /// The trace header this version writes and reads.
 pub const TRACE_HEADER: &str =
-    "k,t,q1,q2,dq1,dq2,qa1,qa2,e1,e2,de1,de2,tau1,tau2,s1,s2,m0hat1,m0hat2,kphat1,kphat2,kdhat1,kdhat2,F1,F2,clamped";
+    "k,t,q1,q2,dq1,dq2,qa1,qa2,e1,e2,de1,de2,tau1,tau2,s1,s2,m0hat1,m0hat2,kphat1,kphat2,kdhat1,kdhat2,F1,F2,clamped,answered";
 
 /// One recorded cycle: what the controller saw and what it answered.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -21,6 +21,8 @@ pub struct Recorded {
     pub q: [f64; 2],
     pub dq: [f64; 2],
     pub tau: [f64; 2],
+    /// False for a state the controller integrated but did not answer (it passed over it).
+    pub answered: bool,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -54,7 +56,7 @@ pub fn read_trace(path: &Path, mut on_cycle: impl FnMut(Recorded) -> bool) -> an
     }
     let fields = TRACE_HEADER.split(',').count();
     let col = |name: &str| TRACE_HEADER.split(',').position(|c| c == name).expect("a trace column");
-    let (ck, cq, cdq, ctau) = (col("k"), col("q1"), col("dq1"), col("tau1"));
+    let (ck, cq, cdq, ctau, cans) = (col("k"), col("q1"), col("dq1"), col("tau1"), col("answered"));
     let mut line_no = 1;
     while read(&mut line)? {
         line_no += 1;
@@ -71,6 +73,7 @@ pub fn read_trace(path: &Path, mut on_cycle: impl FnMut(Recorded) -> bool) -> an
             q: [num(cq)?, num(cq + 1)?],
             dq: [num(cdq)?, num(cdq + 1)?],
             tau: [num(ctau)?, num(ctau + 1)?],
+            answered: v[cans] == "1",
         };
         if !on_cycle(cycle) {
             break;
@@ -95,12 +98,17 @@ pub fn replay(dir: &Path) -> anyhow::Result<Replay> {
     let mut controller = Controller::new(robot, scenario.clone(), Law::from_preset(scenario.controller.law, &preset));
     let (mut cycles, mut first_difference) = (0, None);
     read_trace(&dir.join("trace.csv"), |r| {
-        cycles += 1;
+        // Every state the controller integrated, answered or passed over, in order; the
+        // answered ones are compared.
         let tau = match controller.step(r.k, Vec2::from(r.q), Vec2::from(r.dq)) {
             Ok(step) => [step.tau[0], step.tau[1]],
             // The process answers a state it cannot compute with zero torque, flagged FAULT.
             Err(_) => [0.0, 0.0],
         };
+        if !r.answered {
+            return true;
+        }
+        cycles += 1;
         if tau.map(f64::to_bits) != r.tau.map(f64::to_bits) {
             first_difference = Some((r.k, r.tau, tau));
         }

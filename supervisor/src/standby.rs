@@ -63,7 +63,10 @@ pub struct Shadow {
     /// Misses in a row, as the accounting resolves them (a skipped cycle is neither a miss
     /// nor an answer, as for the plant's own count).
     misses_in_row: u64,
+    /// Of those, the cycles the standby did not answer either (a host stall of their core).
+    standby_silent_in_row: u64,
     misses_before_takeover: Option<u64>,
+    standby_silent_before_takeover: Option<u64>,
     misses_after_takeover: u64,
     before: ErrorWindow,
     after: ErrorWindow,
@@ -83,7 +86,9 @@ impl Shadow {
             divergent: 0,
             first_divergence: None,
             misses_in_row: 0,
+            standby_silent_in_row: 0,
             misses_before_takeover: None,
+            standby_silent_before_takeover: None,
             misses_after_takeover: 0,
             before: ErrorWindow::default(),
             after: ErrorWindow::default(),
@@ -147,6 +152,7 @@ impl Shadow {
         let takeover = self.takeover_k();
         if takeover == Some(k) {
             self.misses_before_takeover = Some(self.misses_in_row);
+            self.standby_silent_before_takeover = Some(self.standby_silent_in_row);
         }
         let after = takeover.is_some_and(|t| k >= t);
         if after {
@@ -154,8 +160,12 @@ impl Shadow {
         }
         match outcome {
             Outcome::Skipped | Outcome::Lost => {}
-            o if o.is_miss() => self.misses_in_row += 1,
-            _ => self.misses_in_row = 0,
+            o if o.is_miss() => {
+                self.misses_in_row += 1;
+                // The primary's silence leaves the standby's answer unpaired, if it came.
+                self.standby_silent_in_row += u64::from(!after && !self.unpaired[1].contains_key(&k));
+            }
+            _ => (self.misses_in_row, self.standby_silent_in_row) = (0, 0),
         }
         if let Some(e) = e {
             match after {
@@ -189,6 +199,9 @@ impl Shadow {
             "took_over": self.takeover.is_some(),
             "takeover_k": self.takeover_k(),
             "misses_before_takeover": self.misses_before_takeover,
+            // Misses in that run that the standby did not answer either: the plant takes it
+            // over only once it answers, so these come on top of M.
+            "standby_silent_before_takeover": self.standby_silent_before_takeover,
             "takeover_ns": takeover_ns,
             "misses_after_takeover": self.misses_after_takeover,
             "shadow": {
@@ -283,6 +296,8 @@ mod tests {
         s.cycle(6, Outcome::OnTime, Some([2e-3, 2e-3]));
         let r = s.report(Some(1_000), 1_000);
         assert_eq!(r["misses_before_takeover"], 2);
+        // No standby telemetry came for the two missed cycles: both controllers were silent.
+        assert_eq!(r["standby_silent_before_takeover"], 2);
         assert_eq!(r["misses_after_takeover"], 0);
         let ratio = r["rmse_after_over_before"].as_array().expect("both windows have cycles");
         assert!((ratio[0].as_f64().unwrap() - 2.0).abs() < 1e-12 && (ratio[1].as_f64().unwrap() - 1.0).abs() < 1e-12);

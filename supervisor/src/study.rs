@@ -93,7 +93,7 @@ fn change_percent(baseline: [f64; 2], proposed: [f64; 2]) -> [f64; 2] {
 pub fn write_trace(path: &Path, run: &RunRecord) -> anyhow::Result<()> {
     let mut w = TraceWriter::create(path)?;
     for c in &run.cycles {
-        w.push(c)?;
+        w.push(c, true)?;
     }
     w.finish()
 }
@@ -112,11 +112,13 @@ impl TraceWriter {
         Ok(Self { w })
     }
 
-    pub fn push(&mut self, c: &CycleRecord) -> anyhow::Result<()> {
+    /// One cycle; `answered` false for a state the controller passed over (it has no torque
+    /// of its own, but the controller integrated it, so a replay must too).
+    pub fn push(&mut self, c: &CycleRecord, answered: bool) -> anyhow::Result<()> {
         let (e, de) = (c.e(), c.de());
         writeln!(
             self.w,
-            "{},{},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{}",
+            "{},{},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{},{}",
             c.k,
             c.t,
             c.q[0],
@@ -141,7 +143,8 @@ impl TraceWriter {
             c.kd_hat[1],
             c.uncertainty[0],
             c.uncertainty[1],
-            u8::from(c.clamped)
+            u8::from(c.clamped),
+            u8::from(answered)
         )?;
         Ok(())
     }

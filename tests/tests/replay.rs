@@ -13,12 +13,19 @@ fn replay(dir: &std::path::Path) -> Output {
 fn a_real_run_replays_bit_for_bit_and_an_altered_torque_is_found() {
     let _guard = serial();
     let out = scratch("replay");
+    // A 3 ms delay at 0.5 s: the controller then finds several states waiting, integrates
+    // the older ones without answering them, and answers the newest.
     let status = tightloop()
         .args(["run", "--duration", "1", "--quiet", "--prefix", &prefix("replay"), "--out"])
         .arg(&out)
+        .args(["--drill", "delay-controller@0.5:3000"])
         .status()
         .unwrap();
     assert!(matches!(status.code(), Some(0 | 2)), "{status}");
+    let trace = std::fs::read_to_string(out.join("trace.csv")).unwrap();
+    let passed_over =
+        trace.lines().skip(1).filter(|l| l.ends_with(",0")).filter_map(|l| l.split(',').next()?.parse::<u64>().ok());
+    assert!(passed_over.into_iter().any(|k| (500..510).contains(&k)), "no state passed over at the drill");
     let output = replay(&out);
     let text = String::from_utf8_lossy(&output.stdout);
     assert!(output.status.success() && text.contains("every torque identical, bit for bit"), "{text}");
@@ -27,11 +34,13 @@ fn a_real_run_replays_bit_for_bit_and_an_altered_torque_is_found() {
     let trace = std::fs::read_to_string(out.join("trace.csv")).unwrap();
     let mut lines: Vec<String> = trace.lines().map(str::to_owned).collect();
     let tau1 = lines[0].split(',').position(|c| c == "tau1").unwrap();
-    let mut fields: Vec<String> = lines[500].split(',').map(str::to_owned).collect();
+    // The 500th answered cycle (a state the controller passed over has no torque to alter).
+    let line = (1..lines.len()).filter(|&i| lines[i].ends_with(",1")).nth(499).unwrap();
+    let mut fields: Vec<String> = lines[line].split(',').map(str::to_owned).collect();
     let k = fields[0].clone();
     let v: f64 = fields[tau1].parse().unwrap();
     fields[tau1] = format!("{:e}", f64::from_bits(v.to_bits() ^ 1));
-    lines[500] = fields.join(",");
+    lines[line] = fields.join(",");
     std::fs::write(out.join("trace.csv"), lines.join("\n") + "\n").unwrap();
     let output = replay(&out);
     let text = String::from_utf8_lossy(&output.stdout);
