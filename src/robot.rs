@@ -176,9 +176,8 @@ pub struct Dynamics {
     pub c_dq: Vec2,
     /// Gravity torques G(q).
     pub g: Vec2,
-    /// Passive angles φ at this state.
-    pub phi: Vec2,
-    /// Passive rates φ̇ = S θ̇.
+    /// Passive rates φ̇ = S θ̇. (The passive angles come from `forward_kinematics`: the
+    /// model itself needs only their unit vectors, not two atan2.)
     pub dphi: Vec2,
 }
 
@@ -400,19 +399,20 @@ impl Robot {
         let m = 0.5 * (m + m.transpose());
         let c_dq = mc * w + va + st * (mp * w + vp);
         let g = ga + st * gp;
-        Ok(Dynamics { m, c_dq, g, phi: v.phi(), dphi })
+        Ok(Dynamics { m, c_dq, g, dphi })
     }
 
     /// Kinetic energy ½ θ̇ᵀ M θ̇ plus potential energy at (θ, θ̇), J.
     pub fn energy(&self, theta: Vec2, dtheta: Vec2) -> Result<f64, KinematicsError> {
         let dynamics = self.dynamics(theta, dtheta)?;
+        let (_, phi) = self.forward_kinematics(theta)?;
         let kinetic = 0.5 * dtheta.dot(&(dynamics.m * dtheta));
         let i = &self.params.inertia;
         let l1 = self.params.geometry.l1;
         let potential: f64 = (0..2)
             .map(|c| {
                 self.params.gravity
-                    * (i.m1 * i.lg1 * theta[c].sin() + i.m2 * (l1 * theta[c].sin() + i.lg2 * dynamics.phi[c].sin()))
+                    * (i.m1 * i.lg1 * theta[c].sin() + i.m2 * (l1 * theta[c].sin() + i.lg2 * phi[c].sin()))
             })
             .sum();
         Ok(kinetic + potential)

@@ -36,6 +36,54 @@ pub fn controller_step(c: &mut Criterion) {
         });
     }
     group.finish();
+
+    // What the process has on its critical path: the reference was prepared after the last
+    // torque went out (criterion's batched setup prepares copies outside the timing; the
+    // step runs on them in place).
+    let mut group = c.benchmark_group("controller_critical_path");
+    for law in LawKind::ALL {
+        let controller = Controller::new(robot.clone(), scenario.clone(), Law::from_preset(law, &preset));
+        let mut k = 0u64;
+        group.bench_function(law.name(), |b| {
+            b.iter_batched_ref(
+                || {
+                    k = (k + 1) % 10_000;
+                    let mut c = controller.clone();
+                    c.prepare(k);
+                    (c, k)
+                },
+                |(c, k)| c.step(black_box(*k), black_box(q0 + Vec2::repeat(1e-4)), black_box(Vec2::new(0.1, -0.2))),
+                criterion::BatchSize::SmallInput,
+            )
+        });
+    }
+    group.finish();
+
+    // The parts: the reference (inverse kinematics of the circle, eq. 29's path), the
+    // nominal model at the measured state, and the surface's terms, fused against textbook.
+    let mut group = c.benchmark_group("controller_parts");
+    let controller = Controller::new(robot.clone(), scenario.clone(), Law::from_preset(LawKind::Anftsmc, &preset));
+    let mut k = 0u64;
+    group.bench_function("reference", |b| {
+        b.iter(|| {
+            k = (k + 1) % 10_000;
+            black_box(controller.target(black_box(k)))
+        })
+    });
+    group.bench_function("model", |b| {
+        b.iter(|| black_box(robot.dynamics(black_box(q0 + Vec2::repeat(1e-4)), black_box(Vec2::new(0.1, -0.2)))))
+    });
+    let surface = preset.anftsmc.surface;
+    let (e, de) = (Vec2::new(1e-4, -2e-4), Vec2::new(0.1, -0.2));
+    group.bench_function("surface_terms_fused", |b| b.iter(|| black_box(surface.terms(black_box(e), black_box(de)))));
+    group.bench_function("surface_terms_textbook", |b| {
+        b.iter(|| {
+            let (e, de) = (black_box(e), black_box(de));
+            let r = surface.r();
+            black_box((surface.s(e, de), surface.psi_xi_inv(e, de), de.map(|x| x.abs().powf(r - 1.0))))
+        })
+    });
+    group.finish();
 }
 
 pub fn plant_period(c: &mut Criterion) {
@@ -77,9 +125,19 @@ pub fn measure(out: &Path, seconds: f64) -> anyhow::Result<Vec<ComputeRow>> {
     controller_step(&mut c);
     plant_period(&mut c);
     let scenario = Scenario::shipped("case3")?;
-    let ids = ["controller_step/nftsmc".to_owned(), "controller_step/anftsmc".to_owned()]
-        .into_iter()
-        .chain([format!("plant_period/rk4_x{}", scenario.substeps)]);
+    let ids = [
+        "controller_step/nftsmc",
+        "controller_step/anftsmc",
+        "controller_critical_path/nftsmc",
+        "controller_critical_path/anftsmc",
+        "controller_parts/reference",
+        "controller_parts/model",
+        "controller_parts/surface_terms_fused",
+        "controller_parts/surface_terms_textbook",
+    ]
+    .map(str::to_owned)
+    .into_iter()
+    .chain([format!("plant_period/rk4_x{}", scenario.substeps)]);
     ids.map(|what| {
         let path = dir.join(&what).join("new").join("estimates.json");
         let text = std::fs::read_to_string(&path).with_context(|| format!("reading criterion's {}", path.display()))?;

@@ -67,18 +67,18 @@ impl Anftsmc {
     pub fn step(&mut self, e: Vec2, de: Vec2, target: &JointTarget, model: &Dynamics, dt: f64) -> (Vec2, LawTelemetry) {
         let g = &self.gains;
         let surface = &g.surface;
-        let r = surface.r();
-        let s = surface.s(e, de);
+        let terms = surface.terms(e, de);
+        let s = terms.s;
         // Eqs. 15 and 16: the floors δ keep the negative power λ1 - 1 finite at e = 0.
         let kp_hat = Vec2::from_fn(|i, _| g.kp * e[i].abs().max(g.delta1).powf(g.lambda1 - 1.0));
         let kd_hat = Vec2::from_fn(|i, _| g.kd * de[i].abs().max(g.delta2).powf(g.lambda2 - 1.0));
         let switching = (self.adaptive_bound + kd_hat).component_mul(&sat(s, g.rho));
-        let v = surface.psi_xi_inv(e, de) - target.ddq + kp_hat.component_mul(&s) + switching;
+        let v = terms.psi_xi_inv - target.ddq + kp_hat.component_mul(&s) + switching;
         let tau = -(model.m * v) + model.c_dq + model.g;
         let telemetry = LawTelemetry { s, adaptive_bound: self.adaptive_bound, kp_hat, kd_hat };
 
         for i in 0..2 {
-            let rate = g.c * s[i].abs() * de[i].abs().powf(r - 1.0);
+            let rate = g.c * s[i].abs() * terms.de_pow_r1[i];
             if rate.is_finite() {
                 let next = self.adaptive_bound[i] + dt * rate;
                 self.adaptive_bound[i] = match g.adaptive_bound_max {

@@ -91,6 +91,8 @@ pub struct Controller {
     law: Law,
     period: f64,
     torque_limit: Vec2,
+    /// The reference of one cycle computed ahead ([`Controller::prepare`]).
+    prepared: Option<(u64, Result<JointTarget, ControlError>)>,
 }
 
 impl Controller {
@@ -102,7 +104,17 @@ impl Controller {
     pub fn new(robot: Robot, scenario: Scenario, law: Law) -> Self {
         let period = scenario.period_s();
         let torque_limit = robot.torque_limit();
-        Self { robot, scenario, law, period, torque_limit }
+        Self { robot, scenario, law, period, torque_limit, prepared: None }
+    }
+
+    /// Computes the reference of cycle k ahead of its state: the reference depends on k
+    /// alone, so the process prepares k + 1 once torque k is published, and the inverse
+    /// kinematics leave the critical path. [`Controller::step`] uses it if k matches; the
+    /// result is the same bits either way.
+    pub fn prepare(&mut self, k: u64) {
+        if self.prepared.as_ref().is_none_or(|(at, _)| *at != k) {
+            self.prepared = Some((k, self.target(k)));
+        }
     }
 
     pub fn law(&self) -> &Law {
@@ -137,7 +149,10 @@ impl Controller {
         if !(q.iter().all(|x| x.is_finite()) && dq.iter().all(|x| x.is_finite())) {
             return Err(ControlError::StateNotFinite);
         }
-        let target = self.target(k)?;
+        let target = match self.prepared.take() {
+            Some((at, target)) if at == k => target?,
+            _ => self.target(k)?,
+        };
         let model = self.robot.dynamics(q, dq).map_err(ControlError::Model)?;
         let e = q - target.q;
         let de = dq - target.dq;

@@ -239,6 +239,8 @@ fn run(args: &Args, report: &tightloop::realtime::RealtimeReport) -> Result<Outc
         if steady_base.is_some() {
             outcome.steady_allocations_in_iceoryx2_send += CountingAllocator::count() - before_sends;
         }
+        // The next cycle's reference, while the plant applies this torque.
+        controller.prepare(state.k + 1);
         outcome.answered += 1;
         if outcome.answered == 100 {
             steady_base = Some(CountingAllocator::count());

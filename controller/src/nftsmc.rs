@@ -32,8 +32,9 @@ impl NftsmcGains {
 /// D = M⁻¹(-C q̇ - G) multiplied out, so that M is never inverted.
 pub fn torque(gains: &NftsmcGains, e: Vec2, de: Vec2, target: &JointTarget, model: &Dynamics) -> (Vec2, LawTelemetry) {
     let surface = &gains.surface;
-    let s = surface.s(e, de);
-    let v = surface.psi_xi_inv(e, de) - target.ddq + (gains.m0 + gains.xi) * sat(s, gains.rho);
+    let terms = surface.terms(e, de);
+    let s = terms.s;
+    let v = terms.psi_xi_inv - target.ddq + (gains.m0 + gains.xi) * sat(s, gains.rho);
     let tau = -(model.m * v) + model.c_dq + model.g;
     let telemetry =
         LawTelemetry { s, adaptive_bound: Vec2::repeat(gains.m0), kp_hat: Vec2::zeros(), kd_hat: Vec2::zeros() };

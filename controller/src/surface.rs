@@ -20,6 +20,17 @@ pub fn sat(s: Vec2, rho: f64) -> Vec2 {
     s / (s.norm() + rho)
 }
 
+/// The surface's terms of one cycle ([`Surface::terms`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SurfaceTerms {
+    /// s (eq. 9).
+    pub s: Vec2,
+    /// Ψ Ξ⁻¹ (eq. 11).
+    pub psi_xi_inv: Vec2,
+    /// |ė|^(r-1), which eq. 17's adaptation also needs.
+    pub de_pow_r1: Vec2,
+}
+
 /// Surface parameters: s = e + α sig^φ(e) + β sig^r(ė), r = a/b.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -58,6 +69,28 @@ impl Surface {
         }
         require_positive(&format!("{prefix}.alpha"), &self.alpha)?;
         require_positive(&format!("{prefix}.beta"), &self.beta)
+    }
+
+    /// s, Ψ Ξ⁻¹ and |ė|^(r-1) in one pass, from two powers per joint instead of five:
+    /// with p = |e|^(φ-1) and d = |ė|^(r-1), sig^φ(e) = e p, sig^r(ė) = ė d and
+    /// sig^(2-r)(ė) = ė / d. Each product or quotient adds one rounding to the power's, so
+    /// the terms agree with [`Surface::s`] and [`Surface::psi_xi_inv`], the textbook forms,
+    /// to a few ulps (a test bounds it at 1e-13 relative).
+    #[inline]
+    pub fn terms(&self, e: Vec2, de: Vec2) -> SurfaceTerms {
+        let (phi, r) = (self.phi, self.r());
+        let mut t = SurfaceTerms { s: Vec2::zeros(), psi_xi_inv: Vec2::zeros(), de_pow_r1: Vec2::zeros() };
+        for i in 0..2 {
+            // 0^(c) = 0 for c > 0 (φ - 1 > 0, r - 1 > 0), so e = 0 and ė = 0 need no branch
+            // here; sig^(2-r)(0) = 0 does.
+            let p = e[i].abs().powf(phi - 1.0);
+            let d = de[i].abs().powf(r - 1.0);
+            let sig_2_r = if de[i] == 0.0 { 0.0 } else { de[i] / d };
+            t.s[i] = e[i] + self.alpha[i] * (e[i] * p) + self.beta[i] * (de[i] * d);
+            t.psi_xi_inv[i] = (1.0 + self.alpha[i] * phi * p) * sig_2_r / (self.beta[i] * r);
+            t.de_pow_r1[i] = d;
+        }
+        t
     }
 
     /// s (eq. 9).

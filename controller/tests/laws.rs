@@ -10,7 +10,6 @@ fn model() -> Dynamics {
         m: Mat2::new(2.0, 0.5, 0.5, 1.0),
         c_dq: Vec2::new(0.3, -0.1),
         g: Vec2::new(1.0, 2.0),
-        phi: Vec2::zeros(),
         dphi: Vec2::zeros(),
     }
 }
@@ -212,5 +211,58 @@ fn tuned_names_the_preset_nearest_to_the_rate() {
         let p = Preset::load("tuned", rate).expect("shipped tuned preset");
         assert_eq!(p.name, Preset::tuned_for(rate));
         assert_eq!(p.provenance.as_ref().map(|v| v.rate_hz), Some(rate), "the record says where it was tuned");
+    }
+}
+
+#[test]
+fn the_fused_surface_terms_agree_with_the_textbook_forms_to_a_few_ulps() {
+    // Two powers per joint instead of five: x^c as x * x^(c-1) or x / x^(c-1) adds one
+    // rounding each (≈ 1.1e-16 relative); through α, β and the sums of s, a few of them.
+    // 1e-13 relative is far below anything the loop can feel (a torque 1e-13 off) and far
+    // above the rounding, so a wrong exponent or sign cannot pass.
+    let surfaces =
+        [paper().nftsmc.surface, paper().anftsmc.surface, Preset::load("tuned", 1000).unwrap().anftsmc.surface];
+    let values = [0.0, 1e-12, -3e-7, 2.5e-4, -0.01, 0.3, -1.0, 7.0, -150.0];
+    let close = |a: f64, b: f64| (a - b).abs() <= 1e-13 * a.abs().max(b.abs()) || a.to_bits() == b.to_bits();
+    for surface in &surfaces {
+        let r = surface.r();
+        for &e0 in &values {
+            for &de0 in &values {
+                let (e, de) = (Vec2::new(e0, -e0 * 0.5), Vec2::new(de0, de0 * 2.0));
+                let t = surface.terms(e, de);
+                let (s, p) = (surface.s(e, de), surface.psi_xi_inv(e, de));
+                for i in 0..2 {
+                    assert!(close(t.s[i], s[i]), "s at e {e0}, de {de0}: {} vs {}", t.s[i], s[i]);
+                    assert!(close(t.psi_xi_inv[i], p[i]), "ΨΞ⁻¹ at e {e0}, de {de0}: {} vs {}", t.psi_xi_inv[i], p[i]);
+                    let d = de[i].abs().powf(r - 1.0);
+                    assert_eq!(t.de_pow_r1[i].to_bits(), d.to_bits());
+                    assert!(t.s[i].is_finite() && t.psi_xi_inv[i].is_finite());
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn a_prepared_reference_gives_the_same_bits_as_one_computed_in_the_step() {
+    let robot = Robot::default();
+    let scenario = Scenario::shipped("case3").unwrap();
+    let preset = Preset::load("tuned", 1000).unwrap();
+    let (q0, _) = scenario.initial_state(&robot).unwrap();
+    for law in LawKind::ALL {
+        let mut plain = Controller::new(robot.clone(), scenario.clone(), Law::from_preset(law, &preset));
+        let mut ahead = plain.clone();
+        for k in 0..50u64 {
+            let (q, dq) = (q0 + Vec2::repeat(1e-4 * k as f64), Vec2::new(0.1, -0.2));
+            // Prepared for k, for another k (ignored), and not at all.
+            match k % 3 {
+                0 => ahead.prepare(k),
+                1 => ahead.prepare(k + 7),
+                _ => {}
+            }
+            let (a, b) = (plain.step(k, q, dq).unwrap(), ahead.step(k, q, dq).unwrap());
+            assert_eq!(a.tau.map(f64::to_bits), b.tau.map(f64::to_bits), "{law} k {k}");
+            assert_eq!(a.target, b.target);
+        }
     }
 }

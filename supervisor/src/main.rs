@@ -259,7 +259,7 @@ fn doctor(seconds: f64, json: bool, out: Option<PathBuf>) -> anyhow::Result<()> 
 fn model(q: Vec2, dq: Vec2, robot: Option<PathBuf>) -> anyhow::Result<()> {
     let robot = supervisor::load_robot(robot.as_deref())?;
     let d = robot.dynamics(q, dq)?;
-    let (ee, _) = robot.forward_kinematics(q)?;
+    let (ee, phi) = robot.forward_kinematics(q)?;
     let out = json!({
         "robot": robot.params().name,
         "q": [q[0], q[1]],
@@ -268,7 +268,7 @@ fn model(q: Vec2, dq: Vec2, robot: Option<PathBuf>) -> anyhow::Result<()> {
         "Cdq": [d.c_dq[0], d.c_dq[1]],
         "G": [d.g[0], d.g[1]],
         "ee": [ee[0], ee[1]],
-        "phi": [d.phi[0], d.phi[1]],
+        "phi": [phi[0], phi[1]],
         "dphi": [d.dphi[0], d.dphi[1]],
     });
     println!("{}", serde_json::to_string_pretty(&out)?);

@@ -88,8 +88,14 @@ fn each_shipped_tuned_preset_reproduces_its_study_figures() {
             let now = figures.iter().find(|f| f.case == shipped.case && f.law == shipped.law).unwrap();
             for j in 0..2 {
                 let (a, b) = (shipped.rmse_settled[j], now.rmse_settled[j]);
+                // The law's surface terms are computed from two powers per joint instead of
+                // five (Surface::terms), which differs from the textbook forms the presets
+                // were tuned with by a few ulps; ten seconds of closed loop carry that to
+                // 7.3e-8 relative in the settled RMSE at most (measured on both presets).
+                // 1e-6 leaves room for that and still catches any change of the law or the
+                // model, which moves these figures by far more.
                 assert!(
-                    (a - b).abs() <= 1e-9 * a,
+                    (a - b).abs() <= 1e-6 * a,
                     "{name} case {} {} joint {}: {a} vs {b}",
                     shipped.case,
                     shipped.law,
