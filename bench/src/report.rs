@@ -133,6 +133,39 @@ impl BenchReport {
                 met: at_10k < 0.01,
             });
         }
+        // Issue 13's targets.
+        let compute = |what: &str| self.compute.iter().find(|c| c.what == what).map(|c| c.median_ns);
+        if let Some(critical) = compute("controller_critical_path/anftsmc") {
+            let derived =
+                compute("controller_step/anftsmc").zip(compute("controller_parts/reference")).map(|(s, r)| s - r);
+            targets.push(Target {
+                target: "ANFTSMC controller step, model included, at most 250 ns on the critical path (reference prepared ahead)".into(),
+                measured: format!(
+                    "{critical:.0} ns (on copies prepared outside the timing){}",
+                    derived.map(|d| format!("; full step - reference = {d:.0} ns")).unwrap_or_default()
+                ),
+                met: critical <= 250.0,
+            });
+        }
+        if let (Some(busy), Some(bare), Some(step)) =
+            (rt(Transport::Iceoryx2Busy), rt(Transport::Iceoryx2Bare), compute("controller_critical_path/anftsmc"))
+        {
+            let bound = bare.p50_ns as f64 + step + 300.0;
+            targets.push(Target {
+                target: "contract busy round trip p50 within bare + controller step + 0.3 µs".into(),
+                measured: format!(
+                    "{} µs against {} + {:.2} + 0.3 = {:.2} µs{}",
+                    us(busy.p50_ns),
+                    us(bare.p50_ns),
+                    step / 1000.0,
+                    bound / 1000.0,
+                    rt(Transport::Iceoryx2BusyNotifyAlways)
+                        .map(|b| format!(" (notifying always, as before: {} µs)", us(b.p50_ns)))
+                        .unwrap_or_default()
+                ),
+                met: (busy.p50_ns as f64) <= bound,
+            });
+        }
         self.targets = targets;
     }
 

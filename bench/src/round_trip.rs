@@ -35,6 +35,11 @@ pub enum Transport {
     #[value(name = "iceoryx2-busy")]
     #[serde(rename = "iceoryx2-busy")]
     Iceoryx2Busy,
+    /// The same, notifying the events every cycle in both directions although nobody
+    /// listens (the behaviour before issue 13): the before of the before-and-after.
+    #[value(name = "iceoryx2-busy-notify-always")]
+    #[serde(rename = "iceoryx2-busy-notify-always")]
+    Iceoryx2BusyNotifyAlways,
     /// The contract, real controller, both sides block on iceoryx2 events.
     #[value(name = "iceoryx2-event")]
     #[serde(rename = "iceoryx2-event")]
@@ -66,8 +71,9 @@ pub enum Transport {
 }
 
 impl Transport {
-    pub const ALL: [Transport; 8] = [
+    pub const ALL: [Transport; 9] = [
         Transport::Iceoryx2Busy,
+        Transport::Iceoryx2BusyNotifyAlways,
         Transport::Iceoryx2Event,
         Transport::Iceoryx2Bare,
         Transport::UdpLoopback,
@@ -80,6 +86,7 @@ impl Transport {
     pub fn name(self) -> &'static str {
         match self {
             Transport::Iceoryx2Busy => "iceoryx2-busy",
+            Transport::Iceoryx2BusyNotifyAlways => "iceoryx2-busy-notify-always",
             Transport::Iceoryx2Event => "iceoryx2-event",
             Transport::Iceoryx2Bare => "iceoryx2-bare",
             Transport::UdpLoopback => "udp-loopback",
@@ -244,7 +251,7 @@ pub fn measure(settings: &RoundTripSettings, transports: &[Transport]) -> anyhow
     let mut rows = Vec::new();
     for &t in transports {
         let h = match t {
-            Transport::Iceoryx2Busy | Transport::Iceoryx2Event => {
+            Transport::Iceoryx2Busy | Transport::Iceoryx2BusyNotifyAlways | Transport::Iceoryx2Event => {
                 contract_round_trip(settings, &scenario_file, &source, t)?
             }
             Transport::Iceoryx2Bare => bare_round_trip(settings)?,
@@ -331,10 +338,16 @@ fn contract_round_trip(
         .subscriber_builder()
         .buffer_size(4)
         .create()?;
-    let state_ready =
-        contract::event(&node, &prefix, contract::topic::STATE_READY).map_err(err)?.notifier_builder().create()?;
-    let torque_ready =
-        contract::event(&node, &prefix, contract::topic::TORQUE_READY).map_err(err)?.listener_builder().create()?;
+    // As the plant runtime: notify only where a listener waits, listen only when blocking
+    // (the notify-always row does both every cycle, as before).
+    let always = t == Transport::Iceoryx2BusyNotifyAlways;
+    let state_ready = contract::Wake::new(&node, &prefix, contract::topic::STATE_READY, always).map_err(err)?;
+    let torque_ready = match !t.busy() || always {
+        true => Some(
+            contract::event(&node, &prefix, contract::topic::TORQUE_READY).map_err(err)?.listener_builder().create()?,
+        ),
+        false => None,
+    };
     let commands = contract::pubsub::<contract::Command>(&node, &prefix, contract::topic::COMMAND)
         .map_err(err)?
         .publisher_builder()
@@ -343,6 +356,9 @@ fn contract_round_trip(
     let mut cmd = Command::new(&settings.controller_exe);
     cmd.arg("--scenario").arg(scenario_file).args(["--prefix", &prefix, "--core", &settings.cores.1.to_string()]);
     cmd.args(["--wait", if t.busy() { "spin" } else { "event" }]);
+    if always {
+        cmd.arg("--notify-always");
+    }
     let echo = Echo::spawn(cmd)?;
     // The controller's ready line is its real-time report.
     let obtained: serde_json::Value = serde_json::from_str(&echo.ready).unwrap_or_default();
@@ -350,7 +366,7 @@ fn contract_round_trip(
     let busy = t.busy();
     let h = timed(settings, |k| {
         state_pub.send_copy(source.sample(k))?;
-        state_ready.notify()?;
+        state_ready.notify().map_err(err)?;
         let since = Instant::now();
         loop {
             while let Some(torque) = torque_sub.receive()? {
@@ -358,10 +374,11 @@ fn contract_round_trip(
                     return Ok(());
                 }
             }
-            if busy {
-                std::hint::spin_loop();
-            } else {
-                torque_ready.timed_wait(|_| {}, Duration::from_millis(100))?;
+            match (&torque_ready, busy) {
+                (Some(listener), false) => {
+                    listener.timed_wait(|_| {}, Duration::from_millis(100))?;
+                }
+                _ => std::hint::spin_loop(),
             }
             if since.elapsed() > STALL {
                 bail!("{}: no torque for cycle {k} within {STALL:?}", t.name());
@@ -371,7 +388,7 @@ fn contract_round_trip(
     let mut last = source.sample(settings.warmup + settings.round_trips);
     last.flags = state_flags::FINAL;
     state_pub.send_copy(last)?;
-    state_ready.notify()?;
+    state_ready.notify().map_err(err)?;
     std::thread::sleep(Duration::from_millis(20));
     commands.send_copy(contract::Command { kind: command_kind::RELEASE, case: 0, from_k: 0 })?;
     echo.finish(Duration::from_secs(5))?;

@@ -16,7 +16,6 @@ use std::ffi::{c_char, CStr, CString};
 use std::time::Duration;
 
 use iceoryx2::port::listener::Listener;
-use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
@@ -51,7 +50,7 @@ pub struct tl_plant {
     replies: Publisher<Ipc, SessionReply, ()>,
     commands: Subscriber<Ipc, Command, ()>,
     command_service: iceoryx2::service::port_factory::publish_subscribe::PortFactory<Ipc, Command, ()>,
-    state_ready: Notifier<Ipc>,
+    state_ready: contract::Wake,
     torque_ready: Listener<Ipc>,
 }
 
@@ -117,11 +116,8 @@ fn open(prefix: &str) -> Result<tl_plant, String> {
             .publisher_builder()
             .create()
             .map_err(|x| d(&x))?,
-        state_ready: contract::event(&node, prefix, contract::topic::STATE_READY)
-            .map_err(e)?
-            .notifier_builder()
-            .create()
-            .map_err(|x| d(&x))?,
+        // Notifies only where a controller blocks on it (a spinning one has no listener).
+        state_ready: contract::Wake::new(&node, prefix, contract::topic::STATE_READY, false).map_err(e)?,
         torque_ready: contract::event(&node, prefix, contract::topic::TORQUE_READY)
             .map_err(e)?
             .listener_builder()
@@ -251,7 +247,7 @@ pub extern "C" fn tl_publish_state(p: *mut tl_plant, state: *const StateSample) 
     if let Err(e) = p.states.send_copy(*s) {
         return fail(format!("state: {e:?}"), -1);
     }
-    p.state_ready.notify().map_or_else(|e| fail(format!("state-ready: {e:?}"), -1), |_| 1)
+    p.state_ready.notify().map_or_else(|e| fail(format!("state-ready: {e}"), -1), |_| 1)
 }
 
 /// Drains the torque subscriber and returns the primary controller's sample that answers

@@ -286,6 +286,33 @@ pub fn event(
         .map_err(|e| format!("service {name}: {e:?}"))?)
 }
 
+/// The notifier of an event that notifies only where a listener waits. A peer that spins
+/// creates no listener, and a notification nobody reads is still a system call per cycle
+/// on the critical path; `always` keeps the old behaviour (for the benchmark's comparison).
+pub struct Wake {
+    factory: event::PortFactory<Ipc>,
+    notifier: iceoryx2::port::notifier::Notifier<Ipc>,
+    always: bool,
+}
+
+impl Wake {
+    pub fn new(node: &Node<Ipc>, prefix: &str, topic: &str, always: bool) -> Result<Self, Box<dyn core::error::Error>> {
+        let factory = self::event(node, prefix, topic)?;
+        let notifier = factory.notifier_builder().create().map_err(|e| format!("notifier {prefix}/{topic}: {e:?}"))?;
+        Ok(Self { factory, notifier, always })
+    }
+
+    /// Notifies if a listener is connected (one shared-memory read); returns whether it did.
+    pub fn notify(&self) -> Result<bool, Box<dyn core::error::Error>> {
+        use iceoryx2::service::port_factory::PortFactory as _;
+        if self.always || self.factory.dynamic_config().number_of_listeners() > 0 {
+            self.notifier.notify().map_err(|e| format!("notify: {e:?}"))?;
+            return Ok(true);
+        }
+        Ok(false)
+    }
+}
+
 /// Removes what killed processes left behind (dead nodes and their ports). Returns how
 /// many dead nodes were cleaned.
 pub fn clean_stale_resources() -> usize {

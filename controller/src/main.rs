@@ -42,6 +42,10 @@ struct Args {
     /// the primary only.
     #[arg(long, value_enum, default_value = "primary")]
     role: RoleArg,
+    /// Benchmark only: notify torque-ready every cycle, even with no listener (the old
+    /// behaviour, for the round trip's before-and-after).
+    #[arg(long, hide = true)]
+    notify_always: bool,
 }
 
 #[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -113,8 +117,13 @@ fn run(args: &Args, report: &tightloop::realtime::RealtimeReport) -> Result<Outc
         contract::pubsub::<TorqueSample>(&node, prefix, contract::topic::TORQUE)?.publisher_builder().create()?;
     let telemetry_pub =
         contract::pubsub::<Telemetry>(&node, prefix, contract::topic::TELEMETRY)?.publisher_builder().create()?;
-    let state_ready = contract::event(&node, prefix, contract::topic::STATE_READY)?.listener_builder().create()?;
-    let torque_ready = contract::event(&node, prefix, contract::topic::TORQUE_READY)?.notifier_builder().create()?;
+    // A listener only where this process blocks on it; the plant notifies only where one is.
+    // (--notify-always also keeps the listener a spinning controller used to create.)
+    let state_ready = match args.wait == WaitArg::Event || args.notify_always {
+        true => Some(contract::event(&node, prefix, contract::topic::STATE_READY)?.listener_builder().create()?),
+        false => None,
+    };
+    let torque_ready = contract::Wake::new(&node, prefix, contract::topic::TORQUE_READY, args.notify_always)?;
     let commands = contract::pubsub::<Command>(&node, prefix, contract::topic::COMMAND)?
         .subscriber_builder()
         .buffer_size(64)
@@ -162,7 +171,9 @@ fn run(args: &Args, report: &tightloop::realtime::RealtimeReport) -> Result<Outc
                     polls = polls.wrapping_add(1);
                 }
                 WaitArg::Event => {
-                    contract::wait_event_until(&state_ready, contract::monotonic_ns() + 50_000_000)?;
+                    if let Some(listener) = &state_ready {
+                        contract::wait_event_until(listener, contract::monotonic_ns() + 50_000_000)?;
+                    }
                     polls = polls.wrapping_add(4096);
                 }
             }

@@ -192,9 +192,16 @@ fn run_guarded<D: Driver>(
     let command_service = contract::pubsub::<Command>(&node, prefix, contract::topic::COMMAND)?;
     // Subscribed last: the supervisor counts command subscribers to know the plant is ready.
     let command_sub = ipc!(command_service.subscriber_builder().buffer_size(64).create())?;
-    let state_ready = ipc!(contract::event(&node, prefix, contract::topic::STATE_READY)?.notifier_builder().create())?;
-    let torque_ready =
-        ipc!(contract::event(&node, prefix, contract::topic::TORQUE_READY)?.listener_builder().create())?;
+    let state_ready = contract::Wake::new(&node, prefix, contract::topic::STATE_READY, false)?;
+    // A listener only where the plant blocks on torques: a spinning plant polls, and the
+    // controller then notifies nobody.
+    let blocks = matches!(config.mode, Mode::Realtime(Pacing::Sleep | Pacing::Hybrid) | Mode::Lockstep(Wait::Event));
+    let torque_ready = match blocks {
+        true => Some(ipc!(contract::event(&node, prefix, contract::topic::TORQUE_READY)?.listener_builder().create())?),
+        false => None,
+    };
+    let torque_ready = torque_ready.as_ref();
+    let first_wait = if blocks { Wait::Event } else { Wait::Spin };
 
     let mut outcome = RunOutcome::default();
     let mut released = false;
@@ -371,7 +378,7 @@ fn run_guarded<D: Driver>(
         };
         let before_send = allocations.map(|count| count());
         ipc!(state_pub.send_copy(sample))?;
-        ipc!(state_ready.notify())?;
+        state_ready.notify()?;
         if let (Some(_), Some(before), Some(count)) = (steady_base, before_send, allocations) {
             outcome.steady_allocations_in_iceoryx2_send += count() - before;
         }
@@ -403,7 +410,7 @@ fn run_guarded<D: Driver>(
         taken = match config.mode {
             Mode::Realtime(_) if k == 0 => {
                 let first =
-                    lockstep_answer(&torque_sub, &torque_ready, Wait::Event, 0, config.start_timeout, &mut arbiter)?;
+                    lockstep_answer(&torque_sub, torque_ready, first_wait, 0, config.start_timeout, &mut arbiter)?;
                 t0 = contract::monotonic_ns();
                 ideal_ns = t0 + period_ns;
                 wake = wait_until(Pacing::Sleep, ideal_ns, period_ns);
@@ -412,12 +419,12 @@ fn run_guarded<D: Driver>(
             Mode::Realtime(pacing) => {
                 ideal_ns = t0 + (k + 1) * period_ns;
                 let (woke, answer) =
-                    await_cycle(pacing, ideal_ns, period_ns, &torque_sub, &torque_ready, k, &mut arbiter)?;
+                    await_cycle(pacing, ideal_ns, period_ns, &torque_sub, torque_ready, k, &mut arbiter)?;
                 wake = woke;
                 answer
             }
             Mode::Lockstep(wait) => {
-                lockstep_answer(&torque_sub, &torque_ready, wait, k, config.lockstep_timeout, &mut arbiter)?
+                lockstep_answer(&torque_sub, torque_ready, wait, k, config.lockstep_timeout, &mut arbiter)?
             }
         };
         flags = 0;
@@ -581,7 +588,7 @@ fn await_cycle(
     deadline_ns: u64,
     period_ns: u64,
     sub: &Subscriber<Ipc, TorqueSample, ()>,
-    listener: &Listener<Ipc>,
+    listener: Option<&Listener<Ipc>>,
     k: u64,
     arbiter: &mut Arbiter,
 ) -> Result<(WakeUp, Option<Taken>), RunError> {
@@ -595,11 +602,11 @@ fn await_cycle(
         if taken.is_some() || now >= early_ns {
             break;
         }
-        match pacing {
-            Pacing::Spin => std::hint::spin_loop(),
-            Pacing::Sleep | Pacing::Hybrid => {
+        match (pacing, listener) {
+            (Pacing::Sleep | Pacing::Hybrid, Some(listener)) => {
                 contract::wait_event_until(listener, early_ns)?;
             }
+            _ => std::hint::spin_loop(),
         }
     }
     let wake = wait_until(pacing, deadline_ns, period_ns);
@@ -613,7 +620,7 @@ fn await_cycle(
 
 fn lockstep_answer(
     sub: &Subscriber<Ipc, TorqueSample, ()>,
-    listener: &Listener<Ipc>,
+    listener: Option<&Listener<Ipc>>,
     wait: Wait,
     k: u64,
     timeout: Duration,
@@ -627,11 +634,11 @@ fn lockstep_answer(
         if Instant::now() > deadline || STOP_REQUESTED.load(Ordering::Relaxed) {
             return Ok(None);
         }
-        match wait {
-            Wait::Spin => std::hint::spin_loop(),
-            Wait::Event => {
+        match (wait, listener) {
+            (Wait::Event, Some(listener)) => {
                 contract::wait_event_until(listener, contract::monotonic_ns() + 10_000_000)?;
             }
+            _ => std::hint::spin_loop(),
         }
     }
 }
