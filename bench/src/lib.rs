@@ -12,4 +12,5 @@ pub mod convergence;
 pub mod report;
 pub mod round_trip;
 pub mod soak;
+pub mod sweep;
 pub mod timing;

@@ -7,7 +7,7 @@ use std::time::Instant;
 use anyhow::Context;
 use bench::report::{BenchReport, Machine, Settings};
 use bench::round_trip::{self, RoundTripSettings, Transport};
-use bench::{compute, convergence, soak, timing};
+use bench::{compute, convergence, soak, sweep, timing};
 use clap::{Args, Parser, Subcommand};
 
 #[derive(Parser)]
@@ -60,6 +60,9 @@ enum Part {
     Loop(Common),
     /// Controller step and plant period (criterion), as fractions of the period.
     Compute(Common),
+    /// Round trip of 128 B to 4 MB each way: iceoryx2 loans, UDP, a Unix stream socket and
+    /// in-process (bench.json `payload_sweep`, payload_sweep.png).
+    PayloadSweep(Common),
     /// A long supervised run with the service's defaults (10^6 cycles at 1 kHz by default):
     /// the deadline accounting at scale, with the unexplained misses. Writes DIR/deadline.json.
     Deadline {
@@ -104,6 +107,18 @@ enum Part {
         /// Where the figures go (convergence-1khz.png, convergence-10khz.png).
         #[arg(long, default_value = "docs/figures")]
         figures: PathBuf,
+    },
+    /// Internal: the echo side of a payload-sweep row.
+    #[command(hide = true)]
+    SweepEcho {
+        #[arg(long, value_enum)]
+        transport: sweep::SweepTransport,
+        #[arg(long)]
+        address: String,
+        #[arg(long)]
+        bytes: usize,
+        #[arg(long)]
+        core: usize,
     },
     /// Internal: the echo side of a socket or bare iceoryx2 round trip.
     #[command(hide = true)]
@@ -180,11 +195,16 @@ fn run(part: &Part, c: &Common) -> anyhow::Result<BenchReport> {
         Part::RoundTrip(_) => (true, false, false, false),
         Part::TimerFloor(_) => (false, true, false, false),
         Part::Loop(_) => (false, true, true, false),
-        Part::Compute(_) => (false, false, false, true),
-        Part::Echo { .. } | Part::Deadline { .. } | Part::Soak { .. } | Part::Convergence { .. } => {
+        Part::Compute(_) | Part::PayloadSweep(_) => (false, false, false, matches!(part, Part::Compute(_))),
+        Part::Echo { .. }
+        | Part::SweepEcho { .. }
+        | Part::Deadline { .. }
+        | Part::Soak { .. }
+        | Part::Convergence { .. } => {
             unreachable!("no benchmark report")
         }
     };
+    let payload_sweep = matches!(part, Part::All(_) | Part::PayloadSweep(_));
     let prefix = format!("tl-bench-{}", std::process::id());
     tightloop::contract::quiet_logs();
     tightloop::contract::clean_stale_resources();
@@ -222,6 +242,23 @@ fn run(part: &Part, c: &Common) -> anyhow::Result<BenchReport> {
         let transports = if c.transports.is_empty() { Transport::ALL.to_vec() } else { c.transports.clone() };
         report.round_trip = round_trip::measure(&settings, &transports)?;
     }
+    if payload_sweep {
+        eprintln!(
+            "bench: payload sweep ({} sizes x {} transports)",
+            sweep::SIZES.len(),
+            sweep::SweepTransport::ALL.len()
+        );
+        let settings = RoundTripSettings {
+            round_trips: c.round_trips,
+            warmup: c.warmup,
+            cores: (c.measuring_core, c.echo_core),
+            work: c.out.join("work"),
+            bench_exe: std::env::current_exe()?,
+            controller_exe: PathBuf::new(),
+            prefix: prefix.clone(),
+        };
+        report.payload_sweep = sweep::measure(&settings, &sweep::SweepTransport::ALL)?;
+    }
     if floor {
         eprintln!("bench: timer floor ({} s per cell)", c.floor_seconds);
         report.timer_floor = timing::timer_floor(c.floor_seconds, c.measuring_core, c.echo_core)?;
@@ -252,6 +289,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match &cli.command {
         Part::Echo { transport, address, core } => round_trip::echo(*transport, address, *core),
+        Part::SweepEcho { transport, address, bytes, core } => sweep::echo(*transport, address, *bytes, *core),
         Part::Deadline { out, cycles, rate } => {
             service_binary("tightloop").and_then(|exe| timing::deadline(&exe, out, *cycles, *rate))
         }
@@ -267,9 +305,12 @@ fn main() -> ExitCode {
         Part::Convergence { dir, json, figures } => convergence::run(dir, json, figures).map(|report| {
             println!("{}", serde_json::to_string_pretty(&report["rates"]).unwrap_or_default());
         }),
-        Part::All(c) | Part::RoundTrip(c) | Part::TimerFloor(c) | Part::Loop(c) | Part::Compute(c) => {
-            run(&cli.command, c).map(|report| print!("{}", report.markdown()))
-        }
+        Part::All(c)
+        | Part::RoundTrip(c)
+        | Part::TimerFloor(c)
+        | Part::Loop(c)
+        | Part::Compute(c)
+        | Part::PayloadSweep(c) => run(&cli.command, c).map(|report| print!("{}", report.markdown())),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

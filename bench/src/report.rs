@@ -76,6 +76,8 @@ pub struct BenchReport {
     pub full_loop: Vec<LoopRow>,
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub compute: Vec<ComputeRow>,
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub payload_sweep: Vec<crate::sweep::SweepRow>,
     pub targets: Vec<Target>,
 }
 
@@ -290,6 +292,26 @@ impl BenchReport {
                 let _ = writeln!(md, "| {} | {} | {} |", t.target, t.measured, if t.met { "yes" } else { "no" });
             }
         }
+        if !self.payload_sweep.is_empty() {
+            let _ = writeln!(md, "## Payload sweep (round trip of N bytes each way)\n");
+            let _ = writeln!(md, "| transport | bytes | p50 µs | p90 µs | p99 µs | max µs | p50 / iceoryx2 |");
+            let _ = writeln!(md, "|---|---|---|---|---|---|---|");
+            for r in &self.payload_sweep {
+                let v = |x: Option<u64>| x.map_or_else(|| "-".to_owned(), us);
+                let _ = writeln!(
+                    md,
+                    "| {} | {} | {} | {} | {} | {} | {} |",
+                    r.transport.name(),
+                    r.bytes,
+                    v(r.p50_ns),
+                    v(r.p90_ns),
+                    v(r.p99_ns),
+                    v(r.max_ns),
+                    r.p50_over_iceoryx2.map_or_else(|| r.note.clone().unwrap_or_default(), |x| format!("{x:.2}"))
+                );
+            }
+            let _ = writeln!(md);
+        }
         md
     }
 
@@ -307,6 +329,10 @@ impl BenchReport {
             timing_plot(&out.join("timer_floor.png"), &self.timer_floor, &self.full_loop)?;
             written.push("timer_floor.png".into());
         }
+        if !self.payload_sweep.is_empty() {
+            sweep_plot(&out.join("payload_sweep.png"), &self.payload_sweep)?;
+            written.push("payload_sweep.png".into());
+        }
         Ok(written)
     }
 }
@@ -322,6 +348,29 @@ const COLORS: [plots::RGBColor; 8] = [
     plots::RGBColor(227, 119, 194),
     plots::RGBColor(127, 127, 127),
 ];
+
+/// p50 round trip against payload size, both on log10 axes.
+fn sweep_plot(path: &Path, rows: &[crate::sweep::SweepRow]) -> anyhow::Result<()> {
+    let series = crate::sweep::SweepTransport::ALL
+        .iter()
+        .enumerate()
+        .map(|(i, &t)| Series {
+            label: t.name().to_owned(),
+            color: COLORS[i % COLORS.len()],
+            points: rows
+                .iter()
+                .filter(|r| r.transport == t)
+                .filter_map(|r| Some(((r.bytes as f64).log10(), (r.p50_ns? as f64 / 1000.0).log10())))
+                .collect(),
+        })
+        .collect();
+    plots::time_panels(
+        path,
+        "Round trip of N bytes each way, p50 (UDP ends at its 64 KB datagram limit)",
+        "log10 payload (bytes)",
+        &[Panel { y_label: "log10 p50 (µs)".into(), series }],
+    )
+}
 
 /// Latency against percentile, the percentile axis in "nines": 1 = p90, 2 = p99, 3 = p99.9.
 fn round_trip_plot(path: &Path, rows: &[RoundTripRow]) -> anyhow::Result<()> {

@@ -269,13 +269,13 @@ pub fn measure(settings: &RoundTripSettings, transports: &[Transport]) -> anyhow
 }
 
 /// A child process that prints one ready line on stdout before it serves.
-struct Echo {
+pub(crate) struct Echo {
     child: Child,
-    ready: String,
+    pub(crate) ready: String,
 }
 
 impl Echo {
-    fn spawn(mut cmd: Command) -> anyhow::Result<Self> {
+    pub(crate) fn spawn(mut cmd: Command) -> anyhow::Result<Self> {
         let mut child = cmd.stdout(Stdio::piped()).stderr(Stdio::inherit()).spawn().context("starting the echo")?;
         let stdout = child.stdout.take().context("echo stdout")?;
         let mut line = String::new();
@@ -287,7 +287,7 @@ impl Echo {
         Ok(Self { child, ready: line })
     }
 
-    fn finish(mut self, grace: Duration) -> anyhow::Result<()> {
+    pub(crate) fn finish(mut self, grace: Duration) -> anyhow::Result<()> {
         match tightloop::process::stop_child(&mut self.child, grace) {
             Some(0) => Ok(()),
             Some(code) => bail!("the echo failed with exit code {code}"),

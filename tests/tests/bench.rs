@@ -36,6 +36,30 @@ fn round_trips_are_measured_for_every_transport_between_two_processes() {
 }
 
 #[test]
+fn the_payload_sweep_measures_every_size_by_every_transport_and_names_udps_limit() {
+    let _one_at_a_time = serial();
+    let out = scratch("bench_payload_sweep");
+    let report = bench(&["payload-sweep", "--round-trips", "2000"], &out);
+    let rows = report["payload_sweep"].as_array().unwrap();
+    for t in ["iceoryx2-loan", "udp", "unix-stream", "in-process"] {
+        let sizes: Vec<u64> =
+            rows.iter().filter(|r| r["transport"] == t).map(|r| r["bytes"].as_u64().unwrap()).collect();
+        assert_eq!(sizes, [128, 1024, 8192, 65_536, 262_144, 1_048_576, 4_194_304], "{t}");
+    }
+    for r in rows {
+        let over_udp = r["transport"] == "udp" && r["bytes"].as_u64().unwrap() > 65_507;
+        if over_udp {
+            // No time where the transport cannot carry the payload in one datagram.
+            assert!(r["p50_ns"].is_null() && r["note"].as_str().unwrap().contains("datagram limit"), "{r}");
+        } else {
+            let p = |k: &str| r[k].as_u64().unwrap();
+            assert!(p("p50_ns") > 0 && p("p50_ns") <= p("p99_ns") && p("p99_ns") <= p("max_ns"), "{r}");
+        }
+    }
+    assert_eq!(&std::fs::read(out.join("payload_sweep.png")).unwrap()[1..4], b"PNG");
+}
+
+#[test]
 fn the_loop_part_pairs_each_full_run_with_the_timer_floor_at_its_rate() {
     let _one_at_a_time = serial();
     let out = scratch("bench_loop");
