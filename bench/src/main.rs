@@ -228,17 +228,18 @@ fn run(part: &Part, c: &Common) -> anyhow::Result<BenchReport> {
         loop_seconds: c.loop_seconds,
         compute_seconds: c.compute_seconds,
     });
+    let mut settings = RoundTripSettings {
+        round_trips: c.round_trips,
+        warmup: c.warmup,
+        cores: (c.measuring_core, c.echo_core),
+        work: c.out.join("work"),
+        bench_exe: std::env::current_exe()?,
+        controller_exe: PathBuf::new(),
+        prefix: prefix.clone(),
+    };
     if round {
         eprintln!("bench: round trips ({} per transport)", c.round_trips);
-        let settings = RoundTripSettings {
-            round_trips: c.round_trips,
-            warmup: c.warmup,
-            cores: (c.measuring_core, c.echo_core),
-            work: c.out.join("work"),
-            bench_exe: std::env::current_exe()?,
-            controller_exe: service_binary("tightloop-controller")?,
-            prefix: prefix.clone(),
-        };
+        settings.controller_exe = service_binary("tightloop-controller")?;
         let transports = if c.transports.is_empty() { Transport::ALL.to_vec() } else { c.transports.clone() };
         report.round_trip = round_trip::measure(&settings, &transports)?;
     }
@@ -248,15 +249,6 @@ fn run(part: &Part, c: &Common) -> anyhow::Result<BenchReport> {
             sweep::SIZES.len(),
             sweep::SweepTransport::ALL.len()
         );
-        let settings = RoundTripSettings {
-            round_trips: c.round_trips,
-            warmup: c.warmup,
-            cores: (c.measuring_core, c.echo_core),
-            work: c.out.join("work"),
-            bench_exe: std::env::current_exe()?,
-            controller_exe: PathBuf::new(),
-            prefix: prefix.clone(),
-        };
         report.payload_sweep = sweep::measure(&settings, &sweep::SweepTransport::ALL)?;
     }
     if floor {

@@ -72,7 +72,7 @@ pub mod sender {
 /// cycles it skipped before this one, when the applied torque was sent and taken, and the
 /// longest gap the plant's own spin wait saw (the CPU taken away from it).
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, serde::Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize, serde::Deserialize)]
 #[type_name("tightloop.StateSample.v2")]
 pub struct StateSample {
     /// Cycle number k, from 0.
@@ -157,7 +157,7 @@ pub struct TorqueSample {
 /// its sender, so that the supervisor can compare a standby's adaptive state with the
 /// primary's.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, serde::Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize, serde::Deserialize)]
 #[type_name("tightloop.Telemetry.v3")]
 pub struct Telemetry {
     pub k: u64,

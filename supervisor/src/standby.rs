@@ -225,43 +225,16 @@ mod tests {
     fn telemetry(k: u64, from: u32, bound: f64) -> Telemetry {
         Telemetry {
             k,
-            state_ns: 0,
-            received_ns: 0,
-            sent_ns: 0,
-            compute_ns: 0,
-            tau: [0.0; 2],
-            q_a: [0.0; 2],
-            dq_a: [0.0; 2],
-            s: [0.0; 2],
             adaptive_bound: [bound; 2],
             kp_hat: [1.0; 2],
             kd_hat: [1.0; 2],
-            wait_gap_ns: 0,
-            flags: 0,
             sender: from,
+            ..Default::default()
         }
     }
 
     fn state(k: u64, flags: u32) -> StateSample {
-        StateSample {
-            k,
-            published_ns: 0,
-            ideal_ns: 0,
-            start_ns: 0,
-            q: [0.0; 2],
-            dq: [0.0; 2],
-            tau_applied: [0.0; 2],
-            uncertainty: [0.0; 2],
-            misses: 0,
-            skipped: 0,
-            torque_sent_ns: 0,
-            torque_taken_ns: 0,
-            wait_gap_ns: 0,
-            misses_in_row: 0,
-            flags,
-            case: 1,
-            skipped_before: 0,
-        }
+        StateSample { k, flags, case: 1, ..Default::default() }
     }
 
     #[test]
