@@ -451,11 +451,16 @@ fn run_guarded<D: Driver>(
                 };
                 outcome.misses += 1;
                 flags |= state_flags::MISSED;
-                if arbiter.after_miss(k, misses_in_row) {
-                    outcome.took_over_at = Some(k + 1);
-                    tracing::warn!(event = "takeover", k = k + 1, misses_in_row, "the standby controller takes over");
-                }
             }
+        }
+        // A missing answer and a rejected one both count towards the takeover (lockstep has
+        // no deadline to miss, and refuses a standby).
+        if flags & state_flags::MISSED != 0
+            && matches!(config.mode, Mode::Realtime(_))
+            && arbiter.after_miss(k, misses_in_row)
+        {
+            outcome.took_over_at = Some(k + 1);
+            tracing::warn!(event = "takeover", k = k + 1, misses_in_row, "the standby controller takes over");
         }
         if arbiter.standby_active() {
             flags |= state_flags::STANDBY_ACTIVE;

@@ -261,9 +261,22 @@ pub struct Resolved {
 #[derive(Debug, Clone, Copy, Default)]
 struct Slot {
     state: Option<StateSample>,
+    /// The primary controller's answer, and a hot standby's.
     telemetry: Option<Telemetry>,
+    standby: Option<Telemetry>,
     /// The state published after the wake-up for cycle k+1: whether k's torque was taken.
     report: Option<StateSample>,
+}
+
+impl Slot {
+    /// The answer of the controller the plant took k's torque from: the standby's once
+    /// state k says the standby is the active one, else the primary's.
+    fn active(&self) -> Option<Telemetry> {
+        match self.state {
+            Some(s) if s.flags & state_flags::STANDBY_ACTIVE != 0 => self.standby,
+            _ => self.telemetry,
+        }
+    }
 }
 
 /// An episode and the longest spin gap each process reported in it (plant from its states,
@@ -280,7 +293,7 @@ impl Pending {
             if let Some(s) = slot.state {
                 self.gaps[Role::Plant as usize] = self.gaps[Role::Plant as usize].max(s.wait_gap_ns);
             }
-            if let Some(t) = slot.telemetry {
+            if let Some(t) = slot.active() {
                 self.gaps[Role::Controller as usize] = self.gaps[Role::Controller as usize].max(t.wait_gap_ns);
             }
         }
@@ -298,6 +311,8 @@ pub struct Accountant {
     window: BTreeMap<u64, Slot>,
     next_j: u64,
     newest: Option<u64>,
+    /// The first state that says the standby is the active controller.
+    takeover_k: Option<u64>,
     /// Cycles [from, to) the plant never ran.
     skips: Vec<(u64, u64)>,
     host: VecDeque<HostSample>,
@@ -337,6 +352,7 @@ impl Accountant {
             window: BTreeMap::new(),
             next_j: 0,
             newest: None,
+            takeover_k: None,
             skips: Vec::new(),
             host: VecDeque::new(),
             open: None,
@@ -375,20 +391,29 @@ impl Accountant {
         if woke_for > self.next_j {
             self.window.entry(woke_for - 1).or_default().report = Some(s);
         }
+        if s.flags & state_flags::STANDBY_ACTIVE != 0 && self.takeover_k.is_none_or(|t| s.k < t) {
+            self.takeover_k = Some(s.k);
+        }
         self.window.entry(s.k).or_default().state = Some(s);
         self.newest = Some(self.newest.map_or(s.k, |n| n.max(s.k)));
     }
 
+    /// Telemetry of either controller: each cycle is accounted with the answer of the one
+    /// the plant took its torque from (state k says which), whatever order they came in.
     pub fn push_telemetry(&mut self, t: Telemetry) {
+        let standby = t.sender == tightloop::contract::sender::STANDBY;
         if t.k < self.next_j {
-            self.acc.after_resolution += 1;
+            // Late for the accounting: a fault only if it was the active controller's answer.
+            let active_was_standby = self.takeover_k.is_some_and(|k| t.k >= k);
+            self.acc.after_resolution += u64::from(standby == active_was_standby);
             return;
         }
         let slot = self.window.entry(t.k).or_default();
-        if slot.telemetry.is_some() {
+        let field = if standby { &mut slot.standby } else { &mut slot.telemetry };
+        if field.is_some() {
             self.acc.duplicates += 1;
         } else {
-            slot.telemetry = Some(t);
+            *field = Some(t);
         }
     }
 
@@ -412,7 +437,8 @@ impl Accountant {
         self.next_j += 1;
         self.skips.retain(|&(_, to)| to > j);
         let skipped = self.skips.iter().any(|&(from, to)| from <= j && j < to);
-        let slot = self.window.remove(&j).unwrap_or_default();
+        let mut slot = self.window.remove(&j).unwrap_or_default();
+        slot.telemetry = slot.active();
         let (ideal, deadline, clocked) = (self.ideal(j), self.ideal(j + 1), self.acc.t0_ns.is_some());
         let acc = &mut self.acc;
         if let Some(t) = slot.telemetry {
@@ -959,6 +985,58 @@ mod tests {
 
     fn cause(acc: &Accounting, c: Cause) -> CauseCount {
         acc.by_cause().into_iter().find(|(x, _)| *x == c).unwrap().1
+    }
+
+    #[test]
+    fn each_cycle_is_accounted_with_the_answer_of_the_controller_the_plant_applied() {
+        use tightloop::contract::sender;
+        // The primary answers cycles 0..=99 and goes silent; the standby answers every cycle
+        // (late for cycles before 150, on time after), and the plant flags states 103 on.
+        let mut t = Synth::new(300);
+        for k in 100..300 {
+            t.telemetry[k] = None;
+        }
+        for k in [100, 101, 102, 140] {
+            t.missed(k);
+        }
+        for k in 103..=300 {
+            t.states[k as usize].as_mut().unwrap().flags |= state_flags::STANDBY_ACTIVE;
+        }
+        let mut a = Accountant::new(T);
+        let mut outcomes = Vec::new();
+        for h in &t.host {
+            a.push_host(*h);
+        }
+        for k in 0..=300usize {
+            a.push_state(t.states[k].unwrap());
+            if let Some(p) = t.telemetry[k] {
+                a.push_telemetry(p);
+            }
+            if k < 300 {
+                // The standby's answer: the same timings, or sent after the deadline up to 150.
+                let mut s = telemetry(k as u64);
+                s.sender = sender::STANDBY;
+                if k < 150 {
+                    s.sent_ns += 2 * T;
+                }
+                a.push_telemetry(s);
+            }
+            outcomes.extend(std::iter::from_fn(|| a.pop()).map(|r| r.outcome));
+        }
+        outcomes.extend(a.finish().map(|r| r.outcome));
+        // Before the takeover the standby's late answers are not the plant's business: the
+        // primary's silence is. After it, the standby's answers are the ones accounted.
+        assert_eq!(outcomes[100], Outcome::Unanswered, "{:?}", &outcomes[98..106]);
+        assert_eq!(outcomes[102], Outcome::Unanswered);
+        assert_eq!(outcomes[120], Outcome::OnTime);
+        assert!(matches!(outcomes[140], Outcome::Late { .. }), "the standby answered 140 late: {:?}", outcomes[140]);
+        assert_eq!(outcomes[200], Outcome::OnTime);
+        // A shadow's answer that comes after its cycle was accounted is no fault; the active
+        // controller's is.
+        a.push_telemetry(Telemetry { k: 5, sender: sender::STANDBY, ..telemetry(5) });
+        assert_eq!(a.accounting().after_resolution, 0);
+        a.push_telemetry(telemetry(5));
+        assert_eq!(a.accounting().after_resolution, 1);
     }
 
     #[test]

@@ -173,11 +173,11 @@ impl Analysis {
                 self.shadow.state(&s);
                 self.accountant.push_state(s);
             }
-            // The active controller's answer is accounted; the other is the shadow.
+            // Both controllers' answers go to the accounting, which takes the active one's
+            // for each cycle, and to the shadow check.
             Item::Telemetry(t) => {
-                if self.shadow.telemetry(&t) {
-                    self.accountant.push_telemetry(t);
-                }
+                self.shadow.telemetry(&t);
+                self.accountant.push_telemetry(t);
             }
             Item::Drill(m) => self.drills.mark(&m),
             Item::Host(h) => {

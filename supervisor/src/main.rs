@@ -399,6 +399,16 @@ fn run_supervised(
     if lockstep && s.standby.is_some() {
         anyhow::bail!("--standby: a takeover is decided by missed deadlines, and a lockstep run has none");
     }
+    // The standby shares the primary's core one FIFO priority below it: it runs in the rest
+    // of the period only if the primary blocks, and below it only if there is a below.
+    if s.standby.is_some() && fifo_priority > 0 {
+        if wait == "spin" {
+            anyhow::bail!("--standby with --wait spin and SCHED_FIFO: a spinning primary would starve the standby on their shared core; use --wait event or --fifo-priority 0");
+        }
+        if fifo_priority < 2 {
+            anyhow::bail!("--standby needs --fifo-priority 2 or more (the standby runs one below the primary), or 0");
+        }
+    }
     s.validate().map_err(|e| anyhow::anyhow!("{e}")).context("the scenario with the command-line flags")?;
     let robot = supervisor::load_robot(robot_file.as_deref())?;
     if o.dry_run {

@@ -1,6 +1,7 @@
 //! The hot standby as the supervisor follows it. Both controllers answer every state; the
-//! accounting takes the telemetry of the controller the plant applies (the primary, then the
-//! standby from the state flagged STANDBY_ACTIVE on), and the other one's is the shadow.
+//! accounting takes, cycle by cycle, the answer of the controller the plant applied (the
+//! primary, then the standby from the state flagged STANDBY_ACTIVE on), and here the two are
+//! compared.
 //! The law is deterministic, so the two adaptive states (eq. 17's m̂0, K̂p, K̂d) and the
 //! surfaces (eq. 9) must agree bit for bit on every cycle both answered; any cycle where they
 //! do not is a divergence, and the first one is named.
@@ -54,9 +55,12 @@ pub struct Shadow {
     enabled: bool,
     takeover_after_misses: u32,
     settle_cycles: u64,
-    active: u32,
     takeover: Option<StateSample>,
     unpaired: [BTreeMap<u64, Telemetry>; 2],
+    /// The cycles the standby answered, recent ones (at most UNPAIRED).
+    standby_answered: std::collections::BTreeSet<u64>,
+    /// The last cycle answered on time before the takeover.
+    last_on_time: Option<u64>,
     compared: u64,
     divergent: u64,
     first_divergence: Option<Divergence>,
@@ -79,9 +83,10 @@ impl Shadow {
             enabled: takeover_after_misses.is_some(),
             takeover_after_misses: takeover_after_misses.unwrap_or(0),
             settle_cycles,
-            active: sender::PRIMARY,
             takeover: None,
             unpaired: Default::default(),
+            standby_answered: Default::default(),
+            last_on_time: None,
             compared: 0,
             divergent: 0,
             first_divergence: None,
@@ -101,19 +106,23 @@ impl Shadow {
     }
 
     pub fn state(&mut self, s: &StateSample) {
-        if self.enabled && s.flags & state_flags::STANDBY_ACTIVE != 0 && self.takeover.is_none() {
+        if self.enabled && s.flags & state_flags::STANDBY_ACTIVE != 0 && self.takeover.is_none_or(|t| s.k < t.k) {
             self.takeover = Some(*s);
-            self.active = sender::STANDBY;
         }
     }
 
-    /// Whether the accounting takes `t` (the active controller's); either way it is compared
-    /// with the other controller's answer to the same state.
-    pub fn telemetry(&mut self, t: &Telemetry) -> bool {
+    /// A controller's answer: compared with the other controller's answer to the same state.
+    pub fn telemetry(&mut self, t: &Telemetry) {
         if !self.enabled {
-            return true;
+            return;
         }
         let (mine, other) = if t.sender == sender::STANDBY { (1, 0) } else { (0, 1) };
+        if mine == 1 {
+            self.standby_answered.insert(t.k);
+            while self.standby_answered.len() > UNPAIRED {
+                self.standby_answered.pop_first();
+            }
+        }
         if let Some(partner) = self.unpaired[other].remove(&t.k) {
             let (primary, standby) = if mine == 0 { (t, &partner) } else { (&partner, t) };
             self.compare(primary, standby);
@@ -124,7 +133,6 @@ impl Shadow {
                 queue.pop_first();
             }
         }
-        t.sender == self.active
     }
 
     fn compare(&mut self, primary: &Telemetry, standby: &Telemetry) {
@@ -162,10 +170,14 @@ impl Shadow {
             Outcome::Skipped | Outcome::Lost => {}
             o if o.is_miss() => {
                 self.misses_in_row += 1;
-                // The primary's silence leaves the standby's answer unpaired, if it came.
-                self.standby_silent_in_row += u64::from(!after && !self.unpaired[1].contains_key(&k));
+                self.standby_silent_in_row += u64::from(!after && !self.standby_answered.contains(&k));
             }
-            _ => (self.misses_in_row, self.standby_silent_in_row) = (0, 0),
+            o => {
+                (self.misses_in_row, self.standby_silent_in_row) = (0, 0);
+                if o == Outcome::OnTime && !after {
+                    self.last_on_time = Some(k);
+                }
+            }
         }
         if let Some(e) = e {
             match after {
@@ -187,9 +199,9 @@ impl Shadow {
             _ => None,
         };
         // From the deadline of the last cycle answered on time to the takeover state.
-        let takeover_ns = match (self.takeover, self.misses_before_takeover, t0_ns) {
-            (Some(s), Some(m), Some(t0)) => {
-                let last_good_deadline = t0 + (s.k.saturating_sub(m)) * period_ns;
+        let takeover_ns = match (self.takeover, self.last_on_time, t0_ns) {
+            (Some(s), Some(j), Some(t0)) => {
+                let last_good_deadline = t0.saturating_add((j + 1).saturating_mul(period_ns));
                 Some(s.published_ns.saturating_sub(last_good_deadline))
             }
             _ => None,
@@ -238,21 +250,19 @@ mod tests {
     }
 
     #[test]
-    fn the_active_controller_feeds_the_accounting_and_a_divergence_is_named() {
+    fn a_divergence_of_the_law_state_is_named() {
         let mut s = Shadow::new(Some(3), 0);
-        assert!(s.telemetry(&telemetry(0, sender::PRIMARY, 1.0)));
-        assert!(!s.telemetry(&telemetry(0, sender::STANDBY, 1.0)));
+        s.telemetry(&telemetry(0, sender::PRIMARY, 1.0));
+        s.telemetry(&telemetry(0, sender::STANDBY, 1.0));
         // The standby's answer may come first; it still waits for its partner.
-        assert!(!s.telemetry(&telemetry(1, sender::STANDBY, 2.0)));
-        assert!(s.telemetry(&telemetry(1, sender::PRIMARY, 2.5)));
+        s.telemetry(&telemetry(1, sender::STANDBY, 2.0));
+        s.telemetry(&telemetry(1, sender::PRIMARY, 2.5));
         let r = s.report(None, 1_000_000);
         assert_eq!(r["shadow"]["compared_cycles"], 2);
         assert_eq!(r["shadow"]["divergent_cycles"], 1);
         assert_eq!(r["shadow"]["first_divergence"]["k"], 1);
         assert_eq!(r["shadow"]["first_divergence"]["field"], "adaptive_bound");
-        // From the flagged state on, the standby is the one accounted.
         s.state(&state(2, state_flags::STANDBY_ACTIVE));
-        assert!(s.telemetry(&telemetry(2, sender::STANDBY, 3.0)));
         assert_eq!(s.takeover_k(), Some(2));
     }
 
@@ -274,9 +284,12 @@ mod tests {
         assert_eq!(r["misses_after_takeover"], 0);
         let ratio = r["rmse_after_over_before"].as_array().expect("both windows have cycles");
         assert!((ratio[0].as_f64().unwrap() - 2.0).abs() < 1e-12 && (ratio[1].as_f64().unwrap() - 1.0).abs() < 1e-12);
-        // Without a standby there is nothing to report and every sample is accounted.
+        // The last on-time cycle was 2: its deadline is t0 + 3 T, the takeover state's
+        // publication 0 here, so the time saturates at 0 rather than going negative.
+        assert_eq!(r["takeover_ns"], 0);
+        // Without a standby there is nothing to report.
         let mut none = Shadow::new(None, 0);
-        assert!(none.telemetry(&telemetry(0, sender::STANDBY, 1.0)));
+        none.telemetry(&telemetry(0, sender::STANDBY, 1.0));
         assert!(none.report(None, 1).is_null());
     }
 }

@@ -181,6 +181,8 @@ fn bad_drills_get_one_clear_error() {
         (&["--lockstep", "--standby"][..], "a lockstep run has none"),
         (&["--takeover-after", "20"][..], "below deadline.trip_after_misses (20)"),
         (&["--takeover-after", "0"][..], "must be at least 1"),
+        (&["--standby", "--wait", "spin"][..], "would starve the standby"),
+        (&["--standby", "--fifo-priority", "1"][..], "--fifo-priority 2 or more"),
     ] {
         let output =
             tightloop().args(["run", "--quiet", "--out"]).arg(scratch("drills_bad")).args(flags).output().unwrap();
