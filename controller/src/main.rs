@@ -154,7 +154,10 @@ fn run(args: &Args, report: &tightloop::realtime::RealtimeReport) -> Result<Outc
                 // Only the newest is answered: an answer to an older one would come too late.
                 if let Some(older) = newest.replace(*sample) {
                     if older.flags & (state_flags::FINAL | state_flags::TRIPPED) == 0 {
-                        let _ = controller.step(older.k, Vec2::from(older.q), Vec2::from(older.dq));
+                        // A state the law cannot compute is a fault, answered or not.
+                        if controller.step(older.k, Vec2::from(older.q), Vec2::from(older.dq)).is_err() {
+                            outcome.faults += 1;
+                        }
                         outcome.passed_over += 1;
                     }
                 }

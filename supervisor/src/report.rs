@@ -416,6 +416,14 @@ pub fn assemble(run: &RunHeader, end: &Value, a: &crate::analysis::Analysed) -> 
             d["k"], d["field"].as_str().unwrap_or("")
         ));
     }
+    let silence = &standby["standby_longest_silence"];
+    let trip_after = u64::from(scenario.deadline.trip_after_misses);
+    if let Some(n) = silence["cycles"].as_u64().filter(|&n| n >= trip_after) {
+        reasons.push(format!(
+            "the standby answered no state for {n} cycles in a row from k {} (the trip rule's {trip_after} or more): the run had no hot standby then",
+            silence["from_k"]
+        ));
+    }
     let cores = [h["cores"][0].as_u64().unwrap_or(0) as usize, h["cores"][1].as_u64().unwrap_or(0) as usize];
     let switches = [end["switches"][0].as_u64(), end["switches"][1].as_u64()];
     let host = crate::host::HostReport::of(seen.host_first, seen.host_last, seen.host_samples, cores, switches);

@@ -71,6 +71,10 @@ pub struct Shadow {
     standby_silent_in_row: u64,
     misses_before_takeover: Option<u64>,
     standby_silent_before_takeover: Option<u64>,
+    /// Before the takeover: the current run of cycles the standby did not answer, and the
+    /// longest such run with its first cycle. A standby silent that long was no standby.
+    standby_gap: u64,
+    longest_standby_gap: (u64, u64),
     misses_after_takeover: u64,
     before: ErrorWindow,
     after: ErrorWindow,
@@ -94,6 +98,8 @@ impl Shadow {
             standby_silent_in_row: 0,
             misses_before_takeover: None,
             standby_silent_before_takeover: None,
+            standby_gap: 0,
+            longest_standby_gap: (0, 0),
             misses_after_takeover: 0,
             before: ErrorWindow::default(),
             after: ErrorWindow::default(),
@@ -166,6 +172,12 @@ impl Shadow {
         if after {
             self.misses_after_takeover += u64::from(outcome.is_miss());
         }
+        if !after && !matches!(outcome, Outcome::Skipped | Outcome::Lost) {
+            self.standby_gap = if self.standby_answered.contains(&k) { 0 } else { self.standby_gap + 1 };
+            if self.standby_gap > self.longest_standby_gap.0 {
+                self.longest_standby_gap = (self.standby_gap, k + 1 - self.standby_gap);
+            }
+        }
         match outcome {
             Outcome::Skipped | Outcome::Lost => {}
             o if o.is_miss() => {
@@ -216,6 +228,8 @@ impl Shadow {
             "standby_silent_before_takeover": self.standby_silent_before_takeover,
             "takeover_ns": takeover_ns,
             "misses_after_takeover": self.misses_after_takeover,
+            // The longest run of cycles before the takeover that the standby did not answer.
+            "standby_longest_silence": {"cycles": self.longest_standby_gap.0, "from_k": self.longest_standby_gap.1},
             "shadow": {
                 "compared_cycles": self.compared,
                 "divergent_cycles": self.divergent,
@@ -281,6 +295,9 @@ mod tests {
         assert_eq!(r["misses_before_takeover"], 2);
         // No standby telemetry came for the two missed cycles: both controllers were silent.
         assert_eq!(r["standby_silent_before_takeover"], 2);
+        // Nor for any cycle before the takeover: silent from k 0 for the 5 cycles before it.
+        assert_eq!(r["standby_longest_silence"]["cycles"], 5);
+        assert_eq!(r["standby_longest_silence"]["from_k"], 0);
         assert_eq!(r["misses_after_takeover"], 0);
         let ratio = r["rmse_after_over_before"].as_array().expect("both windows have cycles");
         assert!((ratio[0].as_f64().unwrap() - 2.0).abs() < 1e-12 && (ratio[1].as_f64().unwrap() - 1.0).abs() < 1e-12);

@@ -191,3 +191,38 @@ fn bad_drills_get_one_clear_error() {
         assert!(err.contains(expect), "{flags:?}: expected `{expect}` in {err}");
     }
 }
+
+#[test]
+fn a_standby_that_stops_answering_fails_the_verdict() {
+    let _guard = serial();
+    // The standby is stopped for 100 ms (100 cycles, above the trip rule's 20): for that
+    // time the run had no hot standby, and the verdict must say so.
+    let out = scratch("standby_silent");
+    let mut child = tightloop()
+        .args(["run", "--standby", "--duration", "3", "--quiet", "--prefix", &prefix("standby_silent"), "--out"])
+        .arg(&out)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let by = std::time::Instant::now() + std::time::Duration::from_secs(20);
+    let pid = loop {
+        let pids: Option<Value> =
+            std::fs::read_to_string(out.join("pids.json")).ok().and_then(|t| serde_json::from_str(&t).ok());
+        if let Some(pid) = pids.and_then(|p| p["standby"].as_i64()) {
+            break pid as i32;
+        }
+        assert!(std::time::Instant::now() < by, "no pids.json with a standby");
+        std::thread::sleep(std::time::Duration::from_millis(10));
+    };
+    std::thread::sleep(std::time::Duration::from_millis(1500));
+    // SAFETY: signals to the standby process this test's run launched.
+    unsafe { libc::kill(pid, libc::SIGSTOP) };
+    std::thread::sleep(std::time::Duration::from_millis(100));
+    unsafe { libc::kill(pid, libc::SIGCONT) };
+    assert_eq!(child.wait().unwrap().code(), Some(2));
+    let r: Value = serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    let silence = &r["standby"]["standby_longest_silence"];
+    assert!(silence["cycles"].as_u64().unwrap() >= 60, "{}", r["standby"]);
+    assert!(r["verdict_reasons"].to_string().contains("the run had no hot standby then"), "{}", r["verdict_reasons"]);
+}
