@@ -25,6 +25,9 @@ pub struct ProcessArgs {
     /// Ask for SCHED_FIFO at this priority.
     #[arg(long)]
     pub fifo_priority: Option<i32>,
+    /// Hold /dev/cpu_dma_latency (PM QoS) at this many µs for the process's life.
+    #[arg(long, value_name = "US")]
+    pub cpu_dma_latency: Option<u32>,
 }
 
 impl ProcessArgs {
@@ -44,6 +47,9 @@ impl ProcessArgs {
         }
         if let Some(priority) = self.fifo_priority {
             args.extend(["--fifo-priority".to_owned(), priority.to_string()]);
+        }
+        if let Some(us) = self.cpu_dma_latency {
+            args.extend(["--cpu-dma-latency".to_owned(), us.to_string()]);
         }
         args
     }
@@ -101,10 +107,11 @@ mod tests {
             prefix: "tightloop/a".into(),
             core: Some(1),
             fifo_priority: Some(80),
+            cpu_dma_latency: Some(0),
         };
         let parsed = Cli::parse_from(std::iter::once("child".to_owned()).chain(args.to_args())).process;
         assert_eq!(parsed, args);
-        let bare = ProcessArgs { robot: None, core: None, fifo_priority: None, ..args };
+        let bare = ProcessArgs { robot: None, core: None, fifo_priority: None, cpu_dma_latency: None, ..args };
         assert_eq!(Cli::parse_from(std::iter::once("child".to_owned()).chain(bare.to_args())).process, bare);
     }
 }

@@ -300,7 +300,7 @@ pub struct Drill {
 
 impl Drill {
     /// The kinds, with the argument each needs (None: none) and its unit.
-    pub const KINDS: [(&'static str, Option<&'static str>); 7] = [
+    pub const KINDS: [(&'static str, Option<&'static str>); 8] = [
         ("kill-controller", None),
         ("stop-controller", Some("ms")),
         ("delay-controller", Some("us")),
@@ -308,6 +308,8 @@ impl Drill {
         ("limit-torque", None),
         ("kill-plant", None),
         ("stop-supervisor", Some("ms")),
+        // A foreign busy loop at SCHED_FIFO 90 on the controller's core, for ms.
+        ("hog-controller-core", Some("ms")),
     ];
 
     /// `KIND@T[:ARG]`, e.g. `stop-controller@2:10` (10 ms at t = 2 s) or

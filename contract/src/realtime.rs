@@ -18,13 +18,55 @@ pub struct RealtimeReport {
     pub pinning: String,
     pub sched_fifo: String,
     pub mlockall: String,
+    /// PM QoS: "held at N µs" (/dev/cpu_dma_latency, for the process's life), "not
+    /// requested", or the error.
+    pub pm_qos: String,
 }
 
-/// Pins to `core` (if given), asks for SCHED_FIFO at `priority` (if requested) and locks
-/// memory. `die_with_parent` is for processes the supervisor launched: a `kill -9` of the
+/// The open /dev/cpu_dma_latency: the request holds as long as the file is open, so it is
+/// kept for the life of the process.
+static PM_QOS: std::sync::OnceLock<std::fs::File> = std::sync::OnceLock::new();
+
+/// Asks the kernel's PM QoS for a wake-up latency of at most `us` µs on every CPU (0: the
+/// CPUs stay out of deep idle states, on a VM they poll instead of halting), as cyclictest
+/// does. The request lasts until the process exits.
+pub fn hold_cpu_dma_latency(us: u32) -> Result<(), String> {
+    use std::io::Write;
+    if let Some(held) = PM_QOS.get() {
+        let _ = held;
+        return Err("already held".into());
+    }
+    let mut file = std::fs::OpenOptions::new()
+        .write(true)
+        .open("/dev/cpu_dma_latency")
+        .map_err(|e| format!("refused: /dev/cpu_dma_latency: {e}"))?;
+    // The device takes a binary s32 (or a hex string); binary is what cyclictest writes.
+    let value = i32::try_from(us).map_err(|_| format!("refused: {us} µs is out of range"))?;
+    file.write_all(&value.to_ne_bytes()).map_err(|e| format!("refused: writing /dev/cpu_dma_latency: {e}"))?;
+    let _ = PM_QOS.set(file);
+    Ok(())
+}
+
+/// The latency the kernel's PM QoS now allows, µs (the strictest of every holder's).
+pub fn cpu_dma_latency_now() -> Option<i32> {
+    use std::io::Read;
+    let mut file = std::fs::File::open("/dev/cpu_dma_latency").ok()?;
+    let mut bytes = [0u8; 4];
+    file.read_exact(&mut bytes).ok()?;
+    Some(i32::from_ne_bytes(bytes))
+}
+
+/// Pins to `core` (if given), asks for SCHED_FIFO at `priority` (if requested), holds PM
+/// QoS at `cpu_dma_latency_us` (if requested) and locks memory. `die_with_parent` is for processes the supervisor launched: a `kill -9` of the
 /// supervisor then leaves no orphan holding the services. A hardware driver started on its
 /// own must not set it: it stops safely when the supervisor goes, by its own detection.
-pub fn set_up(role: &str, core: Option<usize>, fifo_priority: Option<i32>, die_with_parent: bool) -> RealtimeReport {
+pub fn set_up(
+    role: &str,
+    core: Option<usize>,
+    fifo_priority: Option<i32>,
+    cpu_dma_latency_us: Option<u32>,
+    die_with_parent: bool,
+) -> RealtimeReport {
     if die_with_parent {
         // SAFETY: prctl with PR_SET_PDEATHSIG only sets this process's death signal.
         unsafe { libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL) };
@@ -57,7 +99,15 @@ pub fn set_up(role: &str, core: Option<usize>, fifo_priority: Option<i32>, die_w
     } else {
         format!("refused: {}", std::io::Error::last_os_error())
     };
+    let pm_qos = match cpu_dma_latency_us {
+        None => "not requested".to_owned(),
+        Some(us) => match hold_cpu_dma_latency(us) {
+            Ok(()) => format!("held at {us} µs"),
+            Err(e) => e,
+        },
+    };
     RealtimeReport {
+        pm_qos,
         role: role.to_owned(),
         pid: std::process::id(),
         core: if pinning == "ok" { core } else { None },

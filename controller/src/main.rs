@@ -85,7 +85,13 @@ struct Outcome {
 
 fn main() -> ExitCode {
     let args = Args::parse();
-    let report = tightloop::realtime::set_up(args.role.name(), args.process.core, args.process.fifo_priority, true);
+    let report = tightloop::realtime::set_up(
+        args.role.name(),
+        args.process.core,
+        args.process.fifo_priority,
+        args.process.cpu_dma_latency,
+        true,
+    );
     tightloop::contract::log::init();
     match run(&args, &report) {
         Ok(outcome) => {

@@ -38,6 +38,10 @@ pub struct DriverArgs {
     /// Ask for SCHED_FIFO at this priority.
     #[arg(long)]
     pub fifo_priority: Option<i32>,
+    /// Hold /dev/cpu_dma_latency (PM QoS) at this many µs while the driver runs: the CPUs
+    /// stay out of deep idle states, so a wake-up is not also a wake from idle.
+    #[arg(long, value_name = "US")]
+    pub cpu_dma_latency: Option<u32>,
     /// How the plant paces its cycles.
     #[arg(long, value_enum, default_value = "sleep")]
     pub pacing: Pacing,
@@ -96,7 +100,7 @@ pub fn run_counting<D: Driver>(
     args: &DriverArgs,
     allocations: Option<fn() -> u64>,
 ) -> ExitCode {
-    let report = realtime::set_up(role, args.core, args.fifo_priority, args.die_with_parent);
+    let report = realtime::set_up(role, args.core, args.fifo_priority, args.cpu_dma_latency, args.die_with_parent);
     report_line(&report);
     tightloop_contract::log::init();
     tracing::info!(event = "start", role, prefix = %args.prefix, core = ?report.core, pinning = %report.pinning,

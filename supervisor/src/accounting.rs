@@ -14,6 +14,7 @@ use hdrhistogram::Histogram;
 use serde::Serialize;
 use tightloop::contract::{state_flags, torque_flags, StateSample, Telemetry};
 use tightloop::scenario::DeadlineBudget;
+use tightloop_kernel::{Evidence, KernelSample};
 
 /// Why a cycle's torque was not applied at its deadline (or why the cycle never ran).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize)]
@@ -130,25 +131,54 @@ pub struct HostSample {
     pub runq_wait_ns: [u64; 2],
 }
 
-/// What explains an episode of misses or skips.
+/// What explains an episode of misses or skips: the evidence that accounts for the most of
+/// it (see `explain`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Explanation {
     /// The hypervisor took the late process's core: steal grew on it during the episode.
     HostSteal,
+    /// The kernel's record: a timer of the late process fired late against its programmed
+    /// expiry, so the CPU was not running when it was due (the host did not run the vCPU).
+    TimerLate,
     /// The late process's own spin loop saw the CPU taken from it while it waited on no run
     /// queue: the host or the kernel (interrupts), not another task.
     HostGap,
-    /// Another task ran on the late process's core while it was runnable (run-queue wait).
-    /// Not the host: a scheduling matter of this machine (SCHED_FIFO, isolcpus).
+    /// Another task ran on the late process's core while it was runnable. Not the host: a
+    /// scheduling matter of this machine, the user's to fix (SCHED_FIFO, isolcpus). With
+    /// the kernel's record the episode names the task (`kernel.culprit`).
     Preempted,
-    /// Nothing in the host's record explains it: the loop's own miss.
+    /// The kernel's record: the late process was woken, but its CPU ran nothing until it ran:
+    /// the exit latency of an idle state, or, with PM QoS held at 0 (the CPU polls), a
+    /// vCPU the host had not run. The host's, like steal.
+    WakeFromIdle,
+    /// The kernel's record: interrupts on the late process's core took the time.
+    Interrupts,
+    /// The kernel's record: the late process held its CPU and was slow by itself (its own
+    /// compute, page faults); nothing took the CPU from it.
+    OnCpu,
+    /// No evidence of any kind.
     None,
 }
 
 impl Explanation {
+    pub const ALL: [Explanation; 8] = [
+        Explanation::HostSteal,
+        Explanation::TimerLate,
+        Explanation::HostGap,
+        Explanation::Preempted,
+        Explanation::WakeFromIdle,
+        Explanation::Interrupts,
+        Explanation::OnCpu,
+        Explanation::None,
+    ];
+
+    /// The host took the time (the hypervisor), not this machine's tasks or the loop.
     pub fn by_host(self) -> bool {
-        matches!(self, Explanation::HostSteal | Explanation::HostGap)
+        matches!(
+            self,
+            Explanation::HostSteal | Explanation::HostGap | Explanation::TimerLate | Explanation::WakeFromIdle
+        )
     }
 }
 
@@ -170,6 +200,8 @@ pub struct Episode {
     pub spin_gap_ns: u64,
     /// Run-queue wait of the late process in the episode's window, ns.
     pub runq_wait_ns: u64,
+    /// The kernel's record of the window, where the run had one.
+    pub kernel: Option<Evidence>,
 }
 
 impl Episode {
@@ -219,6 +251,11 @@ pub struct Accounting {
     /// Samples that arrived after their cycle was accounted (more than the resolution lag
     /// behind the newest state); the cycle kept the outcome it had without them.
     pub after_resolution: u64,
+    /// The kernel's record: events read and lost, and episodes explained without it because
+    /// it stopped coming.
+    pub kernel_events: u64,
+    pub kernel_lost: u64,
+    pub kernel_gave_up: u64,
 }
 
 pub fn histogram() -> Histogram<u64> {
@@ -238,8 +275,21 @@ const STEAL_TOLERANCE_NS: u64 = 10_000_000;
 const SAMPLE_TOLERANCE_NS: u64 = 3_000_000;
 /// Host readings kept while the run has no clock (8 s of them).
 pub const UNCLOCKED_HOST_READINGS: usize = 4096;
-/// A run-queue wait or CPU gap shorter than this does not explain a miss.
+/// A run-queue wait or CPU gap shorter than this does not explain a miss (at 10 kHz, a
+/// quarter period: see `min_evidence`).
 const MIN_EVIDENCE_NS: u64 = 50_000;
+/// An episode waits for the kernel's record to cover this much past its end (the reader
+/// drains the kernel's buffers every 5 ms)...
+const KERNEL_LAG_NS: u64 = 20_000_000;
+/// ... but no longer than this past its end in host readings: a record that stopped coming
+/// explains nothing more.
+const KERNEL_PATIENCE_NS: u64 = 1_000_000_000;
+/// Kernel samples kept while the run has no clock.
+const UNCLOCKED_KERNEL_SAMPLES: usize = 4096;
+
+fn min_evidence(period_ns: u64) -> u64 {
+    MIN_EVIDENCE_NS.min(period_ns / 4).max(1)
+}
 
 /// A cycle is accounted once the newest state is this far past it (at least 64 cycles and
 /// 100 ms), so that its telemetry and the state that reports on its torque have arrived.
@@ -285,6 +335,8 @@ impl Slot {
 struct Pending {
     episode: Episode,
     gaps: [u64; 2],
+    /// The longest compute the active controller reported in it.
+    compute_ns: u64,
 }
 
 impl Pending {
@@ -295,6 +347,7 @@ impl Pending {
             }
             if let Some(t) = slot.active() {
                 self.gaps[Role::Controller as usize] = self.gaps[Role::Controller as usize].max(t.wait_gap_ns);
+                self.compute_ns = self.compute_ns.max(t.compute_ns);
             }
         }
     }
@@ -321,6 +374,15 @@ pub struct Accountant {
     misses_in_row: u64,
     skipped_in_row: u64,
     finishing: bool,
+    kernel: Option<KernelRecord>,
+}
+
+/// The kernel's samples the open and pending episodes may still need, the cores of the two
+/// roles (for interrupts), and how far the record is complete.
+struct KernelRecord {
+    samples: VecDeque<KernelSample>,
+    cores: [u32; 2],
+    covered_ns: u64,
 }
 
 impl Accountant {
@@ -347,6 +409,9 @@ impl Accountant {
                 controller_faults: 0,
                 duplicates: 0,
                 after_resolution: 0,
+                kernel_events: 0,
+                kernel_lost: 0,
+                kernel_gave_up: 0,
             },
             lag: resolution_lag(period_ns),
             window: BTreeMap::new(),
@@ -360,6 +425,25 @@ impl Accountant {
             misses_in_row: 0,
             skipped_in_row: 0,
             finishing: false,
+            kernel: None,
+        }
+    }
+
+    /// The run has the kernel's record of its cores (`cores` indexed by [`Role`]): episodes
+    /// wait for it to cover their window and are explained with it.
+    pub fn expect_kernel_record(&mut self, cores: [u32; 2]) {
+        self.kernel = Some(KernelRecord { samples: VecDeque::new(), cores, covered_ns: 0 });
+    }
+
+    pub fn push_kernel(&mut self, s: KernelSample) {
+        let Some(k) = self.kernel.as_mut() else { return };
+        match s {
+            KernelSample::Progress { t_ns, events, lost } => {
+                k.covered_ns = k.covered_ns.max(t_ns);
+                self.acc.kernel_events = events;
+                self.acc.kernel_lost = lost;
+            }
+            s => k.samples.push_back(s),
         }
     }
 
@@ -515,8 +599,10 @@ impl Accountant {
                     steal_ns: 0,
                     spin_gap_ns: 0,
                     runq_wait_ns: 0,
+                    kernel: None,
                 },
                 gaps: [0; 2],
+                compute_ns: 0,
             };
             p.see(Some(slot));
             self.open = Some(p);
@@ -527,14 +613,20 @@ impl Accountant {
     /// the host readings that no episode can still need.
     fn explain_due(&mut self) {
         while let Some(p) = self.closed.front() {
+            let end = p.episode.end_ns;
+            let host_to = self.host.back().map_or(0, |h| h.t_ns);
+            let kernel_covered = self.kernel.as_ref().is_none_or(|k| k.covered_ns >= end.saturating_add(KERNEL_LAG_NS));
+            let gave_up = !kernel_covered && host_to >= end.saturating_add(KERNEL_PATIENCE_NS);
             let covered = p.episode.start_ns == 0
                 || self.finishing
-                || self.host.back().is_some_and(|h| h.t_ns >= p.episode.end_ns.saturating_add(STEAL_TOLERANCE_NS));
+                || (host_to >= end.saturating_add(STEAL_TOLERANCE_NS) && (kernel_covered || gave_up));
             if !covered {
                 break;
             }
+            self.acc.kernel_gave_up += u64::from(gave_up && !self.finishing && p.episode.start_ns != 0);
             let mut p = self.closed.pop_front().expect("a closed episode");
-            explain(&mut p, self.host.make_contiguous(), self.acc.period_ns);
+            let kernel = self.kernel.as_mut().map(|k| (&k.samples.make_contiguous()[..], k.cores));
+            explain(&mut p, self.host.make_contiguous(), self.acc.period_ns, kernel);
             self.acc.tally.add(&p.episode, self.acc.period_ns);
             if self.acc.episodes.len() < KEPT_EPISODES {
                 self.acc.episodes.push(p.episode);
@@ -553,9 +645,21 @@ impl Accountant {
         }
         // No clock (lockstep, or before the first clocked state): no episode is explained by
         // the host, so only the latest readings are kept.
+        if let Some(k) = self.kernel.as_mut() {
+            // Roughly in time order (the reader merges the CPUs' buffers): what ended before
+            // the oldest window any episode can still need goes.
+            while k.samples.front().is_some_and(|s| s.end_ns() < keep_from) {
+                k.samples.pop_front();
+            }
+        }
         if self.acc.t0_ns.is_none() {
             while self.host.len() > UNCLOCKED_HOST_READINGS {
                 self.host.pop_front();
+            }
+            if let Some(k) = self.kernel.as_mut() {
+                while k.samples.len() > UNCLOCKED_KERNEL_SAMPLES {
+                    k.samples.pop_front();
+                }
             }
         }
     }
@@ -597,9 +701,16 @@ impl Accounting {
         self.late + self.unanswered + self.rejected
     }
 
-    /// Misses and skips that the host does not explain: episodes with no evidence at all, and
-    /// those where another task of this machine held the core (`Preempted`).
+    /// Misses and skips with no evidence of any kind. Those another task of this machine
+    /// took (`Preempted`) or the loop's own slowness (`OnCpu`) are explained, under their
+    /// names: the user's to fix, not the host's.
     pub fn unexplained(&self) -> u64 {
+        self.tally.explained.get(&Explanation::None).copied().unwrap_or(0)
+    }
+
+    /// Misses and skips not put down to the host (everything but steal, late timers and
+    /// host gaps).
+    pub fn not_by_host(&self) -> u64 {
         self.tally.explained.iter().filter(|(e, _)| !e.by_host()).map(|(_, n)| n).sum()
     }
 
@@ -646,8 +757,14 @@ pub const KEPT_EPISODES: usize = 1000;
 pub struct EpisodeTally {
     pub causes: BTreeMap<(Cause, bool), CauseCount>,
     pub explained: BTreeMap<Explanation, u64>,
+    /// Cycles of `Preempted` episodes per named culprit ("comm (pid N, fifo 90)"), at most
+    /// [`KEPT_CULPRITS`] names, the rest under "others".
+    pub culprits: BTreeMap<String, u64>,
     pub total: u64,
 }
+
+/// Culprits named in the tally; past that they are summed as "others".
+pub const KEPT_CULPRITS: usize = 64;
 
 impl EpisodeTally {
     fn add(&mut self, e: &Episode, period_ns: u64) {
@@ -656,6 +773,15 @@ impl EpisodeTally {
         c.episodes += 1;
         c.longest_ns = c.longest_ns.max(e.length_ns(period_ns));
         *self.explained.entry(e.explanation).or_insert(0) += e.cycles;
+        if e.explanation == Explanation::Preempted {
+            if let Some(culprit) = e.kernel.and_then(|k| k.culprit) {
+                let mut name = culprit.describe();
+                if !self.culprits.contains_key(&name) && self.culprits.len() >= KEPT_CULPRITS {
+                    name = "others".into();
+                }
+                *self.culprits.entry(name).or_insert(0) += e.cycles;
+            }
+        }
         self.total += 1;
     }
 }
@@ -710,7 +836,7 @@ fn growth(host: &[HostSample], from: u64, to: u64, pick: impl Fn(&HostSample) ->
     pick(&host[end]).saturating_sub(pick(&host[start]))
 }
 
-fn explain(p: &mut Pending, host: &[HostSample], period_ns: u64) {
+fn explain(p: &mut Pending, host: &[HostSample], period_ns: u64, kernel: Option<(&[KernelSample], [u32; 2])>) {
     let e = &mut p.episode;
     if e.start_ns == 0 {
         return; // lockstep: no clock, no host to blame
@@ -731,17 +857,61 @@ fn explain(p: &mut Pending, host: &[HostSample], period_ns: u64) {
     e.steal_ns = roles.iter().map(|&r| steal(r)).max().unwrap_or(0);
     e.runq_wait_ns = roles.iter().map(|&r| runq(r)).max().unwrap_or(0);
     e.spin_gap_ns = roles.iter().map(|&r| gap(r)).max().unwrap_or(0);
+    // The kernel's record of the window, a period either side (the wake-up for a cycle
+    // comes at its ideal start, a timer for it up to a period before).
+    e.kernel = kernel.map(|(samples, cores)| {
+        let kernel_roles: Vec<tightloop_kernel::Role> = roles
+            .iter()
+            .map(|r| match r {
+                Role::Controller => tightloop_kernel::Role::Controller,
+                Role::Plant => tightloop_kernel::Role::Plant,
+            })
+            .collect();
+        let cpus: Vec<u32> = roles.iter().map(|&r| cores[r as usize]).collect();
+        tightloop_kernel::evidence(
+            samples,
+            &kernel_roles,
+            &cpus,
+            from.saturating_sub(period_ns),
+            to.saturating_add(period_ns),
+        )
+    });
+    let min = min_evidence(period_ns);
     // Steal explains an episode when it covers at least half of it (/proc/stat counts it in
     // 10 ms ticks, so one tick covers any episode up to 20 ms).
     let steal_needed = (e.length_ns(period_ns) / 2).max(1);
-    e.explanation = if e.steal_ns > 0 && e.steal_ns >= steal_needed {
-        Explanation::HostSteal
-    } else if roles.iter().any(|&r| gap(r) >= MIN_EVIDENCE_NS && runq(r) < gap(r) / 2) {
-        Explanation::HostGap
-    } else if e.runq_wait_ns >= MIN_EVIDENCE_NS {
-        Explanation::Preempted
-    } else {
-        Explanation::None
+    let k = e.kernel.unwrap_or_default();
+    let host_gap = roles.iter().filter(|&&r| gap(r) >= min && runq(r) < gap(r) / 2).map(|&r| gap(r)).max().unwrap_or(0);
+    // Without the kernel's record, a run-queue wait is the only sign of another task.
+    let runq_preempted = if e.kernel.is_none() { e.runq_wait_ns } else { 0 };
+    // Each kind of evidence with the time it accounts for; the largest explains the episode
+    // (ties go to the earlier: the host before this machine's tasks).
+    let candidates = [
+        (Explanation::HostSteal, if e.steal_ns >= steal_needed { e.steal_ns } else { 0 }),
+        (Explanation::TimerLate, k.timer_late_ns),
+        (Explanation::Preempted, k.culprit_ns.max(runq_preempted)),
+        (Explanation::WakeFromIdle, k.idle_ns),
+        (Explanation::Interrupts, k.irq_ns),
+        (Explanation::HostGap, host_gap),
+    ];
+    let best =
+        candidates.iter().filter(|(_, ns)| *ns >= min).fold(None, |best: Option<(Explanation, u64)>, &(x, ns)| {
+            if best.is_none_or(|(_, b)| ns > b) {
+                Some((x, ns))
+            } else {
+                best
+            }
+        });
+    e.explanation = match best {
+        Some((x, _)) => x,
+        // With the record open and nothing taking the CPU, a long compute or a page fault is
+        // the loop's own slowness.
+        None if e.kernel.is_some()
+            && ((e.cause == Cause::ComputeOverrun && p.compute_ns >= min) || k.page_faults > 0) =>
+        {
+            Explanation::OnCpu
+        }
+        None => Explanation::None,
     };
 }
 
@@ -1187,7 +1357,138 @@ mod tests {
         let acc = t.account();
         assert_eq!(acc.episodes[0].explanation, Explanation::HostGap);
         assert_eq!(acc.episodes[1].explanation, Explanation::Preempted);
-        assert_eq!(acc.unexplained(), 1, "preemption by a local task is not the host's doing");
+        assert_eq!(acc.not_by_host(), 1, "preemption by a local task is not the host's doing");
+        assert_eq!(acc.unexplained(), 0, "but it is evidence: the cycle is explained");
+    }
+
+    fn hog() -> tightloop_kernel::Task {
+        use tightloop_kernel::{Comm, Policy, Task};
+        Task { comm: Comm::new("tightloop-hog"), pid: 4242, policy: Policy::Fifo, priority: 90 }
+    }
+
+    /// Cycle 400 missed: the controller was woken at its ideal start and a FIFO 90 hog held
+    /// its core for 3 ms.
+    fn hogged(cycles: u64) -> (Synth, Vec<KernelSample>) {
+        let mut t = Synth::new(cycles);
+        t.telemetry[400] = None;
+        t.missed(400);
+        let woken = T0 + 400 * T + 6_000;
+        let samples = vec![
+            KernelSample::Waited {
+                role: tightloop_kernel::Role::Controller,
+                cpu: 0,
+                woken: true,
+                since_ns: woken,
+                until_ns: woken + 3_000_000,
+                culprit: hog(),
+                culprit_ns: 3_000_000,
+                idle_ns: 0,
+                irq_ns: 0,
+            },
+            // A late timer of the plant elsewhere in the run explains nothing here.
+            KernelSample::TimerLate {
+                role: tightloop_kernel::Role::Plant,
+                cpu: 1,
+                expiry_ns: T0 + 800 * T,
+                fired_ns: T0 + 800 * T + 400_000,
+            },
+        ];
+        (t, samples)
+    }
+
+    /// Host readings, then the kernel's record up to `covered` (a Progress at the end), then
+    /// the cycles: the episode's explanation depends on what covered its window.
+    fn account_with_kernel(t: &Synth, samples: &[KernelSample], covered: u64) -> Accounting {
+        let mut a = Accountant::new(T);
+        a.expect_kernel_record([0, 1]);
+        for h in &t.host {
+            a.push_host(*h);
+        }
+        for s in samples {
+            a.push_kernel(*s);
+        }
+        a.push_kernel(KernelSample::Progress { t_ns: covered, events: 99, lost: 1 });
+        for (s, tel) in t.states.iter().zip(&t.telemetry) {
+            if let Some(tel) = tel {
+                a.push_telemetry(*tel);
+            }
+            if let Some(s) = s {
+                a.push_state(*s);
+            }
+            while a.pop().is_some() {}
+        }
+        a.finish().for_each(drop);
+        a.into_accounting()
+    }
+
+    #[test]
+    fn a_miss_while_another_task_held_the_core_names_that_task_from_the_kernels_record() {
+        let (t, samples) = hogged(1000);
+        let acc = account_with_kernel(&t, &samples, T0 + 1_100 * T);
+        let e = acc.episodes[0];
+        assert_eq!((e.first_k, e.explanation), (400, Explanation::Preempted));
+        let k = e.kernel.expect("the kernel's evidence");
+        assert_eq!((k.culprit, k.culprit_ns, k.timer_late_ns), (Some(hog()), 3_000_000, 0));
+        assert_eq!(acc.tally.culprits.get("tightloop-hog (pid 4242, fifo 90)"), Some(&1));
+        assert_eq!((acc.unexplained(), acc.not_by_host()), (0, 1));
+        assert_eq!((acc.kernel_events, acc.kernel_lost, acc.kernel_gave_up), (99, 1, 0));
+        // The same cycles without the kernel's record: nothing explains the miss.
+        assert_eq!(t.account().episodes[0].explanation, Explanation::None);
+    }
+
+    #[test]
+    fn a_late_timer_of_the_plant_explains_its_skips_as_the_hosts() {
+        let mut t = Synth::new(1000);
+        t.plant_stall(600, 3);
+        let samples = [KernelSample::TimerLate {
+            role: tightloop_kernel::Role::Plant,
+            cpu: 1,
+            expiry_ns: T0 + 600 * T,
+            fired_ns: T0 + 603 * T,
+        }];
+        let acc = account_with_kernel(&t, &samples, T0 + 1_100 * T);
+        let e = acc.episodes[0];
+        assert_eq!((e.cause, e.skipped, e.explanation), (Cause::PlantStall, true, Explanation::TimerLate));
+        assert_eq!(e.kernel.unwrap().timer_late_ns, 3 * T);
+        assert_eq!(acc.unexplained(), 0);
+        assert!(Explanation::TimerLate.by_host());
+    }
+
+    #[test]
+    fn an_episode_waits_for_the_kernels_record_and_gives_up_on_one_that_stopped() {
+        let (t, samples) = hogged(2000);
+        // Streamed, the record covering only up to cycle 100: the episode at 400 is held back
+        // until the host's readings are a second past it, then explained without the record.
+        let mut a = Accountant::new(T);
+        a.expect_kernel_record([0, 1]);
+        for s in &samples {
+            a.push_kernel(*s);
+        }
+        a.push_kernel(KernelSample::Progress { t_ns: T0 + 100 * T, events: 1, lost: 0 });
+        let mut host = t.host.iter();
+        for (s, tel) in t.states.iter().zip(&t.telemetry) {
+            for h in host.by_ref().take(1) {
+                a.push_host(*h);
+            }
+            if let Some(tel) = tel {
+                a.push_telemetry(*tel);
+            }
+            if let Some(s) = s {
+                a.push_state(*s);
+            }
+            while a.pop().is_some() {}
+            if s.is_some_and(|s| s.k == 600) {
+                assert!(a.accounting().episodes.is_empty(), "explained before the record covered it");
+            }
+        }
+        for h in host {
+            a.push_host(*h);
+            while a.pop().is_some() {}
+        }
+        let acc = a.accounting();
+        assert_eq!(acc.kernel_gave_up, 1);
+        // The samples of its window had come: they still count.
+        assert_eq!(acc.episodes[0].explanation, Explanation::Preempted);
     }
 
     #[test]

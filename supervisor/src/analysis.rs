@@ -116,6 +116,11 @@ pub struct Analysed {
 }
 
 impl Analysis {
+    /// The run has the kernel's record of these cores (controller, plant).
+    pub fn expect_kernel_record(&mut self, cores: [u32; 2]) {
+        self.accountant.expect_kernel_record(cores);
+    }
+
     /// Writes trace.csv and outcomes.csv into `out` as cycles are accounted.
     pub fn new(scenario: &Scenario, out: &Path) -> anyhow::Result<Self> {
         let outcomes_path = out.join("outcomes.csv");
@@ -180,6 +185,7 @@ impl Analysis {
                 self.accountant.push_telemetry(t);
             }
             Item::Drill(m) => self.drills.mark(&m),
+            Item::Kernel(k) => self.accountant.push_kernel(k),
             Item::Host(h) => {
                 self.seen.host_first.get_or_insert(h);
                 let before = self.seen.host_last.replace(h);

@@ -61,18 +61,56 @@ pub struct Runner {
     pending: Vec<usize>,
     /// kill-plant drills sent and not yet seen to take effect.
     awaiting_plant_gone: Vec<usize>,
+    /// The hog drills started: (drill index, the hog's pid, or why it did not start).
+    pub hogs: Vec<(usize, Result<u32, String>)>,
 }
 
 pub struct Pids {
     pub controller: u32,
     pub plant: Option<u32>,
+    /// The controller's core, where `hog-controller-core` runs its busy loop.
+    pub controller_core: usize,
+}
+
+/// The name the hog drill's busy loop runs under, as the kernel's record will name it.
+pub const HOG_NAME: &str = "tightloop-hog";
+
+/// A busy loop on `core` at SCHED_FIFO 90 for `ms`, on a thread named [`HOG_NAME`]; returns
+/// its thread id (a pid to the kernel) once it runs, or why it could not be started.
+fn start_hog(core: usize, ms: f64) -> Result<u32, String> {
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::Builder::new()
+        .name(HOG_NAME.into())
+        .spawn(move || {
+            // SAFETY: gettid has no arguments and only reads this thread's id.
+            let tid = unsafe { libc::gettid() } as u32;
+            let set = tightloop::realtime::pin_current_thread(core).and_then(|()| {
+                let param = libc::sched_param { sched_priority: 90 };
+                // SAFETY: sets this thread's policy with a valid parameter struct.
+                if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) } == 0 {
+                    Ok(())
+                } else {
+                    Err(format!("SCHED_FIFO 90 refused: {}", std::io::Error::last_os_error()))
+                }
+            });
+            let ok = set.is_ok();
+            let _ = tx.send(set.map(|()| tid));
+            if ok {
+                let until = std::time::Instant::now() + Duration::from_secs_f64(ms / 1e3);
+                while std::time::Instant::now() < until {
+                    std::hint::spin_loop();
+                }
+            }
+        })
+        .map_err(|e| format!("starting the hog thread: {e}"))?;
+    rx.recv().map_err(|_| "the hog thread ended before it ran".to_owned())?
 }
 
 impl Runner {
     pub fn new(scenario: &Scenario) -> Self {
         let drills: Vec<(u64, Drill)> = scenario.drill.iter().map(|d| (due_k(scenario, d), d.clone())).collect();
         let pending = (0..drills.len()).filter(|&i| command_of(&drills[i].1, 0).is_empty()).collect();
-        Self { drills, pending, awaiting_plant_gone: Vec::new() }
+        Self { drills, pending, awaiting_plant_gone: Vec::new(), hogs: Vec::new() }
     }
 
     /// The controller's drills, to send with START (the controller acts on them at their
@@ -108,6 +146,7 @@ impl Runner {
                         self.awaiting_plant_gone.push(i);
                     }
                 }
+                "hog-controller-core" => self.hogs.push((i, start_hog(pids.controller_core, ms))),
                 "stop-controller" => {
                     let pid = pids.controller;
                     signal(pid, libc::SIGSTOP);
@@ -191,7 +230,7 @@ impl Tracks {
                     // Until the run ends: the plant trips, or the run is cut.
                     "kill-controller" => Some(u64::MAX),
                     // The stop, and 25 periods for the SIGCONT and the catch-up.
-                    "stop-controller" => Some(cycles(d.arg.unwrap_or(0.0)) + 25),
+                    "stop-controller" | "hog-controller-core" => Some(cycles(d.arg.unwrap_or(0.0)) + 25),
                     "delay-controller" => {
                         Some(u64::from(d.cycles.unwrap_or(1)) + cycles(d.arg.unwrap_or(0.0) / 1e3) + 5)
                     }

@@ -118,6 +118,8 @@ enum Command {
         /// No progress bar.
         #[arg(long)]
         quiet: bool,
+        #[command(flatten)]
+        host: HostSetupArgs,
     },
     /// Is this host ready for a real-time loop? Kernel and limits, a gap sampler on each loop
     /// core alone and on both at once, a wake-up test per pacing, and a verdict per rate.
@@ -329,6 +331,23 @@ fn run_tune(args: TuneArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// How the run sets up and watches the host.
+#[derive(Debug, Clone, Copy, clap::Args)]
+struct HostSetupArgs {
+    /// Do not record the kernel's scheduling, timer and interrupt events of the loop's cores
+    /// (by default they are, where tracefs can be opened, to name each miss's cause).
+    #[arg(long)]
+    no_kernel_record: bool,
+    /// Plant and controller hold PM QoS (/dev/cpu_dma_latency) at this many µs for the
+    /// run, so that a wake-up is not also a wake from a deep idle state (0: the CPUs poll,
+    /// as cyclictest sets them).
+    #[arg(long, value_name = "US", default_value_t = 0, conflicts_with = "no_pm_qos")]
+    cpu_dma_latency: u32,
+    /// Leave PM QoS alone (the CPUs may enter any idle state between cycles).
+    #[arg(long)]
+    no_pm_qos: bool,
+}
+
 struct Overrides {
     case: Option<u8>,
     rate: Option<u32>,
@@ -354,6 +373,7 @@ fn run_supervised(
     fifo_priority: i32,
     out: PathBuf,
     quiet: bool,
+    host: HostSetupArgs,
 ) -> anyhow::Result<bool> {
     use tightloop::config::Validate;
     let mut s = if scenario.ends_with(".toml") {
@@ -442,6 +462,8 @@ fn run_supervised(
         out: out.clone(),
         fifo_priority: (fifo_priority > 0).then_some(fifo_priority),
         progress: !quiet && std::io::IsTerminal::is_terminal(&std::io::stderr()),
+        kernel_record: !host.no_kernel_record,
+        cpu_dma_latency_us: (!host.no_pm_qos).then_some(host.cpu_dma_latency),
         warnings,
     };
     for w in &options.warnings {
@@ -533,6 +555,7 @@ fn main() -> ExitCode {
             dry_run,
             out,
             quiet,
+            host,
         } => {
             let overrides = Overrides { case, rate, duration, law, preset, drills, standby, takeover_after, dry_run };
             match run_supervised(
@@ -547,6 +570,7 @@ fn main() -> ExitCode {
                 fifo_priority,
                 out,
                 quiet,
+                host,
             ) {
                 Ok(true) => Ok(()),
                 Ok(false) => return ExitCode::from(2),

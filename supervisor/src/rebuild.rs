@@ -55,7 +55,10 @@ fn rebuild_into(dir: &Path, scratch: &Path) -> anyhow::Result<Value> {
         dir,
         |header| {
             let h = RunHeader::from_json(header)?;
-            let analysis = Analysis::new(&h.scenario, scratch)?;
+            let mut analysis = Analysis::new(&h.scenario, scratch)?;
+            if let Some(cores) = h.kernel_cores {
+                analysis.expect_kernel_record(cores);
+            }
             *state.borrow_mut() = Some((h, analysis));
             Ok(())
         },

@@ -28,9 +28,12 @@ pub enum Item {
     Telemetry(Telemetry),
     Host(HostSample),
     Drill(crate::drills::DrillMark),
+    /// What the kernel's record says about the loop (tightloop_kernel's digest).
+    Kernel(tightloop_kernel::KernelSample),
 }
 
-const TOPICS: [&str; 8] = ["/run", "/state", "/torque", "/telemetry", "/host", "/events", "/run_end", "/drill"];
+const TOPICS: [&str; 9] =
+    ["/run", "/state", "/torque", "/telemetry", "/host", "/events", "/run_end", "/drill", "/kernel"];
 const RUN: usize = 0;
 const STATE: usize = 1;
 const TORQUE: usize = 2;
@@ -39,6 +42,7 @@ const HOST: usize = 4;
 const EVENTS: usize = 5;
 const RUN_END: usize = 6;
 const DRILL: usize = 7;
+const KERNEL: usize = 8;
 
 fn schema(name: &str) -> Value {
     let number = json!({"type": "number"});
@@ -96,8 +100,8 @@ struct Stamped<'a, T: Serialize> {
 
 pub struct Writer {
     w: mcap::Writer<BufWriter<File>>,
-    channels: [u16; 8],
-    sequence: [u32; 8],
+    channels: [u16; TOPICS.len()],
+    sequence: [u32; TOPICS.len()],
     origin_ns: u64,
     path: PathBuf,
 }
@@ -116,7 +120,7 @@ impl Writer {
             .chunk_size(Some(4 << 20))
             .profile("");
         let mut w = options.create(BufWriter::new(file)).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-        let mut channels = [0u16; 8];
+        let mut channels = [0u16; TOPICS.len()];
         for (i, topic) in TOPICS.iter().enumerate() {
             let schema_name = format!("tightloop{}", topic.replace('/', "."));
             let schema = w
@@ -126,7 +130,7 @@ impl Writer {
                 .add_channel(schema, topic, "json", &BTreeMap::new())
                 .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
         }
-        let mut writer = Self { w, channels, sequence: [0; 8], origin_ns, path: path.to_owned() };
+        let mut writer = Self { w, channels, sequence: [0; TOPICS.len()], origin_ns, path: path.to_owned() };
         let mut header = header.clone();
         header["recording_version"] = json!(RECORDING_VERSION);
         header["contract_version"] = json!(tightloop::contract::session::CONTRACT_VERSION);
@@ -166,6 +170,10 @@ impl Writer {
                 d.t_ns.max(self.origin_ns),
                 &Stamped { t: self.t(d.t_ns.max(self.origin_ns)), sample: d },
             ),
+            Item::Kernel(k) => {
+                let at = k.t_ns().max(self.origin_ns);
+                self.put(KERNEL, at, &Stamped { t: self.t(at), sample: k })
+            }
         }
     }
 
@@ -254,7 +262,7 @@ pub fn read_with_header(
                                 header = Some(h);
                             }
                             RUN_END => end = Some(json()?),
-                            STATE | TELEMETRY | HOST | DRILL if header.is_none() => {
+                            STATE | TELEMETRY | HOST | DRILL | KERNEL if header.is_none() => {
                                 bail!(bad("samples before the /run header: not a tightloop recording".into()))
                             }
                             STATE => on_item(Item::State(parse(&data).map_err(|e| bad(format!("{}: {e}", at())))?))?,
@@ -263,6 +271,7 @@ pub fn read_with_header(
                             }
                             HOST => on_item(Item::Host(parse(&data).map_err(|e| bad(format!("{}: {e}", at())))?))?,
                             DRILL => on_item(Item::Drill(parse(&data).map_err(|e| bad(format!("{}: {e}", at())))?))?,
+                            KERNEL => on_item(Item::Kernel(parse(&data).map_err(|e| bad(format!("{}: {e}", at())))?))?,
                             _ => {}
                         }
                     }

@@ -68,14 +68,13 @@ pub fn accounting_json(acc: &Accounting, max_episodes: usize) -> Value {
             (c.name().to_owned(), json!({"count": n.count, "episodes": n.episodes, "longest_ns": n.longest_ns}))
         })
         .collect();
-    let explanations: serde_json::Map<String, Value> =
-        [Explanation::HostSteal, Explanation::HostGap, Explanation::Preempted, Explanation::None]
-            .iter()
-            .map(|e| {
-                let name = serde_json::to_value(e).ok().and_then(|v| v.as_str().map(str::to_owned)).unwrap_or_default();
-                (name, json!(acc.by_explanation().get(e).copied().unwrap_or(0)))
-            })
-            .collect();
+    let explanations: serde_json::Map<String, Value> = Explanation::ALL
+        .iter()
+        .map(|e| {
+            let name = serde_json::to_value(e).ok().and_then(|v| v.as_str().map(str::to_owned)).unwrap_or_default();
+            (name, json!(acc.by_explanation().get(e).copied().unwrap_or(0)))
+        })
+        .collect();
     json!({
         "cycles": acc.cycles(),
         "answered_on_time": acc.on_time,
@@ -92,6 +91,8 @@ pub fn accounting_json(acc: &Accounting, max_episodes: usize) -> Value {
         "misses_by_cause": causes,
         "misses_by_explanation": explanations,
         "unexplained_misses": acc.unexplained(),
+        "not_by_host_misses": acc.not_by_host(),
+        "misses_by_culprit": acc.tally.culprits,
         "controller_faults": acc.controller_faults,
         "samples_after_resolution": acc.after_resolution,
         "episodes_total": acc.episodes_total(),
@@ -226,7 +227,7 @@ pub fn summary(report: &Value) -> String {
         report["trips"],
     );
     s += &format!(
-        "  misses {} (max {} in a row), skipped max {} in a row; unexplained by the host: {}\n",
+        "  misses {} (max {} in a row), skipped max {} in a row; with no evidence of any kind: {}\n",
         report["deadline_misses"],
         report["max_misses_in_a_row"],
         report["max_skipped_in_a_row"],
@@ -253,6 +254,25 @@ pub fn summary(report: &Value) -> String {
     if let Some(ex) = report["misses_by_explanation"].as_object() {
         let parts: Vec<String> = ex.iter().map(|(k, v)| format!("{k} {v}")).collect();
         s += &format!("  explained by: {}\n", parts.join(", "));
+    }
+    if let Some(c) = report["misses_by_culprit"].as_object().filter(|c| !c.is_empty()) {
+        let parts: Vec<String> = c.iter().map(|(k, v)| format!("{k}: {v}")).collect();
+        s += &format!("  preempted by: {}\n", parts.join(", "));
+    }
+    match report["kernel_evidence"]["status"].as_str() {
+        Some("available") => {
+            s += &format!(
+                "  kernel record: {} events read, {} lost\n",
+                report["kernel_evidence"]["events_read"], report["kernel_evidence"]["events_lost"]
+            )
+        }
+        Some(_) => {
+            s += &format!(
+                "  kernel record unavailable: {}\n",
+                report["kernel_evidence"]["reason"].as_str().unwrap_or("?")
+            )
+        }
+        None => {}
     }
     let host = &report["host"];
     if let Some(steal) = host["steal_fraction"].as_object() {
@@ -348,6 +368,8 @@ pub fn summary(report: &Value) -> String {
 pub struct RunHeader {
     pub scenario: tightloop::Scenario,
     pub header: Value,
+    /// The cores of controller and plant, where the run had the kernel's record of them.
+    pub kernel_cores: Option<[u32; 2]>,
 }
 
 impl RunHeader {
@@ -355,8 +377,29 @@ impl RunHeader {
         let text =
             header["scenario_toml"].as_str().ok_or_else(|| anyhow::anyhow!("the /run header has no scenario"))?;
         let scenario = tightloop::config::from_toml_str(text, "the recording's scenario")?;
-        Ok(Self { scenario, header: header.clone() })
+        let available = header["kernel_evidence"]["status"] == "available";
+        let core = |i: usize| header["cores"][i].as_u64().and_then(|c| u32::try_from(c).ok());
+        let kernel_cores = match (available, core(0), core(1)) {
+            (true, Some(c), Some(p)) => Some([c, p]),
+            _ => None,
+        };
+        Ok(Self { scenario, header: header.clone(), kernel_cores })
     }
+}
+
+/// Whether the run had the kernel's record, and what it read.
+fn kernel_json(h: &Value, acc: &Accounting) -> Value {
+    let mut k = if h["kernel_evidence"].is_object() {
+        h["kernel_evidence"].clone()
+    } else {
+        json!({"status": "unavailable", "reason": "the recording predates the kernel's record"})
+    };
+    if k["status"] == "available" {
+        k["events_read"] = json!(acc.kernel_events);
+        k["events_lost"] = json!(acc.kernel_lost);
+        k["episodes_explained_without_it"] = json!(acc.kernel_gave_up);
+    }
+    k
 }
 
 /// report.json of a run, from what it was (`/run`), how it ended (`/run_end`) and its
@@ -465,6 +508,7 @@ pub fn assemble(run: &RunHeader, end: &Value, a: &crate::analysis::Analysed) -> 
         "budget": budget_json(&scenario.deadline, period_ns),
         "host": host,
         "obtained": end["obtained"],
+        "kernel_evidence": kernel_json(h, acc),
         "per_case": per_case,
         "warnings": h["warnings"],
         "processes": end["processes"],

@@ -39,6 +39,11 @@ pub struct RunOptions {
     pub out: PathBuf,
     pub fifo_priority: Option<i32>,
     pub progress: bool,
+    /// Record the kernel's scheduling, timer and interrupt events of the loop's cores, to
+    /// explain each miss (needs root; where it cannot be opened the report says why).
+    pub kernel_record: bool,
+    /// Plant and controller hold PM QoS (/dev/cpu_dma_latency) at this many µs; None: not.
+    pub cpu_dma_latency_us: Option<u32>,
     /// Printed before the run and kept in the report (from `doctor`'s facts).
     pub warnings: Vec<String>,
 }
@@ -102,6 +107,7 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
         prefix: prefix.to_owned(),
         core: Some(core),
         fifo_priority: options.fifo_priority,
+        cpu_dma_latency: options.cpu_dma_latency_us,
     };
     let startup = Duration::from_secs(20);
     // How long the supervisor waits for a plant to subscribe and answer the session; the
@@ -254,8 +260,31 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
         Some(_) => plant_core,
         None => plant_pid.and_then(host::last_cpu).unwrap_or(plant_core),
     };
+    // The kernel's record of the loop's cores, opened before the start so that it covers
+    // cycle 0; where it cannot be, the run goes on and the report says why.
+    let tracer = if options.lockstep {
+        Err("a lockstep run has no deadlines to explain".to_owned())
+    } else if !options.kernel_record {
+        Err("turned off (--no-kernel-record)".to_owned())
+    } else {
+        use tightloop_kernel::{LoopTask, Role};
+        let mut tasks = vec![LoopTask { role: Role::Controller, pid: controller.pid() }];
+        tasks.extend(plant_pid.map(|pid| LoopTask { role: Role::Plant, pid }));
+        tasks.extend(standby.as_ref().map(|s| LoopTask { role: Role::Standby, pid: s.pid() }));
+        let mut cpus = vec![controller_core as u32, plant_core as u32];
+        cpus.dedup();
+        tightloop_kernel::Tracer::start(&tasks, &cpus)
+    };
+    let kernel_evidence = match &tracer {
+        Ok(t) => serde_json::to_value(t.status())?,
+        Err(reason) => {
+            events.push("WARN", "kernel_record", json!({"status": "unavailable", "reason": reason}));
+            json!({"status": "unavailable", "reason": reason})
+        }
+    };
     // What the run is, first in the recording: `tightloop report` rebuilds the report from it.
     let header = json!({
+        "kernel_evidence": kernel_evidence,
         "scenario_toml": scenario_text,
         "preset_name": preset.name,
         "mode": if options.lockstep { "lockstep" } else { "realtime" },
@@ -272,6 +301,9 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
     let run_header = report::RunHeader::from_json(&header)?;
     let mut recording = Writer::create(&options.out.join(crate::recording::FILE), &header, contract::monotonic_ns())?;
     let mut analysis = Analysis::new(&run_header.scenario, &options.out)?;
+    if let Some(cores) = run_header.kernel_cores {
+        analysis.expect_kernel_record(cores);
+    }
     let mut event_log = crate::events::EventLog::create(&options.out.join("events.jsonl"))?;
     let log_events = |events: &mut crate::events::Events, log: &mut crate::events::EventLog, recording: &mut Writer| {
         for e in events.take() {
@@ -295,7 +327,7 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
     // Drills: the controller's are commands it acts on at their cycle; signals go out as the
     // run reaches theirs.
     let mut drills = crate::drills::Runner::new(scenario);
-    let drill_pids = crate::drills::Pids { controller: controller.pid(), plant: plant_pid };
+    let drill_pids = crate::drills::Pids { controller: controller.pid(), plant: plant_pid, controller_core };
     let (drill_commands, drill_marks) = drills.commands();
     for c in drill_commands {
         command_pub.send_copy(c)?;
@@ -353,6 +385,9 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
         for h in sampler.take() {
             take(Item::Host(h), recording, analysis)?;
         }
+        for k in tracer.iter().flat_map(|t| t.take()) {
+            take(Item::Kernel(k), recording, analysis)?;
+        }
         Ok(())
     };
     while analysis.seen.final_state.is_none() && started.elapsed() < limit {
@@ -376,6 +411,16 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
             for m in drills.step(newest.k, &drill_pids) {
                 drill_event(&mut events, scenario, &m);
                 take(Item::Drill(m), &mut recording, &mut analysis)?;
+            }
+            for (index, hog) in drills.hogs.drain(..) {
+                let (level, detail) = match hog {
+                    Ok(pid) => (
+                        "WARN",
+                        json!({"drill": index, "comm": crate::drills::HOG_NAME, "pid": pid, "core": controller_core, "fifo_priority": 90}),
+                    ),
+                    Err(why) => ("ERROR", json!({"drill": index, "error": why})),
+                };
+                events.push(level, "hog", detail);
             }
         }
         // Misses and skips are shown as they happen, at most once a second.
@@ -446,6 +491,9 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
     for h in sampler.finish() {
         take(Item::Host(h), &mut recording, &mut analysis)?;
     }
+    for k in tracer.map(tightloop_kernel::Tracer::finish).unwrap_or_default() {
+        take(Item::Kernel(k), &mut recording, &mut analysis)?;
+    }
     command_pub.send_copy(Command { kind: command_kind::RELEASE, case: 0, from_k: 0 })?;
     events.push("INFO", "release", json!({"final_k": analysis.seen.final_state.map(|s| s.k), "ended_by": ended_by}));
     let (controller_exit, controller_outcome) = controller.finish(Duration::from_secs(5));
@@ -471,7 +519,7 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
     for (role, r) in [("controller", &controller.report), ("plant", plant.as_ref().map_or(&Value::Null, |p| &p.report))]
     {
         if !r.is_null() {
-            obtained.insert(role.to_owned(), json!({"core": r["core"], "pinning": r["pinning"], "sched_fifo": r["sched_fifo"], "mlockall": r["mlockall"]}));
+            obtained.insert(role.to_owned(), json!({"core": r["core"], "pinning": r["pinning"], "sched_fifo": r["sched_fifo"], "mlockall": r["mlockall"], "pm_qos": r["pm_qos"]}));
         }
     }
     // How the run ended, last in the recording.

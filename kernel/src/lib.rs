@@ -1,0 +1,24 @@
+//! The kernel's own record of the loop's cores, read from tracefs while a run goes, and what
+//! it says about a missed cycle.
+//!
+//! Three layers, each tested alone:
+//! - [`parse`]: one line of `trace_pipe` into a [`RawEvent`];
+//! - [`Digest`]: the raw events into a few compact [`KernelSample`]s (a loop task that waited
+//!   to run and what ran instead, a timer that fired late, a long interrupt, a page fault), so
+//!   that what the supervisor keeps and records stays small however busy the machine is;
+//! - [`evidence`]: the samples of one episode's window summed into [`Evidence`].
+//!
+//! [`Tracer`] sets up a tracefs instance of its own for the run's cores and processes and
+//! reads it on a thread of the supervisor, off the loop's path.
+
+mod digest;
+mod evidence;
+mod parse;
+mod sample;
+mod tracer;
+
+pub use digest::{Digest, LoopTask, IRQ_THRESHOLD_NS, WAIT_THRESHOLD_NS};
+pub use evidence::{evidence, Evidence};
+pub use parse::{parse, RawEvent, RawKind};
+pub use sample::{Comm, KernelSample, Policy, Role, Task};
+pub use tracer::{tracefs_root, Status, Tracer};

@@ -1,0 +1,263 @@
+//! A tracefs instance of the run's own, read on a thread of the supervisor: the kernel
+//! writes the events into per-CPU ring buffers (bounded, `BUFFER_KB` per CPU) and this thread
+//! drains them every few milliseconds, digests them and hands the samples over a channel.
+//! Nothing runs on the loop's path but the tracepoints themselves.
+
+use std::fs;
+use std::io::{ErrorKind, Read};
+use std::os::unix::fs::OpenOptionsExt;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{channel, Receiver};
+use std::sync::Arc;
+use std::thread::JoinHandle;
+use std::time::Duration;
+
+use serde::Serialize;
+
+use crate::digest::{Digest, LoopTask};
+use crate::parse::parse;
+use crate::sample::{KernelSample, Policy};
+
+/// The kernel's ring buffer per traced CPU, KiB.
+const BUFFER_KB: u32 = 4096;
+/// How often the reader drains the buffers.
+const READ_EVERY: Duration = Duration::from_millis(5);
+/// The events read: (subsystem, event, filter on the loop's pids).
+const EVENTS: [(&str, &str, Filter); 16] = [
+    ("sched", "sched_switch", Filter::None),
+    ("sched", "sched_waking", Filter::Pid),
+    ("timer", "hrtimer_start", Filter::CommonPid),
+    ("timer", "hrtimer_expire_entry", Filter::None),
+    ("irq", "irq_handler_entry", Filter::None),
+    ("irq", "irq_handler_exit", Filter::None),
+    ("irq", "softirq_entry", Filter::None),
+    ("irq", "softirq_exit", Filter::None),
+    ("irq_vectors", "local_timer_entry", Filter::None),
+    ("irq_vectors", "local_timer_exit", Filter::None),
+    ("irq_vectors", "reschedule_entry", Filter::None),
+    ("irq_vectors", "reschedule_exit", Filter::None),
+    ("irq_vectors", "call_function_single_entry", Filter::None),
+    ("irq_vectors", "call_function_single_exit", Filter::None),
+    ("exceptions", "page_fault_user", Filter::CommonPid),
+    ("irq_vectors", "irq_work_entry", Filter::None),
+];
+
+#[derive(Clone, Copy)]
+enum Filter {
+    None,
+    Pid,
+    CommonPid,
+}
+
+/// Whether the kernel's record could be opened for a run, and why not.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+#[serde(tag = "status", rename_all = "snake_case")]
+pub enum Status {
+    Available { tracefs: String, instance: String, cpus: Vec<u32>, events: Vec<String>, missing_events: Vec<String> },
+    Unavailable { reason: String },
+}
+
+/// Where tracefs is mounted, mounting it where it is not (as root).
+pub fn tracefs_root() -> Result<PathBuf, String> {
+    for dir in ["/sys/kernel/tracing", "/sys/kernel/debug/tracing"] {
+        if Path::new(dir).join("instances").is_dir() {
+            return Ok(PathBuf::from(dir));
+        }
+    }
+    let dir = Path::new("/sys/kernel/tracing");
+    if !dir.is_dir() {
+        return Err("this kernel has no /sys/kernel/tracing (tracefs not built in)".into());
+    }
+    let (source, target, fstype) = (c"nodev", c"/sys/kernel/tracing", c"tracefs");
+    // SAFETY: all three are valid NUL-terminated strings; no data argument.
+    let rc = unsafe { libc::mount(source.as_ptr(), target.as_ptr(), fstype.as_ptr(), 0, std::ptr::null()) };
+    if rc != 0 {
+        let e = std::io::Error::last_os_error();
+        return Err(format!("tracefs is not mounted and mounting it at /sys/kernel/tracing failed: {e} (root, or CAP_SYS_ADMIN, is needed)"));
+    }
+    Ok(dir.to_owned())
+}
+
+/// A running record; `finish` stops it and removes its instance.
+pub struct Tracer {
+    stop: Arc<AtomicBool>,
+    thread: Option<JoinHandle<()>>,
+    rx: Receiver<KernelSample>,
+    instance: PathBuf,
+    status: Status,
+}
+
+fn write(path: &Path, value: &str) -> Result<(), String> {
+    fs::write(path, value).map_err(|e| format!("writing {value:?} to {}: {e}", path.display()))
+}
+
+fn policy_of(pid: u32) -> Option<(Policy, i32)> {
+    let pid = i32::try_from(pid).ok()?;
+    // SAFETY: both calls only read the scheduling settings of another process.
+    let policy = unsafe { libc::sched_getscheduler(pid) };
+    let mut param = libc::sched_param { sched_priority: 0 };
+    // SAFETY: as above, into a parameter struct we own.
+    if policy < 0 || unsafe { libc::sched_getparam(pid, &mut param) } != 0 {
+        return None;
+    }
+    let policy = match policy & !libc::SCHED_RESET_ON_FORK {
+        libc::SCHED_FIFO => Policy::Fifo,
+        libc::SCHED_RR => Policy::Rr,
+        6 => Policy::Deadline,
+        _ => return None,
+    };
+    Some((policy, param.sched_priority))
+}
+
+/// Instances of supervisors that are gone (a killed run) are removed.
+fn remove_stale(root: &Path) {
+    let Ok(entries) = fs::read_dir(root.join("instances")) else { return };
+    for entry in entries.flatten() {
+        let name = entry.file_name();
+        let Some(pid) = name.to_str().and_then(|n| n.strip_prefix("tightloop-")).and_then(|p| p.split('-').next())
+        else {
+            continue;
+        };
+        if !Path::new("/proc").join(pid).exists() {
+            let _ = fs::remove_dir(entry.path());
+        }
+    }
+}
+
+impl Tracer {
+    /// Opens a record of `cpus` that follows `tasks`; Err says why it cannot be opened.
+    pub fn start(tasks: &[LoopTask], cpus: &[u32]) -> Result<Tracer, String> {
+        let root = tracefs_root()?;
+        remove_stale(&root);
+        static RUNS: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
+        let name = format!("tightloop-{}-{}", std::process::id(), RUNS.fetch_add(1, Ordering::Relaxed));
+        let instance = root.join("instances").join(&name);
+        fs::create_dir(&instance).map_err(|e| {
+            format!(
+                "cannot create a tracefs instance at {}: {e} (root is needed to open the kernel's record)",
+                instance.display()
+            )
+        })?;
+        let remove = |why: String| {
+            let _ = fs::remove_dir(&instance);
+            why
+        };
+        let setup = || -> Result<(Vec<String>, Vec<String>), String> {
+            write(&instance.join("trace_clock"), "mono")?;
+            let mask: u64 = cpus.iter().filter(|&&c| c < 64).fold(0, |m, &c| m | 1 << c);
+            write(&instance.join("tracing_cpumask"), &format!("{mask:x}"))?;
+            write(&instance.join("buffer_size_kb"), &BUFFER_KB.to_string())?;
+            let pids = |key: &str| tasks.iter().map(|t| format!("{key} == {}", t.pid)).collect::<Vec<_>>().join(" || ");
+            let (mut enabled, mut missing) = (Vec::new(), Vec::new());
+            for (system, event, filter) in EVENTS {
+                let dir = instance.join("events").join(system).join(event);
+                if !dir.is_dir() {
+                    missing.push(format!("{system}:{event}"));
+                    continue;
+                }
+                match filter {
+                    Filter::None => {}
+                    Filter::Pid => write(&dir.join("filter"), &pids("pid"))?,
+                    Filter::CommonPid => write(&dir.join("filter"), &pids("common_pid"))?,
+                }
+                write(&dir.join("enable"), "1")?;
+                enabled.push(format!("{system}:{event}"));
+            }
+            if !enabled.iter().any(|e| e == "sched:sched_switch") {
+                return Err("the kernel has no sched:sched_switch event".into());
+            }
+            write(&instance.join("tracing_on"), "1")?;
+            Ok((enabled, missing))
+        };
+        let (events, missing_events) = setup().map_err(remove)?;
+        let mut pipe = fs::OpenOptions::new()
+            .read(true)
+            .custom_flags(libc::O_NONBLOCK)
+            .open(instance.join("trace_pipe"))
+            .map_err(|e| remove(format!("opening {}: {e}", instance.join("trace_pipe").display())))?;
+        let stop = Arc::new(AtomicBool::new(false));
+        let flag = stop.clone();
+        let (tx, rx) = channel();
+        let mut digest = Digest::new(tasks, Box::new(policy_of));
+        let thread = std::thread::Builder::new()
+            .name("kernel-record".into())
+            .spawn(move || {
+                // Small reads: the kernel formats each read's text in one go, on a loop core.
+                let mut buf = vec![0u8; 8 << 10];
+                let mut line = Vec::with_capacity(512);
+                loop {
+                    let stopping = flag.load(Ordering::Relaxed);
+                    loop {
+                        match pipe.read(&mut buf) {
+                            Ok(0) => break,
+                            Ok(n) => {
+                                for &b in &buf[..n] {
+                                    if b == b'\n' {
+                                        if let Some(e) = std::str::from_utf8(&line).ok().and_then(parse) {
+                                            digest.push(e);
+                                        }
+                                        line.clear();
+                                    } else if line.len() < 4096 {
+                                        line.push(b);
+                                    }
+                                }
+                            }
+                            Err(e) if e.kind() == ErrorKind::Interrupted => continue,
+                            Err(_) => break, // WouldBlock: caught up
+                        }
+                    }
+                    digest.progress();
+                    for s in digest.take() {
+                        if tx.send(s).is_err() {
+                            return;
+                        }
+                    }
+                    if stopping {
+                        return;
+                    }
+                    std::thread::sleep(READ_EVERY);
+                }
+            })
+            .map_err(|e| remove(format!("starting the reader thread: {e}")))?;
+        let status = Status::Available {
+            tracefs: root.display().to_string(),
+            instance: name,
+            cpus: cpus.to_vec(),
+            events,
+            missing_events,
+        };
+        Ok(Tracer { stop, thread: Some(thread), rx, instance, status })
+    }
+
+    pub fn status(&self) -> &Status {
+        &self.status
+    }
+
+    /// The samples made since the last call.
+    pub fn take(&self) -> impl Iterator<Item = KernelSample> + '_ {
+        self.rx.try_iter()
+    }
+
+    /// Drains the buffers a last time, stops the reader and removes the instance.
+    pub fn finish(mut self) -> Vec<KernelSample> {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+        let rest = self.rx.try_iter().collect();
+        let _ = fs::write(self.instance.join("tracing_on"), "0");
+        let _ = fs::remove_dir(&self.instance);
+        rest
+    }
+}
+
+impl Drop for Tracer {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+        let _ = fs::remove_dir(&self.instance);
+    }
+}
