@@ -61,8 +61,14 @@ pub enum Status {
 /// Where tracefs is mounted, mounting it where it is not (as root).
 pub fn tracefs_root() -> Result<PathBuf, String> {
     for dir in ["/sys/kernel/tracing", "/sys/kernel/debug/tracing"] {
-        if Path::new(dir).join("instances").is_dir() {
-            return Ok(PathBuf::from(dir));
+        match fs::metadata(Path::new(dir).join("instances")) {
+            Ok(m) if m.is_dir() => return Ok(PathBuf::from(dir)),
+            Err(e) if e.kind() == ErrorKind::PermissionDenied => {
+                return Err(format!(
+                    "tracefs at {dir} is not open to this user: {e} (root is needed to open the kernel's record)"
+                ))
+            }
+            _ => {}
         }
     }
     let dir = Path::new("/sys/kernel/tracing");

@@ -1,0 +1,84 @@
+//! The kernel's record through the real processes: a foreign FIFO 90 busy loop on the
+//! controller's core is named as what ran instead; with the record turned off the run still
+//! runs and says why it had none; the rebuilt report has the same evidence.
+
+use serde_json::Value;
+use tests::{prefix, scratch, serial, tightloop};
+
+fn read(path: &std::path::Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+fn run(name: &str, flags: &[&str]) -> (std::path::PathBuf, Value) {
+    let out = scratch(name);
+    // Trips after 100 misses in a row, so that a 30 ms hog at 1 kHz does not end the run.
+    let scenario = scratch(&format!("{name}_cfg")).join("s.toml");
+    let text = std::fs::read_to_string(tests::workspace_root().join("config/scenarios/default.toml")).unwrap();
+    std::fs::write(&scenario, text.replace("trip_after_misses = 20", "trip_after_misses = 100")).unwrap();
+    let output = tightloop()
+        .args(["run", "--duration", "2", "--quiet", "--prefix", &prefix(name), "--scenario"])
+        .arg(&scenario)
+        .arg("--out")
+        .arg(&out)
+        .args(flags)
+        .output()
+        .unwrap();
+    assert!(matches!(output.status.code(), Some(0 | 2)), "{}", String::from_utf8_lossy(&output.stderr));
+    let report = read(&out.join("report.json"));
+    (out, report)
+}
+
+#[test]
+fn a_fifo_90_hog_on_the_controllers_core_is_named_as_what_ran_instead() {
+    let _serial = serial();
+    // SAFETY: getuid only reads this process's uid.
+    if unsafe { libc::getuid() } != 0 {
+        eprintln!("skipped: the kernel's record needs root (CI has it)");
+        return;
+    }
+    let (out, report) = run("kernel_hog", &["--drill", "hog-controller-core@1:30"]);
+    assert_eq!(report["kernel_evidence"]["status"], "available", "{}", report["kernel_evidence"]);
+    let events = std::fs::read_to_string(out.join("events.jsonl")).unwrap();
+    let hog: Value = events
+        .lines()
+        .map(|l| serde_json::from_str::<Value>(l).unwrap())
+        .find(|e| e["event"] == "hog")
+        .unwrap_or_else(|| panic!("no hog event: {events}"));
+    let pid = hog["pid"].as_u64().unwrap_or_else(|| panic!("the hog did not start: {hog}"));
+    let named: Vec<&Value> =
+        report["episodes"].as_array().unwrap().iter().filter(|e| e["kernel"]["culprit"]["pid"] == pid).collect();
+    assert!(!named.is_empty(), "no episode names the hog (pid {pid}): {}", report["episodes"]);
+    let e = named[0];
+    assert_eq!(e["kernel"]["culprit"]["comm"], "tightloop-hog", "{e}");
+    assert_eq!(e["explanation"], "preempted", "{e}");
+    // The hog ran 30 ms: the evidence says it held the core for most of that.
+    let held: u64 = named.iter().map(|e| e["kernel"]["culprit_ns"].as_u64().unwrap()).sum();
+    assert!(held >= 15_000_000, "the hog held the core {held} ns: {named:?}");
+    let culprits = report["misses_by_culprit"].as_object().unwrap();
+    assert!(culprits.keys().any(|k| k.starts_with(&format!("tightloop-hog (pid {pid}, "))), "{culprits:?}");
+    // The evidence is in the recording: the rebuilt report has it the same.
+    let rebuilt = scratch("kernel_hog_rebuilt");
+    let status = tightloop().arg("report").arg(&out).arg("--out").arg(&rebuilt).output().unwrap();
+    assert!(status.status.success(), "{}", String::from_utf8_lossy(&status.stderr));
+    let again = read(&rebuilt.join("report.json"));
+    for field in ["episodes", "misses_by_culprit", "misses_by_explanation", "unexplained_misses", "kernel_evidence"] {
+        assert_eq!(again[field], report[field], "{field}");
+    }
+    // PM QoS was held by both loop processes.
+    for role in ["plant", "controller"] {
+        assert_eq!(report["obtained"][role]["pm_qos"], "held at 0 µs", "{}", report["obtained"]);
+    }
+}
+
+#[test]
+fn without_the_kernels_record_the_run_runs_and_says_why() {
+    let _serial = serial();
+    let (_, report) = run("kernel_off", &["--no-kernel-record", "--no-pm-qos"]);
+    assert_eq!(report["kernel_evidence"]["status"], "unavailable");
+    assert!(report["kernel_evidence"]["reason"].as_str().unwrap().contains("--no-kernel-record"));
+    assert_eq!(report["cycles"], 2000, "{report}");
+    assert!(report["episodes"].as_array().unwrap().iter().all(|e| e["kernel"].is_null()));
+    for role in ["plant", "controller"] {
+        assert_eq!(report["obtained"][role]["pm_qos"], "not requested");
+    }
+}
