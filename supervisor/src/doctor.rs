@@ -8,6 +8,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{bail, Context};
+use hdrhistogram::Histogram;
 use serde::{Deserialize, Serialize};
 use tightloop::contract::monotonic_ns;
 use tightloop::scenario::DeadlineBudget;
@@ -45,6 +46,44 @@ pub struct RateVerdict {
     /// `holds`, `marginal` or `cannot_hold`.
     pub verdict: String,
     pub reason: String,
+    /// The miss ratio the host's own gaps predict for a loop at this rate: the cycles the
+    /// gaps over half a period cover, on either loop core (a late plant or a late controller
+    /// is a miss), over the cycles of the sampled time.
+    #[serde(default)]
+    pub predicted_miss_ratio: f64,
+}
+
+/// One idle state of one core (/sys/devices/system/cpu/cpuN/cpuidle/stateM).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct IdleState {
+    pub core: usize,
+    pub name: String,
+    /// Exit latency the driver declares, µs.
+    pub latency_us: u64,
+    /// Times entered since boot.
+    pub usage: u64,
+    pub disabled: bool,
+}
+
+/// An interrupt that fired on a loop core since boot.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct LoopCoreIrq {
+    pub irq: String,
+    pub name: String,
+    /// Count per loop core, in `loop_cores` order.
+    pub counts: Vec<u64>,
+}
+
+/// Event wake-up latency: a thread on the plant's core stamps the time and writes to a pipe,
+/// a thread blocked on it on the controller's core reads it (the controller's event wait).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct WakeLatency {
+    /// "without PM QoS" or "PM QoS at 0 µs".
+    pub setting: String,
+    pub p50_ns: u64,
+    pub p99_ns: u64,
+    pub max_ns: u64,
+    pub samples: u64,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -74,6 +113,22 @@ pub struct Doctor {
     /// The gap sampler on both loop cores at once (what a loop of two spinning processes sees).
     pub noise: Vec<CoreNoise>,
     pub wake_up: Vec<WakeUpTest>,
+    /// The cores' idle states and what PM QoS allows now (µs; 2e9 is no request held).
+    #[serde(default)]
+    pub idle_states: Vec<IdleState>,
+    #[serde(default)]
+    pub pm_qos_cpu_dma_latency_us: Option<i32>,
+    /// Interrupts and kernel threads bound to the loop's cores.
+    #[serde(default)]
+    pub loop_core_irqs: Vec<LoopCoreIrq>,
+    #[serde(default)]
+    pub loop_core_kthreads: Vec<String>,
+    /// Event wake-up latency across the loop's cores, without and with PM QoS held at 0.
+    #[serde(default)]
+    pub wake_latency: Vec<WakeLatency>,
+    /// Whether the kernel's record (tracefs) can be opened, and why not.
+    #[serde(default)]
+    pub kernel_record: String,
     pub rates: Vec<RateVerdict>,
     /// The boot this was measured in (`run` trusts a saved doctor report of the same boot).
     pub boot_id: String,
@@ -213,7 +268,10 @@ pub fn rate_verdict(
     let fmt = crate::accounting::fmt_ns;
     let worst = noise.iter().max_by_key(|(n, _)| n.max_gap_ns);
     let trip = u64::from(budget.trip_after_misses) * period;
-    let verdict = |v: &str, reason: String| RateVerdict { hz, verdict: v.to_owned(), reason };
+    let cycles = (seconds * f64::from(hz)).max(1.0);
+    let covered = |gaps: &[u64]| gaps.iter().filter(|&&g| g > period / 2).map(|g| g.div_ceil(period)).sum::<u64>();
+    let predicted_miss_ratio = noise.iter().map(|(_, gaps)| covered(gaps)).sum::<u64>() as f64 / cycles;
+    let verdict = |v: &str, reason: String| RateVerdict { hz, verdict: v.to_owned(), reason, predicted_miss_ratio };
     if let Some((n, _)) = worst.filter(|(n, _)| n.max_gap_ns >= trip) {
         return verdict(
             "cannot_hold",
@@ -226,12 +284,7 @@ pub fn rate_verdict(
         );
     }
     // A gap longer than half a period costs the cycles it covers; which core's gaps cost most.
-    let cycles = (seconds * f64::from(hz)).max(1.0);
-    let (core, cost) = noise
-        .iter()
-        .map(|(n, gaps)| (n.core, gaps.iter().filter(|&&g| g > period / 2).map(|g| g.div_ceil(period)).sum::<u64>()))
-        .max_by_key(|(_, c)| *c)
-        .unwrap_or((0, 0));
+    let (core, cost) = noise.iter().map(|(n, gaps)| (n.core, covered(gaps))).max_by_key(|(_, c)| *c).unwrap_or((0, 0));
     let ratio = cost as f64 / cycles;
     if ratio > 10.0 * budget.max_miss_ratio {
         return verdict(
@@ -272,6 +325,126 @@ pub fn rate_verdict(
     )
 }
 
+fn idle_states(cores: &[usize]) -> Vec<IdleState> {
+    let mut states = Vec::new();
+    for &core in cores {
+        for i in 0.. {
+            let dir = format!("/sys/devices/system/cpu/cpu{core}/cpuidle/state{i}");
+            if !Path::new(&dir).is_dir() {
+                break;
+            }
+            let num = |f: &str| read(&format!("{dir}/{f}")).parse::<u64>().unwrap_or(0);
+            states.push(IdleState {
+                core,
+                name: read(&format!("{dir}/name")),
+                latency_us: num("latency"),
+                usage: num("usage"),
+                disabled: num("disable") != 0,
+            });
+        }
+    }
+    states
+}
+
+/// The rows of /proc/interrupts with a count on a loop core.
+fn loop_core_irqs(cores: &[usize]) -> Vec<LoopCoreIrq> {
+    let text = read("/proc/interrupts");
+    let mut lines = text.lines();
+    let Some(header) = lines.next() else { return Vec::new() };
+    let columns: Vec<usize> =
+        header.split_ascii_whitespace().filter_map(|c| c.strip_prefix("CPU")?.parse().ok()).collect();
+    lines
+        .filter_map(|line| {
+            let (irq, rest) = line.trim_start().split_once(':')?;
+            let fields: Vec<&str> = rest.split_ascii_whitespace().collect();
+            let counts: Vec<u64> = cores
+                .iter()
+                .map(|c| columns.iter().position(|x| x == c).and_then(|i| fields.get(i)?.parse().ok()).unwrap_or(0))
+                .collect();
+            let name = fields.get(columns.len()..).map(|f| f.join(" ")).unwrap_or_default();
+            counts.iter().any(|&n| n > 0).then(|| LoopCoreIrq { irq: irq.trim().to_owned(), name, counts })
+        })
+        .collect()
+}
+
+/// Kernel threads bound to exactly one loop core ("ksoftirqd/1 (core 1)").
+fn loop_core_kthreads(cores: &[usize]) -> Vec<String> {
+    const PF_KTHREAD: u64 = 0x0020_0000;
+    let mut found = Vec::new();
+    let Ok(entries) = fs::read_dir("/proc") else { return found };
+    for e in entries.flatten() {
+        let Some(pid) = e.file_name().to_str().and_then(|p| p.parse::<u32>().ok()) else { continue };
+        let stat = read(&format!("/proc/{pid}/stat"));
+        let Some(close) = stat.rfind(')') else { continue };
+        let comm = stat.get(stat.find('(').map_or(0, |i| i + 1)..close).unwrap_or("").to_owned();
+        let flags: u64 = stat[close + 1..].split_ascii_whitespace().nth(6).and_then(|f| f.parse().ok()).unwrap_or(0);
+        if flags & PF_KTHREAD == 0 {
+            continue;
+        }
+        let status = read(&format!("/proc/{pid}/status"));
+        let allowed = status.lines().find_map(|l| l.strip_prefix("Cpus_allowed_list:")).unwrap_or("").trim().to_owned();
+        if let Some(core) = allowed.parse::<usize>().ok().filter(|c| cores.contains(c)) {
+            found.push(format!("{comm} (core {core})"));
+        }
+    }
+    found.sort();
+    found
+}
+
+/// Event wake-up latency from `waker_core` to a reader blocked on `waiter_core`, 1000 times
+/// a second for `seconds`.
+fn wake_latency(waker_core: usize, waiter_core: usize, seconds: f64, setting: &str) -> anyhow::Result<WakeLatency> {
+    use std::io::{Read, Write};
+    let (mut rx, mut tx) = std::io::pipe()?;
+    let n = (seconds * 1000.0).max(1.0) as u64;
+    let waiter = std::thread::spawn(move || -> Result<Histogram<u64>, String> {
+        tightloop::realtime::pin_current_thread(waiter_core)?;
+        let mut hist = crate::accounting::histogram();
+        let mut buf = [0u8; 8];
+        for _ in 0..n {
+            rx.read_exact(&mut buf).map_err(|e| e.to_string())?;
+            hist.saturating_record(monotonic_ns().saturating_sub(u64::from_ne_bytes(buf)).max(1));
+        }
+        Ok(hist)
+    });
+    let waker = std::thread::spawn(move || -> Result<(), String> {
+        tightloop::realtime::pin_current_thread(waker_core)?;
+        for _ in 0..n {
+            std::thread::sleep(std::time::Duration::from_millis(1));
+            tx.write_all(&monotonic_ns().to_ne_bytes()).map_err(|e| e.to_string())?;
+        }
+        Ok(())
+    });
+    waker.join().map_err(|_| anyhow::anyhow!("the waker panicked"))?.map_err(|e| anyhow::anyhow!(e))?;
+    let hist = waiter.join().map_err(|_| anyhow::anyhow!("the waiter panicked"))?.map_err(|e| anyhow::anyhow!(e))?;
+    let p = percentiles(&hist);
+    Ok(WakeLatency { setting: setting.to_owned(), p50_ns: p.p50, p99_ns: p.p99, max_ns: p.max, samples: p.count })
+}
+
+/// Wake latency without PM QoS, then with /dev/cpu_dma_latency held at 0 for the test only.
+fn wake_latencies(cores: &[usize], seconds: f64) -> anyhow::Result<Vec<WakeLatency>> {
+    use std::io::Write;
+    let (waiter, waker) = (cores[0], *cores.last().unwrap_or(&0));
+    let mut out = vec![wake_latency(waker, waiter, seconds, "without PM QoS")?];
+    match fs::OpenOptions::new().write(true).open("/dev/cpu_dma_latency") {
+        Ok(mut held) => {
+            held.write_all(&0i32.to_ne_bytes())?;
+            out.push(wake_latency(waker, waiter, seconds, "PM QoS at 0 µs")?);
+            drop(held);
+        }
+        Err(e) => {
+            out.push(WakeLatency {
+                setting: format!("PM QoS at 0 µs: refused ({e})"),
+                p50_ns: 0,
+                p99_ns: 0,
+                max_ns: 0,
+                samples: 0,
+            });
+        }
+    }
+    Ok(out)
+}
+
 /// The whole check. `progress` reports each phase.
 pub fn check(seconds: f64, progress: &dyn Fn(&str)) -> anyhow::Result<Doctor> {
     if !(seconds.is_finite() && (0.1..=600.0).contains(&seconds)) {
@@ -298,6 +471,22 @@ pub fn check(seconds: f64, progress: &dyn Fn(&str)) -> anyhow::Result<Doctor> {
         progress(&format!("wake-up test, {name} pacing at 1 kHz on core {plant_core} ({:.1} s)", seconds / 2.0));
         wake_up.push(wake_up_test(plant_core, pacing, name, 1_000, seconds / 2.0)?);
     }
+    progress(&format!(
+        "event wake-up latency core {plant_core} -> core {}, without and with PM QoS ({:.1} s each)",
+        loop_cores[0],
+        seconds / 2.0
+    ));
+    let wake_latency = wake_latencies(&loop_cores, seconds / 2.0)?;
+    let kernel_record = {
+        let me = tightloop_kernel::LoopTask { role: tightloop_kernel::Role::Controller, pid: std::process::id() };
+        match tightloop_kernel::Tracer::start(&[me], &[0]) {
+            Ok(t) => {
+                t.finish();
+                "available".to_owned()
+            }
+            Err(reason) => format!("unavailable: {reason}"),
+        }
+    };
     let best = wake_up.iter().map(|w| w.p99_ns).min().unwrap_or(0);
     let budget = DeadlineBudget::default();
     let rates = RATES_HZ.iter().map(|&hz| rate_verdict(hz, &together, best, seconds, &budget)).collect();
@@ -310,6 +499,9 @@ pub fn check(seconds: f64, progress: &dyn Fn(&str)) -> anyhow::Result<Doctor> {
         isolcpus: read("/sys/devices/system/cpu/isolated"),
         nohz_full: read("/sys/devices/system/cpu/nohz_full"),
         cores,
+        idle_states: idle_states(&loop_cores),
+        loop_core_irqs: loop_core_irqs(&loop_cores),
+        loop_core_kthreads: loop_core_kthreads(&loop_cores),
         smt_siblings: loop_cores
             .iter()
             .map(|c| read(&format!("/sys/devices/system/cpu/cpu{c}/topology/thread_siblings_list")))
@@ -326,6 +518,9 @@ pub fn check(seconds: f64, progress: &dyn Fn(&str)) -> anyhow::Result<Doctor> {
         noise_alone,
         noise: together.into_iter().map(|(n, _)| n).collect(),
         wake_up,
+        pm_qos_cpu_dma_latency_us: tightloop::realtime::cpu_dma_latency_now(),
+        wake_latency,
+        kernel_record,
         rates,
         boot_id: read("/proc/sys/kernel/random/boot_id"),
     })
