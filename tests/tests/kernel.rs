@@ -48,9 +48,9 @@ fn a_fifo_90_hog_on_the_controllers_core_is_named_as_what_ran_instead() {
     let named: Vec<&Value> =
         report["episodes"].as_array().unwrap().iter().filter(|e| e["kernel"]["culprit"]["pid"] == pid).collect();
     assert!(!named.is_empty(), "no episode names the hog (pid {pid}): {}", report["episodes"]);
-    let e = named[0];
-    assert_eq!(e["kernel"]["culprit"]["comm"], "tightloop-hog", "{e}");
-    assert_eq!(e["explanation"], "preempted", "{e}");
+    assert!(named.iter().all(|e| e["kernel"]["culprit"]["comm"] == "tightloop-hog"), "{named:?}");
+    // Preempted, unless a host burst stole more than the hog held (the larger evidence wins).
+    assert!(named.iter().any(|e| e["explanation"] == "preempted"), "{named:?}");
     // The hog ran 30 ms: the evidence says it held the core for most of that.
     let held: u64 = named.iter().map(|e| e["kernel"]["culprit_ns"].as_u64().unwrap()).sum();
     assert!(held >= 15_000_000, "the hog held the core {held} ns: {named:?}");
