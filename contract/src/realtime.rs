@@ -32,9 +32,8 @@ static PM_QOS: std::sync::OnceLock<std::fs::File> = std::sync::OnceLock::new();
 /// does. The request lasts until the process exits.
 pub fn hold_cpu_dma_latency(us: u32) -> Result<(), String> {
     use std::io::Write;
-    if let Some(held) = PM_QOS.get() {
-        let _ = held;
-        return Err("already held".into());
+    if PM_QOS.get().is_some() {
+        return Err("refused: this process already holds a PM QoS request".into());
     }
     let mut file = std::fs::OpenOptions::new()
         .write(true)

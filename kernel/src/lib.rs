@@ -21,4 +21,4 @@ pub use digest::{Digest, LoopTask, IRQ_THRESHOLD_NS, WAIT_THRESHOLD_NS};
 pub use evidence::{evidence, Evidence};
 pub use parse::{parse, RawEvent, RawKind};
 pub use sample::{Comm, KernelSample, Policy, Role, Task};
-pub use tracer::{tracefs_root, Status, Tracer};
+pub use tracer::{probe, tracefs_root, Status, Tracer};

@@ -98,6 +98,9 @@ fn write(path: &Path, value: &str) -> Result<(), String> {
     fs::write(path, value).map_err(|e| format!("writing {value:?} to {}: {e}", path.display()))
 }
 
+/// Linux's SCHED_DEADLINE (include/uapi/linux/sched.h), which the libc crate does not name.
+const SCHED_DEADLINE: i32 = 6;
+
 fn policy_of(pid: u32) -> Option<(Policy, i32)> {
     let pid = i32::try_from(pid).ok()?;
     // SAFETY: both calls only read the scheduling settings of another process.
@@ -110,7 +113,7 @@ fn policy_of(pid: u32) -> Option<(Policy, i32)> {
     let policy = match policy & !libc::SCHED_RESET_ON_FORK {
         libc::SCHED_FIFO => Policy::Fifo,
         libc::SCHED_RR => Policy::Rr,
-        6 => Policy::Deadline,
+        SCHED_DEADLINE => Policy::Deadline,
         _ => return None,
     };
     Some((policy, param.sched_priority))
@@ -128,6 +131,20 @@ fn remove_stale(root: &Path) {
         if !Path::new("/proc").join(pid).exists() {
             let _ = fs::remove_dir(entry.path());
         }
+    }
+}
+
+/// Can this process open the kernel's record? Opens one of its own pid on CPU 0 for a
+/// moment and says what it found (the `kernel_evidence` a run's report would carry).
+pub fn probe() -> Status {
+    let me = LoopTask { role: crate::sample::Role::Controller, pid: std::process::id() };
+    match Tracer::start(&[me], &[0]) {
+        Ok(t) => {
+            let status = t.status().clone();
+            t.finish();
+            status
+        }
+        Err(reason) => Status::Unavailable { reason },
     }
 }
 

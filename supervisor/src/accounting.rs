@@ -625,7 +625,11 @@ impl Accountant {
             }
             self.acc.kernel_gave_up += u64::from(gave_up && !self.finishing && p.episode.start_ns != 0);
             let mut p = self.closed.pop_front().expect("a closed episode");
-            let kernel = self.kernel.as_mut().map(|k| (&k.samples.make_contiguous()[..], k.cores));
+            let kernel = self.kernel.as_mut().map(|k| KernelWindow {
+                samples: &k.samples.make_contiguous()[..],
+                cores: k.cores,
+                standby_active: self.takeover_k.is_some_and(|t| p.episode.first_k >= t),
+            });
             explain(&mut p, self.host.make_contiguous(), self.acc.period_ns, kernel);
             self.acc.tally.add(&p.episode, self.acc.period_ns);
             if self.acc.episodes.len() < KEPT_EPISODES {
@@ -836,7 +840,15 @@ fn growth(host: &[HostSample], from: u64, to: u64, pick: impl Fn(&HostSample) ->
     pick(&host[end]).saturating_sub(pick(&host[start]))
 }
 
-fn explain(p: &mut Pending, host: &[HostSample], period_ns: u64, kernel: Option<(&[KernelSample], [u32; 2])>) {
+/// The kernel's samples an episode is explained from, the cores of controller and plant, and
+/// whether the standby was the active controller by then (its evidence, not the primary's).
+struct KernelWindow<'a> {
+    samples: &'a [KernelSample],
+    cores: [u32; 2],
+    standby_active: bool,
+}
+
+fn explain(p: &mut Pending, host: &[HostSample], period_ns: u64, kernel: Option<KernelWindow>) {
     let e = &mut p.episode;
     if e.start_ns == 0 {
         return; // lockstep: no clock, no host to blame
@@ -859,22 +871,18 @@ fn explain(p: &mut Pending, host: &[HostSample], period_ns: u64, kernel: Option<
     e.spin_gap_ns = roles.iter().map(|&r| gap(r)).max().unwrap_or(0);
     // The kernel's record of the window, a period either side (the wake-up for a cycle
     // comes at its ideal start, a timer for it up to a period before).
-    e.kernel = kernel.map(|(samples, cores)| {
+    e.kernel = kernel.map(|w| {
         let kernel_roles: Vec<tightloop_kernel::Role> = roles
             .iter()
             .map(|r| match r {
+                Role::Controller if w.standby_active => tightloop_kernel::Role::Standby,
                 Role::Controller => tightloop_kernel::Role::Controller,
                 Role::Plant => tightloop_kernel::Role::Plant,
             })
             .collect();
-        let cpus: Vec<u32> = roles.iter().map(|&r| cores[r as usize]).collect();
-        tightloop_kernel::evidence(
-            samples,
-            &kernel_roles,
-            &cpus,
-            from.saturating_sub(period_ns),
-            to.saturating_add(period_ns),
-        )
+        let cpus: Vec<u32> = roles.iter().map(|&r| w.cores[r as usize]).collect();
+        let window = (from.saturating_sub(period_ns), to.saturating_add(period_ns));
+        tightloop_kernel::evidence(w.samples, &kernel_roles, &cpus, window.0, window.1)
     });
     let min = min_evidence(period_ns);
     // Steal explains an episode when it covers at least half of it (/proc/stat counts it in
@@ -1434,6 +1442,30 @@ mod tests {
         assert_eq!((acc.kernel_events, acc.kernel_lost, acc.kernel_gave_up), (99, 1, 0));
         // The same cycles without the kernel's record: nothing explains the miss.
         assert_eq!(t.account().episodes[0].explanation, Explanation::None);
+    }
+
+    #[test]
+    fn after_a_takeover_a_controller_miss_is_explained_by_the_standbys_record_not_the_primarys() {
+        let (mut t, samples) = hogged(1000);
+        // The standby is the active controller from cycle 300 on; the hog held the core
+        // while the primary, not the standby, waited.
+        for k in 300..t.states.len() {
+            if let Some(s) = t.states[k].as_mut() {
+                s.flags |= state_flags::STANDBY_ACTIVE;
+            }
+            if let Some(tel) = t.telemetry[k].as_mut() {
+                tel.sender = tightloop::contract::sender::STANDBY;
+            }
+        }
+        let acc = account_with_kernel(&t, &samples, T0 + 1_100 * T);
+        assert_eq!((acc.episodes[0].first_k, acc.episodes[0].explanation), (400, Explanation::None));
+        let mut standby = samples.clone();
+        if let KernelSample::Waited { role, .. } = &mut standby[0] {
+            *role = tightloop_kernel::Role::Standby;
+        }
+        let acc = account_with_kernel(&t, &standby, T0 + 1_100 * T);
+        assert_eq!(acc.episodes[0].explanation, Explanation::Preempted);
+        assert_eq!(acc.episodes[0].kernel.unwrap().culprit, Some(hog()));
     }
 
     #[test]

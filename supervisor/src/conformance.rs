@@ -311,12 +311,13 @@ pub fn run(plant_cmd: &str, out: &Path) -> anyhow::Result<Conformance> {
     let limit = robot.torque_limit();
     let over = [limit[0] * 1.5, 0.0];
     // 300..=302: invalid torques; 400: one withheld; from 600: withheld until the trip.
-    // Each kind three times (a harness answer that is itself late cannot be rejected, only held).
+    // Each kind three times (a harness answer that is itself late cannot be rejected, only held;
+    // a host stall can skip the cycle that would show a hold).
     let script = move |k: u64| match k {
         300 | 310 | 320 => Answer::Torque([f64::NAN, 0.0]),
         301 | 311 | 321 => Answer::Torque([f64::INFINITY, 0.0]),
         302 | 312 | 322 => Answer::Torque(over),
-        400 => Answer::Withhold,
+        400 | 410 | 420 => Answer::Withhold,
         k if k >= 600 => Answer::Withhold,
         _ => Answer::Law,
     };
@@ -554,18 +555,29 @@ fn main_run_checks(checks: &mut Checks, ex: &Exchange, period_ns: u64, limit: [f
             ),
         },
     );
-    // One withheld torque at 400: state 401 holds what state 400 had.
-    let hold = match (by_k.get(&400), by_k.get(&401)) {
-        (Some(a), Some(b)) => b.flags & state_flags::MISSED != 0 && b.tau_applied == a.tau_applied,
-        _ => false,
-    };
+    // Single withheld torques at 400, 410, 420: each state after one that the plant ran holds
+    // what the state before had, and at least one such pair was seen.
+    let pairs: Vec<(u64, bool)> = [400u64, 410, 420]
+        .iter()
+        .filter_map(|&k| match (by_k.get(&k), by_k.get(&(k + 1))) {
+            (Some(a), Some(b)) => Some((k, b.flags & state_flags::MISSED != 0 && b.tau_applied == a.tau_applied)),
+            _ => None,
+        })
+        .collect();
+    let hold = !pairs.is_empty() && pairs.iter().all(|&(_, held)| held);
     checks.add(
         "holds_when_withheld",
         hold,
         if hold {
-            "state 401: MISSED, the torque of cycle 400 held".to_owned()
+            format!("MISSED and the torque before held after each withheld cycle the plant ran ({} of 3)", pairs.len())
+        } else if let Some(&(k, _)) = pairs.iter().find(|(_, held)| !held) {
+            format!(
+                "state {}: {:?} after the withheld torque of cycle {k}",
+                k + 1,
+                by_k.get(&(k + 1)).map(|x| (x.flags, x.tau_applied))
+            )
         } else {
-            format!("state 401: {:?}", by_k.get(&401).map(|x| (x.flags, x.tau_applied)))
+            "the plant ran none of the states after the withheld cycles 400, 410, 420".to_owned()
         },
     );
     // Withheld from 600: the trip comes after exactly TRIP_AFTER misses in a row, at zero torque.

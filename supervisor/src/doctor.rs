@@ -126,6 +126,9 @@ pub struct Doctor {
     /// Event wake-up latency across the loop's cores, without and with PM QoS held at 0.
     #[serde(default)]
     pub wake_latency: Vec<WakeLatency>,
+    /// Why the wake-up latency with PM QoS could not be measured (None: it was).
+    #[serde(default)]
+    pub pm_qos_refused: Option<String>,
     /// Whether the kernel's record (tracefs) can be opened, and why not.
     #[serde(default)]
     pub kernel_record: String,
@@ -421,28 +424,24 @@ fn wake_latency(waker_core: usize, waiter_core: usize, seconds: f64, setting: &s
     Ok(WakeLatency { setting: setting.to_owned(), p50_ns: p.p50, p99_ns: p.p99, max_ns: p.max, samples: p.count })
 }
 
-/// Wake latency without PM QoS, then with /dev/cpu_dma_latency held at 0 for the test only.
-fn wake_latencies(cores: &[usize], seconds: f64) -> anyhow::Result<Vec<WakeLatency>> {
+/// Wake latency without PM QoS, then with /dev/cpu_dma_latency held at 0 for the test only;
+/// where PM QoS cannot be held, the second is not measured and the reason is returned.
+fn wake_latencies(cores: &[usize], seconds: f64) -> anyhow::Result<(Vec<WakeLatency>, Option<String>)> {
     use std::io::Write;
     let (waiter, waker) = (cores[0], *cores.last().unwrap_or(&0));
     let mut out = vec![wake_latency(waker, waiter, seconds, "without PM QoS")?];
-    match fs::OpenOptions::new().write(true).open("/dev/cpu_dma_latency") {
-        Ok(mut held) => {
-            held.write_all(&0i32.to_ne_bytes())?;
+    let held = fs::OpenOptions::new()
+        .write(true)
+        .open("/dev/cpu_dma_latency")
+        .and_then(|mut f| f.write_all(&0i32.to_ne_bytes()).map(|()| f));
+    match held {
+        Ok(held) => {
             out.push(wake_latency(waker, waiter, seconds, "PM QoS at 0 µs")?);
             drop(held);
+            Ok((out, None))
         }
-        Err(e) => {
-            out.push(WakeLatency {
-                setting: format!("PM QoS at 0 µs: refused ({e})"),
-                p50_ns: 0,
-                p99_ns: 0,
-                max_ns: 0,
-                samples: 0,
-            });
-        }
+        Err(e) => Ok((out, Some(format!("/dev/cpu_dma_latency: {e}")))),
     }
-    Ok(out)
 }
 
 /// The whole check. `progress` reports each phase.
@@ -476,16 +475,10 @@ pub fn check(seconds: f64, progress: &dyn Fn(&str)) -> anyhow::Result<Doctor> {
         loop_cores[0],
         seconds / 2.0
     ));
-    let wake_latency = wake_latencies(&loop_cores, seconds / 2.0)?;
-    let kernel_record = {
-        let me = tightloop_kernel::LoopTask { role: tightloop_kernel::Role::Controller, pid: std::process::id() };
-        match tightloop_kernel::Tracer::start(&[me], &[0]) {
-            Ok(t) => {
-                t.finish();
-                "available".to_owned()
-            }
-            Err(reason) => format!("unavailable: {reason}"),
-        }
+    let (wake_latency, pm_qos_refused) = wake_latencies(&loop_cores, seconds / 2.0)?;
+    let kernel_record = match tightloop_kernel::probe() {
+        tightloop_kernel::Status::Available { .. } => "available".to_owned(),
+        tightloop_kernel::Status::Unavailable { reason } => format!("unavailable: {reason}"),
     };
     let best = wake_up.iter().map(|w| w.p99_ns).min().unwrap_or(0);
     let budget = DeadlineBudget::default();
@@ -520,6 +513,7 @@ pub fn check(seconds: f64, progress: &dyn Fn(&str)) -> anyhow::Result<Doctor> {
         wake_up,
         pm_qos_cpu_dma_latency_us: tightloop::realtime::cpu_dma_latency_now(),
         wake_latency,
+        pm_qos_refused,
         kernel_record,
         rates,
         boot_id: read("/proc/sys/kernel/random/boot_id"),

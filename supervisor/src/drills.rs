@@ -136,8 +136,18 @@ impl Runner {
         for i in due {
             let d = &self.drills[i].1;
             let at = tightloop::contract::monotonic_ns();
-            marks.push(DrillMark { index: i as u32, mark: Mark::Injected, k: newest, t_ns: at });
             let ms = d.arg.unwrap_or(0.0);
+            // A hog that could not start (no FIFO 90, no core) was never injected: its drill
+            // says so, and the event log says why.
+            if d.kind == "hog-controller-core" {
+                let hog = start_hog(pids.controller_core, ms);
+                if hog.is_ok() {
+                    marks.push(DrillMark { index: i as u32, mark: Mark::Injected, k: newest, t_ns: at });
+                }
+                self.hogs.push((i, hog));
+                continue;
+            }
+            marks.push(DrillMark { index: i as u32, mark: Mark::Injected, k: newest, t_ns: at });
             match d.kind.as_str() {
                 "kill-controller" => signal(pids.controller, libc::SIGKILL),
                 "kill-plant" => {
@@ -146,7 +156,6 @@ impl Runner {
                         self.awaiting_plant_gone.push(i);
                     }
                 }
-                "hog-controller-core" => self.hogs.push((i, start_hog(pids.controller_core, ms))),
                 "stop-controller" => {
                     let pid = pids.controller;
                     signal(pid, libc::SIGSTOP);

@@ -287,11 +287,13 @@ pub fn summary(report: &Value) -> String {
     if let Some(obtained) = report["obtained"].as_object() {
         for (role, o) in obtained {
             s += &format!(
-                "  {role}: core {}, pinning {}, SCHED_FIFO {}, mlockall {}\n",
+                "  {role}: core {}, pinning {}, SCHED_FIFO {}, mlockall {}, PM QoS {}\n",
                 o["core"],
                 o["pinning"].as_str().unwrap_or("?"),
                 o["sched_fifo"].as_str().unwrap_or("?"),
-                o["mlockall"].as_str().unwrap_or("?")
+                o["mlockall"].as_str().unwrap_or("?"),
+                // A run recorded before PM QoS was reported has none.
+                o["pm_qos"].as_str().unwrap_or("not reported")
             );
         }
     }

@@ -82,3 +82,34 @@ fn without_the_kernels_record_the_run_runs_and_says_why() {
         assert_eq!(report["obtained"][role]["pm_qos"], "not requested");
     }
 }
+
+#[test]
+fn a_run_without_the_rights_to_the_kernels_record_runs_and_says_why() {
+    let _serial = serial();
+    let tools = ["unshare", "setpriv"].iter().all(|t| std::process::Command::new(t).arg("--version").output().is_ok());
+    // SAFETY: getuid only reads this process's uid.
+    if unsafe { libc::getuid() } != 0 || !tools {
+        eprintln!("skipped: needs root, unshare and setpriv to take the rights away (CI has them)");
+        return;
+    }
+    // In a mount namespace of its own, tracefs (and debugfs) are hidden under empty read-only
+    // folders, and the supervisor runs without CAP_SYS_ADMIN, so it cannot mount tracefs again:
+    // root as far as iceoryx2, SCHED_FIFO and mlockall go, without the kernel's record.
+    let out = scratch("kernel_no_rights");
+    let exe = tests::binary("tightloop");
+    let script = format!(
+        "mount -t tmpfs -o ro,size=4k none /sys/kernel/tracing && mount -t tmpfs -o ro,size=4k none /sys/kernel/debug; \
+         exec setpriv --inh-caps=-sys_admin --bounding-set=-sys_admin {} run --duration 1 --quiet --prefix {} --out {}",
+        exe.display(),
+        prefix("kernel_no_rights"),
+        out.display()
+    );
+    let output = std::process::Command::new("unshare").args(["-m", "sh", "-c", &script]).output().unwrap();
+    assert!(matches!(output.status.code(), Some(0 | 2)), "{}", String::from_utf8_lossy(&output.stderr));
+    let report = read(&out.join("report.json"));
+    assert_eq!(report["kernel_evidence"]["status"], "unavailable", "{}", report["kernel_evidence"]);
+    let reason = report["kernel_evidence"]["reason"].as_str().unwrap();
+    assert!(reason.contains("CAP_SYS_ADMIN"), "{reason}");
+    assert_eq!(report["cycles"], 1000, "the run did not run to its end: {}", report["verdict_reasons"]);
+    assert!(String::from_utf8_lossy(&output.stdout).contains("kernel record unavailable"));
+}
