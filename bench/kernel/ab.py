@@ -7,16 +7,27 @@ interleaved (A B C D, then D C B A, ...), the same build:
   qos          --no-kernel-record             (the record's cost: against record+qos)
   record       --no-pm-qos                    (PM QoS's effect: against record+qos)
   neither      --no-kernel-record --no-pm-qos (the defaults before issue 18)
-Usage: bench/kernel/ab.py [--rate HZ] [--seconds S] [--rounds N] [--out FILE]
+With --set waits: the controller's wait, event / predictive / spin, with its CPU time.
+Usage: bench/kernel/ab.py [--set record|waits] [--rate HZ] [--seconds S] [--rounds N] [--out FILE]
 Run nothing else meanwhile: two cores are easily filled.
 """
 import argparse, json, os, platform, subprocess, sys, tempfile, time
 
-CONFIGS = {
-    "record+qos": [],
-    "qos": ["--no-kernel-record"],
-    "record": ["--no-pm-qos"],
-    "neither": ["--no-kernel-record", "--no-pm-qos"],
+SETS = {
+    # The kernel's record and PM QoS (issue 18, part 1 and 2).
+    "record": {
+        "record+qos": [],
+        "qos": ["--no-kernel-record"],
+        "record": ["--no-pm-qos"],
+        "neither": ["--no-kernel-record", "--no-pm-qos"],
+    },
+    # The controller's wait, with the other defaults (spin without SCHED_FIFO, as the docs
+    # advise on two cores, where RT throttling stalls a FIFO spinner).
+    "waits": {
+        "event": ["--wait", "event"],
+        "predictive": ["--wait", "predictive"],
+        "spin": ["--wait", "spin", "--fifo-priority", "0"],
+    },
 }
 
 
@@ -44,6 +55,8 @@ def one(exe, rate, seconds, flags, out):
         "kernel_events": r.get("kernel_evidence", {}).get("events_read"),
         "kernel_lost": r.get("kernel_evidence", {}).get("events_lost"),
         "verdict": r.get("verdict"),
+        "controller_cpu_ns": (r.get("processes", {}).get("controller_outcome") or {}).get("cpu_ns"),
+        "run_s": seconds,
     }
 
 
@@ -54,19 +67,21 @@ def median(xs):
 
 def main():
     p = argparse.ArgumentParser()
+    p.add_argument("--set", choices=sorted(SETS), default="record")
     p.add_argument("--rate", type=int, default=10000)
     p.add_argument("--seconds", type=float, default=5)
     p.add_argument("--rounds", type=int, default=2)
     p.add_argument("--exe", default="target/release/tightloop")
     p.add_argument("--out", default=None)
     a = p.parse_args()
-    names = list(CONFIGS)
+    configs = SETS[a.set]
+    names = list(configs)
     runs = {n: [] for n in names}
     scratch = tempfile.mkdtemp(prefix="tl-kernel-ab-")
     for i in range(a.rounds):
         order = names if i % 2 == 0 else names[::-1]
         for n in order:
-            r = one(a.exe, a.rate, a.seconds, CONFIGS[n], os.path.join(scratch, f"{n}-{i}"))
+            r = one(a.exe, a.rate, a.seconds, configs[n], os.path.join(scratch, f"{n}-{i}"))
             runs[n].append(r)
             print(f"round {i} {n:<11} miss {r['miss_ratio']:.2e} skipped {r['skipped']} p50 {r['latency_p50_ns']} ns "
                   f"bad {r['bad_cycles']} unexplained {r['unexplained']} tripped {r['tripped']}", file=sys.stderr)
@@ -82,15 +97,18 @@ def main():
             "trips": sum(r["tripped"] for r in rs),
             "bad_cycles": bad,
             "unexplained_share": (sum(r["unexplained"] for r in rs) / bad) if bad else 0.0,
+            "median_controller_cpu_share": median(
+                [r["controller_cpu_ns"] / (r["run_s"] * 1e9) if r["controller_cpu_ns"] else None for r in rs]),
         }
     result = {
-        "what": "issue 18 A/B: kernel record and PM QoS, default scenario, interleaved, same build",
+        "what": f"issue 18 A/B ({a.set}): default scenario, interleaved, same build",
         "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "machine": f"{platform.node()} {platform.machine()} {os.cpu_count()} cores, {platform.release()}",
         "rate_hz": a.rate,
         "seconds": a.seconds,
         "rounds": a.rounds,
-        "configs": CONFIGS,
+        "set": a.set,
+        "configs": configs,
         "summary": summary,
         "runs": runs,
     }

@@ -25,7 +25,19 @@ enum WaitArg {
     Spin,
     /// Block on the plant's state-ready event.
     Event,
+    /// Sleep until `PREDICT_MARGIN_NS` before the next state is due (the last state's ideal
+    /// start plus a period), then busy-poll: awake when it comes, without a spinner's CPU.
+    Predictive,
 }
+
+/// How long before the next state is due a predictive wait stops sleeping and spins: the
+/// timer's own wake-up latency on a VM with PM QoS held (doctor's `wake_up`, sleep pacing).
+const PREDICT_MARGIN_NS: u64 = 50_000;
+/// Past its due time by this much, a predictive wait stops spinning and sleeps in short
+/// steps: the plant is stalled, and a spinner would take the CPU from everyone for it.
+const PREDICT_SPIN_AFTER_DUE_NS: u64 = 200_000;
+/// The step of that sleep.
+const PREDICT_POLL_NS: u64 = 20_000;
 
 #[derive(Parser)]
 #[command(name = "tightloop-controller", about = "The NFTSMC/ANFTSMC controller as a tightloop process")]
@@ -76,6 +88,8 @@ struct Outcome {
     /// States integrated but not answered, because a newer one was waiting.
     passed_over: u64,
     faults: u64,
+    /// CPU time the process used, ns (/proc/self/schedstat, read at the end).
+    cpu_ns: u64,
     /// Allocations after the 100th answered cycle (counting allocator), all of them.
     steady_allocations: u64,
     /// Of those, the ones made inside iceoryx2's publish and notify calls.
@@ -94,7 +108,8 @@ fn main() -> ExitCode {
     );
     tightloop::contract::log::init();
     match run(&args, &report) {
-        Ok(outcome) => {
+        Ok(mut outcome) => {
+            outcome.cpu_ns = own_cpu_ns();
             tracing::info!(event = "exit", answered = outcome.answered, faults = outcome.faults, ended_by = %outcome.ended_by);
             report_line(&outcome);
             ExitCode::SUCCESS
@@ -104,6 +119,14 @@ fn main() -> ExitCode {
             ExitCode::FAILURE
         }
     }
+}
+
+/// This process's time on CPU so far (the first field of /proc/self/schedstat), ns.
+fn own_cpu_ns() -> u64 {
+    std::fs::read_to_string("/proc/self/schedstat")
+        .ok()
+        .and_then(|s| s.split_ascii_whitespace().next()?.parse().ok())
+        .unwrap_or(0)
 }
 
 fn run(args: &Args, report: &tightloop::realtime::RealtimeReport) -> Result<Outcome, Box<dyn std::error::Error>> {
@@ -145,6 +168,10 @@ fn run(args: &Args, report: &tightloop::realtime::RealtimeReport) -> Result<Outc
     let mut outcome = Outcome::default();
     let mut last_seen = Instant::now();
     let mut steady_base = None;
+    let period_ns = scenario.period_ns();
+    // When the next state is due (predictive wait): the last answered state's ideal start
+    // plus a period; None before the plant's clock started.
+    let mut due_ns: Option<u64> = None;
     loop {
         // Wait for a state sample; answer the newest one.
         let mut newest: Option<StateSample> = None;
@@ -177,16 +204,38 @@ fn run(args: &Args, report: &tightloop::realtime::RealtimeReport) -> Result<Outc
                     let now = contract::monotonic_ns();
                     wait_gap_ns = wait_gap_ns.max(now - last_poll);
                     last_poll = now;
-                    polls = polls.wrapping_add(1);
+                    polls += 1;
                 }
                 WaitArg::Event => {
                     if let Some(listener) = &state_ready {
                         contract::wait_event_until(listener, contract::monotonic_ns() + 50_000_000)?;
                     }
-                    polls = polls.wrapping_add(4096);
+                    polls = 4096;
+                }
+                WaitArg::Predictive => {
+                    let now = contract::monotonic_ns();
+                    match due_ns {
+                        Some(due) if now + PREDICT_MARGIN_NS < due => {
+                            std::thread::sleep(Duration::from_nanos(due - PREDICT_MARGIN_NS - now));
+                            last_poll = contract::monotonic_ns();
+                            polls = 4096;
+                        }
+                        Some(due) if now < due + PREDICT_SPIN_AFTER_DUE_NS => {
+                            std::hint::spin_loop();
+                            wait_gap_ns = wait_gap_ns.max(now - last_poll);
+                            last_poll = now;
+                            polls += 1;
+                        }
+                        _ => {
+                            std::thread::sleep(Duration::from_nanos(PREDICT_POLL_NS));
+                            last_poll = contract::monotonic_ns();
+                            polls += 64;
+                        }
+                    }
                 }
             }
-            if polls.is_multiple_of(4096) {
+            if polls >= 4096 {
+                polls = 0;
                 if last_seen.elapsed() > idle {
                     outcome.ended_by = "idle timeout: no state sample".into();
                     return Ok(outcome);
@@ -206,6 +255,7 @@ fn run(args: &Args, report: &tightloop::realtime::RealtimeReport) -> Result<Outc
         }
         let state = newest.expect("loop exits with a sample");
         let received_ns = contract::monotonic_ns();
+        due_ns = (state.ideal_ns > 0).then(|| state.ideal_ns.saturating_add(period_ns));
         last_seen = Instant::now();
         if state.flags & (state_flags::FINAL | state_flags::TRIPPED) != 0 {
             // Counted before anything of the shut-down allocates.

@@ -68,8 +68,9 @@ enum Command {
         /// Gain preset name or file.
         #[arg(long)]
         preset: Option<String>,
-        /// How the controller waits for a state sample (and lockstep for a torque).
-        #[arg(long, value_parser = ["spin", "event"], default_value = "event")]
+        /// How the controller waits for a state sample (and lockstep for a torque):
+        /// `predictive` sleeps until shortly before the next state is due, then spins.
+        #[arg(long, value_parser = ["spin", "event", "predictive"], default_value = "event")]
         wait: String,
         /// How the plant paces its cycles. `sleep` by default: on a shared VM a spinning
         /// process loses more to the host (docs/performance.md, "Defaults from evidence").
@@ -415,6 +416,9 @@ fn run_supervised(
             standby.takeover_after_misses = m;
         }
         s.standby = Some(standby);
+    }
+    if lockstep && wait == "predictive" {
+        anyhow::bail!("--wait predictive: it predicts when the next state is due from the clock, and a lockstep run has none; use spin or event");
     }
     if lockstep && s.standby.is_some() {
         anyhow::bail!("--standby: a takeover is decided by missed deadlines, and a lockstep run has none");

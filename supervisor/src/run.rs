@@ -142,7 +142,10 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
     let mut plant = None;
     if options.plant == PlantKind::Sim {
         let mut plant_args = process(plant_core).to_args();
-        plant_args.extend(["--pacing".into(), options.pacing.clone(), "--wait".into(), options.wait.clone()]);
+        // The plant's --wait is how lockstep waits for a torque (spin or event); a predictive
+        // controller's plant waits as for event (there is no predictive lockstep).
+        let lockstep_wait = if options.wait == "spin" { "spin" } else { "event" };
+        plant_args.extend(["--pacing".into(), options.pacing.clone(), "--wait".into(), lockstep_wait.into()]);
         plant_args.extend(["--die-with-parent".into(), "--start-timeout".into(), patience]);
         if options.lockstep {
             plant_args.push("--lockstep".into());
