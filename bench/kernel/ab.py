@@ -56,7 +56,8 @@ def one(exe, rate, seconds, flags, out):
         "kernel_lost": r.get("kernel_evidence", {}).get("events_lost"),
         "verdict": r.get("verdict"),
         "controller_cpu_ns": (r.get("processes", {}).get("controller_outcome") or {}).get("cpu_ns"),
-        "run_s": seconds,
+        # The run's length on the loop's clock (a tripped run ends early).
+        "run_s": r.get("cycles", 0) / rate,
     }
 
 

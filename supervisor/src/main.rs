@@ -69,9 +69,11 @@ enum Command {
         #[arg(long)]
         preset: Option<String>,
         /// How the controller waits for a state sample (and lockstep for a torque):
-        /// `predictive` sleeps until shortly before the next state is due, then spins.
-        #[arg(long, value_parser = ["spin", "event", "predictive"], default_value = "event")]
-        wait: String,
+        /// `predictive` sleeps until shortly before the next state is due, then spins. By
+        /// default predictive on the clock (docs/deadline.md, "The controller's wait") and
+        /// event in lockstep, which has no clock to predict from.
+        #[arg(long, value_parser = ["spin", "event", "predictive"])]
+        wait: Option<String>,
         /// How the plant paces its cycles. `sleep` by default: on a shared VM a spinning
         /// process loses more to the host (docs/performance.md, "Defaults from evidence").
         #[arg(long, value_parser = ["sleep", "hybrid", "spin"], default_value = "sleep")]
@@ -87,7 +89,7 @@ enum Command {
         #[arg(long, default_value = "tightloop")]
         prefix: String,
         /// SCHED_FIFO priority for plant and controller; 0 for none. On by default: with the
-        /// blocking defaults (event wait, sleep pacing) FIFO keeps other tasks, the supervisor
+        /// defaults (a predictive wait, asleep but for about 50 µs a period; sleep pacing) FIFO keeps other tasks, the supervisor
         /// included, from preempting the loop. Where it is refused the report says so. Avoid it
         /// with spinning waits on two cores: RT throttling then stalls the spinner.
         #[arg(long, default_value_t = 50, value_parser = clap::value_parser!(i32).range(0..=99))]
@@ -366,7 +368,7 @@ fn run_supervised(
     scenario: &str,
     o: Overrides,
     robot_file: Option<PathBuf>,
-    wait: String,
+    wait: Option<String>,
     pacing: String,
     lockstep: bool,
     plant: &str,
@@ -417,6 +419,7 @@ fn run_supervised(
         }
         s.standby = Some(standby);
     }
+    let wait = wait.unwrap_or_else(|| if lockstep { "event" } else { "predictive" }.to_owned());
     if lockstep && wait == "predictive" {
         anyhow::bail!("--wait predictive: it predicts when the next state is due from the clock, and a lockstep run has none; use spin or event");
     }
