@@ -37,7 +37,7 @@ pub struct TimelineBins {
 }
 
 impl TimelineBins {
-    fn new(period_ns: u64, planned_cycles: u64) -> Self {
+    pub fn new(period_ns: u64, planned_cycles: u64) -> Self {
         let duration = period_ns.saturating_mul(planned_cycles + 1);
         let bin_ns = (duration / TIMELINE_BINS).max(10_000_000);
         let cycles_per_bin = (bin_ns / period_ns.max(1)).max(1);

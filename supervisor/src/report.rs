@@ -125,7 +125,34 @@ pub fn jitter_png(path: &Path, h: &Histogram<u64>, rate: u32, period_ns: u64) ->
 }
 
 /// Misses, skips and host steal per time bin against time, with the case switches marked.
-pub fn timeline_png(path: &Path, bins: &TimelineBins, period_ns: u64, switches: &[(u64, u8)]) -> anyhow::Result<()> {
+/// Bad cycles (misses and skips) per timeline bin, by the kind of evidence their episode has:
+/// the host's, this machine's (a named task, interrupts, the loop's own compute), or none.
+fn evidence_bins(bins: &TimelineBins, episodes: &[crate::accounting::Episode]) -> [Vec<f64>; 3] {
+    use crate::accounting::Explanation;
+    let mut by = [vec![0.0; bins.misses.len()], vec![0.0; bins.misses.len()], vec![0.0; bins.misses.len()]];
+    for e in episodes {
+        let kind = match e.explanation {
+            x if x.by_host() => 0,
+            Explanation::None => 2,
+            _ => 1,
+        };
+        for k in e.first_k..e.first_k.saturating_add(e.cycles) {
+            if let Some(v) = by[kind].get_mut((k / bins.cycles_per_bin) as usize) {
+                *v += 1.0;
+            }
+        }
+    }
+    by
+}
+
+pub fn timeline_png(
+    path: &Path,
+    bins: &TimelineBins,
+    period_ns: u64,
+    switches: &[(u64, u8)],
+    episodes: &[crate::accounting::Episode],
+    episodes_total: u64,
+) -> anyhow::Result<()> {
     let t = |i: usize| i as f64 * bins.bin_ns as f64 / 1e9;
     let series = |label: &str, color, values: &[f64]| figures::Series {
         label: label.to_owned(),
@@ -133,7 +160,7 @@ pub fn timeline_png(path: &Path, bins: &TimelineBins, period_ns: u64, switches: 
         points: values.iter().enumerate().map(|(i, v)| (t(i), *v)).collect(),
     };
     let per = fmt_ns(bins.bin_ns);
-    let panels = vec![
+    let mut panels = vec![
         figures::Panel {
             y_label: format!("cycles per {per}"),
             series: vec![series("misses", figures::RED, &bins.misses), series("skipped", figures::ORANGE, &bins.skips)],
@@ -146,9 +173,33 @@ pub fn timeline_png(path: &Path, bins: &TimelineBins, period_ns: u64, switches: 
             ],
         },
     ];
+    let [by_host, by_machine, by_nothing] = evidence_bins(bins, episodes);
+    // The report keeps the first KEPT_EPISODES episodes: the panel says when it shows fewer.
+    let shown = if (episodes.len() as u64) < episodes_total {
+        format!(" (first {} of {episodes_total} episodes)", episodes.len())
+    } else {
+        String::new()
+    };
+    panels.insert(
+        1,
+        figures::Panel {
+            y_label: format!("bad cycles by evidence{shown}"),
+            series: vec![
+                series("the host's", figures::BLUE, &by_host),
+                series("this machine's", figures::ORANGE, &by_machine),
+                series("no evidence", figures::RED, &by_nothing),
+            ],
+        },
+    );
     let markers: Vec<(f64, String)> =
         switches.iter().map(|&(k, case)| (k as f64 * period_ns as f64 / 1e9, format!("case {case}"))).collect();
-    figures::time_panels_marked(path, "Run timeline: misses, skips and host steal", "t (s)", &panels, &markers)
+    figures::time_panels_marked(
+        path,
+        "Run timeline: misses, skips, their evidence and host steal",
+        "t (s)",
+        &panels,
+        &markers,
+    )
 }
 
 pub fn tracking_png(out: &Path, records: &[CycleRecord]) -> anyhow::Result<()> {
@@ -538,6 +589,8 @@ pub fn write_files(out: &Path, run: &RunHeader, a: &crate::analysis::Analysed, r
         &a.timeline,
         scenario.period_ns(),
         &scenario.switch_cycles().collect::<Vec<_>>(),
+        &acc.episodes,
+        acc.episodes_total(),
     )?;
     tracking_png(out, &a.tracking)?;
     fs::write(out.join("report.json"), serde_json::to_string_pretty(report)? + "\n")?;
@@ -569,4 +622,45 @@ pub fn budget_json(b: &tightloop::scenario::DeadlineBudget, period_ns: u64) -> V
         "latency_percentile": b.latency_percentile,
         "latency_bound_ns": (b.latency_bound_fraction * period_ns as f64) as u64,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::accounting::{Cause, Episode};
+
+    fn episode(first_k: u64, cycles: u64, explanation: Explanation) -> Episode {
+        Episode {
+            cause: Cause::ControllerSilent,
+            skipped: false,
+            first_k,
+            cycles,
+            start_ns: 1,
+            end_ns: 2,
+            explanation,
+            steal_ns: 0,
+            spin_gap_ns: 0,
+            runq_wait_ns: 0,
+            kernel: None,
+        }
+    }
+
+    #[test]
+    fn the_timeline_counts_each_bad_cycle_once_under_its_episodes_kind_of_evidence() {
+        // 1 kHz for 100 s: bins of 25 cycles.
+        let bins = TimelineBins::new(1_000_000, 100_000);
+        assert_eq!(bins.cycles_per_bin, 25);
+        let episodes = [
+            episode(10, 20, Explanation::TimerLate),
+            episode(60, 3, Explanation::Preempted),
+            episode(61, 1, Explanation::OnCpu),
+            episode(99, 2, Explanation::None),
+        ];
+        let [host, machine, nothing] = evidence_bins(&bins, &episodes);
+        assert_eq!((host[0], host[1]), (15.0, 5.0));
+        assert_eq!(machine[2], 4.0);
+        assert_eq!((nothing[3], nothing[4]), (1.0, 1.0));
+        let total: f64 = [host, machine, nothing].iter().flatten().sum();
+        assert_eq!(total, 26.0);
+    }
 }
