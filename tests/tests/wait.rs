@@ -20,9 +20,11 @@ fn a_predictive_controller_answers_every_cycle_and_sleeps_between_them() {
     assert_eq!(report["wait"], "predictive");
     assert_eq!(report["cycles"], 2000, "{}", report["verdict_reasons"]);
     let c = &report["processes"]["controller_outcome"];
-    let answered = c["answered"].as_u64().unwrap() + c["passed_over"].as_u64().unwrap();
-    // Every state up to the last is integrated (the FINAL one is not answered).
-    assert!(answered >= 1990, "{c}");
+    let integrated = c["answered"].as_u64().unwrap() + c["passed_over"].as_u64().unwrap();
+    // Every state the plant published before its FINAL one is integrated: the cycles it did
+    // not skip (a host stall skips some; their states never exist).
+    let skipped = report["skipped_cycles"].as_u64().unwrap();
+    assert_eq!(integrated + skipped, 2000, "{c}, skipped {skipped}");
     // A spinner would be on CPU for the whole 2 s; a predictive wait spins about 50 µs of
     // each 1 ms period. Half the run is a margin any machine meets.
     let cpu_ns = c["cpu_ns"].as_u64().unwrap();
