@@ -255,7 +255,10 @@ fn run(args: &Args, report: &tightloop::realtime::RealtimeReport) -> Result<Outc
         }
         let state = newest.expect("loop exits with a sample");
         let received_ns = contract::monotonic_ns();
-        due_ns = (state.ideal_ns > 0).then(|| state.ideal_ns.saturating_add(period_ns));
+        // `ideal_ns` is the ideal start of the cycle the plant woke for, `skipped_before`
+        // cycles before k: the next state is due a period after k's.
+        due_ns = (state.ideal_ns > 0)
+            .then(|| state.ideal_ns.saturating_add((u64::from(state.skipped_before) + 1).saturating_mul(period_ns)));
         last_seen = Instant::now();
         if state.flags & (state_flags::FINAL | state_flags::TRIPPED) != 0 {
             // Counted before anything of the shut-down allocates.

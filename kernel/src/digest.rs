@@ -124,7 +124,16 @@ impl Digest {
         self.events += 1;
         self.newest_ns = self.newest_ns.max(e.t_ns);
         match e.kind {
-            RawKind::Lost { n } => self.lost += n,
+            RawKind::Lost { n } => {
+                // Events are missing: who runs where, and who waits since when, is no longer
+                // known; a wait carried over the gap would explain everything after it.
+                self.lost += n;
+                self.cpus.clear();
+                for (_, w) in self.tasks.iter_mut() {
+                    *w = None;
+                }
+                self.timers.clear();
+            }
             RawKind::Switch { prev, prev_runnable, next } => self.switch(e.cpu, e.t_ns, prev, prev_runnable, next),
             RawKind::Waking { pid, target_cpu } => {
                 let running = self.cpus.iter().flatten().any(|c| c.current.pid == pid);
@@ -141,12 +150,12 @@ impl Digest {
                     }
                 }
             }
-            RawKind::TimerStart { timer, softexpires } => {
+            RawKind::TimerStart { timer, expires } => {
                 if let Some(i) = self.role_of(e.common_pid) {
                     if self.timers.len() > 1024 {
                         self.timers.clear();
                     }
-                    self.timers.insert(timer, (self.tasks[i].0.role, softexpires));
+                    self.timers.insert(timer, (self.tasks[i].0.role, expires));
                 }
             }
             RawKind::TimerExpire { timer, now } => {
@@ -205,8 +214,11 @@ impl Digest {
                 }
             }
         }
-        if let Some(i) = self.role_of(prev.pid).filter(|_| prev_runnable) {
-            self.tasks[i].1 = Some(Waiting { cpu, since_ns: t, woken: false, occupants: Vec::new(), irq_ns: 0 });
+        // A loop task leaving the CPU was running: a wait of its still open (its switch-in
+        // was not seen) is over, and a new one starts if it was preempted.
+        if let Some(i) = self.role_of(prev.pid) {
+            self.tasks[i].1 =
+                prev_runnable.then(|| Waiting { cpu, since_ns: t, woken: false, occupants: Vec::new(), irq_ns: 0 });
         }
         if let Some(i) = self.role_of(next.pid) {
             let role = self.tasks[i].0.role;
@@ -288,7 +300,7 @@ mod tests {
     fn a_timer_of_the_plant_that_fires_late_is_kept_with_its_expiry() {
         let mut d = digest();
         let out = feed(&mut d, &[
-            "  plant-200 [001] d..1. 1.000000: hrtimer_start: hrtimer=00000000000000ab function=hrtimer_wakeup expires=1001000000 softexpires=1001000000 mode=ABS",
+            "  plant-200 [001] d..1. 1.000000: hrtimer_start: hrtimer=00000000000000ab function=hrtimer_wakeup expires=1001000000 softexpires=1000950000 mode=ABS",
             "  <idle>-0 [001] d.h1. 1.004000: hrtimer_expire_entry: hrtimer=00000000000000ab now=1004000000 function=hrtimer_wakeup/0x0",
             "  other-9 [001] d..1. 1.005000: hrtimer_start: hrtimer=00000000000000cd function=x expires=1 softexpires=1 mode=ABS",
             "  <idle>-0 [001] d.h1. 1.006000: hrtimer_expire_entry: hrtimer=00000000000000cd now=1006000000 function=x",
@@ -305,12 +317,29 @@ mod tests {
     }
 
     #[test]
+    fn lost_events_and_an_unseen_switch_in_do_not_carry_a_wait_over_the_gap() {
+        let mut d = digest();
+        let out = feed(&mut d, &[
+            "  plant-200 [001] d..4. 1.000000: sched_waking: comm=ctl pid=100 prio=49 target_cpu=000",
+            "CPU:0 [LOST 50 EVENTS]",
+            "  plant-200 [001] d..4. 1.500000: sched_waking: comm=ctl pid=100 prio=49 target_cpu=000",
+            "  <idle>-0 [000] d..2. 1.500010: sched_switch: prev_comm=swapper/0 prev_pid=0 prev_prio=120 prev_state=R ==> next_comm=ctl next_pid=100 next_prio=49",
+            // Woken, then seen leaving the CPU without its switch-in: that wait is over.
+            "  plant-200 [001] d..4. 2.000000: sched_waking: comm=ctl pid=100 prio=49 target_cpu=000",
+            "  ctl-100 [000] d..2. 2.000100: sched_switch: prev_comm=ctl prev_pid=100 prev_prio=49 prev_state=S ==> next_comm=swapper/0 next_pid=0 next_prio=120",
+            "  plant-200 [001] d..4. 3.000000: sched_waking: comm=ctl pid=100 prio=49 target_cpu=000",
+            "  <idle>-0 [000] d..2. 3.000005: sched_switch: prev_comm=swapper/0 prev_pid=0 prev_prio=120 prev_state=R ==> next_comm=ctl next_pid=100 next_prio=49",
+        ]);
+        assert!(out.is_empty(), "a wait spanned a gap in the record: {out:?}");
+    }
+
+    #[test]
     fn a_preempted_plant_waits_from_its_preemption_and_lost_events_are_counted() {
         let mut d = digest();
         let out = feed(&mut d, &[
             "  plant-200 [001] d..2. 2.000000: sched_switch: prev_comm=plant prev_pid=200 prev_prio=49 prev_state=R+ ==> next_comm=kworker/1:1 next_pid=31 next_prio=120",
-            "CPU:1 [LOST 7 EVENTS]",
             "  kworker/1:1-31 [001] d..2. 2.000500: sched_switch: prev_comm=kworker/1:1 prev_pid=31 prev_prio=120 prev_state=S ==> next_comm=plant next_pid=200 next_prio=49",
+            "CPU:1 [LOST 7 EVENTS]",
         ]);
         let [KernelSample::Waited { role: Role::Plant, woken: false, culprit, culprit_ns: 500_000, .. }] = out[..]
         else {

@@ -24,10 +24,11 @@ pub enum RawKind {
         pid: u32,
         target_cpu: u32,
     },
-    /// The task `common_pid` armed `timer` to fire at `softexpires` (ns of the timer's clock).
+    /// The task `common_pid` armed `timer` to fire by `expires` (its hard expiry, ns of the
+    /// timer's clock: the soft one is earlier by the task's timer slack).
     TimerStart {
         timer: u64,
-        softexpires: u64,
+        expires: u64,
     },
     /// `timer` fired at `now`.
     TimerExpire {
@@ -96,7 +97,7 @@ pub fn parse(line: &str) -> Option<RawEvent> {
         },
         "hrtimer_start" => RawKind::TimerStart {
             timer: u64::from_str_radix(field(fields, "hrtimer")?, 16).ok()?,
-            softexpires: field(fields, "softexpires")?.parse().ok()?,
+            expires: field(fields, "expires")?.parse().ok()?,
         },
         "hrtimer_expire_entry" => RawKind::TimerExpire {
             timer: u64::from_str_radix(field(fields, "hrtimer")?, 16).ok()?,
@@ -199,8 +200,8 @@ mod tests {
         assert!(matches!(e.kind, RawKind::Switch { prev_runnable: false, .. }));
         let e = parse("   tightloop-pla-77      [001] d..4. 10.5: sched_waking: comm=tightloop-contr pid=78 prio=49 target_cpu=000").unwrap();
         assert_eq!((e.common_pid, e.t_ns, e.kind), (77, 10_500_000_000, RawKind::Waking { pid: 78, target_cpu: 0 }));
-        let e = parse("  x-77 [001] d..1. 1.000002: hrtimer_start: hrtimer=000000006c1ae4f2 function=hrtimer_wakeup expires=1000500000 softexpires=1000500000 mode=ABS was_armed=0").unwrap();
-        assert_eq!(e.kind, RawKind::TimerStart { timer: 0x6c1ae4f2, softexpires: 1_000_500_000 });
+        let e = parse("  x-77 [001] d..1. 1.000002: hrtimer_start: hrtimer=000000006c1ae4f2 function=hrtimer_wakeup expires=1000550000 softexpires=1000500000 mode=ABS was_armed=0").unwrap();
+        assert_eq!(e.kind, RawKind::TimerStart { timer: 0x6c1ae4f2, expires: 1_000_550_000 });
         let e = parse("  <idle>-0 [001] d.h1. 1.000600: hrtimer_expire_entry: hrtimer=000000006c1ae4f2 now=1000600123 function=hrtimer_wakeup/0x0").unwrap();
         assert_eq!(e.kind, RawKind::TimerExpire { timer: 0x6c1ae4f2, now: 1_000_600_123 });
         let e = parse("  <idle>-0 [000] ..s1. 2.0: softirq_entry: vec=1 [action=TIMER]").unwrap();

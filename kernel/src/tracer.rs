@@ -21,10 +21,12 @@ use crate::sample::{KernelSample, Policy};
 
 /// The kernel's ring buffer per traced CPU, KiB.
 const BUFFER_KB: u32 = 4096;
+/// The buffer of each CPU the record does not trace, KiB (the kernel's minimum is a page).
+const UNTRACED_BUFFER_KB: u32 = 8;
 /// How often the reader drains the buffers.
 const READ_EVERY: Duration = Duration::from_millis(5);
 /// The events read: (subsystem, event, filter on the loop's pids).
-const EVENTS: [(&str, &str, Filter); 16] = [
+const EVENTS: [(&str, &str, Filter); 17] = [
     ("sched", "sched_switch", Filter::None),
     ("sched", "sched_waking", Filter::Pid),
     ("timer", "hrtimer_start", Filter::CommonPid),
@@ -41,6 +43,7 @@ const EVENTS: [(&str, &str, Filter); 16] = [
     ("irq_vectors", "call_function_single_exit", Filter::None),
     ("exceptions", "page_fault_user", Filter::CommonPid),
     ("irq_vectors", "irq_work_entry", Filter::None),
+    ("irq_vectors", "irq_work_exit", Filter::None),
 ];
 
 #[derive(Clone, Copy)]
@@ -92,6 +95,16 @@ pub struct Tracer {
     rx: Receiver<KernelSample>,
     instance: PathBuf,
     status: Status,
+}
+
+/// tracefs's CPU mask: hex 32-bit words, the highest first, separated by commas.
+fn cpumask(cpus: &[u32]) -> Result<String, String> {
+    let top = cpus.iter().copied().max().ok_or("no CPU to trace")?;
+    let mut words = vec![0u32; top as usize / 32 + 1];
+    for &c in cpus {
+        words[c as usize / 32] |= 1 << (c % 32);
+    }
+    Ok(words.iter().rev().map(|w| format!("{w:08x}")).collect::<Vec<_>>().join(","))
 }
 
 fn write(path: &Path, value: &str) -> Result<(), String> {
@@ -168,9 +181,14 @@ impl Tracer {
         };
         let setup = || -> Result<(Vec<String>, Vec<String>), String> {
             write(&instance.join("trace_clock"), "mono")?;
-            let mask: u64 = cpus.iter().filter(|&&c| c < 64).fold(0, |m, &c| m | 1 << c);
-            write(&instance.join("tracing_cpumask"), &format!("{mask:x}"))?;
-            write(&instance.join("buffer_size_kb"), &BUFFER_KB.to_string())?;
+            write(&instance.join("tracing_cpumask"), &cpumask(cpus)?)?;
+            // The instance's buffers are per CPU: small for the CPUs not traced, BUFFER_KB for
+            // the loop's.
+            write(&instance.join("buffer_size_kb"), &UNTRACED_BUFFER_KB.to_string())?;
+            for cpu in cpus {
+                let path = instance.join("per_cpu").join(format!("cpu{cpu}")).join("buffer_size_kb");
+                write(&path, &BUFFER_KB.to_string())?;
+            }
             let pids = |key: &str| tasks.iter().map(|t| format!("{key} == {}", t.pid)).collect::<Vec<_>>().join(" || ");
             let (mut enabled, mut missing) = (Vec::new(), Vec::new());
             for (system, event, filter) in EVENTS {
@@ -282,5 +300,18 @@ impl Drop for Tracer {
             let _ = t.join();
         }
         let _ = fs::remove_dir(&self.instance);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::cpumask;
+
+    #[test]
+    fn the_cpu_mask_is_written_in_32_bit_words_the_highest_first() {
+        assert_eq!(cpumask(&[0, 1]).unwrap(), "00000003");
+        assert_eq!(cpumask(&[1, 33]).unwrap(), "00000002,00000002");
+        assert_eq!(cpumask(&[70]).unwrap(), "00000040,00000000,00000000");
+        assert!(cpumask(&[]).is_err());
     }
 }

@@ -629,6 +629,7 @@ impl Accountant {
                 samples: &k.samples.make_contiguous()[..],
                 cores: k.cores,
                 standby_active: self.takeover_k.is_some_and(|t| p.episode.first_k >= t),
+                complete: !gave_up,
             });
             explain(&mut p, self.host.make_contiguous(), self.acc.period_ns, kernel);
             self.acc.tally.add(&p.episode, self.acc.period_ns);
@@ -846,6 +847,8 @@ struct KernelWindow<'a> {
     samples: &'a [KernelSample],
     cores: [u32; 2],
     standby_active: bool,
+    /// The record covered the episode's window (false: it had stopped coming).
+    complete: bool,
 }
 
 fn explain(p: &mut Pending, host: &[HostSample], period_ns: u64, kernel: Option<KernelWindow>) {
@@ -869,8 +872,10 @@ fn explain(p: &mut Pending, host: &[HostSample], period_ns: u64, kernel: Option<
     e.steal_ns = roles.iter().map(|&r| steal(r)).max().unwrap_or(0);
     e.runq_wait_ns = roles.iter().map(|&r| runq(r)).max().unwrap_or(0);
     e.spin_gap_ns = roles.iter().map(|&r| gap(r)).max().unwrap_or(0);
-    // The kernel's record of the window, a period either side (the wake-up for a cycle
-    // comes at its ideal start, a timer for it up to a period before).
+    // The kernel's record of the window, from a period before it (the wake-up for a cycle
+    // comes at its ideal start, a timer for it up to a period before) to its end: what came
+    // after the last deadline explains none of its misses.
+    let kernel_complete = kernel.as_ref().is_some_and(|w| w.complete);
     e.kernel = kernel.map(|w| {
         let kernel_roles: Vec<tightloop_kernel::Role> = roles
             .iter()
@@ -881,7 +886,7 @@ fn explain(p: &mut Pending, host: &[HostSample], period_ns: u64, kernel: Option<
             })
             .collect();
         let cpus: Vec<u32> = roles.iter().map(|&r| w.cores[r as usize]).collect();
-        let window = (from.saturating_sub(period_ns), to.saturating_add(period_ns));
+        let window = (from.saturating_sub(period_ns), to);
         tightloop_kernel::evidence(w.samples, &kernel_roles, &cpus, window.0, window.1)
     });
     let min = min_evidence(period_ns);
@@ -890,8 +895,9 @@ fn explain(p: &mut Pending, host: &[HostSample], period_ns: u64, kernel: Option<
     let steal_needed = (e.length_ns(period_ns) / 2).max(1);
     let k = e.kernel.unwrap_or_default();
     let host_gap = roles.iter().filter(|&&r| gap(r) >= min && runq(r) < gap(r) / 2).map(|&r| gap(r)).max().unwrap_or(0);
-    // Without the kernel's record, a run-queue wait is the only sign of another task.
-    let runq_preempted = if e.kernel.is_none() { e.runq_wait_ns } else { 0 };
+    // Without the kernel's record of the window (none, or it had stopped coming), a run-queue
+    // wait is the only sign of another task.
+    let runq_preempted = if kernel_complete { 0 } else { e.runq_wait_ns };
     // Each kind of evidence with the time it accounts for; the largest explains the episode
     // (ties go to the earlier: the host before this machine's tasks).
     let candidates = [
