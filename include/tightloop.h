@@ -10,40 +10,9 @@
 #include <stdlib.h>
 
 /**
- * The version of the contract this library speaks (`Session.contract_version`).
+ * The version of the contract this library speaks (`tl_session.contract_version`).
  */
 #define TL_CONTRACT_VERSION 3
-
-/**
- * `StateSample.flags` bits.
- */
-#define TL_STATE_MISSED 1
-
-#define TL_STATE_TRIPPED 2
-
-#define TL_STATE_FINAL 4
-
-#define TL_STATE_REJECTED 8
-
-#define TL_STATE_FAULT 16
-
-/**
- * `TorqueSample.flags` bits.
- */
-#define TL_TORQUE_CLAMPED 1
-
-#define TL_TORQUE_FAULT 2
-
-/**
- * `Command.kind` values.
- */
-#define TL_COMMAND_STOP 1
-
-#define TL_COMMAND_SET_CASE 2
-
-#define TL_COMMAND_START 3
-
-#define TL_COMMAND_RELEASE 4
 
 /**
  * Case switches a session carries at most.
@@ -51,9 +20,9 @@
 #define TL_MAX_SCHEDULE 16
 
 /**
- * A plant's ports under one prefix. Opaque to C.
+ * The longest reason a `configure` callback may give for refusing, with its NUL.
  */
-typedef struct tl_plant tl_plant;
+#define TL_REASON_LEN 200
 
 /**
  * From cycle `from_k` on, the disturbance case is `case` (simulation only).
@@ -73,7 +42,7 @@ typedef struct tl_session {
    */
   uint64_t session_id;
   /**
-   * [`CONTRACT_VERSION`].
+   * `TL_CONTRACT_VERSION`.
    */
   uint32_t contract_version;
   /**
@@ -117,7 +86,7 @@ typedef struct tl_session {
   double q0_tolerance;
   struct tl_scheduled_case schedule[TL_MAX_SCHEDULE];
   /**
-   * 0: one controller. N > 0: a hot standby answers too ([`crate::sender::STANDBY`]), and
+   * 0: one controller. N > 0: a hot standby answers too (`sender` 2 (the standby)), and
    * the plant takes it over once the primary has missed N cycles in a row (N below
    * `trip_after_misses`, so that the takeover comes before the trip).
    */
@@ -126,206 +95,87 @@ typedef struct tl_session {
 } tl_session;
 
 /**
- * Supervisor -> plant.
+ * The active joints' state: what a driver reads off its encoders.
  */
-typedef struct tl_command {
-  uint32_t kind;
-  uint32_t case_;
+typedef struct tl_joint_state {
   /**
-   * The first cycle the command applies to (0: at once).
-   */
-  uint64_t from_k;
-} tl_command;
-
-/**
- * One state sample per cycle, plant -> controller and supervisor.
- *
- * v2 carries what the supervisor needs to account for every cycle on the one clock: the
- * wake-up of the cycle the plant woke for (uncapped, so a 30 ms stall shows as 30 ms), the
- * cycles it skipped before this one, when the applied torque was sent and taken, and the
- * longest gap the plant's own spin wait saw (the CPU taken away from it).
- */
-typedef struct tl_state {
-  /**
-   * Cycle number k, from 0.
-   */
-  uint64_t k;
-  /**
-   * When the sample was published.
-   */
-  uint64_t published_ns;
-  /**
-   * The ideal start t0 + j T of the cycle j = k - `skipped_before` the plant woke for;
-   * 0 before the clock starts (k = 0) and in lockstep.
-   */
-  uint64_t ideal_ns;
-  /**
-   * When the plant actually woke for that cycle; 0 where `ideal_ns` is 0.
-   */
-  uint64_t start_ns;
-  /**
-   * Active joint angles q, rad.
+   * Angles q, rad.
    */
   double q[2];
   /**
-   * Active joint rates q̇, rad/s.
+   * Rates q̇, rad/s.
    */
   double dq[2];
-  /**
-   * The torque held over [t_k-1, t_k], N m.
-   */
-  double tau_applied[2];
-  /**
-   * Total uncertainty F acting at t_k (simulation; NaN where unknown), N m.
-   */
-  double uncertainty[2];
-  /**
-   * Deadline misses so far.
-   */
-  uint64_t misses;
-  /**
-   * Cycles skipped so far because the plant woke a period or more late.
-   */
-  uint64_t skipped;
-  /**
-   * `sent_ns` of the torque taken at this wake-up (the answer to cycle j - 1); 0 if none.
-   */
-  uint64_t torque_sent_ns;
-  /**
-   * When the plant took that torque off its subscriber; 0 if none was taken.
-   */
-  uint64_t torque_taken_ns;
-  /**
-   * The longest gap between two clock reads in the plant's spin wait before this wake-up
-   * (0 when it slept the whole wait): time the CPU was taken from a running plant.
-   */
-  uint64_t wait_gap_ns;
-  /**
-   * Current run of consecutive misses.
-   */
-  uint32_t misses_in_row;
-  /**
-   * [`state_flags`] bits.
-   */
-  uint32_t flags;
-  /**
-   * The disturbance case in force.
-   */
-  uint32_t case_;
-  /**
-   * Cycles skipped just before this one: states k - skipped_before .. k - 1 were never
-   * published.
-   */
-  uint32_t skipped_before;
-} tl_state;
+} tl_joint_state;
 
 /**
- * One torque sample per state sample and controller, controller -> plant. v2 names its
- * sender: with a hot standby, two controllers answer each state and the plant applies the
- * active one's answer only.
+ * A plant's device, as callbacks. `user` is passed back to each. `read`, `write` and
+ * `safe_stop` are required; the others may be NULL.
+ *
+ * Callbacks return 0 for success and anything else for failure; before failing, a
+ * callback may call `tl_driver_error` with a text, which then names the fault in the run's
+ * report. The runtime calls, in order: `configure` (once, with the session), `position`
+ * (where the robot is; NULL: `read`), `activate`, then each cycle `read` and `write`, then
+ * `deactivate` at the end; `safe_stop` exactly once on every way out.
  */
-typedef struct tl_torque {
+typedef struct tl_driver {
+  void *user;
   /**
-   * The k of the state sample this torque answers.
+   * Takes the session, or refuses it: nonzero, with a NUL-terminated reason written into
+   * `reason` (room for `TL_REASON_LEN` bytes). NULL: every session is taken.
    */
-  uint64_t k;
+  int (*configure)(void *user, const struct tl_session *session, char *reason);
   /**
-   * When the controller published it.
+   * Where the robot is before it is driven. NULL: `read`.
    */
-  uint64_t sent_ns;
+  int (*position)(void *user, struct tl_joint_state *out);
   /**
-   * Commanded torque, within the torque limit, N m.
+   * Powers the drives. NULL: nothing to do.
    */
-  double tau[2];
+  int (*activate)(void *user);
   /**
-   * [`torque_flags`] bits.
+   * The joint state now.
    */
-  uint32_t flags;
+  int (*read)(void *user, struct tl_joint_state *out);
   /**
-   * [`sender`]: which controller answered.
+   * Applies the two torques `tau` (N m) for the coming period.
    */
-  uint32_t sender;
-} tl_torque;
+  int (*write)(void *user, const double *tau);
+  /**
+   * The end of a run that went well, before `safe_stop`. NULL: nothing to do.
+   */
+  int (*deactivate)(void *user);
+  /**
+   * Zero torque, or a brake. Must not fail.
+   */
+  void (*safe_stop)(void *user);
+} tl_driver;
 
 #ifdef __cplusplus
 extern "C" {
 #endif // __cplusplus
 
 /**
- * The text of the last error on this thread ("" if none). Valid until the next call.
+ * Names why the callback about to return failure failed (a NUL-terminated text; NULL is
+ * ignored). Call it from inside a callback.
  */
-const char *tl_last_error(void);
+void tl_driver_error(const char *text);
 
 /**
- * CLOCK_MONOTONIC now, ns (the clock of every stamp in the contract).
+ * CLOCK_MONOTONIC now, ns: the clock of every stamp in the contract.
  */
 uint64_t tl_monotonic_ns(void);
 
 /**
- * Sleeps until CLOCK_MONOTONIC reaches `deadline_ns` (an absolute deadline).
+ * Runs a plant over `driver`'s callbacks, with the command line of every tightloop plant
+ * (`argv[0]` is the program; `--prefix`, `--core`, `--fifo-priority`, `--cpu-dma-latency`,
+ * `--pacing`, `--start-timeout`, `--die-with-parent`; `--help` lists them). It sets the
+ * process up (pinning, SCHED_FIFO, mlockall, PM QoS, SIGTERM and SIGINT), speaks the whole
+ * contract, prints the outcome line, and returns the process's exit status: 0 for a run that
+ * ended normally or by command, 3 for a trip or a fault, 1 for an error (a refused session,
+ * no supervisor, a required callback missing), 2 for bad arguments (0 after `--help`).
  */
-void tl_sleep_until(uint64_t deadline_ns);
-
-/**
- * Opens every port of the contract under `prefix` (also cleaning what killed processes left
- * behind). NULL on error.
- */
-struct tl_plant *tl_plant_open(const char *prefix);
-
-/**
- * Closes the ports. NULL is ignored.
- */
-void tl_plant_close(struct tl_plant *plant);
-
-/**
- * Waits up to `timeout_ns` for the supervisor's session.
- */
-int32_t tl_wait_session(struct tl_plant *p, struct tl_session *out, uint64_t timeout_ns);
-
-/**
- * Answers the session: `accepted` 1 with where the robot is (`q`, `dq`, two doubles each),
- * or 0 with a `reason`.
- */
-int32_t tl_reply_session(struct tl_plant *p,
-                         uint64_t session_id,
-                         int32_t accepted,
-                         const double *q,
-                         const double *dq,
-                         const char *reason);
-
-/**
- * Takes the next command, if one is there.
- */
-int32_t tl_poll_command(struct tl_plant *p, struct tl_command *out);
-
-/**
- * Whether the supervisor's command publisher is there (0: it is gone; stop safely).
- */
-int32_t tl_supervisor_present(struct tl_plant *p);
-
-/**
- * Publishes a state sample and notifies `state-ready`.
- */
-int32_t tl_publish_state(struct tl_plant *p, const struct tl_state *state);
-
-/**
- * Drains the torque subscriber and returns the primary controller's sample that answers
- * `k`, if it came, with the time it was taken in `taken_ns` (may be NULL). Older answers are
- * dropped, and so are a standby's: this API does not take a standby over, so a plant built
- * on it refuses a session whose `takeover_after_misses` is not 0.
- */
-int32_t tl_take_torque(struct tl_plant *p, uint64_t k, struct tl_torque *out, uint64_t *taken_ns);
-
-/**
- * Blocks until the controller notifies `torque-ready` or CLOCK_MONOTONIC reaches `until_ns`
- * (a high-resolution timeout).
- */
-int32_t tl_wait_torque_event(struct tl_plant *p, uint64_t until_ns);
-
-/**
- * After the FINAL sample: waits up to `timeout_ns` for RELEASE before the caller closes.
- */
-int32_t tl_await_release(struct tl_plant *p, uint64_t timeout_ns);
+int tl_run_plant(const struct tl_driver *driver, int argc, const char *const *argv);
 
 #ifdef __cplusplus
 }  // extern "C"

@@ -19,7 +19,7 @@ pub const SHIPPED_SCENARIOS: [(&str, &str); 4] = [
 /// The control rates the service supports, Hz.
 pub const RATE_RANGE_HZ: std::ops::RangeInclusive<u32> = 1_000..=10_000;
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Hash)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Hash, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum LawKind {
     /// The baseline, paper eq. 12.
@@ -283,12 +283,79 @@ impl Default for Standby {
     }
 }
 
+/// What a drill does.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum DrillKind {
+    /// SIGKILL the primary controller.
+    KillController,
+    /// SIGSTOP the primary controller for ms, then SIGCONT.
+    StopController,
+    /// The primary answers µs late, on one cycle or on N.
+    DelayController,
+    /// The primary answers one cycle with a NaN torque (unflagged).
+    NanTorque,
+    /// The primary answers one cycle with twice the torque limit (unflagged).
+    LimitTorque,
+    /// SIGKILL the plant.
+    KillPlant,
+    /// The supervisor stops itself for ms.
+    StopSupervisor,
+    /// A foreign busy loop at SCHED_FIFO 90 on the controller's core, for ms.
+    HogControllerCore,
+}
+
+impl DrillKind {
+    pub const ALL: [DrillKind; 8] = [
+        DrillKind::KillController,
+        DrillKind::StopController,
+        DrillKind::DelayController,
+        DrillKind::NanTorque,
+        DrillKind::LimitTorque,
+        DrillKind::KillPlant,
+        DrillKind::StopSupervisor,
+        DrillKind::HogControllerCore,
+    ];
+
+    /// The name in a scenario and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            DrillKind::KillController => "kill-controller",
+            DrillKind::StopController => "stop-controller",
+            DrillKind::DelayController => "delay-controller",
+            DrillKind::NanTorque => "nan-torque",
+            DrillKind::LimitTorque => "limit-torque",
+            DrillKind::KillPlant => "kill-plant",
+            DrillKind::StopSupervisor => "stop-supervisor",
+            DrillKind::HogControllerCore => "hog-controller-core",
+        }
+    }
+
+    /// The unit of the argument it needs; None: it takes none.
+    pub fn unit(self) -> Option<&'static str> {
+        match self {
+            DrillKind::StopController | DrillKind::StopSupervisor | DrillKind::HogControllerCore => Some("ms"),
+            DrillKind::DelayController => Some("us"),
+            _ => None,
+        }
+    }
+
+    pub fn from_name(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|k| k.name() == name)
+    }
+}
+
+impl std::fmt::Display for DrillKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
 /// A fault injected on purpose at `at_s` (a drill), to rehearse how the loop meets it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Drill {
-    /// One of [`Drill::KINDS`].
-    pub kind: String,
+    pub kind: DrillKind,
     pub at_s: f64,
     /// `stop-controller` and `stop-supervisor`: ms stopped; `delay-controller`: µs of delay.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -299,19 +366,6 @@ pub struct Drill {
 }
 
 impl Drill {
-    /// The kinds, with the argument each needs (None: none) and its unit.
-    pub const KINDS: [(&'static str, Option<&'static str>); 8] = [
-        ("kill-controller", None),
-        ("stop-controller", Some("ms")),
-        ("delay-controller", Some("us")),
-        ("nan-torque", None),
-        ("limit-torque", None),
-        ("kill-plant", None),
-        ("stop-supervisor", Some("ms")),
-        // A foreign busy loop at SCHED_FIFO 90 on the controller's core, for ms.
-        ("hog-controller-core", Some("ms")),
-    ];
-
     /// `KIND@T[:ARG]`, e.g. `stop-controller@2:10` (10 ms at t = 2 s) or
     /// `delay-controller@1.5:800x5` (800 µs on 5 cycles).
     pub fn parse(text: &str) -> Result<Self, ConfigError> {
@@ -334,16 +388,17 @@ impl Drill {
                 (Some(value.parse::<f64>().map_err(|_| bad(format!("`{value}` is not a number")))?), cycles)
             }
         };
-        let drill = Drill { kind: kind.to_owned(), at_s, arg, cycles };
+        let Some(kind) = DrillKind::from_name(kind) else {
+            let kinds: Vec<&str> = DrillKind::ALL.iter().map(|k| k.name()).collect();
+            return Err(bad(format!("unknown drill `{kind}` (one of {})", kinds.join(", "))));
+        };
+        let drill = Drill { kind, at_s, arg, cycles };
         drill.check().map_err(bad)?;
         Ok(drill)
     }
 
     fn check(&self) -> Result<(), String> {
-        let Some((_, unit)) = Self::KINDS.iter().find(|(k, _)| *k == self.kind) else {
-            let kinds: Vec<&str> = Self::KINDS.iter().map(|(k, _)| *k).collect();
-            return Err(format!("unknown drill `{}` (one of {})", self.kind, kinds.join(", ")));
-        };
+        let unit = self.kind.unit();
         if !(self.at_s.is_finite() && self.at_s > 0.0) {
             return Err(format!("the time must be a positive number of seconds, got {}", self.at_s));
         }
@@ -355,7 +410,7 @@ impl Drill {
             }
             _ => {}
         }
-        if self.cycles.is_some() && self.kind != "delay-controller" {
+        if self.cycles.is_some() && self.kind != DrillKind::DelayController {
             return Err(format!("only delay-controller takes a cycle count (`x N`), not `{}`", self.kind));
         }
         if self.cycles == Some(0) {

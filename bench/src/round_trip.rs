@@ -21,6 +21,7 @@ use controller::{Controller, Law, Preset};
 use hdrhistogram::Histogram;
 use iceoryx2::prelude::*;
 use serde::Serialize;
+use tightloop::contract::ports::PlantPorts;
 use tightloop::contract::{self, command_kind, state_flags, StateSample, TorqueSample};
 use tightloop::{Robot, Scenario, Vec2};
 
@@ -327,31 +328,14 @@ fn contract_round_trip(
     t: Transport,
 ) -> anyhow::Result<Histogram<u64>> {
     let prefix = format!("{}-{}", settings.prefix, t.name());
-    let node = contract::node("bench-plant").map_err(|e| anyhow::anyhow!("{e}"))?;
     let err = |e: Box<dyn std::error::Error>| anyhow::anyhow!("{e}");
-    let state_pub = contract::pubsub::<StateSample>(&node, &prefix, contract::topic::STATE)
-        .map_err(err)?
-        .publisher_builder()
-        .create()?;
-    let torque_sub = contract::pubsub::<TorqueSample>(&node, &prefix, contract::topic::TORQUE)
-        .map_err(err)?
-        .subscriber_builder()
-        .buffer_size(4)
-        .create()?;
     // As the plant runtime: notify only where a listener waits, listen only when blocking
     // (the notify-always row does both every cycle, as before).
     let always = t == Transport::Iceoryx2BusyNotifyAlways;
-    let state_ready = contract::Wake::new(&node, &prefix, contract::topic::STATE_READY, always).map_err(err)?;
-    let torque_ready = match !t.busy() || always {
-        true => Some(
-            contract::event(&node, &prefix, contract::topic::TORQUE_READY).map_err(err)?.listener_builder().create()?,
-        ),
-        false => None,
-    };
-    let commands = contract::pubsub::<contract::Command>(&node, &prefix, contract::topic::COMMAND)
-        .map_err(err)?
-        .publisher_builder()
-        .create()?;
+    let mut ports = PlantPorts::open(&prefix, !t.busy() || always)?;
+    ports.state_ready.notify_always(always);
+    let PlantPorts { states: state_pub, torques: torque_sub, torque_ready, state_ready, .. } = &ports;
+    let commands = contract::ports::command_publisher(&ports.node, &prefix)?;
 
     let mut cmd = Command::new(&settings.controller_exe);
     cmd.arg("--scenario").arg(scenario_file).args(["--prefix", &prefix, "--core", &settings.cores.1.to_string()]);

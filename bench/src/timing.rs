@@ -10,7 +10,7 @@ use hdrhistogram::Histogram;
 use serde::Serialize;
 use serde_json::Value;
 use tightloop::contract;
-use tightloop_driver::pacing::{wait_until, Pacing};
+use tightloop::contract::pacing::{wait_until, Pacing};
 
 use crate::round_trip::histogram;
 

@@ -7,6 +7,8 @@
 //! nanoseconds. docs/contract.md spells the fields out for drivers written in C or C++.
 
 pub mod log;
+pub mod pacing;
+pub mod ports;
 pub mod realtime;
 pub mod session;
 
@@ -249,7 +251,7 @@ pub fn quiet_logs() {
 /// Opens (or creates) a publish-subscribe service of the contract with the same QoS in
 /// every process: safe overflow (publishers never block; the newest sample wins in a full
 /// buffer, and gaps in k tell that it happened), no history.
-pub fn pubsub<T: ZeroCopySend + core::fmt::Debug + 'static>(
+pub(crate) fn pubsub<T: ZeroCopySend + core::fmt::Debug + 'static>(
     node: &Node<Ipc>,
     prefix: &str,
     topic: &str,
@@ -270,7 +272,7 @@ pub fn pubsub<T: ZeroCopySend + core::fmt::Debug + 'static>(
 }
 
 /// Opens (or creates) an event service of the contract.
-pub fn event(
+pub(crate) fn event(
     node: &Node<Ipc>,
     prefix: &str,
     topic: &str,
@@ -296,10 +298,20 @@ pub struct Wake {
 }
 
 impl Wake {
-    pub fn new(node: &Node<Ipc>, prefix: &str, topic: &str, always: bool) -> Result<Self, Box<dyn core::error::Error>> {
+    pub(crate) fn new(
+        node: &Node<Ipc>,
+        prefix: &str,
+        topic: &str,
+        always: bool,
+    ) -> Result<Self, Box<dyn core::error::Error>> {
         let factory = self::event(node, prefix, topic)?;
         let notifier = factory.notifier_builder().create().map_err(|e| format!("notifier {prefix}/{topic}: {e:?}"))?;
         Ok(Self { factory, notifier, always })
+    }
+
+    /// Notifies on every call, listener or not (the benchmark's old behaviour).
+    pub fn notify_always(&mut self, always: bool) {
+        self.always = always;
     }
 
     /// Notifies if a listener is connected (one shared-memory read); returns whether it did.

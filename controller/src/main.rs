@@ -6,6 +6,8 @@ use std::time::{Duration, Instant};
 
 use clap::{Parser, ValueEnum};
 use controller::{Controller, Law, Preset};
+use tightloop::contract::pacing::Wait;
+use tightloop::contract::ports::ControllerPorts;
 use tightloop::contract::{
     self, command_kind, state_flags, torque_flags, Command, StateSample, Telemetry, TorqueSample,
 };
@@ -18,17 +20,6 @@ static ALLOCATOR: CountingAllocator = CountingAllocator;
 
 /// States the subscriber holds: a stall shorter than this many periods loses none.
 const STATE_BUFFER: usize = 64;
-
-#[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
-enum WaitArg {
-    /// Busy-poll the state subscriber.
-    Spin,
-    /// Block on the plant's state-ready event.
-    Event,
-    /// Sleep until `PREDICT_MARGIN_NS` before the next state is due (the last state's ideal
-    /// start plus a period), then busy-poll: awake when it comes, without a spinner's CPU.
-    Predictive,
-}
 
 /// How long before the next state is due a predictive wait stops sleeping and spins: the
 /// timer's own wake-up latency on a VM with PM QoS held (doctor's `wake_up`, sleep pacing).
@@ -45,7 +36,7 @@ struct Args {
     #[command(flatten)]
     process: ProcessArgs,
     #[arg(long, value_enum, default_value = "event")]
-    wait: WaitArg,
+    wait: Wait,
     /// Exit when no state sample came for this long, s.
     #[arg(long, default_value_t = 30.0)]
     idle_timeout: f64,
@@ -134,29 +125,22 @@ fn run(args: &Args, report: &tightloop::realtime::RealtimeReport) -> Result<Outc
     let preset = Preset::load(&scenario.controller.preset, scenario.rate_hz)?;
     let mut controller = Controller::new(robot, scenario.clone(), Law::from_preset(scenario.controller.law, &preset));
 
-    let node = contract::node(args.role.name())?;
     let sender = args.role.sender();
     let prefix = &args.process.prefix;
-    // 64 periods of states: a controller stalled for less than that integrates every one.
-    let state_sub = contract::pubsub::<StateSample>(&node, prefix, contract::topic::STATE)?
-        .subscriber_builder()
-        .buffer_size(STATE_BUFFER)
-        .create()?;
-    let torque_pub =
-        contract::pubsub::<TorqueSample>(&node, prefix, contract::topic::TORQUE)?.publisher_builder().create()?;
-    let telemetry_pub =
-        contract::pubsub::<Telemetry>(&node, prefix, contract::topic::TELEMETRY)?.publisher_builder().create()?;
-    // A listener only where this process blocks on it; the plant notifies only where one is.
-    // (--notify-always also keeps the listener a spinning controller used to create.)
-    let state_ready = match args.wait == WaitArg::Event || args.notify_always {
-        true => Some(contract::event(&node, prefix, contract::topic::STATE_READY)?.listener_builder().create()?),
-        false => None,
-    };
-    let torque_ready = contract::Wake::new(&node, prefix, contract::topic::TORQUE_READY, args.notify_always)?;
-    let commands = contract::pubsub::<Command>(&node, prefix, contract::topic::COMMAND)?
-        .subscriber_builder()
-        .buffer_size(64)
-        .create()?;
+    // 64 periods of states: a controller stalled for less than that integrates every one. A
+    // listener only where this process blocks on it; the plant notifies only where one is
+    // (--notify-always also keeps the listener a spinning controller used to create).
+    let listens = args.wait == Wait::Event || args.notify_always;
+    let ports = ControllerPorts::open(args.role.name(), prefix, STATE_BUFFER, listens, args.notify_always)?;
+    let ControllerPorts {
+        states: state_sub,
+        torques: torque_pub,
+        telemetry: telemetry_pub,
+        commands,
+        state_ready,
+        torque_ready,
+        ..
+    } = &ports;
     // Ready: the supervisor reads this line, then starts the plant's clock.
     report_line(report);
     tracing::info!(event = "start", role = args.role.name(), prefix = %prefix, core = ?report.core, pinning = %report.pinning,
@@ -199,20 +183,20 @@ fn run(args: &Args, report: &tightloop::realtime::RealtimeReport) -> Result<Outc
                 break;
             }
             match args.wait {
-                WaitArg::Spin => {
+                Wait::Spin => {
                     std::hint::spin_loop();
                     let now = contract::monotonic_ns();
                     wait_gap_ns = wait_gap_ns.max(now - last_poll);
                     last_poll = now;
                     polls += 1;
                 }
-                WaitArg::Event => {
+                Wait::Event => {
                     if let Some(listener) = &state_ready {
                         contract::wait_event_until(listener, contract::monotonic_ns() + 50_000_000)?;
                     }
                     polls = 4096;
                 }
-                WaitArg::Predictive => {
+                Wait::Predictive => {
                     let now = contract::monotonic_ns();
                     match due_ns {
                         Some(due) if now + PREDICT_MARGIN_NS < due => {
@@ -266,7 +250,7 @@ fn run(args: &Args, report: &tightloop::realtime::RealtimeReport) -> Result<Outc
             outcome.ended_by =
                 if state.flags & state_flags::TRIPPED != 0 { "plant tripped" } else { "final state" }.into();
             // Keep the telemetry readable until the supervisor has it.
-            contract::await_release(&commands, Duration::from_secs(3));
+            contract::await_release(commands, Duration::from_secs(3));
             return Ok(outcome);
         }
         let started = contract::monotonic_ns();

@@ -1,7 +1,7 @@
 //! The driver of docs/driver.md, compiled by the workspace so that it stays true.
 
 use clap::Parser;
-use tightloop_driver::{Driver, DriverArgs, DriverError, Session};
+use tightloop_driver::{Driver, DriverArgs, DriverError, JointState, Session};
 
 struct MyArm {/* the device handle */}
 
@@ -12,8 +12,8 @@ impl Driver for MyArm {
         }
         Ok(())
     }
-    fn read(&mut self) -> Result<([f64; 2], [f64; 2]), DriverError> {
-        Ok(([0.0; 2], [0.0; 2])) // q, q̇ from the encoders
+    fn read(&mut self) -> Result<JointState, DriverError> {
+        Ok(JointState { q: [0.0; 2], dq: [0.0; 2] }) // q, q̇ from the encoders
     }
     fn write(&mut self, tau: [f64; 2]) -> Result<(), DriverError> {
         let _ = tau; // to the drives
@@ -24,5 +24,5 @@ impl Driver for MyArm {
 }
 
 fn main() -> std::process::ExitCode {
-    tightloop_driver::entry::run("my-arm", MyArm {}, &DriverArgs::parse())
+    tightloop_driver::run("my-arm", &mut MyArm {}, &DriverArgs::parse()).into()
 }

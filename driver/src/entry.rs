@@ -1,32 +1,33 @@
 //! The entry of a driver binary: its command line, the process set-up (pinning, SCHED_FIFO,
-//! mlockall, signals), the run, and one JSON line of outcome. A driver's `main` is then:
+//! mlockall, PM QoS, signals), the run, and one JSON line of outcome. A driver's `main` is
+//! then:
 //!
 //! ```no_run
-//! # use tightloop_driver::{Driver, DriverArgs, DriverError, Session};
+//! # use tightloop_driver::{Driver, DriverArgs, DriverError, JointState, Session};
 //! # struct MyRobot;
 //! # impl Driver for MyRobot {
 //! #     fn configure(&mut self, _: &Session) -> Result<(), DriverError> { Ok(()) }
-//! #     fn read(&mut self) -> Result<([f64; 2], [f64; 2]), DriverError> { Ok(([0.0; 2], [0.0; 2])) }
+//! #     fn read(&mut self) -> Result<JointState, DriverError> { Ok(JointState::default()) }
 //! #     fn write(&mut self, _: [f64; 2]) -> Result<(), DriverError> { Ok(()) }
 //! #     fn safe_stop(&mut self) {}
 //! # }
 //! use clap::Parser;
 //! fn main() -> std::process::ExitCode {
 //!     let args = DriverArgs::parse();
-//!     tightloop_driver::entry::run("my-robot", MyRobot, &args)
+//!     tightloop_driver::run("my-robot", &mut MyRobot, &args).into()
 //! }
 //! ```
 
-use std::process::ExitCode;
 use std::time::Duration;
 
-use tightloop_contract::realtime;
+use tightloop_contract::pacing::Wait;
+use tightloop_contract::{realtime, report_line};
 
-use crate::pacing::Pacing;
-use crate::runtime::{self, Mode, RunConfig, RunOutcome, Wait};
-use crate::Driver;
+use crate::runtime::{self, Mode, RunConfig, RunOutcome};
+use crate::{Driver, Pacing, Simulation};
 
-/// The command line every plant takes.
+/// The command line every plant takes: what the supervisor passes to a plant it launches,
+/// and what a driver started on its own is given by hand.
 #[derive(Debug, Clone, clap::Parser)]
 pub struct DriverArgs {
     /// Service prefix of this robot instance (the supervisor's `--prefix`).
@@ -45,12 +46,6 @@ pub struct DriverArgs {
     /// How the plant paces its cycles.
     #[arg(long, value_enum, default_value = "sleep")]
     pub pacing: Pacing,
-    /// Simulation only: step when each torque has arrived (no wall clock).
-    #[arg(long)]
-    pub lockstep: bool,
-    /// How lockstep waits for a torque.
-    #[arg(long, value_enum, default_value = "event")]
-    pub wait: Wait,
     /// Seconds to wait for the session and then for START.
     #[arg(long, default_value_t = 120.0)]
     pub start_timeout: f64,
@@ -58,55 +53,108 @@ pub struct DriverArgs {
     /// driver started on its own stops safely when the supervisor goes instead).
     #[arg(long)]
     pub die_with_parent: bool,
-    /// A plant broken on purpose for the conformance tests: it never trips.
+}
+
+/// What a simulated plant takes besides [`DriverArgs`]: a hardware driver has no lockstep.
+#[derive(Debug, Clone, clap::Args)]
+pub struct SimulationArgs {
+    /// Step when each torque has arrived (no wall clock).
+    #[arg(long)]
+    pub lockstep: bool,
+    /// How lockstep waits for a torque (spin, or event; predictive needs a clock and waits
+    /// as event).
+    #[arg(long, value_enum, default_value = "event")]
+    pub wait: Wait,
+    /// A plant broken on purpose for conformance's own test: it never trips.
+    #[cfg(feature = "broken-on-purpose")]
     #[arg(long, hide = true)]
     pub never_trip_broken_on_purpose: bool,
 }
 
 impl DriverArgs {
-    pub fn mode(&self) -> Mode {
-        if self.lockstep {
-            Mode::Lockstep(self.wait)
-        } else {
-            Mode::Realtime(self.pacing)
-        }
-    }
-
+    /// The run these arguments ask for, on the wall clock.
     pub fn config(&self) -> RunConfig {
-        RunConfig {
-            prefix: self.prefix.clone(),
-            mode: self.mode(),
-            lockstep_timeout: Duration::from_secs(2),
-            start_timeout: Duration::from_secs_f64(self.start_timeout.clamp(0.1, 86_400.0)),
-            steady_from: 100,
-            never_trip: self.never_trip_broken_on_purpose,
+        let mut config = RunConfig::new(&self.prefix, Mode::Realtime(self.pacing));
+        config.start_timeout = Duration::from_secs_f64(self.start_timeout.clamp(0.1, 86_400.0));
+        config
+    }
+}
+
+impl SimulationArgs {
+    /// `driver`'s run, in lockstep where asked.
+    pub fn config(&self, driver: &DriverArgs) -> RunConfig {
+        let mut config = driver.config();
+        if self.lockstep {
+            config.mode = Mode::Lockstep(self.wait);
+        }
+        #[cfg(feature = "broken-on-purpose")]
+        {
+            config.never_trip = self.never_trip_broken_on_purpose;
+        }
+        config
+    }
+}
+
+/// How a driver process ends: its exit status.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Exit {
+    /// The run ended normally or by command (0).
+    Done,
+    /// A trip or a fault (3).
+    Tripped,
+    /// An error: a refused session, no supervisor, iceoryx2 (1).
+    Failed,
+}
+
+impl Exit {
+    pub fn code(self) -> u8 {
+        match self {
+            Exit::Done => 0,
+            Exit::Tripped => 3,
+            Exit::Failed => 1,
         }
     }
 }
 
-pub use tightloop_contract::report_line;
+impl From<Exit> for std::process::ExitCode {
+    fn from(exit: Exit) -> Self {
+        std::process::ExitCode::from(exit.code())
+    }
+}
 
 /// Sets the process up, runs `driver` under the contract, prints the outcome line and
-/// returns the exit code: 0 for a run that ended normally or by command, 3 for a trip or a
-/// fault, 1 for an error (refused session, no supervisor, iceoryx2).
-pub fn run<D: Driver>(role: &str, mut driver: D, args: &DriverArgs) -> ExitCode {
-    run_counting(role, &mut driver, args, None)
+/// returns how the process ends.
+pub fn run<D: Driver>(role: &str, driver: &mut D, args: &DriverArgs) -> Exit {
+    let config = set_up(role, args, args.config());
+    finish(role, runtime::serve(driver, &config))
 }
 
-/// As [`run`], with an allocation counter for the steady-loop check.
-pub fn run_counting<D: Driver>(
+/// As [`run`], for a simulated plant, with its lockstep and an allocation counter for the
+/// steady-loop check.
+pub fn run_simulation<S: Simulation>(
     role: &str,
-    driver: &mut D,
+    sim: &mut S,
     args: &DriverArgs,
+    simulation: &SimulationArgs,
     allocations: Option<fn() -> u64>,
-) -> ExitCode {
+) -> Exit {
+    let mut config = set_up(role, args, simulation.config(args));
+    config.allocations = allocations;
+    finish(role, runtime::serve_simulation(sim, &config))
+}
+
+fn set_up(role: &str, args: &DriverArgs, config: RunConfig) -> RunConfig {
     let report = realtime::set_up(role, args.core, args.fifo_priority, args.cpu_dma_latency, args.die_with_parent);
     report_line(&report);
     tightloop_contract::log::init();
     tracing::info!(event = "start", role, prefix = %args.prefix, core = ?report.core, pinning = %report.pinning,
         sched_fifo = %report.sched_fifo, mlockall = %report.mlockall);
     runtime::handle_termination_signals();
-    match runtime::run(driver, &args.config(), allocations) {
+    config
+}
+
+fn finish(role: &str, result: Result<RunOutcome, runtime::RunError>) -> Exit {
+    match result {
         Ok(outcome) => {
             tracing::info!(
                 event = "exit",
@@ -119,20 +167,16 @@ pub fn run_counting<D: Driver>(
                 supervisor_gone = outcome.supervisor_gone,
                 fault = outcome.fault.as_deref().unwrap_or("")
             );
-            exit_for(&outcome)
+            report_line(&outcome);
+            if outcome.tripped || outcome.fault.is_some() {
+                Exit::Tripped
+            } else {
+                Exit::Done
+            }
         }
         Err(e) => {
             tracing::error!(event = "exit", error = %e, "{role}: {e}");
-            ExitCode::FAILURE
+            Exit::Failed
         }
-    }
-}
-
-fn exit_for(outcome: &RunOutcome) -> ExitCode {
-    report_line(outcome);
-    if outcome.tripped || outcome.fault.is_some() {
-        ExitCode::from(3)
-    } else {
-        ExitCode::SUCCESS
     }
 }

@@ -1,17 +1,20 @@
 //! Write a plant for tightloop: implement [`Driver`] for your robot (read the joints, write
-//! the torques, stop safely) and hand it to [`entry::run`]. The runtime does the rest of the
+//! the torques, stop safely) and hand it to [`run`]. The runtime does the rest of the
 //! contract: the session with the supervisor, pacing by absolute deadlines, taking the torque
-//! for each cycle, hold and trip, commands, and a safe stop on every way out.
+//! for each cycle, hold and trip, skipped cycles, commands, a hot standby's takeover, FINAL,
+//! RELEASE, and a safe stop on every way out. The C ABI (`tightloop-capi`) runs the same
+//! runtime over C callbacks.
 //!
-//! The simulated robot of `tightloop-plant` is one driver among others; a driver crate needs
-//! this crate only, not the simulator.
+//! The simulated robot of `tightloop-plant` is one driver among others; it implements
+//! [`Simulation`] as well, for what only a simulation knows (the uncertainty F, the
+//! disturbance case). A driver crate needs this crate only, not the simulator.
 
-pub mod entry;
-pub mod pacing;
-pub mod runtime;
+mod entry;
+mod runtime;
 
-pub use entry::DriverArgs;
-pub use pacing::Pacing;
+pub use entry::{run, run_simulation, DriverArgs, Exit, SimulationArgs};
+pub use runtime::{request_stop, serve, serve_simulation, Mode, RunConfig, RunError, RunOutcome};
+pub use tightloop_contract::pacing::{Pacing, Wait};
 pub use tightloop_contract::session::Session;
 
 /// What can go wrong in a driver.
@@ -31,6 +34,16 @@ pub enum DriverError {
     Io(String),
 }
 
+/// The active joints' state: what a driver reads off its encoders.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct JointState {
+    /// Angles q, rad.
+    pub q: [f64; 2],
+    /// Rates q̇, rad/s.
+    pub dq: [f64; 2],
+}
+
 /// A plant: the simulated robot or a hardware driver. The runtime calls, in order:
 /// `configure` (once, with the session), `position` (where the robot is, for the
 /// supervisor's check), `activate`, then each cycle `read` and `write`, then `deactivate` at
@@ -39,16 +52,16 @@ pub enum DriverError {
 pub trait Driver {
     /// Takes the session, or refuses it with [`DriverError::Refused`].
     fn configure(&mut self, session: &Session) -> Result<(), DriverError>;
-    /// Where the robot is before it is driven (q, q̇). By default, a `read`.
-    fn position(&mut self) -> Result<([f64; 2], [f64; 2]), DriverError> {
+    /// Where the robot is before it is driven. By default, a `read`.
+    fn position(&mut self) -> Result<JointState, DriverError> {
         self.read()
     }
     /// Powers the drives (brakes off, torque mode on).
     fn activate(&mut self) -> Result<(), DriverError> {
         Ok(())
     }
-    /// The joint state (q rad, q̇ rad/s) now.
-    fn read(&mut self) -> Result<([f64; 2], [f64; 2]), DriverError>;
+    /// The joint state now.
+    fn read(&mut self) -> Result<JointState, DriverError>;
     /// Applies τ (N m) for the coming period.
     fn write(&mut self, tau: [f64; 2]) -> Result<(), DriverError>;
     /// The end of a run that went well, before `safe_stop`.
@@ -57,16 +70,16 @@ pub trait Driver {
     }
     /// Zero torque, or a brake. Must not fail: do what can be done.
     fn safe_stop(&mut self);
-    /// The total uncertainty F under the torque last written, where the driver knows it.
-    fn uncertainty(&self) -> Option<[f64; 2]> {
-        None
-    }
-    /// Switches the disturbance case (simulation only). Returns whether it did.
-    fn set_case(&mut self, _case: u32) -> bool {
-        false
-    }
-    /// The case in force (simulation only).
-    fn case(&self) -> u32 {
-        0
-    }
+}
+
+/// What only a simulated plant knows and does: the runtime publishes the uncertainty and
+/// the case with each state, and switches the case on the supervisor's command. A hardware
+/// driver does not implement this.
+pub trait Simulation: Driver {
+    /// The total uncertainty F under the torque last written.
+    fn uncertainty(&self) -> Option<[f64; 2]>;
+    /// Switches the disturbance case. Returns whether it did.
+    fn set_case(&mut self, case: u32) -> bool;
+    /// The case in force.
+    fn case(&self) -> u32;
 }

@@ -7,21 +7,12 @@ use std::time::{Duration, Instant};
 
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::subscriber::Subscriber;
-use iceoryx2::prelude::*;
+use tightloop_contract::pacing::{wait_until, Pacing, Wait, WakeUp, HYBRID_MARGIN_NS};
+use tightloop_contract::ports::PlantPorts;
 use tightloop_contract::session::{Session, SessionReply};
-use tightloop_contract::{
-    self as contract, command_kind, state_flags, torque_flags, Command, Ipc, StateSample, TorqueSample,
-};
+use tightloop_contract::{self as contract, command_kind, state_flags, torque_flags, Ipc, StateSample, TorqueSample};
 
-use crate::pacing::{wait_until, Pacing, WakeUp, HYBRID_MARGIN_NS};
-use crate::{Driver, DriverError};
-
-/// How the plant waits for a torque in lockstep mode.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum Wait {
-    Spin,
-    Event,
-}
+use crate::{Driver, DriverError, JointState, Simulation};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Mode {
@@ -39,6 +30,8 @@ const SUPERVISOR_CHECK_CYCLES: u64 = 64;
 /// The settings of one plant run that do not come from the session.
 #[derive(Debug, Clone)]
 pub struct RunConfig {
+    /// Counts the process's allocations, for the check that the steady loop makes none.
+    pub allocations: Option<fn() -> u64>,
     pub prefix: String,
     pub mode: Mode,
     /// How lockstep waits for a torque before it trips.
@@ -47,8 +40,32 @@ pub struct RunConfig {
     pub start_timeout: Duration,
     /// The cycle after which the steady loop must not allocate (for the allocation count).
     pub steady_from: u64,
-    /// Broken on purpose (conformance tests only): never trip.
+    /// Broken on purpose (conformance's own test only): never trip.
+    #[cfg(feature = "broken-on-purpose")]
     pub never_trip: bool,
+}
+
+impl RunConfig {
+    /// A run under `prefix` in `mode`, with the runtime's defaults.
+    pub fn new(prefix: &str, mode: Mode) -> Self {
+        Self {
+            allocations: None,
+            prefix: prefix.to_owned(),
+            mode,
+            lockstep_timeout: Duration::from_secs(2),
+            start_timeout: Duration::from_secs(120),
+            steady_from: 100,
+            #[cfg(feature = "broken-on-purpose")]
+            never_trip: false,
+        }
+    }
+
+    fn never_trip(&self) -> bool {
+        #[cfg(feature = "broken-on-purpose")]
+        return self.never_trip;
+        #[cfg(not(feature = "broken-on-purpose"))]
+        false
+    }
 }
 
 /// How a run ended.
@@ -114,93 +131,123 @@ extern "C" fn on_termination_signal(_: libc::c_int) {
 }
 
 /// SIGTERM and SIGINT then end the run with a safe stop and a FINAL sample.
-pub fn handle_termination_signals() {
+pub(crate) fn handle_termination_signals() {
     for signal in [libc::SIGTERM, libc::SIGINT] {
         // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
         unsafe { libc::signal(signal, on_termination_signal as *const () as libc::sighandler_t) };
     }
 }
 
-/// Holds the driver and stops it safely exactly once: when asked, or when dropped (an early
+/// What the runtime drives: a driver, and for a simulated plant what only a simulation
+/// knows. A hardware driver has no uncertainty to report and no case to switch.
+trait Device {
+    fn driver(&mut self) -> &mut dyn Driver;
+    fn uncertainty(&self) -> Option<[f64; 2]> {
+        None
+    }
+    fn set_case(&mut self, _case: u32) -> bool {
+        false
+    }
+    fn case(&self) -> u32 {
+        0
+    }
+}
+
+struct Hardware<'a, D: Driver>(&'a mut D);
+
+impl<D: Driver> Device for Hardware<'_, D> {
+    fn driver(&mut self) -> &mut dyn Driver {
+        self.0
+    }
+}
+
+struct Simulated<'a, S: Simulation>(&'a mut S);
+
+impl<S: Simulation> Device for Simulated<'_, S> {
+    fn driver(&mut self) -> &mut dyn Driver {
+        self.0
+    }
+    fn uncertainty(&self) -> Option<[f64; 2]> {
+        self.0.uncertainty()
+    }
+    fn set_case(&mut self, case: u32) -> bool {
+        self.0.set_case(case)
+    }
+    fn case(&self) -> u32 {
+        self.0.case()
+    }
+}
+
+/// Holds the device and stops it safely exactly once: when asked, or when dropped (an early
 /// return, an error, a panic unwinding through the runtime).
-pub struct SafeStop<'a, D: Driver> {
-    driver: &'a mut D,
+struct SafeStop<P: Device> {
+    device: P,
     stops: u32,
 }
 
-impl<'a, D: Driver> SafeStop<'a, D> {
-    pub fn new(driver: &'a mut D) -> Self {
-        Self { driver, stops: 0 }
+impl<P: Device> SafeStop<P> {
+    fn driver(&mut self) -> &mut dyn Driver {
+        self.device.driver()
     }
 
-    pub fn driver(&mut self) -> &mut D {
-        self.driver
-    }
-
-    pub fn stop(&mut self) {
+    fn stop(&mut self) {
         if self.stops == 0 {
             // Counted first: a safe_stop that panics is not called again while unwinding.
             self.stops = 1;
-            self.driver.safe_stop();
+            self.device.driver().safe_stop();
         }
     }
 
-    pub fn stopped(&self) -> bool {
+    fn stopped(&self) -> bool {
         self.stops > 0
     }
 }
 
-impl<D: Driver> Drop for SafeStop<'_, D> {
+impl<P: Device> Drop for SafeStop<P> {
     fn drop(&mut self) {
         self.stop();
     }
 }
 
-/// Runs the plant: session, start, the loop until the last cycle, a stop, a trip or a fault.
-pub fn run<D: Driver>(
-    driver: &mut D,
-    config: &RunConfig,
-    allocations: Option<fn() -> u64>,
-) -> Result<RunOutcome, RunError> {
-    let mut guard = SafeStop::new(driver);
-    let result = run_guarded(&mut guard, config, allocations);
+/// Runs a hardware plant: session, start, the loop until the last cycle, a stop, a trip or
+/// a fault. The driver is stopped safely exactly once on every way out.
+pub fn serve<D: Driver>(driver: &mut D, config: &RunConfig) -> Result<RunOutcome, RunError> {
+    serve_device(Hardware(driver), config)
+}
+
+/// As [`serve`], for a simulated plant: its uncertainty and case go out with each state, and
+/// the supervisor's case switches reach it.
+pub fn serve_simulation<S: Simulation>(sim: &mut S, config: &RunConfig) -> Result<RunOutcome, RunError> {
+    serve_device(Simulated(sim), config)
+}
+
+fn serve_device<P: Device>(device: P, config: &RunConfig) -> Result<RunOutcome, RunError> {
+    let mut guard = SafeStop { device, stops: 0 };
+    let result = run_guarded(&mut guard, config);
     // A stop request belongs to this run only.
     STOP_REQUESTED.store(false, Ordering::SeqCst);
     result
 }
 
-fn run_guarded<D: Driver>(
-    guard: &mut SafeStop<'_, D>,
-    config: &RunConfig,
-    allocations: Option<fn() -> u64>,
-) -> Result<RunOutcome, RunError> {
-    let node = contract::node("plant")?;
-    let prefix = config.prefix.as_str();
-    let state_pub =
-        ipc!(contract::pubsub::<StateSample>(&node, prefix, contract::topic::STATE)?.publisher_builder().create())?;
-    let torque_sub = ipc!(contract::pubsub::<TorqueSample>(&node, prefix, contract::topic::TORQUE)?
-        .subscriber_builder()
-        .buffer_size(16)
-        .create())?;
-    let session_sub = ipc!(contract::pubsub::<Session>(&node, prefix, contract::topic::SESSION)?
-        .subscriber_builder()
-        .buffer_size(4)
-        .create())?;
-    let reply_pub = ipc!(contract::pubsub::<SessionReply>(&node, prefix, contract::topic::SESSION_REPLY)?
-        .publisher_builder()
-        .create())?;
-    let command_service = contract::pubsub::<Command>(&node, prefix, contract::topic::COMMAND)?;
-    // Subscribed last: the supervisor counts command subscribers to know the plant is ready.
-    let command_sub = ipc!(command_service.subscriber_builder().buffer_size(64).create())?;
-    let state_ready = contract::Wake::new(&node, prefix, contract::topic::STATE_READY, false)?;
+fn run_guarded<P: Device>(guard: &mut SafeStop<P>, config: &RunConfig) -> Result<RunOutcome, RunError> {
+    let allocations = config.allocations;
     // A listener only where the plant blocks on torques: a spinning plant polls, and the
     // controller then notifies nobody.
-    let blocks = matches!(config.mode, Mode::Realtime(Pacing::Sleep | Pacing::Hybrid) | Mode::Lockstep(Wait::Event));
-    let torque_ready = match blocks {
-        true => Some(ipc!(contract::event(&node, prefix, contract::topic::TORQUE_READY)?.listener_builder().create())?),
-        false => None,
-    };
-    let torque_ready = torque_ready.as_ref();
+    let blocks = matches!(
+        config.mode,
+        Mode::Realtime(Pacing::Sleep | Pacing::Hybrid) | Mode::Lockstep(Wait::Event | Wait::Predictive)
+    );
+    let ports = PlantPorts::open(&config.prefix, blocks).map_err(|e| RunError::Ipc(e.to_string()))?;
+    let PlantPorts {
+        states: state_pub,
+        torques: torque_sub,
+        sessions: session_sub,
+        replies: reply_pub,
+        commands: command_sub,
+        state_ready,
+        ..
+    } = &ports;
+    let torque_ready = ports.torque_ready.as_ref();
     let first_wait = if blocks { Wait::Event } else { Wait::Spin };
 
     let mut outcome = RunOutcome::default();
@@ -226,7 +273,7 @@ fn run_guarded<D: Driver>(
         guard.driver().position()
     });
     match accepted {
-        Ok((q, dq)) => {
+        Ok(JointState { q, dq }) => {
             tracing::info!(
                 event = "session",
                 accepted = true,
@@ -243,7 +290,7 @@ fn run_guarded<D: Driver>(
             };
             tracing::warn!(event = "session", accepted = false, reason = %reason);
             ipc!(reply_pub.send_copy(SessionReply::refuse(session.session_id, &reason)))?;
-            contract::await_release(&command_sub, RELEASE_TIMEOUT);
+            contract::await_release(command_sub, RELEASE_TIMEOUT);
             return Err(RunError::Refused(reason));
         }
     }
@@ -252,7 +299,7 @@ fn run_guarded<D: Driver>(
         queue_case(&mut pending_cases, s.from_k, s.case);
     }
     if session.initial_case != 0 {
-        guard.driver().set_case(session.initial_case);
+        guard.device.set_case(session.initial_case);
     }
 
     // START: every peer is connected.
@@ -323,7 +370,7 @@ fn run_guarded<D: Driver>(
         }
         if k >= next_supervisor_check {
             next_supervisor_check = k + SUPERVISOR_CHECK_CYCLES;
-            if command_service.dynamic_config().number_of_publishers() == 0 {
+            if !ports.supervisor_present() {
                 stop = true;
                 outcome.supervisor_gone = true;
             }
@@ -331,23 +378,23 @@ fn run_guarded<D: Driver>(
         // Due case switches in the order of their cycles, so that the latest one holds.
         while let Some(slot) = pending_cases.iter_mut().filter(|s| s.0 <= k).min_by_key(|s| s.0) {
             tracing::info!(event = "case_switch", k, case = slot.1);
-            guard.driver().set_case(slot.1);
+            guard.device.set_case(slot.1);
             *slot = (u64::MAX, 0);
         }
         let read = guard.driver().read();
-        let (q, dq) = match read {
+        let JointState { q, dq } = match read {
             Ok(state) => state,
             Err(e) => {
                 // The last sample still goes out, flagged, so that the supervisor knows why.
                 guard.stop();
                 outcome.fault = Some(e.to_string());
                 flags |= state_flags::FAULT;
-                ([f64::NAN; 2], [f64::NAN; 2])
+                JointState { q: [f64::NAN; 2], dq: [f64::NAN; 2] }
             }
         };
         let last = k >= cycles || stop || flags & (state_flags::TRIPPED | state_flags::FAULT) != 0;
         // F under the last torque, taken before a safe stop clears it.
-        let uncertainty = guard.driver().uncertainty().unwrap_or([f64::NAN; 2]);
+        let uncertainty = guard.device.uncertainty().unwrap_or([f64::NAN; 2]);
         if last {
             flags |= state_flags::FINAL;
             if !guard.stopped() {
@@ -373,7 +420,7 @@ fn run_guarded<D: Driver>(
             wait_gap_ns: wake.spin_gap_ns,
             misses_in_row,
             flags,
-            case: guard.driver().case(),
+            case: guard.device.case(),
             skipped_before,
         };
         let before_send = allocations.map(|count| count());
@@ -397,7 +444,7 @@ fn run_guarded<D: Driver>(
                 supervisor_gone = outcome.supervisor_gone
             );
             if !outcome.supervisor_gone && !released {
-                released = contract::await_release(&command_sub, RELEASE_TIMEOUT);
+                released = contract::await_release(command_sub, RELEASE_TIMEOUT);
             }
             tracing::info!(event = "release", released);
             break;
@@ -410,7 +457,7 @@ fn run_guarded<D: Driver>(
         taken = match config.mode {
             Mode::Realtime(_) if k == 0 => {
                 let first =
-                    lockstep_answer(&torque_sub, torque_ready, first_wait, 0, config.start_timeout, &mut arbiter)?;
+                    lockstep_answer(torque_sub, torque_ready, first_wait, 0, config.start_timeout, &mut arbiter)?;
                 t0 = contract::monotonic_ns();
                 ideal_ns = t0 + period_ns;
                 wake = wait_until(Pacing::Sleep, ideal_ns, period_ns);
@@ -419,12 +466,12 @@ fn run_guarded<D: Driver>(
             Mode::Realtime(pacing) => {
                 ideal_ns = t0 + (k + 1) * period_ns;
                 let (woke, answer) =
-                    await_cycle(pacing, ideal_ns, period_ns, &torque_sub, torque_ready, k, &mut arbiter)?;
+                    await_cycle(pacing, ideal_ns, period_ns, torque_sub, torque_ready, k, &mut arbiter)?;
                 wake = woke;
                 answer
             }
             Mode::Lockstep(wait) => {
-                lockstep_answer(&torque_sub, torque_ready, wait, k, config.lockstep_timeout, &mut arbiter)?
+                lockstep_answer(torque_sub, torque_ready, wait, k, config.lockstep_timeout, &mut arbiter)?
             }
         };
         flags = 0;
@@ -465,7 +512,7 @@ fn run_guarded<D: Driver>(
         if arbiter.standby_active() {
             flags |= state_flags::STANDBY_ACTIVE;
         }
-        if misses_in_row >= session.trip_after_misses && !config.never_trip {
+        if misses_in_row >= session.trip_after_misses && !config.never_trip() {
             tracing::error!(event = "trip", k, misses_in_row);
             guard.stop();
             held = [0.0; 2];
@@ -499,7 +546,7 @@ fn run_guarded<D: Driver>(
     Ok(finish(guard, outcome))
 }
 
-fn finish<D: Driver>(guard: &mut SafeStop<'_, D>, mut outcome: RunOutcome) -> RunOutcome {
+fn finish<P: Device>(guard: &mut SafeStop<P>, mut outcome: RunOutcome) -> RunOutcome {
     guard.stop();
     outcome.safe_stops = guard.stops;
     outcome
@@ -640,7 +687,7 @@ fn lockstep_answer(
             return Ok(None);
         }
         match (wait, listener) {
-            (Wait::Event, Some(listener)) => {
+            (Wait::Event | Wait::Predictive, Some(listener)) => {
                 contract::wait_event_until(listener, contract::monotonic_ns() + 10_000_000)?;
             }
             _ => std::hint::spin_loop(),

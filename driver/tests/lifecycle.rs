@@ -7,11 +7,10 @@ use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use iceoryx2::prelude::*;
+use tightloop_contract::ports::FakePeers;
 use tightloop_contract::session::{ScheduledCase, Session, SessionReply, CONTRACT_VERSION, MAX_SCHEDULE};
-use tightloop_contract::{self as contract, command_kind, state_flags, Command, StateSample, TorqueSample};
-use tightloop_driver::runtime::{self, Mode, RunConfig, RunError, RunOutcome, Wait};
-use tightloop_driver::{Driver, DriverError, Pacing};
+use tightloop_contract::{self as contract, command_kind, state_flags, StateSample};
+use tightloop_driver::{Driver, DriverError, JointState, Mode, Pacing, RunConfig, RunError, RunOutcome, Wait};
 
 /// The runtime's stop request is process-wide: these tests run one at a time.
 static SERIAL: Mutex<()> = Mutex::new(());
@@ -49,21 +48,21 @@ impl Driver for Recording {
         }
         Ok(())
     }
-    fn position(&mut self) -> Result<([f64; 2], [f64; 2]), DriverError> {
+    fn position(&mut self) -> Result<JointState, DriverError> {
         self.calls.push("position");
-        Ok(([0.1, 0.2], [0.0; 2]))
+        Ok(JointState { q: [0.1, 0.2], dq: [0.0; 2] })
     }
     fn activate(&mut self) -> Result<(), DriverError> {
         self.calls.push("activate");
         Ok(())
     }
-    fn read(&mut self) -> Result<([f64; 2], [f64; 2]), DriverError> {
+    fn read(&mut self) -> Result<JointState, DriverError> {
         self.reads += 1;
         if self.fail_read_at == Some(self.reads) {
             self.calls.push("read failed");
             return Err(DriverError::Io("encoder bus down".into()));
         }
-        Ok(([0.1, 0.2], [0.0; 2]))
+        Ok(JointState { q: [0.1, 0.2], dq: [0.0; 2] })
     }
     fn write(&mut self, _tau: [f64; 2]) -> Result<(), DriverError> {
         self.writes += 1;
@@ -81,53 +80,10 @@ impl Driver for Recording {
     }
 }
 
-/// The supervisor's and the controller's ports.
-struct Peers {
-    _node: Node<contract::Ipc>,
-    session: iceoryx2::port::publisher::Publisher<contract::Ipc, Session, ()>,
-    replies: iceoryx2::port::subscriber::Subscriber<contract::Ipc, SessionReply, ()>,
-    commands: Option<iceoryx2::port::publisher::Publisher<contract::Ipc, Command, ()>>,
-    command_service: iceoryx2::service::port_factory::publish_subscribe::PortFactory<contract::Ipc, Command, ()>,
-    states: iceoryx2::port::subscriber::Subscriber<contract::Ipc, StateSample, ()>,
-    torques: iceoryx2::port::publisher::Publisher<contract::Ipc, TorqueSample, ()>,
-    torque_ready: iceoryx2::port::notifier::Notifier<contract::Ipc>,
-}
+type Peers = FakePeers;
 
 fn peers(prefix: &str) -> Peers {
-    let node = contract::node("lifecycle-test").unwrap();
-    let command_service = contract::pubsub::<Command>(&node, prefix, contract::topic::COMMAND).unwrap();
-    Peers {
-        session: contract::pubsub::<Session>(&node, prefix, contract::topic::SESSION)
-            .unwrap()
-            .publisher_builder()
-            .create()
-            .unwrap(),
-        replies: contract::pubsub::<SessionReply>(&node, prefix, contract::topic::SESSION_REPLY)
-            .unwrap()
-            .subscriber_builder()
-            .buffer_size(4)
-            .create()
-            .unwrap(),
-        commands: Some(command_service.publisher_builder().create().unwrap()),
-        states: contract::pubsub::<StateSample>(&node, prefix, contract::topic::STATE)
-            .unwrap()
-            .subscriber_builder()
-            .buffer_size(256)
-            .create()
-            .unwrap(),
-        torques: contract::pubsub::<TorqueSample>(&node, prefix, contract::topic::TORQUE)
-            .unwrap()
-            .publisher_builder()
-            .create()
-            .unwrap(),
-        torque_ready: contract::event(&node, prefix, contract::topic::TORQUE_READY)
-            .unwrap()
-            .notifier_builder()
-            .create()
-            .unwrap(),
-        command_service,
-        _node: node,
-    }
+    FakePeers::open("lifecycle-test", prefix, 256).unwrap()
 }
 
 fn session(cycles: u64) -> Session {
@@ -151,7 +107,7 @@ fn session(cycles: u64) -> Session {
 }
 
 fn command(p: &Peers, kind: u32) {
-    p.commands.as_ref().unwrap().send_copy(Command { kind, case: 0, from_k: 0 }).unwrap();
+    p.command(kind, 0, 0).unwrap();
 }
 
 type PlantThread = std::thread::JoinHandle<std::thread::Result<Result<RunOutcome, RunError>>>;
@@ -163,28 +119,16 @@ fn start(prefix: &str, driver: Recording, mode: Mode, cycles: u64) -> (Peers, Se
 
 fn start_with(prefix: &str, mut driver: Recording, mode: Mode, session: Session) -> (Peers, SessionReply, PlantThread) {
     let p = peers(prefix);
-    let config = RunConfig {
-        prefix: prefix.to_owned(),
-        mode,
-        lockstep_timeout: Duration::from_secs(2),
-        start_timeout: Duration::from_secs(10),
-        steady_from: 0,
-        never_trip: false,
-    };
-    let plant = std::thread::spawn(move || catch_unwind(AssertUnwindSafe(|| runtime::run(&mut driver, &config, None))));
+    let mut config = RunConfig::new(prefix, mode);
+    config.start_timeout = Duration::from_secs(10);
+    let plant =
+        std::thread::spawn(move || catch_unwind(AssertUnwindSafe(|| tightloop_driver::serve(&mut driver, &config))));
     let by = Instant::now() + Duration::from_secs(10);
-    while p.command_service.dynamic_config().number_of_subscribers() < 1 {
+    while !p.plant_up() {
         assert!(Instant::now() < by, "the plant never subscribed");
         std::thread::sleep(Duration::from_millis(1));
     }
-    p.session.send_copy(session).unwrap();
-    let reply = loop {
-        if let Some(r) = p.replies.receive().unwrap() {
-            break *r;
-        }
-        assert!(Instant::now() < by, "no session reply");
-        std::thread::sleep(Duration::from_millis(1));
-    };
+    let reply = p.offer(session, Duration::from_secs(10)).expect("a session reply");
     if reply.accepted == 1 {
         command(&p, command_kind::START);
     }
@@ -204,22 +148,11 @@ fn drive(p: &mut Peers, answer: impl Fn(u64) -> bool, mut at: impl FnMut(&mut Pe
         };
         seen.push(s);
         if s.flags & state_flags::FINAL != 0 {
-            if p.commands.is_some() {
-                command(p, command_kind::RELEASE);
-            }
+            command(p, command_kind::RELEASE);
             return seen;
         }
         if answer(s.k) {
-            p.torques
-                .send_copy(TorqueSample {
-                    k: s.k,
-                    sent_ns: contract::monotonic_ns(),
-                    tau: [0.1; 2],
-                    flags: 0,
-                    sender: contract::sender::PRIMARY,
-                })
-                .unwrap();
-            p.torque_ready.notify().unwrap();
+            p.answer(s.k, [0.1; 2]).unwrap();
         }
         at(p, s.k);
     }
@@ -308,16 +241,8 @@ fn a_panicking_driver_is_still_stopped_once() {
     let by = Instant::now() + Duration::from_secs(5);
     while !plant.is_finished() && Instant::now() < by {
         while let Some(s) = p.states.receive().unwrap().map(|s| *s) {
-            p.torques
-                .send_copy(TorqueSample {
-                    k: s.k,
-                    sent_ns: 0,
-                    tau: [0.1; 2],
-                    flags: 0,
-                    sender: contract::sender::PRIMARY,
-                })
-                .unwrap();
-            p.torque_ready.notify().unwrap();
+            p.send_torque(s.k, 0, [0.1; 2], 0, contract::sender::PRIMARY).unwrap();
+            p.wake_plant().unwrap();
         }
         std::thread::sleep(Duration::from_millis(1));
     }
@@ -336,7 +261,7 @@ fn a_termination_signal_stops_once() {
         |_| true,
         |_, k| {
             if k == 3 {
-                runtime::request_stop()
+                tightloop_driver::request_stop()
             }
         },
     );
@@ -357,7 +282,7 @@ fn a_supervisor_that_is_gone_stops_the_plant_once() {
         |_| true,
         |p, k| {
             if k == 10 {
-                p.commands = None
+                p.supervisor_leaves()
             }
         },
     );
@@ -408,11 +333,10 @@ fn the_plant_applies_the_active_controllers_torques_and_takes_the_standby_over_a
         }
         for (from, tau) in [(contract::sender::PRIMARY, primary), (contract::sender::STANDBY, standby)] {
             if from == contract::sender::STANDBY || st.k < 100 {
-                let t = TorqueSample { k: st.k, sent_ns: contract::monotonic_ns(), tau, flags: 0, sender: from };
-                p.torques.send_copy(t).unwrap();
+                p.send_torque(st.k, contract::monotonic_ns(), tau, 0, from).unwrap();
             }
         }
-        p.torque_ready.notify().unwrap();
+        p.wake_plant().unwrap();
     }
     let o = outcome(plant);
     assert!(!o.tripped, "{o:?}");

@@ -7,7 +7,7 @@ use std::process::ExitCode;
 use clap::Parser;
 use plant::SimDriver;
 use tightloop::realtime::CountingAllocator;
-use tightloop_driver::DriverArgs;
+use tightloop_driver::{DriverArgs, SimulationArgs};
 
 #[global_allocator]
 static ALLOCATOR: CountingAllocator = CountingAllocator;
@@ -17,6 +17,8 @@ static ALLOCATOR: CountingAllocator = CountingAllocator;
 struct Args {
     #[command(flatten)]
     driver: DriverArgs,
+    #[command(flatten)]
+    simulation: SimulationArgs,
     /// Scenario file whose true robot to simulate; the run is checked against the session.
     /// Without one, the run is the session's and the true robot the default scenario's.
     #[arg(long)]
@@ -33,7 +35,8 @@ fn main() -> ExitCode {
         .and_then(|robot| SimDriver::new(robot, args.scenario.as_deref()).map_err(|e| e.to_string()));
     match driver {
         Ok(mut driver) => {
-            tightloop_driver::entry::run_counting("plant", &mut driver, &args.driver, Some(CountingAllocator::count))
+            let allocations = Some(CountingAllocator::count as fn() -> u64);
+            tightloop_driver::run_simulation("plant", &mut driver, &args.driver, &args.simulation, allocations).into()
         }
         Err(e) => {
             eprintln!("tightloop-plant: {e}");

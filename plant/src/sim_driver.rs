@@ -4,7 +4,7 @@
 use std::path::Path;
 
 use tightloop::{Robot, Scenario, Vec2};
-use tightloop_driver::{Driver, DriverError, Session};
+use tightloop_driver::{Driver, DriverError, JointState, Session, Simulation};
 
 use crate::{Simulator, TrueRobot};
 
@@ -82,9 +82,9 @@ impl Driver for SimDriver {
         Ok(())
     }
 
-    fn read(&mut self) -> Result<([f64; 2], [f64; 2]), DriverError> {
+    fn read(&mut self) -> Result<JointState, DriverError> {
         let (q, dq) = self.sim()?.state();
-        Ok((q.into(), dq.into()))
+        Ok(JointState { q: q.into(), dq: dq.into() })
     }
 
     fn write(&mut self, tau: [f64; 2]) -> Result<(), DriverError> {
@@ -100,7 +100,9 @@ impl Driver for SimDriver {
         // Zero torque: the simulation simply stops being driven.
         self.last_uncertainty = None;
     }
+}
 
+impl Simulation for SimDriver {
     fn uncertainty(&self) -> Option<[f64; 2]> {
         self.last_uncertainty.map(Into::into)
     }

@@ -12,10 +12,10 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use controller::{Controller, Law, Preset};
-use iceoryx2::prelude::*;
 use serde::Serialize;
+use tightloop::contract::ports::FakePeers;
 use tightloop::contract::session::{Session, SessionReply};
-use tightloop::contract::{self, command_kind, state_flags, Command, StateSample, TorqueSample};
+use tightloop::contract::{self, command_kind, state_flags, StateSample};
 use tightloop::{Robot, Scenario, Vec2};
 
 #[derive(Debug, Clone, Serialize)]
@@ -37,76 +37,29 @@ const TRIP_AFTER: u32 = 5;
 /// How long a candidate may take to come up (subscribe to commands).
 const COME_UP: Duration = Duration::from_secs(20);
 
-type Sub<T> = iceoryx2::port::subscriber::Subscriber<contract::Ipc, T, ()>;
-type Pub<T> = iceoryx2::port::publisher::Publisher<contract::Ipc, T, ()>;
+/// The supervisor's and the controller's ports under one prefix: the contract's fake peers.
+struct Harness(FakePeers);
 
-/// The supervisor's and the controller's ports under one prefix.
-struct Harness {
-    _node: Node<contract::Ipc>,
-    prefix: String,
-    session: Pub<Session>,
-    replies: Sub<SessionReply>,
-    commands: Pub<Command>,
-    command_service: iceoryx2::service::port_factory::publish_subscribe::PortFactory<contract::Ipc, Command, ()>,
-    states: Sub<StateSample>,
-    torques: Pub<TorqueSample>,
-    torque_ready: iceoryx2::port::notifier::Notifier<contract::Ipc>,
-}
-
-fn ipc<E: std::fmt::Debug>(e: E) -> anyhow::Error {
-    anyhow::anyhow!("iceoryx2: {e:?}")
+impl std::ops::Deref for Harness {
+    type Target = FakePeers;
+    fn deref(&self) -> &FakePeers {
+        &self.0
+    }
 }
 
 impl Harness {
     fn new(prefix: &str) -> anyhow::Result<Self> {
-        let node = contract::node("conformance").map_err(|e| anyhow::anyhow!("{e}"))?;
-        let b = |e: Box<dyn std::error::Error>| anyhow::anyhow!("{e}");
-        let command_service = contract::pubsub::<Command>(&node, prefix, contract::topic::COMMAND).map_err(b)?;
-        let h = Harness {
-            session: contract::pubsub::<Session>(&node, prefix, contract::topic::SESSION)
-                .map_err(b)?
-                .publisher_builder()
-                .create()
-                .map_err(ipc)?,
-            replies: contract::pubsub::<SessionReply>(&node, prefix, contract::topic::SESSION_REPLY)
-                .map_err(b)?
-                .subscriber_builder()
-                .buffer_size(4)
-                .create()
-                .map_err(ipc)?,
-            commands: command_service.publisher_builder().create().map_err(ipc)?,
-            states: contract::pubsub::<StateSample>(&node, prefix, contract::topic::STATE)
-                .map_err(b)?
-                .subscriber_builder()
-                .buffer_size(contract::MAX_BUFFER)
-                .create()
-                .map_err(ipc)?,
-            torques: contract::pubsub::<TorqueSample>(&node, prefix, contract::topic::TORQUE)
-                .map_err(b)?
-                .publisher_builder()
-                .create()
-                .map_err(ipc)?,
-            torque_ready: contract::event(&node, prefix, contract::topic::TORQUE_READY)
-                .map_err(b)?
-                .notifier_builder()
-                .create()
-                .map_err(ipc)?,
-            command_service,
-            prefix: prefix.to_owned(),
-            _node: node,
-        };
-        contract::event(&h._node, prefix, contract::topic::STATE_READY).map_err(b)?;
-        Ok(h)
+        Ok(Self(FakePeers::open("conformance", prefix, contract::MAX_BUFFER)?))
     }
 
     fn command(&self, kind: u32) {
-        let _ = self.commands.send_copy(Command { kind, case: 0, from_k: 0 });
+        let _ = self.0.command(kind, 0, 0);
     }
 
     /// Waits until the candidate subscribed to commands (it is up), or says why not.
     fn wait_up(&self, candidate: &mut Candidate) -> Result<Duration, String> {
         let started = Instant::now();
-        while self.command_service.dynamic_config().number_of_subscribers() < 1 {
+        while !self.plant_up() {
             if let Some(code) = candidate.exited() {
                 return Err(format!("the plant exited at once ({code}): {}", candidate.stderr_tail()));
             }
@@ -123,19 +76,7 @@ impl Harness {
     }
 
     fn offer(&self, session: Session) -> Result<SessionReply, String> {
-        self.session.send_copy(session).map_err(|e| format!("{e:?}"))?;
-        let by = Instant::now() + Duration::from_secs(5);
-        loop {
-            if let Ok(Some(r)) = self.replies.receive() {
-                if r.session_id == session.session_id {
-                    return Ok(*r);
-                }
-            }
-            if Instant::now() > by {
-                return Err("no answer to the session within 5 s".into());
-            }
-            std::thread::sleep(Duration::from_millis(1));
-        }
+        self.0.offer(session, Duration::from_secs(5))
     }
 }
 
@@ -185,14 +126,7 @@ fn drive(h: &Harness, controller: &mut Controller, script: &dyn Fn(u64) -> Answe
             Answer::Torque(t) => Some(t),
         };
         if let Some(tau) = tau {
-            let _ = h.torques.send_copy(TorqueSample {
-                k: s.k,
-                sent_ns: contract::monotonic_ns(),
-                tau,
-                flags: 0,
-                sender: contract::sender::PRIMARY,
-            });
-            let _ = h.torque_ready.notify();
+            let _ = h.answer(s.k, tau);
             ex.sent.insert(s.k, tau);
         }
     }

@@ -235,7 +235,7 @@ fn sample_gaps_together(cores: &[usize], seconds: f64) -> anyhow::Result<Vec<(Co
 
 fn wake_up_test(
     core: usize,
-    pacing: tightloop_driver::Pacing,
+    pacing: tightloop::contract::pacing::Pacing,
     name: &str,
     rate_hz: u32,
     seconds: f64,
@@ -250,7 +250,7 @@ fn wake_up_test(
         let t0 = monotonic_ns() + period;
         for k in 0..(seconds * f64::from(rate_hz)) as u64 {
             let deadline = t0 + k * period;
-            let woke = tightloop_driver::pacing::wait_until(pacing, deadline, period).at_ns;
+            let woke = tightloop::contract::pacing::wait_until(pacing, deadline, period).at_ns;
             hist.saturating_record((woke - deadline).max(1));
         }
         let p = percentiles(&hist);
@@ -463,9 +463,9 @@ pub fn check(seconds: f64, progress: &dyn Fn(&str)) -> anyhow::Result<Doctor> {
     let plant_core = *loop_cores.last().unwrap_or(&0);
     let mut wake_up = Vec::new();
     for (pacing, name) in [
-        (tightloop_driver::Pacing::Sleep, "sleep"),
-        (tightloop_driver::Pacing::Hybrid, "hybrid"),
-        (tightloop_driver::Pacing::Spin, "spin"),
+        (tightloop::contract::pacing::Pacing::Sleep, "sleep"),
+        (tightloop::contract::pacing::Pacing::Hybrid, "hybrid"),
+        (tightloop::contract::pacing::Pacing::Spin, "spin"),
     ] {
         progress(&format!("wake-up test, {name} pacing at 1 kHz on core {plant_core} ({:.1} s)", seconds / 2.0));
         wake_up.push(wake_up_test(plant_core, pacing, name, 1_000, seconds / 2.0)?);

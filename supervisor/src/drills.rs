@@ -10,7 +10,7 @@ use std::time::Duration;
 use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 use tightloop::contract::{command_kind, Command};
-use tightloop::scenario::Drill;
+use tightloop::scenario::{Drill, DrillKind};
 use tightloop::Scenario;
 
 use crate::accounting::Outcome;
@@ -42,14 +42,14 @@ pub fn due_k(scenario: &Scenario, d: &Drill) -> u64 {
 /// Is the drill a command to the controller (acted on at its exact cycle)?
 fn command_of(d: &Drill, k: u64) -> Vec<Command> {
     let c = |kind, case, from_k| Command { kind, case, from_k };
-    match d.kind.as_str() {
-        "delay-controller" => {
+    match d.kind {
+        DrillKind::DelayController => {
             let us = d.arg.unwrap_or(0.0).round() as u32;
             let n = u64::from(d.cycles.unwrap_or(1));
             vec![c(command_kind::DRILL_DELAY, us, k), c(command_kind::DRILL_DELAY_END, 0, k + n)]
         }
-        "nan-torque" => vec![c(command_kind::DRILL_NAN_TORQUE, 0, k)],
-        "limit-torque" => vec![c(command_kind::DRILL_LIMIT_TORQUE, 0, k)],
+        DrillKind::NanTorque => vec![c(command_kind::DRILL_NAN_TORQUE, 0, k)],
+        DrillKind::LimitTorque => vec![c(command_kind::DRILL_LIMIT_TORQUE, 0, k)],
         _ => Vec::new(),
     }
 }
@@ -139,7 +139,7 @@ impl Runner {
             let ms = d.arg.unwrap_or(0.0);
             // A hog that could not start (no FIFO 90, no core) was never injected: its drill
             // says so, and the event log says why.
-            if d.kind == "hog-controller-core" {
+            if d.kind == DrillKind::HogControllerCore {
                 let hog = start_hog(pids.controller_core, ms);
                 if hog.is_ok() {
                     marks.push(DrillMark { index: i as u32, mark: Mark::Injected, k: newest, t_ns: at });
@@ -148,15 +148,15 @@ impl Runner {
                 continue;
             }
             marks.push(DrillMark { index: i as u32, mark: Mark::Injected, k: newest, t_ns: at });
-            match d.kind.as_str() {
-                "kill-controller" => signal(pids.controller, libc::SIGKILL),
-                "kill-plant" => {
+            match d.kind {
+                DrillKind::KillController => signal(pids.controller, libc::SIGKILL),
+                DrillKind::KillPlant => {
                     if let Some(p) = pids.plant {
                         signal(p, libc::SIGKILL);
                         self.awaiting_plant_gone.push(i);
                     }
                 }
-                "stop-controller" => {
+                DrillKind::StopController => {
                     let pid = pids.controller;
                     signal(pid, libc::SIGSTOP);
                     std::thread::spawn(move || {
@@ -164,7 +164,7 @@ impl Runner {
                         signal(pid, libc::SIGCONT);
                     });
                 }
-                "stop-supervisor" => {
+                DrillKind::StopSupervisor => {
                     // A stopped process cannot wake itself: a shell sends the SIGCONT, once it
                     // has seen this process stopped (it must not send it before the stop).
                     let me = std::process::id();
@@ -235,15 +235,15 @@ impl Tracks {
             .drill
             .iter()
             .map(|d| {
-                let horizon = match d.kind.as_str() {
+                let horizon = match d.kind {
                     // Until the run ends: the plant trips, or the run is cut.
-                    "kill-controller" => Some(u64::MAX),
+                    DrillKind::KillController => Some(u64::MAX),
                     // The stop, and 25 periods for the SIGCONT and the catch-up.
-                    "stop-controller" | "hog-controller-core" => Some(cycles(d.arg.unwrap_or(0.0)) + 25),
-                    "delay-controller" => {
+                    DrillKind::StopController | DrillKind::HogControllerCore => Some(cycles(d.arg.unwrap_or(0.0)) + 25),
+                    DrillKind::DelayController => {
                         Some(u64::from(d.cycles.unwrap_or(1)) + cycles(d.arg.unwrap_or(0.0) / 1e3) + 5)
                     }
-                    "nan-torque" | "limit-torque" => Some(5),
+                    DrillKind::NanTorque | DrillKind::LimitTorque => Some(5),
                     // The supervisor sees these itself (the plant gone; its own stop over).
                     _ => None,
                 };
@@ -344,7 +344,7 @@ pub fn report(
                 (None, _, Some(m), s) => (Some(m.k), s),
                 _ => (None, None),
             };
-            let outcome = if d.kind == "kill-plant" && t.detected_by_supervisor.is_some() {
+            let outcome = if d.kind == DrillKind::KillPlant && t.detected_by_supervisor.is_some() {
                 // The plant process is gone: the supervisor stops the controller and ends the
                 // run. A robot needs its own watchdog for this case.
                 "tripped"
@@ -356,7 +356,7 @@ pub fn report(
             } else if t.rejected > 0 {
                 "rejected"
             } else if (t.detected_k.is_some() && t.on_time_after_detection)
-                || (d.kind == "stop-supervisor" && t.detected_by_supervisor.is_some() && t.lost == 0)
+                || (d.kind == DrillKind::StopSupervisor && t.detected_by_supervisor.is_some() && t.lost == 0)
             {
                 "recovered"
             } else {

@@ -7,8 +7,11 @@ use std::time::Instant;
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 use serde_json::json;
+use supervisor::run::{PlantKind, RunOptions};
 use supervisor::study::{self, StudyOptions};
-use tightloop::Vec2;
+use tightloop::contract::pacing::{Pacing, Wait};
+use tightloop::scenario::Drill;
+use tightloop::{LawKind, Scenario, Vec2};
 
 #[derive(Parser)]
 #[command(name = "tightloop", version, about = "Real-time ANFTSMC control of a five-bar parallel manipulator")]
@@ -49,81 +52,7 @@ enum Command {
     /// writes the tuned preset, every evaluation, tune.json and objective.png.
     Tune(TuneArgs),
     /// A supervised run: plant and controller as separate processes over iceoryx2.
-    Run {
-        /// Scenario file, or a shipped name (default, case1, case2, case3).
-        #[arg(long, default_value = "default")]
-        scenario: String,
-        /// Run one case throughout (drops the scenario's schedule).
-        #[arg(long)]
-        case: Option<u8>,
-        /// Control rate, Hz (1000 to 10000).
-        #[arg(long)]
-        rate: Option<u32>,
-        /// Seconds.
-        #[arg(long)]
-        duration: Option<f64>,
-        /// Law: nftsmc or anftsmc.
-        #[arg(long)]
-        law: Option<String>,
-        /// Gain preset name or file.
-        #[arg(long)]
-        preset: Option<String>,
-        /// How the controller waits for a state sample (and lockstep for a torque):
-        /// `predictive` sleeps until shortly before the next state is due, then spins. By
-        /// default predictive on the clock (docs/deadline.md, "The controller's wait") and
-        /// event in lockstep, which has no clock to predict from.
-        #[arg(long, value_parser = ["spin", "event", "predictive"])]
-        wait: Option<String>,
-        /// How the plant paces its cycles. `sleep` by default: on a shared VM a spinning
-        /// process loses more to the host (docs/performance.md, "Defaults from evidence").
-        #[arg(long, value_parser = ["sleep", "hybrid", "spin"], default_value = "sleep")]
-        pacing: String,
-        /// Simulation only: the plant steps when each torque arrives, with no wall clock.
-        #[arg(long)]
-        lockstep: bool,
-        /// `sim` launches the simulated plant; `external` attaches to a plant started elsewhere
-        /// (a hardware driver) under the same prefix.
-        #[arg(long, value_parser = ["sim", "external"], default_value = "sim")]
-        plant: String,
-        /// Service prefix of this robot instance.
-        #[arg(long, default_value = "tightloop")]
-        prefix: String,
-        /// SCHED_FIFO priority for plant and controller; 0 for none. On by default: with the
-        /// defaults (a predictive wait, asleep but for about 50 µs a period; sleep pacing) FIFO keeps other tasks, the supervisor
-        /// included, from preempting the loop. Where it is refused the report says so. Avoid it
-        /// with spinning waits on two cores: RT throttling then stalls the spinner.
-        #[arg(long, default_value_t = 50, value_parser = clap::value_parser!(i32).range(0..=99))]
-        fifo_priority: i32,
-        /// Robot description file; default: the shipped five-bar.
-        #[arg(long)]
-        robot: Option<PathBuf>,
-        /// A fault on purpose, KIND@T[:ARG], repeatable: kill-controller@T,
-        /// stop-controller@T:MS, delay-controller@T:US[xN], nan-torque@T, limit-torque@T,
-        /// kill-plant@T, stop-supervisor@T:MS (also `[[drill]]` in a scenario).
-        #[arg(long = "drill", value_name = "KIND@T[:ARG]")]
-        drills: Vec<String>,
-        /// A hot-standby controller beside the primary (also `[standby]` in a scenario): it
-        /// answers the same states, its law state is checked against the primary's on every
-        /// cycle, and the plant takes it over when the primary misses M cycles in a row.
-        #[arg(long)]
-        standby: bool,
-        /// M, the primary's misses in a row before the takeover (implies --standby); below
-        /// the trip rule's N.
-        #[arg(long, value_name = "M")]
-        takeover_after: Option<u32>,
-        /// Check the scenario with the flags and the robot, print what would run, and exit
-        /// (nothing is launched, nothing written).
-        #[arg(long)]
-        dry_run: bool,
-        /// Output folder.
-        #[arg(long, default_value = "out/run")]
-        out: PathBuf,
-        /// No progress bar.
-        #[arg(long)]
-        quiet: bool,
-        #[command(flatten)]
-        host: HostSetupArgs,
-    },
+    Run(RunArgs),
     /// Is this host ready for a real-time loop? Kernel and limits, a gap sampler on each loop
     /// core alone and on both at once, a wake-up test per pacing, and a verdict per rate.
     Doctor {
@@ -176,12 +105,109 @@ enum Command {
     },
 }
 
+/// The flags of `tightloop run`.
+#[derive(clap::Args)]
+struct RunArgs {
+    /// Scenario file, or a shipped name (default, case1, case2, case3).
+    #[arg(long, default_value = "default")]
+    scenario: String,
+    /// Run one case throughout (drops the scenario's schedule).
+    #[arg(long)]
+    case: Option<u8>,
+    /// Control rate, Hz (1000 to 10000).
+    #[arg(long)]
+    rate: Option<u32>,
+    /// Seconds.
+    #[arg(long)]
+    duration: Option<f64>,
+    /// The control law (default: the scenario's).
+    #[arg(long, value_enum)]
+    law: Option<LawKind>,
+    /// Gain preset name or file.
+    #[arg(long)]
+    preset: Option<String>,
+    /// How the controller waits for a state sample (and lockstep for a torque):
+    /// `predictive` sleeps until shortly before the next state is due, then spins. By
+    /// default predictive on the clock (docs/deadline.md, "The controller's wait") and
+    /// event in lockstep, which has no clock to predict from.
+    #[arg(long, value_enum)]
+    wait: Option<Wait>,
+    /// How the plant paces its cycles. `sleep` by default: on a shared VM a spinning
+    /// process loses more to the host (docs/performance.md, "Defaults from evidence").
+    #[arg(long, value_enum, default_value = "sleep")]
+    pacing: Pacing,
+    /// Simulation only: the plant steps when each torque arrives, with no wall clock.
+    #[arg(long)]
+    lockstep: bool,
+    /// `sim` launches the simulated plant; `external` attaches to a plant started elsewhere
+    /// (a hardware driver) under the same prefix.
+    #[arg(long, value_enum, default_value = "sim")]
+    plant: PlantKind,
+    /// Service prefix of this robot instance.
+    #[arg(long, default_value = "tightloop")]
+    prefix: String,
+    /// SCHED_FIFO priority for plant and controller; 0 for none. On by default: with the
+    /// defaults (a predictive wait, asleep but for about 50 µs a period; sleep pacing) FIFO
+    /// keeps other tasks, the supervisor included, from preempting the loop. Where it is
+    /// refused the report says so. Avoid it with spinning waits on two cores: RT throttling
+    /// then stalls the spinner.
+    #[arg(long, default_value_t = 50, value_parser = clap::value_parser!(i32).range(0..=99))]
+    fifo_priority: i32,
+    /// Robot description file; default: the shipped five-bar.
+    #[arg(long)]
+    robot: Option<PathBuf>,
+    /// A fault on purpose, KIND@T[:ARG], repeatable: kill-controller@T,
+    /// stop-controller@T:MS, delay-controller@T:US[xN], nan-torque@T, limit-torque@T,
+    /// kill-plant@T, stop-supervisor@T:MS, hog-controller-core@T:MS (also `[[drill]]` in a
+    /// scenario).
+    #[arg(long = "drill", value_name = "KIND@T[:ARG]", value_parser = parse_drill)]
+    drills: Vec<Drill>,
+    /// A hot-standby controller beside the primary (also `[standby]` in a scenario): it
+    /// answers the same states, its law state is checked against the primary's on every
+    /// cycle, and the plant takes it over when the primary misses M cycles in a row.
+    #[arg(long)]
+    standby: bool,
+    /// M, the primary's misses in a row before the takeover (implies --standby); below
+    /// the trip rule's N.
+    #[arg(long, value_name = "M")]
+    takeover_after: Option<u32>,
+    /// Check the scenario with the flags and the robot, print what would run, and exit
+    /// (nothing is launched, nothing written).
+    #[arg(long)]
+    dry_run: bool,
+    /// Output folder.
+    #[arg(long, default_value = "out/run")]
+    out: PathBuf,
+    /// No progress bar.
+    #[arg(long)]
+    quiet: bool,
+    #[command(flatten)]
+    host: HostSetupArgs,
+}
+
+fn parse_drill(text: &str) -> Result<Drill, String> {
+    Drill::parse(text).map_err(|e| e.to_string())
+}
+
+/// `--law` of `tune`: one law, or `both`.
+#[derive(Debug, Clone)]
+struct Laws(Vec<LawKind>);
+
+fn parse_laws(text: &str) -> Result<Laws, String> {
+    if text == "both" {
+        return Ok(Laws(LawKind::ALL.to_vec()));
+    }
+    <LawKind as clap::ValueEnum>::from_str(text, false)
+        .map(|law| Laws(vec![law]))
+        .map_err(|_| format!("`{text}`: one of nftsmc, anftsmc, both"))
+}
+
 /// The flags of `tightloop tune`.
 #[derive(clap::Args)]
 struct TuneArgs {
     /// The law to tune, or `both` (one after the other, same budget and seed).
-    #[arg(long, value_parser = ["nftsmc", "anftsmc", "both"])]
-    law: String,
+    #[arg(long, value_parser = parse_laws)]
+    law: Laws,
     /// The cases the objective averages over.
     #[arg(long, value_delimiter = ',', default_value = "1,2,3")]
     cases: Vec<u8>,
@@ -302,13 +328,8 @@ fn run_study(options: StudyOptions, robust: bool, robot: Option<PathBuf>, out: P
 
 fn run_tune(args: TuneArgs) -> anyhow::Result<()> {
     let robot = supervisor::load_robot(args.robot.as_deref())?;
-    let laws = match args.law.as_str() {
-        "nftsmc" => vec![tightloop::LawKind::Nftsmc],
-        "anftsmc" => vec![tightloop::LawKind::Anftsmc],
-        _ => tightloop::LawKind::ALL.to_vec(),
-    };
     let options = supervisor::tune::TuneOptions {
-        laws,
+        laws: args.law.0,
         cases: args.cases,
         rate_hz: args.rate,
         budget: args.budget,
@@ -351,126 +372,115 @@ struct HostSetupArgs {
     no_pm_qos: bool,
 }
 
-struct Overrides {
-    case: Option<u8>,
-    rate: Option<u32>,
-    duration: Option<f64>,
-    law: Option<String>,
-    preset: Option<String>,
-    drills: Vec<String>,
-    standby: bool,
-    takeover_after: Option<u32>,
-    dry_run: bool,
-}
-
-#[allow(clippy::too_many_arguments)]
-fn run_supervised(
-    scenario: &str,
-    o: Overrides,
-    robot_file: Option<PathBuf>,
-    wait: Option<String>,
-    pacing: String,
-    lockstep: bool,
-    plant: &str,
-    prefix: String,
-    fifo_priority: i32,
-    out: PathBuf,
-    quiet: bool,
-    host: HostSetupArgs,
-) -> anyhow::Result<bool> {
+/// The scenario the flags make of `args.scenario`: overrides applied, then validated.
+fn scenario_of(args: &RunArgs) -> anyhow::Result<Scenario> {
     use tightloop::config::Validate;
-    let mut s = if scenario.ends_with(".toml") {
-        tightloop::config::from_toml_file::<tightloop::Scenario>(std::path::Path::new(scenario))?
+    let mut s = if args.scenario.ends_with(".toml") {
+        tightloop::config::from_toml_file::<Scenario>(std::path::Path::new(&args.scenario))?
     } else {
-        tightloop::Scenario::shipped(scenario)?
+        Scenario::shipped(&args.scenario)?
     };
-    if let Some(case) = o.case {
+    if let Some(case) = args.case {
         s.case = case;
         s.uncertainty = None;
         s.schedule.clear();
     }
-    if let Some(rate) = o.rate {
+    if let Some(rate) = args.rate {
         s.rate_hz = rate;
     }
-    if let Some(d) = o.duration {
+    if let Some(d) = args.duration {
         s.duration_s = d;
         s.settle_s = s.settle_s.min(d / 2.0);
     }
-    if let Some(law) = o.law {
-        s.controller.law = match law.as_str() {
-            "nftsmc" => tightloop::LawKind::Nftsmc,
-            "anftsmc" => tightloop::LawKind::Anftsmc,
-            other => anyhow::bail!("--law: unknown law `{other}`; known: nftsmc, anftsmc"),
-        };
+    if let Some(law) = args.law {
+        s.controller.law = law;
     }
-    if let Some(p) = o.preset {
-        s.controller.preset = p;
+    if let Some(p) = &args.preset {
+        s.controller.preset = p.clone();
     }
-    for d in &o.drills {
-        s.drill.push(tightloop::scenario::Drill::parse(d)?);
-    }
-    if lockstep && !s.drill.is_empty() {
+    s.drill.extend(args.drills.iter().cloned());
+    if args.lockstep && !s.drill.is_empty() {
         anyhow::bail!("--drill: drills need the clock; a lockstep run has none");
     }
-    if o.standby || o.takeover_after.is_some() {
+    if args.standby || args.takeover_after.is_some() {
         let mut standby = s.standby.unwrap_or_default();
-        if let Some(m) = o.takeover_after {
+        if let Some(m) = args.takeover_after {
             standby.takeover_after_misses = m;
         }
         s.standby = Some(standby);
     }
-    let wait = wait.unwrap_or_else(|| if lockstep { "event" } else { "predictive" }.to_owned());
-    if lockstep && wait == "predictive" {
+    s.validate().map_err(|e| anyhow::anyhow!("{e}")).context("the scenario with the command-line flags")?;
+    Ok(s)
+}
+
+/// The controller's wait: the flag's, or the default for the run's clock, checked against
+/// the rest of the run.
+fn wait_of(args: &RunArgs, s: &Scenario) -> anyhow::Result<Wait> {
+    let wait = args.wait.unwrap_or(if args.lockstep { Wait::Event } else { Wait::Predictive });
+    if args.lockstep && wait == Wait::Predictive {
         anyhow::bail!("--wait predictive: it predicts when the next state is due from the clock, and a lockstep run has none; use spin or event");
     }
-    if lockstep && s.standby.is_some() {
+    if args.lockstep && s.standby.is_some() {
         anyhow::bail!("--standby: a takeover is decided by missed deadlines, and a lockstep run has none");
     }
     // The standby shares the primary's core one FIFO priority below it: it runs in the rest
     // of the period only if the primary blocks, and below it only if there is a below.
-    if s.standby.is_some() && fifo_priority > 0 {
-        if wait == "spin" {
+    if s.standby.is_some() && args.fifo_priority > 0 {
+        if wait == Wait::Spin {
             anyhow::bail!("--standby with --wait spin and SCHED_FIFO: a spinning primary would starve the standby on their shared core; use --wait event or --fifo-priority 0");
         }
-        if fifo_priority < 2 {
+        if args.fifo_priority < 2 {
             anyhow::bail!("--standby needs --fifo-priority 2 or more (the standby runs one below the primary), or 0");
         }
     }
-    s.validate().map_err(|e| anyhow::anyhow!("{e}")).context("the scenario with the command-line flags")?;
-    let robot = supervisor::load_robot(robot_file.as_deref())?;
-    if o.dry_run {
-        s.check_workspace(&robot)?;
-        controller::Preset::load(&s.controller.preset, s.rate_hz)?;
-        println!(
-            "ok: {} at {} Hz for {} s ({} cycles), case {}, law {:?}, preset {}, {} case switches, {} drills{}",
-            s.name,
-            s.rate_hz,
-            s.duration_s,
-            s.cycles(),
-            s.case,
-            s.controller.law,
-            s.controller.preset,
-            s.schedule.len(),
-            s.drill.len(),
-            s.standby.map(|st| format!(", standby after {} misses", st.takeover_after_misses)).unwrap_or_default()
-        );
+    Ok(wait)
+}
+
+fn dry_run(s: &Scenario, robot: &tightloop::Robot) -> anyhow::Result<()> {
+    s.check_workspace(robot)?;
+    controller::Preset::load(&s.controller.preset, s.rate_hz)?;
+    println!(
+        "ok: {} at {} Hz for {} s ({} cycles), case {}, law {}, preset {}, {} case switches, {} drills{}",
+        s.name,
+        s.rate_hz,
+        s.duration_s,
+        s.cycles(),
+        s.case,
+        s.controller.law,
+        s.controller.preset,
+        s.schedule.len(),
+        s.drill.len(),
+        s.standby.map(|st| format!(", standby after {} misses", st.takeover_after_misses)).unwrap_or_default()
+    );
+    Ok(())
+}
+
+/// `tightloop run`: parse into typed options, then the supervised run. Returns whether the
+/// verdict was pass.
+fn run_supervised(args: RunArgs) -> anyhow::Result<bool> {
+    let s = scenario_of(&args)?;
+    let wait = wait_of(&args, &s)?;
+    let robot = supervisor::load_robot(args.robot.as_deref())?;
+    if args.dry_run {
+        dry_run(&s, &robot)?;
         return Ok(true);
     }
-    let warnings = if lockstep { Vec::new() } else { supervisor::doctor::warnings_for(s.rate_hz, &s.deadline) };
-    let options = supervisor::run::RunOptions {
+    let warnings = if args.lockstep { Vec::new() } else { supervisor::doctor::warnings_for(s.rate_hz, &s.deadline) };
+    let out = args.out.clone();
+    let options = RunOptions {
         scenario: s,
-        robot_file,
+        robot_file: args.robot,
         robot,
         wait,
-        pacing,
-        lockstep,
-        plant: if plant == "external" { supervisor::run::PlantKind::External } else { supervisor::run::PlantKind::Sim },
-        prefix,
-        out: out.clone(),
-        fifo_priority: (fifo_priority > 0).then_some(fifo_priority),
-        progress: !quiet && std::io::IsTerminal::is_terminal(&std::io::stderr()),
-        kernel_record: !host.no_kernel_record,
-        cpu_dma_latency_us: (!host.no_pm_qos).then_some(host.cpu_dma_latency),
+        pacing: args.pacing,
+        lockstep: args.lockstep,
+        plant: args.plant,
+        prefix: args.prefix,
+        out: args.out,
+        fifo_priority: (args.fifo_priority > 0).then_some(args.fifo_priority),
+        progress: !args.quiet && std::io::IsTerminal::is_terminal(&std::io::stderr()),
+        kernel_record: !args.host.no_kernel_record,
+        cpu_dma_latency_us: (!args.host.no_pm_qos).then_some(args.host.cpu_dma_latency),
         warnings,
     };
     for w in &options.warnings {
@@ -542,48 +552,11 @@ fn main() -> ExitCode {
             }
             Err(e) => Err(e),
         },
-        Command::Run {
-            scenario,
-            case,
-            rate,
-            duration,
-            law,
-            preset,
-            wait,
-            pacing,
-            lockstep,
-            plant,
-            prefix,
-            fifo_priority,
-            robot,
-            drills,
-            standby,
-            takeover_after,
-            dry_run,
-            out,
-            quiet,
-            host,
-        } => {
-            let overrides = Overrides { case, rate, duration, law, preset, drills, standby, takeover_after, dry_run };
-            match run_supervised(
-                &scenario,
-                overrides,
-                robot,
-                wait,
-                pacing,
-                lockstep,
-                &plant,
-                prefix,
-                fifo_priority,
-                out,
-                quiet,
-                host,
-            ) {
-                Ok(true) => Ok(()),
-                Ok(false) => return ExitCode::from(2),
-                Err(e) => Err(e),
-            }
-        }
+        Command::Run(args) => match run_supervised(args) {
+            Ok(true) => Ok(()),
+            Ok(false) => return ExitCode::from(2),
+            Err(e) => Err(e),
+        },
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -10,8 +10,10 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context};
 use iceoryx2::prelude::*;
 use serde_json::{json, Value};
-use tightloop::contract::session::{fnv1a, ScheduledCase, Session, SessionReply, CONTRACT_VERSION, MAX_SCHEDULE};
-use tightloop::contract::{self, command_kind, Command, StateSample, Telemetry};
+use tightloop::contract::pacing::{Pacing, Wait};
+use tightloop::contract::ports::SupervisorPorts;
+use tightloop::contract::session::{fnv1a, ScheduledCase, Session, CONTRACT_VERSION, MAX_SCHEDULE};
+use tightloop::contract::{self, command_kind, Command};
 use tightloop::{Robot, Scenario};
 
 use crate::analysis::Analysis;
@@ -20,9 +22,12 @@ use crate::launch::Launched;
 use crate::recording::{Item, Writer};
 use crate::report;
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+/// Which plant the run has.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum PlantKind {
+    /// The simulated robot, launched by the supervisor.
     Sim,
+    /// A plant started elsewhere (a hardware driver) under the same prefix.
     External,
 }
 
@@ -31,8 +36,8 @@ pub struct RunOptions {
     pub scenario: Scenario,
     pub robot_file: Option<PathBuf>,
     pub robot: Robot,
-    pub wait: String,
-    pub pacing: String,
+    pub wait: Wait,
+    pub pacing: Pacing,
     pub lockstep: bool,
     pub plant: PlantKind,
     pub prefix: String,
@@ -72,33 +77,18 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
         .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
         .create::<contract::Ipc>()
         .map_err(|e| anyhow::anyhow!("iceoryx2 node: {e:?}"))?;
-    let ipc = |e: Box<dyn std::error::Error>| anyhow::anyhow!("{e}");
     let prefix = options.prefix.as_str();
-    let state_sub = contract::pubsub::<StateSample>(&node, prefix, contract::topic::STATE)
-        .map_err(ipc)?
-        .subscriber_builder()
-        .buffer_size(contract::MAX_BUFFER)
-        .create()?;
-    let telemetry_sub = contract::pubsub::<Telemetry>(&node, prefix, contract::topic::TELEMETRY)
-        .map_err(ipc)?
-        .subscriber_builder()
-        .buffer_size(contract::MAX_BUFFER)
-        .create()?;
-    let command_service = contract::pubsub::<Command>(&node, prefix, contract::topic::COMMAND).map_err(ipc)?;
-    let command_pub = command_service.publisher_builder().create()?;
-    let session_pub = contract::pubsub::<Session>(&node, prefix, contract::topic::SESSION)
-        .map_err(ipc)?
-        .publisher_builder()
-        .create()?;
-    let reply_sub = contract::pubsub::<SessionReply>(&node, prefix, contract::topic::SESSION_REPLY)
-        .map_err(ipc)?
-        .subscriber_builder()
-        .buffer_size(4)
-        .create()?;
-    // Create the remaining services here too, so that peers open them with our QoS.
-    contract::pubsub::<tightloop::contract::TorqueSample>(&node, prefix, contract::topic::TORQUE).map_err(ipc)?;
-    contract::event(&node, prefix, contract::topic::STATE_READY).map_err(ipc)?;
-    contract::event(&node, prefix, contract::topic::TORQUE_READY).map_err(ipc)?;
+    // It creates every service of the prefix, so that the peers open them with its QoS.
+    let ports = SupervisorPorts::open(node, prefix, contract::MAX_BUFFER)?;
+    let SupervisorPorts {
+        states: state_sub,
+        telemetry: telemetry_sub,
+        commands: command_pub,
+        sessions: session_pub,
+        replies: reply_sub,
+        node,
+        ..
+    } = &ports;
 
     let [controller_core, plant_core] = cores();
     let process = |core: usize| tightloop::process::ProcessArgs {
@@ -115,7 +105,7 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
     let plant_wait = Duration::from_secs(if options.plant == PlantKind::External { 120 } else { 20 });
     let patience = (plant_wait + Duration::from_secs(10)).as_secs_f64().to_string();
     let mut controller_args = process(controller_core).to_args();
-    controller_args.extend(["--wait".into(), options.wait.clone(), "--idle-timeout".into(), patience.clone()]);
+    controller_args.extend(["--wait".into(), options.wait.to_string(), "--idle-timeout".into(), patience.clone()]);
     let mut events = crate::events::Events::default();
     events.push("INFO", "start", json!({"prefix": prefix, "rate_hz": scenario.rate_hz, "cycles": scenario.cycles(),
         "wait": options.wait, "pacing": options.pacing, "fifo_priority": options.fifo_priority, "plant": format!("{:?}", options.plant)}));
@@ -129,7 +119,7 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
             ..process(controller_core)
         }
         .to_args();
-        args.extend(["--wait".into(), options.wait.clone(), "--idle-timeout".into(), patience.clone()]);
+        args.extend(["--wait".into(), options.wait.to_string(), "--idle-timeout".into(), patience.clone()]);
         args.extend(["--role".into(), "standby".into()]);
         match Launched::start("standby", "tightloop-controller", &args, startup, &events) {
             Ok(s) => standby = Some(s),
@@ -144,8 +134,7 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
         let mut plant_args = process(plant_core).to_args();
         // The plant's --wait is how lockstep waits for a torque (spin or event); a predictive
         // controller's plant waits as for event (there is no predictive lockstep).
-        let lockstep_wait = if options.wait == "spin" { "spin" } else { "event" };
-        plant_args.extend(["--pacing".into(), options.pacing.clone(), "--wait".into(), lockstep_wait.into()]);
+        plant_args.extend(["--pacing".into(), options.pacing.to_string(), "--wait".into(), options.wait.to_string()]);
         plant_args.extend(["--die-with-parent".into(), "--start-timeout".into(), patience]);
         if options.lockstep {
             plant_args.push("--lockstep".into());
@@ -198,7 +187,7 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
     let waiting = format!("waiting for a plant on {prefix}/command");
     let ready_by = Instant::now() + plant_wait;
     let peers = 2 + usize::from(standby.is_some());
-    while command_service.dynamic_config().number_of_subscribers() < peers {
+    while ports.command_service.subscribers() < peers {
         if node.wait(Duration::from_millis(2)).is_err() {
             return early(
                 &waiting,

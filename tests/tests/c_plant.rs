@@ -74,3 +74,37 @@ fn the_c_plant_passes_conformance() {
     assert!(failed.is_empty(), "{failed:?}");
     assert_eq!(output.status.code(), Some(0));
 }
+
+#[test]
+fn the_c_plant_takes_a_hot_standby_over_from_a_killed_primary() {
+    let _guard = serial();
+    let plant = build_c_plant();
+    let out = scratch("c_plant_standby");
+    let p = prefix("c-plant-standby");
+    // A trip rule far above the takeover's 3, so that a host stall cannot trip the run: the
+    // kill at 1 s of 3 s trips it without a standby (2000 cycles of silence).
+    let scenario = scratch("c_plant_standby_cfg").join("s.toml");
+    let text = std::fs::read_to_string(workspace_root().join("config/scenarios/default.toml")).unwrap();
+    std::fs::write(&scenario, text.replace("trip_after_misses = 20", "trip_after_misses = 1000")).unwrap();
+    let sup = tightloop()
+        .args(["run", "--plant", "external", "--duration", "3", "--quiet", "--prefix", &p])
+        .args(["--takeover-after", "3", "--drill", "kill-controller@1", "--scenario"])
+        .arg(&scenario)
+        .arg("--out")
+        .arg(&out)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let status = Command::new(&plant).args(["--prefix", &p]).stderr(Stdio::piped()).output().unwrap();
+    let output = sup.wait_with_output().unwrap();
+    let report: Value = serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    assert!(status.status.success(), "{}", String::from_utf8_lossy(&status.stderr));
+    assert_eq!(report["phase"], "done", "{report}\n{}", String::from_utf8_lossy(&output.stderr));
+    assert_eq!(report["trips"], 0, "{report}");
+    let standby = &report["standby"];
+    assert_eq!(standby["took_over"], true, "{standby}");
+    let kill = report["drills"].as_array().unwrap().iter().find(|d| d["kind"] == "kill-controller").unwrap();
+    assert_eq!(kill["outcome"], "took_over", "{kill}");
+    assert_eq!(report["last_k"].as_u64(), Some(3000), "the C plant ran to its last cycle under the standby");
+}

@@ -152,14 +152,16 @@ fn a_hot_standby_takes_over_from_a_killed_primary_without_a_trip() {
 
 #[test]
 fn bad_drills_get_one_clear_error() {
-    for (spec, expect) in [
-        ("foo@1", "unknown drill `foo`"),
-        ("stop-controller@1", "needs an argument in ms"),
-        ("kill-plant@1:5", "takes no argument"),
-        ("nan-torque@9", "not within the 2 s run"),
-        ("nan-torque", "expected KIND@T[:ARG]"),
-        ("delay-controller@1:500x0", "at least 1"),
-        ("stop-controller@abc:5", "not a time"),
+    // A drill that does not parse is a usage error (2, as every bad flag); one that parses
+    // but does not fit the run is refused by the scenario's validation (1).
+    for (spec, expect, code) in [
+        ("foo@1", "unknown drill `foo`", 2),
+        ("stop-controller@1", "needs an argument in ms", 2),
+        ("kill-plant@1:5", "takes no argument", 2),
+        ("nan-torque@9", "not within the 2 s run", 1),
+        ("nan-torque", "expected KIND@T[:ARG]", 2),
+        ("delay-controller@1:500x0", "at least 1", 2),
+        ("stop-controller@abc:5", "not a time", 2),
     ] {
         let output = tightloop()
             .args(["run", "--duration", "2", "--quiet", "--drill", spec, "--out"])
@@ -167,8 +169,9 @@ fn bad_drills_get_one_clear_error() {
             .output()
             .unwrap();
         let err = String::from_utf8_lossy(&output.stderr).into_owned();
-        assert_eq!(output.status.code(), Some(1), "{spec}: {err}");
+        assert_eq!(output.status.code(), Some(code), "{spec}: {err}");
         assert!(err.contains(expect), "{spec}: expected `{expect}` in {err}");
+        assert!(err.contains("--drill"), "{spec}: the error names the flag: {err}");
         assert!(!err.contains("panicked"), "{err}");
     }
     let output = tightloop()

@@ -249,7 +249,9 @@ fn a_bad_flag_is_refused_before_any_process_starts() {
     assert!(!out.join("pids.json").exists(), "no process was launched");
     let output =
         Command::new(tests::binary("tightloop")).args(["run", "--law", "pid", "--out"]).arg(&out).output().unwrap();
-    assert!(String::from_utf8_lossy(&output.stderr).contains("unknown law `pid`"));
+    let err = String::from_utf8_lossy(&output.stderr);
+    assert!(err.contains("'pid'") && err.contains("--law") && err.contains("nftsmc, anftsmc"), "{err}");
+    assert_eq!(output.status.code(), Some(2), "a usage error: {err}");
 }
 
 #[test]

@@ -4,7 +4,7 @@
 
 use std::time::{Duration, Instant};
 
-use tightloop::contract::{self, StateSample};
+use tightloop::contract;
 
 fn main() {
     let mut args = std::env::args().skip(1);
@@ -14,8 +14,7 @@ fn main() {
     type Got = (u64, Option<u64>, Option<u64>);
     let result = (|| -> Result<Got, Box<dyn std::error::Error>> {
         let node = contract::node("probe")?;
-        let sub =
-            contract::pubsub::<StateSample>(&node, &prefix, contract::topic::STATE)?.subscriber_builder().create()?;
+        let sub = contract::ports::state_subscriber(&node, &prefix)?;
         let (mut n, mut first, mut last) = (0u64, None, None);
         let until = Instant::now() + Duration::from_secs_f64(seconds);
         while Instant::now() < until {

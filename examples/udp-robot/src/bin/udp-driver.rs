@@ -8,7 +8,7 @@ use std::process::ExitCode;
 use std::time::Duration;
 
 use clap::Parser;
-use tightloop_driver::{Driver, DriverArgs, DriverError, Session};
+use tightloop_driver::{Driver, DriverArgs, DriverError, JointState, Session};
 use udp_robot::{Reply, Request, REPLY_BYTES};
 
 #[derive(Parser)]
@@ -115,9 +115,10 @@ impl Driver for UdpRobot {
         Ok(())
     }
 
-    fn read(&mut self) -> Result<([f64; 2], [f64; 2]), DriverError> {
+    fn read(&mut self) -> Result<JointState, DriverError> {
         // The state came back with the last torque (or the configuration).
-        Ok(self.state)
+        let (q, dq) = self.state;
+        Ok(JointState { q, dq })
     }
 
     fn write(&mut self, tau: [f64; 2]) -> Result<(), DriverError> {
@@ -148,7 +149,7 @@ impl Driver for UdpRobot {
 fn main() -> ExitCode {
     let args = Args::parse();
     match UdpRobot::connect(&args.device, Duration::from_micros(args.answer_timeout_us), args.max_lost_in_a_row) {
-        Ok(robot) => tightloop_driver::entry::run("udp-driver", robot, &args.driver),
+        Ok(mut robot) => tightloop_driver::run("udp-driver", &mut robot, &args.driver).into(),
         Err(e) => {
             eprintln!("udp-driver: {e}");
             ExitCode::FAILURE

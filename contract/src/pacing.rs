@@ -1,10 +1,12 @@
-//! Pacing by absolute deadlines: sleep, sleep-then-spin, or spin, and what the CPU did
-//! meanwhile (the longest gap a spinning wait saw).
+//! How a peer waits: the plant for the next cycle's absolute deadline ([`Pacing`]), the
+//! controller for the next state ([`Wait`]), and what the CPU did meanwhile (the longest gap
+//! a spinning wait saw). One definition of each, for every process and the command line.
 
-use tightloop_contract as contract;
+use crate as contract;
 
 /// How the plant waits for the next cycle's absolute deadline.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum Pacing {
     /// clock_nanosleep(TIMER_ABSTIME) to the deadline.
     Sleep,
@@ -12,6 +14,54 @@ pub enum Pacing {
     Hybrid,
     /// Spin on the clock.
     Spin,
+}
+
+/// How a controller waits for the next state, and how a lockstep plant waits for a torque.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Wait {
+    /// Busy-poll the subscriber.
+    Spin,
+    /// Block on the peer's ready event.
+    Event,
+    /// Sleep until shortly before the next state is due (the last state's ideal start plus a
+    /// period), then busy-poll: awake when it comes, without a spinner's CPU. It needs the
+    /// wall clock, so a lockstep run refuses it.
+    Predictive,
+}
+
+impl Pacing {
+    /// The name on the command line and in the report.
+    pub fn name(self) -> &'static str {
+        match self {
+            Pacing::Sleep => "sleep",
+            Pacing::Hybrid => "hybrid",
+            Pacing::Spin => "spin",
+        }
+    }
+}
+
+impl Wait {
+    /// The name on the command line and in the report.
+    pub fn name(self) -> &'static str {
+        match self {
+            Wait::Spin => "spin",
+            Wait::Event => "event",
+            Wait::Predictive => "predictive",
+        }
+    }
+}
+
+impl std::fmt::Display for Pacing {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::fmt::Display for Wait {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
 }
 
 fn sleep_until(deadline_ns: u64) {

@@ -1,0 +1,362 @@
+//! Each role's ports under one prefix, opened in one place: the plant's, the controller's
+//! and the supervisor's, with the buffers the contract gives each, plus the fake supervisor
+//! and controller that conformance and the driver's tests play. Nothing outside this crate
+//! builds an iceoryx2 port of the contract.
+
+use std::time::{Duration, Instant};
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
+
+use crate::session::{Session, SessionReply};
+use crate::{event, node, pubsub, topic, Command, Ipc, StateSample, Telemetry, TorqueSample, Wake};
+
+pub type Publisher<T> = iceoryx2::port::publisher::Publisher<Ipc, T, ()>;
+pub type Subscriber<T> = iceoryx2::port::subscriber::Subscriber<Ipc, T, ()>;
+
+/// Torques a plant's subscriber holds: two controllers answer each state, and a plant takes
+/// them every cycle.
+const PLANT_TORQUE_BUFFER: usize = 16;
+/// Sessions and replies held: one is offered at a time.
+const SESSION_BUFFER: usize = 4;
+/// Commands a peer holds between two looks (a burst of drills and case switches).
+const COMMAND_BUFFER: usize = 64;
+
+/// Why a role's ports could not be opened: the port or service, and iceoryx2's words.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{what}: {detail}")]
+pub struct PortError {
+    pub what: String,
+    pub detail: String,
+}
+
+fn port_error(what: impl Into<String>) -> impl FnOnce(&dyn std::fmt::Debug) -> PortError {
+    let what = what.into();
+    move |e| PortError { what, detail: format!("{e:?}") }
+}
+
+fn opened<T>(result: Result<T, Box<dyn core::error::Error>>, what: &str) -> Result<T, PortError> {
+    result.map_err(|e| PortError { what: what.to_owned(), detail: e.to_string() })
+}
+
+macro_rules! port {
+    ($builder:expr, $what:expr) => {
+        $builder.create().map_err(|e| port_error($what)(&e))
+    };
+}
+
+/// The command service, kept to count its peers: a plant reads "the supervisor is gone" off
+/// its publishers, a supervisor "the plant is up" off its subscribers.
+pub struct Commands {
+    service: PortFactory<Ipc, Command, ()>,
+}
+
+impl Commands {
+    fn open(node: &Node<Ipc>, prefix: &str) -> Result<Self, PortError> {
+        Ok(Self { service: opened(pubsub::<Command>(node, prefix, topic::COMMAND), "service command")? })
+    }
+
+    pub fn publishers(&self) -> usize {
+        use iceoryx2::service::port_factory::PortFactory as _;
+        self.service.dynamic_config().number_of_publishers()
+    }
+
+    pub fn subscribers(&self) -> usize {
+        use iceoryx2::service::port_factory::PortFactory as _;
+        self.service.dynamic_config().number_of_subscribers()
+    }
+}
+
+/// A plant's ports: states out, torques in, the session, commands, and the two events.
+pub struct PlantPorts {
+    pub states: Publisher<StateSample>,
+    pub torques: Subscriber<TorqueSample>,
+    pub sessions: Subscriber<Session>,
+    pub replies: Publisher<SessionReply>,
+    pub commands: Subscriber<Command>,
+    pub command_service: Commands,
+    pub state_ready: Wake,
+    /// Present where the plant blocks on torques; a spinning plant polls, and a controller
+    /// then notifies nobody.
+    pub torque_ready: Option<Listener<Ipc>>,
+    // Last: the ports above close before their node.
+    pub node: Node<Ipc>,
+}
+
+impl PlantPorts {
+    pub fn open(prefix: &str, listen_for_torques: bool) -> Result<Self, PortError> {
+        let node = opened(node("plant"), "node plant")?;
+        let states = port!(
+            opened(pubsub::<StateSample>(&node, prefix, topic::STATE), "state")?.publisher_builder(),
+            "state publisher"
+        )?;
+        let torques = port!(
+            opened(pubsub::<TorqueSample>(&node, prefix, topic::TORQUE), "torque")?
+                .subscriber_builder()
+                .buffer_size(PLANT_TORQUE_BUFFER),
+            "torque subscriber"
+        )?;
+        let sessions = port!(
+            opened(pubsub::<Session>(&node, prefix, topic::SESSION), "session")?
+                .subscriber_builder()
+                .buffer_size(SESSION_BUFFER),
+            "session subscriber"
+        )?;
+        let replies = port!(
+            opened(pubsub::<SessionReply>(&node, prefix, topic::SESSION_REPLY), "session-reply")?.publisher_builder(),
+            "session-reply publisher"
+        )?;
+        let state_ready = opened(Wake::new(&node, prefix, topic::STATE_READY, false), "state-ready")?;
+        let torque_ready = match listen_for_torques {
+            true => Some(port!(
+                opened(event(&node, prefix, topic::TORQUE_READY), "torque-ready")?.listener_builder(),
+                "torque-ready listener"
+            )?),
+            false => None,
+        };
+        let command_service = Commands::open(&node, prefix)?;
+        // Subscribed last: the supervisor counts command subscribers to know the plant is up.
+        let commands =
+            port!(command_service.service.subscriber_builder().buffer_size(COMMAND_BUFFER), "command subscriber")?;
+        Ok(Self { states, torques, sessions, replies, commands, command_service, state_ready, torque_ready, node })
+    }
+
+    /// Whether the supervisor's command publisher is there (a plant stops safely without it).
+    pub fn supervisor_present(&self) -> bool {
+        self.command_service.publishers() > 0
+    }
+}
+
+/// A controller's ports: states in, torques and telemetry out, commands (drills), events.
+pub struct ControllerPorts {
+    pub states: Subscriber<StateSample>,
+    pub torques: Publisher<TorqueSample>,
+    pub telemetry: Publisher<Telemetry>,
+    pub commands: Subscriber<Command>,
+    /// Present where the controller blocks on states.
+    pub state_ready: Option<Listener<Ipc>>,
+    pub torque_ready: Wake,
+    pub node: Node<Ipc>,
+}
+
+impl ControllerPorts {
+    /// `name` is the node's (primary or standby); `state_buffer` the states held through a
+    /// stall; `notify_always` notifies torque-ready with no listener (the benchmark's old way).
+    pub fn open(
+        name: &str,
+        prefix: &str,
+        state_buffer: usize,
+        listen_for_states: bool,
+        notify_always: bool,
+    ) -> Result<Self, PortError> {
+        let node = opened(node(name), "node controller")?;
+        let states = port!(
+            opened(pubsub::<StateSample>(&node, prefix, topic::STATE), "state")?
+                .subscriber_builder()
+                .buffer_size(state_buffer),
+            "state subscriber"
+        )?;
+        let torques = port!(
+            opened(pubsub::<TorqueSample>(&node, prefix, topic::TORQUE), "torque")?.publisher_builder(),
+            "torque publisher"
+        )?;
+        let telemetry = port!(
+            opened(pubsub::<Telemetry>(&node, prefix, topic::TELEMETRY), "telemetry")?.publisher_builder(),
+            "telemetry publisher"
+        )?;
+        let state_ready = match listen_for_states {
+            true => Some(port!(
+                opened(event(&node, prefix, topic::STATE_READY), "state-ready")?.listener_builder(),
+                "state-ready listener"
+            )?),
+            false => None,
+        };
+        let torque_ready = opened(Wake::new(&node, prefix, topic::TORQUE_READY, notify_always), "torque-ready")?;
+        let commands = port!(
+            opened(pubsub::<Command>(&node, prefix, topic::COMMAND), "command")?
+                .subscriber_builder()
+                .buffer_size(COMMAND_BUFFER),
+            "command subscriber"
+        )?;
+        Ok(Self { states, torques, telemetry, commands, state_ready, torque_ready, node })
+    }
+}
+
+/// The supervisor's ports: it hears states and telemetry, sends the session and commands,
+/// and creates every service of the prefix, so that the peers open them with its QoS.
+pub struct SupervisorPorts {
+    pub states: Subscriber<StateSample>,
+    pub telemetry: Subscriber<Telemetry>,
+    pub commands: Publisher<Command>,
+    pub command_service: Commands,
+    pub sessions: Publisher<Session>,
+    pub replies: Subscriber<SessionReply>,
+    pub node: Node<Ipc>,
+}
+
+impl SupervisorPorts {
+    /// `node` is the caller's (the supervisor handles termination signals through it);
+    /// `buffer` the samples held between two drains.
+    pub fn open(node: Node<Ipc>, prefix: &str, buffer: usize) -> Result<Self, PortError> {
+        let states = port!(
+            opened(pubsub::<StateSample>(&node, prefix, topic::STATE), "state")?
+                .subscriber_builder()
+                .buffer_size(buffer),
+            "state subscriber"
+        )?;
+        let telemetry = port!(
+            opened(pubsub::<Telemetry>(&node, prefix, topic::TELEMETRY), "telemetry")?
+                .subscriber_builder()
+                .buffer_size(buffer),
+            "telemetry subscriber"
+        )?;
+        let command_service = Commands::open(&node, prefix)?;
+        let commands = port!(command_service.service.publisher_builder(), "command publisher")?;
+        let sessions = port!(
+            opened(pubsub::<Session>(&node, prefix, topic::SESSION), "session")?.publisher_builder(),
+            "session publisher"
+        )?;
+        let replies = port!(
+            opened(pubsub::<SessionReply>(&node, prefix, topic::SESSION_REPLY), "session-reply")?
+                .subscriber_builder()
+                .buffer_size(SESSION_BUFFER),
+            "session-reply subscriber"
+        )?;
+        opened(pubsub::<TorqueSample>(&node, prefix, topic::TORQUE), "torque")?;
+        opened(event(&node, prefix, topic::STATE_READY), "state-ready")?;
+        opened(event(&node, prefix, topic::TORQUE_READY), "torque-ready")?;
+        Ok(Self { states, telemetry, commands, command_service, sessions, replies, node })
+    }
+
+    /// Whether a plant has subscribed to commands (it subscribes last, once it is up).
+    pub fn plant_up(&self) -> bool {
+        self.command_service.subscribers() > 0
+    }
+}
+
+/// A state subscriber alone, for an observer of a run (a probe, a bench).
+pub fn state_subscriber(node: &Node<Ipc>, prefix: &str) -> Result<Subscriber<StateSample>, PortError> {
+    port!(opened(pubsub::<StateSample>(node, prefix, topic::STATE), "state")?.subscriber_builder(), "state subscriber")
+}
+
+/// A command publisher alone, for a benchmark that plays the plant and releases its peer.
+pub fn command_publisher(node: &Node<Ipc>, prefix: &str) -> Result<Publisher<Command>, PortError> {
+    port!(Commands::open(node, prefix)?.service.publisher_builder(), "command publisher")
+}
+
+/// The supervisor and controller a plant meets, played by one process: conformance's harness
+/// and the driver's lifecycle tests. It offers sessions, sends commands, hears states and
+/// answers them with torques, and can leave as a supervisor that died would.
+pub struct FakePeers {
+    pub states: Subscriber<StateSample>,
+    pub sessions: Publisher<Session>,
+    pub replies: Subscriber<SessionReply>,
+    /// None once the supervisor has "gone" ([`FakePeers::supervisor_leaves`]).
+    commands: Option<Publisher<Command>>,
+    pub command_service: Commands,
+    pub torques: Publisher<TorqueSample>,
+    pub torque_ready: iceoryx2::port::notifier::Notifier<Ipc>,
+    pub prefix: String,
+    pub node: Node<Ipc>,
+}
+
+impl FakePeers {
+    pub fn open(name: &str, prefix: &str, state_buffer: usize) -> Result<Self, PortError> {
+        let node = opened(node(name), "node")?;
+        let states = port!(
+            opened(pubsub::<StateSample>(&node, prefix, topic::STATE), "state")?
+                .subscriber_builder()
+                .buffer_size(state_buffer),
+            "state subscriber"
+        )?;
+        let sessions = port!(
+            opened(pubsub::<Session>(&node, prefix, topic::SESSION), "session")?.publisher_builder(),
+            "session publisher"
+        )?;
+        let replies = port!(
+            opened(pubsub::<SessionReply>(&node, prefix, topic::SESSION_REPLY), "session-reply")?
+                .subscriber_builder()
+                .buffer_size(SESSION_BUFFER),
+            "session-reply subscriber"
+        )?;
+        let command_service = Commands::open(&node, prefix)?;
+        let commands = Some(port!(command_service.service.publisher_builder(), "command publisher")?);
+        let torques = port!(
+            opened(pubsub::<TorqueSample>(&node, prefix, topic::TORQUE), "torque")?.publisher_builder(),
+            "torque publisher"
+        )?;
+        let torque_ready = port!(
+            opened(event(&node, prefix, topic::TORQUE_READY), "torque-ready")?.notifier_builder(),
+            "torque-ready notifier"
+        )?;
+        opened(pubsub::<Telemetry>(&node, prefix, topic::TELEMETRY), "telemetry")?;
+        opened(event(&node, prefix, topic::STATE_READY), "state-ready")?;
+        Ok(Self {
+            states,
+            sessions,
+            replies,
+            commands,
+            command_service,
+            torques,
+            torque_ready,
+            prefix: prefix.to_owned(),
+            node,
+        })
+    }
+
+    /// Whether the plant has subscribed to commands (it subscribes last, once it is up).
+    pub fn plant_up(&self) -> bool {
+        self.command_service.subscribers() > 0
+    }
+
+    /// Drops the command publisher: to the plant, the supervisor has gone.
+    pub fn supervisor_leaves(&mut self) {
+        self.commands = None;
+    }
+
+    /// Sends a command (`command_kind`) for cycle `from_k` on; nothing once the supervisor
+    /// has left.
+    pub fn command(&self, kind: u32, case: u32, from_k: u64) -> Result<(), PortError> {
+        match &self.commands {
+            Some(commands) => {
+                commands.send_copy(Command { kind, case, from_k }).map(|_| ()).map_err(|e| port_error("command")(&e))
+            }
+            None => Ok(()),
+        }
+    }
+
+    /// Offers `session` and waits up to `timeout` for the reply to it.
+    pub fn offer(&self, session: Session, timeout: Duration) -> Result<SessionReply, String> {
+        self.sessions.send_copy(session).map_err(|e| format!("session: {e:?}"))?;
+        let by = Instant::now() + timeout;
+        loop {
+            if let Ok(Some(r)) = self.replies.receive() {
+                if r.session_id == session.session_id {
+                    return Ok(*r);
+                }
+            }
+            if Instant::now() > by {
+                return Err(format!("no reply to the session within {} s", timeout.as_secs_f64()));
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    }
+
+    /// Answers state k with `tau` from `sender`, stamped `sent_ns`, without waking the plant.
+    pub fn send_torque(&self, k: u64, sent_ns: u64, tau: [f64; 2], flags: u32, sender: u32) -> Result<(), PortError> {
+        let torque = TorqueSample { k, sent_ns, tau, flags, sender };
+        self.torques.send_copy(torque).map(|_| ()).map_err(|e| port_error("torque")(&e))
+    }
+
+    /// Wakes a plant that blocks on torques.
+    pub fn wake_plant(&self) -> Result<(), PortError> {
+        self.torque_ready.notify().map(|_| ()).map_err(|e| port_error("torque-ready")(&e))
+    }
+
+    /// Answers state k with `tau` from the primary, sent now, and wakes the plant.
+    pub fn answer(&self, k: u64, tau: [f64; 2]) -> Result<(), PortError> {
+        self.send_torque(k, crate::monotonic_ns(), tau, 0, crate::sender::PRIMARY)?;
+        self.wake_plant()
+    }
+}
