@@ -8,6 +8,7 @@ pub use tightloop_contract::realtime;
 pub mod process;
 pub mod robot;
 pub mod scenario;
+pub mod session;
 
 pub use config::ConfigError;
 pub use robot::{Dynamics, JointTarget, KinematicsError, Mat2, Pose, Robot, RobotParams, Vec2};

@@ -1,4 +1,7 @@
-//! `tightloop`: the one command a user runs.
+//! `tightloop`: the one command a user runs. This file parses the command line, validates
+//! it into typed options and calls the crate of the verb: `tightloop-run` (run, report),
+//! `tightloop-study` (study, tune), `tightloop-host` (doctor), `tightloop-conformance`,
+//! `tightloop-record` (replay), the robot model (model).
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -7,11 +10,11 @@ use std::time::Instant;
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 use serde_json::json;
-use supervisor::run::{PlantKind, RunOptions};
-use supervisor::study::{self, StudyOptions};
 use tightloop::contract::pacing::{Pacing, Wait};
 use tightloop::scenario::Drill;
 use tightloop::{LawKind, Scenario, Vec2};
+use tightloop_run::run::{PlantKind, RunOptions};
+use tightloop_study::study::{self, StudyOptions};
 
 #[derive(Parser)]
 #[command(name = "tightloop", version, about = "Real-time ANFTSMC control of a five-bar parallel manipulator")]
@@ -238,7 +241,7 @@ struct TuneArgs {
     #[arg(long)]
     substeps: Option<u32>,
     /// The factor either way a log-scaled gain may move from the start preset.
-    #[arg(long, default_value_t = supervisor::tune::LOG_SPAN)]
+    #[arg(long, default_value_t = tightloop_study::tune::LOG_SPAN)]
     span: f64,
     /// CPU seconds of search per law (all cores together): no generation starts after it
     /// is spent (whichever of this and --budget comes first). One law per run; the record
@@ -246,10 +249,10 @@ struct TuneArgs {
     #[arg(long)]
     cpu_budget: Option<f64>,
     /// Objective penalty, rad per unit fraction of cycles the torque clamp bound.
-    #[arg(long, default_value_t = supervisor::tune::Weights::default().clamp)]
+    #[arg(long, default_value_t = tightloop_study::tune::Weights::default().clamp)]
     clamp_weight: f64,
     /// Objective penalty, rad per N m/s of chattering index.
-    #[arg(long, default_value_t = supervisor::tune::Weights::default().chattering)]
+    #[arg(long, default_value_t = tightloop_study::tune::Weights::default().chattering)]
     chattering_weight: f64,
     /// Robot description file; default: the shipped five-bar.
     #[arg(long)]
@@ -278,17 +281,17 @@ fn parse_pair(text: &str) -> Result<Vec2, String> {
 }
 
 fn doctor(seconds: f64, json: bool, out: Option<PathBuf>) -> anyhow::Result<()> {
-    let report = supervisor::doctor::run(seconds, out.as_deref(), json)?;
+    let report = tightloop_host::doctor::run(seconds, out.as_deref(), json)?;
     if json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
-        print!("{}", supervisor::doctor::table(&report));
+        print!("{}", tightloop_host::doctor::table(&report));
     }
     Ok(())
 }
 
 fn model(q: Vec2, dq: Vec2, robot: Option<PathBuf>) -> anyhow::Result<()> {
-    let robot = supervisor::load_robot(robot.as_deref())?;
+    let robot = tightloop::process::load_robot(robot.as_deref())?;
     let d = robot.dynamics(q, dq)?;
     let (ee, phi) = robot.forward_kinematics(q)?;
     let out = json!({
@@ -307,7 +310,7 @@ fn model(q: Vec2, dq: Vec2, robot: Option<PathBuf>) -> anyhow::Result<()> {
 }
 
 fn run_study(options: StudyOptions, robust: bool, robot: Option<PathBuf>, out: PathBuf) -> anyhow::Result<()> {
-    let robot = supervisor::load_robot(robot.as_deref())?;
+    let robot = tightloop::process::load_robot(robot.as_deref())?;
     let started = Instant::now();
     let report = study::study(&robot, &options, &out)?;
     print!("{}", study::table(&report));
@@ -316,8 +319,8 @@ fn run_study(options: StudyOptions, robust: bool, robot: Option<PathBuf>, out: P
         let started = Instant::now();
         let scenarios = study::scenarios(&robot, &options)?;
         let preset = controller::Preset::load(&options.preset, report.rate_hz)?;
-        let check = supervisor::robust::check(&robot, &scenarios, &preset)?;
-        print!("{}", supervisor::robust::table(&check));
+        let check = tightloop_study::robust::check(&robot, &scenarios, &preset)?;
+        print!("{}", tightloop_study::robust::table(&check));
         let path = out.join("robust.json");
         std::fs::write(&path, serde_json::to_string_pretty(&check)? + "\n")
             .with_context(|| format!("writing {}", path.display()))?;
@@ -327,8 +330,8 @@ fn run_study(options: StudyOptions, robust: bool, robot: Option<PathBuf>, out: P
 }
 
 fn run_tune(args: TuneArgs) -> anyhow::Result<()> {
-    let robot = supervisor::load_robot(args.robot.as_deref())?;
-    let options = supervisor::tune::TuneOptions {
+    let robot = tightloop::process::load_robot(args.robot.as_deref())?;
+    let options = tightloop_study::tune::TuneOptions {
         laws: args.law.0,
         cases: args.cases,
         rate_hz: args.rate,
@@ -341,12 +344,12 @@ fn run_tune(args: TuneArgs) -> anyhow::Result<()> {
         substeps: args.substeps,
         span: args.span,
         cpu_budget_s: args.cpu_budget,
-        weights: supervisor::tune::Weights { clamp: args.clamp_weight, chattering: args.chattering_weight },
+        weights: tightloop_study::tune::Weights { clamp: args.clamp_weight, chattering: args.chattering_weight },
         progress: !args.quiet && std::io::IsTerminal::is_terminal(&std::io::stderr()),
     };
     let out = args.out;
-    let report = supervisor::tune::tune(&robot, &options, &out)?;
-    print!("{}", supervisor::tune::summary(&report));
+    let report = tightloop_study::tune::tune(&robot, &options, &out)?;
+    print!("{}", tightloop_study::tune::summary(&report));
     println!(
         "wrote {}, evaluations_*.csv, tune.json and objective.png in {}",
         report.preset_file.display(),
@@ -460,12 +463,13 @@ fn dry_run(s: &Scenario, robot: &tightloop::Robot) -> anyhow::Result<()> {
 fn run_supervised(args: RunArgs) -> anyhow::Result<bool> {
     let s = scenario_of(&args)?;
     let wait = wait_of(&args, &s)?;
-    let robot = supervisor::load_robot(args.robot.as_deref())?;
+    let robot = tightloop::process::load_robot(args.robot.as_deref())?;
     if args.dry_run {
         dry_run(&s, &robot)?;
         return Ok(true);
     }
-    let warnings = if args.lockstep { Vec::new() } else { supervisor::doctor::warnings_for(s.rate_hz, &s.deadline) };
+    let warnings =
+        if args.lockstep { Vec::new() } else { tightloop_host::doctor::warnings_for(s.rate_hz, &s.deadline) };
     let out = args.out.clone();
     let options = RunOptions {
         scenario: s,
@@ -486,8 +490,8 @@ fn run_supervised(args: RunArgs) -> anyhow::Result<bool> {
     for w in &options.warnings {
         eprintln!("warning: {w}");
     }
-    let report = supervisor::run::run(&options)?;
-    print!("{}", supervisor::run::summary(&report));
+    let report = tightloop_run::run::run(&options)?;
+    print!("{}", tightloop_run::run::summary(&report));
     println!(
         "wrote {}/report.json, trace.csv, outcomes.csv, *.hgrm, jitter.png, timeline.png, tracking.png",
         out.display()
@@ -512,15 +516,15 @@ fn main() -> ExitCode {
         Command::Tune(args) => run_tune(args),
         Command::Model { q, dq, robot } => model(q, dq, robot),
         Command::Doctor { seconds, json, out } => doctor(seconds, json, out),
-        Command::Report { dir, out } => match supervisor::rebuild::rebuild(&dir, out.as_deref()) {
+        Command::Report { dir, out } => match tightloop_run::rebuild::rebuild(&dir, out.as_deref()) {
             Ok(report) => {
-                print!("{}", supervisor::run::summary(&report));
-                println!("rebuilt from {}/{}", dir.display(), supervisor::recording::FILE);
+                print!("{}", tightloop_run::run::summary(&report));
+                println!("rebuilt from {}/{}", dir.display(), tightloop_run::recording::FILE);
                 Ok(())
             }
             Err(e) => Err(e),
         },
-        Command::Replay { dir } => match supervisor::replay::replay(&dir) {
+        Command::Replay { dir } => match tightloop_record::replay::replay(&dir) {
             Ok(r) => match r.first_difference {
                 None => {
                     println!("replayed {} cycles of {}: every torque identical, bit for bit", r.cycles, dir.display());
@@ -541,9 +545,9 @@ fn main() -> ExitCode {
             },
             Err(e) => Err(e),
         },
-        Command::Conformance { plant_cmd, out } => match supervisor::conformance::run(&plant_cmd, &out) {
+        Command::Conformance { plant_cmd, out } => match tightloop_conformance::run(&plant_cmd, &out) {
             Ok(c) => {
-                print!("{}", supervisor::conformance::table(&c));
+                print!("{}", tightloop_conformance::table(&c));
                 if c.passed {
                     Ok(())
                 } else {

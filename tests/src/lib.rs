@@ -70,7 +70,7 @@ pub fn in_process_trace(scenario_file: &Path, out: &Path) -> String {
     let scenario: tightloop::Scenario = tightloop::config::from_toml_file(scenario_file).expect("scenario");
     let robot = tightloop::Robot::default();
     let preset = controller::Preset::load(&scenario.controller.preset, scenario.rate_hz).expect("preset");
-    let record = supervisor::lockstep::run(&robot, &scenario, scenario.controller.law, &preset).expect("run");
-    supervisor::study::write_trace(out, &record).expect("trace");
+    let record = tightloop_study::lockstep::run(&robot, &scenario, scenario.controller.law, &preset).expect("run");
+    tightloop_study::study::write_trace(out, &record).expect("trace");
     std::fs::read_to_string(out).expect("read trace")
 }

@@ -61,7 +61,7 @@ fn bad_folders_get_one_clear_error() {
     std::fs::write(dir.join("trace.csv"), "k,t,q1,q2,tau1,tau2\n0,0,1,2,3,4\n").unwrap();
     let err = String::from_utf8_lossy(&replay(&dir).stderr).into_owned();
     assert!(err.contains("not a trace of this version"), "{err}");
-    let header = supervisor::replay::TRACE_HEADER;
+    let header = tightloop_record::trace::TRACE_HEADER;
     std::fs::write(dir.join("trace.csv"), format!("{header}\n0,0,1,2,3")).unwrap();
     let output = replay(&dir);
     let err = String::from_utf8_lossy(&output.stderr).into_owned();

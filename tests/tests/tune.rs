@@ -37,7 +37,7 @@ fn the_tuner_improves_on_its_start_and_is_deterministic_for_a_seed() {
     let best_gains: Vec<f64> =
         search["best"]["gains"].as_array().unwrap().iter().map(|g| g.as_f64().unwrap()).collect();
     // φ is stored as a/b + margin, and JSON parsing may round the last bit: compare closely.
-    let written = supervisor::tune::gains_of(LawKind::Anftsmc, &preset);
+    let written = tightloop_study::tune::gains_of(LawKind::Anftsmc, &preset);
     assert_eq!(written.len(), best_gains.len());
     for (w, b) in written.iter().zip(&best_gains) {
         assert!((w - b).abs() <= 1e-12 * b.abs().max(1.0), "{written:?} vs {best_gains:?}");
@@ -83,7 +83,7 @@ fn each_shipped_tuned_preset_reproduces_its_study_figures() {
         let record = preset.provenance.clone().unwrap_or_else(|| panic!("{name} has no provenance"));
         assert_eq!(record.rate_hz, rate);
         assert_eq!(record.study.len(), 6, "{name}: 3 cases x 2 laws");
-        let figures = supervisor::tune::study_figures(&robot, &preset, rate, Some(record.duration_s)).unwrap();
+        let figures = tightloop_study::tune::study_figures(&robot, &preset, rate, Some(record.duration_s)).unwrap();
         for shipped in &record.study {
             let now = figures.iter().find(|f| f.case == shipped.case && f.law == shipped.law).unwrap();
             for j in 0..2 {

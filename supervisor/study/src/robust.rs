@@ -9,8 +9,8 @@ use controller::Preset;
 use serde::Serialize;
 use tightloop::{LawKind, Robot, Scenario};
 
-use crate::indices::Indices;
 use crate::{lockstep, parallel};
+use tightloop_record::indices::Indices;
 
 /// A condition the gains meet in the field but were not tuned on.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]

@@ -14,7 +14,9 @@ use hdrhistogram::Histogram;
 use serde::Serialize;
 use tightloop::contract::{state_flags, torque_flags, StateSample, Telemetry};
 use tightloop::scenario::DeadlineBudget;
+use tightloop_host::host::{HostSample, Role};
 use tightloop_kernel::{Evidence, KernelSample};
+pub use tightloop_record::measure::{fmt_ns, histogram};
 
 /// Why a cycle's torque was not applied at its deadline (or why the cycle never ran).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize)]
@@ -111,24 +113,6 @@ impl Outcome {
             Outcome::Lost => "lost",
         }
     }
-}
-
-/// The two loop processes, for the host's record.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Role {
-    Controller = 0,
-    Plant = 1,
-}
-
-/// One reading of the host, taken by the supervisor every few milliseconds: steal on the
-/// core of each loop process (from /proc/stat) and the time each process waited on its
-/// run queue while runnable (from /proc/PID/schedstat), indexed by [`Role`].
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, serde::Deserialize)]
-pub struct HostSample {
-    pub t_ns: u64,
-    pub steal_ns: [u64; 2],
-    pub runq_wait_ns: [u64; 2],
 }
 
 /// What explains an episode of misses or skips: the evidence that accounts for the most of
@@ -256,11 +240,6 @@ pub struct Accounting {
     pub kernel_events: u64,
     pub kernel_lost: u64,
     pub kernel_gave_up: u64,
-}
-
-pub fn histogram() -> Histogram<u64> {
-    // 1 ns to 600 s, 3 significant digits: no timing this service can see is out of range.
-    Histogram::new_with_bounds(1, 600_000_000_000, 3).expect("valid histogram bounds")
 }
 
 fn record(h: &mut Histogram<u64>, v: u64) {
@@ -1010,17 +989,6 @@ pub fn verdict(acc: &Accounting, facts: &RunFacts, budget: &DeadlineBudget) -> V
         reasons.push(format!("{} controller faults (no torque could be computed)", acc.controller_faults));
     }
     reasons
-}
-
-/// A duration for people: ns, µs or ms.
-pub fn fmt_ns(ns: u64) -> String {
-    if ns >= 1_000_000 {
-        format!("{:.1} ms", ns as f64 / 1e6)
-    } else if ns >= 1_000 {
-        format!("{:.1} µs", ns as f64 / 1e3)
-    } else {
-        format!("{ns} ns")
-    }
 }
 
 #[cfg(test)]

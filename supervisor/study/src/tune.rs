@@ -29,10 +29,10 @@ use rand::SeedableRng;
 use serde::Serialize;
 use tightloop::{LawKind, Robot, Scenario};
 
-use crate::indices::Indices;
 use crate::study::{self, StudyOptions};
 use crate::{lockstep, parallel};
 use figures::{self as plots, Panel, Series};
+use tightloop_record::indices::Indices;
 
 /// The objective of a candidate whose run diverged, rad: far above any tracking error.
 pub const REJECTED: f64 = 1.0e3;

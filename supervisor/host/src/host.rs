@@ -12,7 +12,23 @@ use std::time::Duration;
 use serde::Serialize;
 use tightloop::contract::monotonic_ns;
 
-use crate::accounting::{HostSample, Role};
+/// The two loop processes, for the host's record.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Role {
+    Controller = 0,
+    Plant = 1,
+}
+
+/// One reading of the host, taken by the supervisor every few milliseconds: steal on the
+/// core of each loop process (from /proc/stat) and the time each process waited on its
+/// run queue while runnable (from /proc/PID/schedstat), indexed by [`Role`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, serde::Deserialize)]
+pub struct HostSample {
+    pub t_ns: u64,
+    pub steal_ns: [u64; 2],
+    pub runq_wait_ns: [u64; 2],
+}
 
 /// How often the host is read.
 pub const SAMPLE_INTERVAL: Duration = Duration::from_millis(2);

@@ -7,35 +7,13 @@ use std::io::{BufWriter, Write};
 use std::path::Path;
 
 use hdrhistogram::Histogram;
-use serde::Serialize;
 use serde_json::{json, Value};
 use tightloop::Vec2;
 
 use crate::accounting::{fmt_ns, Accounting, Explanation};
 use crate::analysis::TimelineBins;
-use crate::lockstep::CycleRecord;
-
-/// A percentile summary of one timing, ns.
-#[derive(Debug, Clone, Serialize)]
-pub struct Percentiles {
-    pub count: u64,
-    pub p50: u64,
-    pub p90: u64,
-    pub p99: u64,
-    pub p999: u64,
-    pub max: u64,
-}
-
-pub fn percentiles(h: &Histogram<u64>) -> Percentiles {
-    Percentiles {
-        count: h.len(),
-        p50: h.value_at_quantile(0.5),
-        p90: h.value_at_quantile(0.9),
-        p99: h.value_at_quantile(0.99),
-        p999: h.value_at_quantile(0.999),
-        max: h.max(),
-    }
-}
+pub use tightloop_record::measure::{percentiles, Percentiles};
+use tightloop_record::CycleRecord;
 
 /// HdrHistogram's percentile-distribution text (.hgrm), values in µs.
 pub fn write_hgrm(path: &Path, h: &Histogram<u64>) -> anyhow::Result<()> {
@@ -522,7 +500,8 @@ pub fn assemble(run: &RunHeader, end: &Value, a: &crate::analysis::Analysed) -> 
     }
     let cores = [h["cores"][0].as_u64().unwrap_or(0) as usize, h["cores"][1].as_u64().unwrap_or(0) as usize];
     let switches = [end["switches"][0].as_u64(), end["switches"][1].as_u64()];
-    let host = crate::host::HostReport::of(seen.host_first, seen.host_last, seen.host_samples, cores, switches);
+    let host =
+        tightloop_host::host::HostReport::of(seen.host_first, seen.host_last, seen.host_samples, cores, switches);
     let trip = facts.tripped_at.map(|k| {
         let last_good = seen.last_on_time_before_trip.unwrap_or(0);
         json!({"at_k": k, "periods_after_last_good_torque": k - last_good.min(k)})

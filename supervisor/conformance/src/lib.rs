@@ -200,7 +200,7 @@ impl Checks {
 
 /// The session the harness offers: the default scenario's reference at 1 kHz.
 fn session(robot: &Robot, scenario: &Scenario, cycles: u64) -> anyhow::Result<Session> {
-    let mut s = crate::run::session_of(scenario, robot, 0)?;
+    let mut s = tightloop::session::session_of(scenario, robot, 0).map_err(|e| anyhow::anyhow!("the session: {e}"))?;
     s.cycles = cycles;
     s.trip_after_misses = TRIP_AFTER;
     s.schedule_len = 0;

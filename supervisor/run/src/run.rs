@@ -7,20 +7,20 @@ use std::fs;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
-use anyhow::{bail, Context};
+use anyhow::Context;
 use iceoryx2::prelude::*;
 use serde_json::{json, Value};
 use tightloop::contract::pacing::{Pacing, Wait};
 use tightloop::contract::ports::SupervisorPorts;
-use tightloop::contract::session::{fnv1a, ScheduledCase, Session, CONTRACT_VERSION, MAX_SCHEDULE};
+use tightloop::contract::session::fnv1a;
 use tightloop::contract::{self, command_kind, Command};
 use tightloop::{Robot, Scenario};
 
 use crate::analysis::Analysis;
-use crate::host::{self, Watched};
 use crate::launch::Launched;
 use crate::recording::{Item, Writer};
 use crate::report;
+use tightloop_host::host::{self, Watched};
 
 /// Which plant the run has.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -68,7 +68,8 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
     let scenario_path = options.out.join("scenario.toml");
     let scenario_text = toml::to_string(scenario)?;
     fs::write(&scenario_path, &scenario_text)?;
-    let session = session_of(scenario, &options.robot, fnv1a(scenario_text.as_bytes()))?;
+    let session = tightloop::session::session_of(scenario, &options.robot, fnv1a(scenario_text.as_bytes()))
+        .map_err(|e| anyhow::anyhow!("the session: {e}"))?;
 
     contract::quiet_logs();
     let cleaned = contract::clean_stale_resources();
@@ -542,38 +543,6 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
 fn drill_event(events: &mut crate::events::Events, scenario: &Scenario, m: &crate::drills::DrillMark) {
     let spec = scenario.drill.get(m.index as usize).map(|d| d.label());
     events.push("WARN", "drill", json!({"drill": spec, "mark": m.mark, "k": m.k}));
-}
-
-/// What the run is, for the plant.
-pub(crate) fn session_of(scenario: &Scenario, robot: &Robot, scenario_hash: u64) -> anyhow::Result<Session> {
-    let (q0, dq0) = scenario.initial_state(robot)?;
-    let mut schedule = [ScheduledCase::default(); MAX_SCHEDULE];
-    // Switches after the end of the run (a scenario shortened with --duration) never apply.
-    let switches: Vec<_> = scenario.switch_cycles().filter(|&(k, _)| k <= scenario.cycles()).collect();
-    if switches.len() > MAX_SCHEDULE {
-        bail!("schedule: {} case switches, the session carries at most {MAX_SCHEDULE}", switches.len());
-    }
-    for (slot, (from_k, case)) in schedule.iter_mut().zip(&switches) {
-        *slot = ScheduledCase { from_k: *from_k, case: u32::from(*case), reserved: 0 };
-    }
-    let limit = robot.torque_limit();
-    Ok(Session {
-        session_id: contract::monotonic_ns() ^ u64::from(std::process::id()) << 32,
-        contract_version: CONTRACT_VERSION,
-        initial_case: u32::from(scenario.case),
-        period_ns: scenario.period_ns(),
-        cycles: scenario.cycles(),
-        trip_after_misses: scenario.deadline.trip_after_misses,
-        schedule_len: switches.len() as u32,
-        scenario_hash,
-        torque_limit: [limit[0], limit[1]],
-        q0: q0.into(),
-        dq0: dq0.into(),
-        q0_tolerance: scenario.initial.tolerance,
-        schedule,
-        takeover_after_misses: scenario.standby.map_or(0, |s| s.takeover_after_misses),
-        reserved: 0,
-    })
 }
 
 /// The report of a run that ended before its loop started (interrupted, no plant, a refused

@@ -10,9 +10,7 @@ use anyhow::{bail, Context};
 use controller::{Controller, Law, Preset};
 use tightloop::{Scenario, Vec2};
 
-/// The trace header this version writes and reads.
-pub const TRACE_HEADER: &str =
-    "k,t,q1,q2,dq1,dq2,qa1,qa2,e1,e2,de1,de2,tau1,tau2,s1,s2,m0hat1,m0hat2,kphat1,kphat2,kdhat1,kdhat2,F1,F2,clamped,answered";
+use crate::trace::TRACE_HEADER;
 
 /// One recorded cycle: what the controller saw and what it answered.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -93,7 +91,7 @@ pub fn replay(dir: &Path) -> anyhow::Result<Replay> {
         .and_then(|t| serde_json::from_str(&t).ok())
         .unwrap_or_default();
     let robot_file = report["robot_file"].as_str().map(std::path::PathBuf::from);
-    let robot = crate::load_robot(robot_file.as_deref())?;
+    let robot = tightloop::process::load_robot(robot_file.as_deref())?;
     let preset = Preset::load(&scenario.controller.preset, scenario.rate_hz)?;
     let mut controller = Controller::new(robot, scenario.clone(), Law::from_preset(scenario.controller.law, &preset));
     let (mut cycles, mut first_difference) = (0, None);

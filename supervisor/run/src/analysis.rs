@@ -12,11 +12,12 @@ use anyhow::Context;
 use tightloop::contract::{state_flags, torque_flags, StateSample};
 use tightloop::{Scenario, Vec2};
 
-use crate::accounting::{Accountant, Accounting, HostSample, Outcome, Resolved};
-use crate::indices::{Indices, IndicesAcc};
-use crate::lockstep::CycleRecord;
+use crate::accounting::{Accountant, Accounting, Outcome, Resolved};
 use crate::recording::Item;
-use crate::study::TraceWriter;
+use tightloop_host::host::HostSample;
+use tightloop_record::indices::{Indices, IndicesAcc};
+use tightloop_record::trace::TraceWriter;
+use tightloop_record::CycleRecord;
 
 /// How far past the newest state a sample's k may be (twice the subscribers' buffer).
 const MAX_JUMP: u64 = 2 * tightloop::contract::MAX_BUFFER as u64;

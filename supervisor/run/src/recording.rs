@@ -15,7 +15,7 @@ use serde::Serialize;
 use serde_json::{json, Value};
 use tightloop::contract::{StateSample, Telemetry};
 
-use crate::accounting::HostSample;
+use tightloop_host::host::HostSample;
 
 /// The recording's own version: what `/run` and `/run_end` hold and how the samples read.
 pub const RECORDING_VERSION: u64 = 2;

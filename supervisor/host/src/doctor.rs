@@ -14,7 +14,7 @@ use tightloop::contract::monotonic_ns;
 use tightloop::scenario::DeadlineBudget;
 
 use crate::host;
-use crate::report::percentiles;
+use tightloop_record::measure::{fmt_ns, histogram, percentiles};
 
 /// The rates the verdict covers.
 pub const RATES_HZ: [u32; 4] = [1_000, 2_000, 5_000, 10_000];
@@ -246,7 +246,7 @@ fn wake_up_test(
         // SAFETY: prctl with PR_SET_TIMERSLACK only changes this thread's timer slack.
         unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, 1) };
         let period = 1_000_000_000 / u64::from(rate_hz);
-        let mut hist = crate::accounting::histogram();
+        let mut hist = histogram();
         let t0 = monotonic_ns() + period;
         for k in 0..(seconds * f64::from(rate_hz)) as u64 {
             let deadline = t0 + k * period;
@@ -268,7 +268,7 @@ pub fn rate_verdict(
     budget: &DeadlineBudget,
 ) -> RateVerdict {
     let period = 1_000_000_000 / u64::from(hz);
-    let fmt = crate::accounting::fmt_ns;
+    let fmt = fmt_ns;
     let worst = noise.iter().max_by_key(|(n, _)| n.max_gap_ns);
     let trip = u64::from(budget.trip_after_misses) * period;
     let cycles = (seconds * f64::from(hz)).max(1.0);
@@ -402,7 +402,7 @@ fn wake_latency(waker_core: usize, waiter_core: usize, seconds: f64, setting: &s
     let n = (seconds * 1000.0).max(1.0) as u64;
     let waiter = std::thread::spawn(move || -> Result<Histogram<u64>, String> {
         tightloop::realtime::pin_current_thread(waiter_core)?;
-        let mut hist = crate::accounting::histogram();
+        let mut hist = histogram();
         let mut buf = [0u8; 8];
         for _ in 0..n {
             rx.read_exact(&mut buf).map_err(|e| e.to_string())?;
@@ -565,7 +565,7 @@ pub fn warnings_for(rate_hz: u32, budget: &DeadlineBudget) -> Vec<String> {
                     warnings.push(format!(
                         "the host has stolen {:.1} % of core {core} since boot: gaps of {} or more (trip_after_misses x period) would trip the plant; `tightloop doctor` measures them",
                         f * 100.0,
-                        crate::accounting::fmt_ns(u64::from(budget.trip_after_misses) * 1_000_000_000 / u64::from(rate_hz))
+                        fmt_ns(u64::from(budget.trip_after_misses) * 1_000_000_000 / u64::from(rate_hz))
                     ));
                 }
             }
@@ -576,7 +576,7 @@ pub fn warnings_for(rate_hz: u32, budget: &DeadlineBudget) -> Vec<String> {
 
 /// The table `doctor` prints.
 pub fn table(d: &Doctor) -> String {
-    let fmt = crate::accounting::fmt_ns;
+    let fmt = fmt_ns;
     let mut s = format!(
         "kernel {}\n  realtime kernel: {}   clocksource: {}   cpuidle: {}   governor: {}\n",
         d.kernel, d.realtime_kernel, d.clocksource, d.cpuidle_driver, d.governor

@@ -2,7 +2,7 @@
 
 use serde::Serialize;
 
-use crate::lockstep::CycleRecord;
+use crate::CycleRecord;
 
 #[derive(Debug, Clone, Serialize, PartialEq)]
 pub struct Indices {

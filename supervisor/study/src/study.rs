@@ -3,7 +3,6 @@
 
 use std::fmt::Write as _;
 use std::fs;
-use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
@@ -11,8 +10,10 @@ use controller::Preset;
 use serde::Serialize;
 use tightloop::{LawKind, Robot, Scenario};
 
-use crate::indices::Indices;
-use crate::lockstep::{self, CycleRecord, RunRecord};
+use tightloop_record::indices::Indices;
+use tightloop_record::trace::TraceWriter;
+
+use crate::lockstep::{self, RunRecord};
 use crate::parallel;
 use figures::{self as plots, Panel, Series};
 
@@ -96,63 +97,6 @@ pub fn write_trace(path: &Path, run: &RunRecord) -> anyhow::Result<()> {
         w.push(c, true)?;
     }
     w.finish()
-}
-
-/// trace.csv, one cycle at a time: unique column names and one increasing time column `t`
-/// (what PlotJuggler needs); floats written so that they read back bit for bit.
-pub struct TraceWriter {
-    w: BufWriter<fs::File>,
-}
-
-impl TraceWriter {
-    pub fn create(path: &Path) -> anyhow::Result<Self> {
-        let file = fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
-        let mut w = BufWriter::new(file);
-        writeln!(w, "{}", crate::replay::TRACE_HEADER)?;
-        Ok(Self { w })
-    }
-
-    /// One cycle; `answered` false for a state the controller passed over (it has no torque
-    /// of its own, but the controller integrated it, so a replay must too).
-    pub fn push(&mut self, c: &CycleRecord, answered: bool) -> anyhow::Result<()> {
-        let (e, de) = (c.e(), c.de());
-        writeln!(
-            self.w,
-            "{},{},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{:e},{},{}",
-            c.k,
-            c.t,
-            c.q[0],
-            c.q[1],
-            c.dq[0],
-            c.dq[1],
-            c.q_a[0],
-            c.q_a[1],
-            e[0],
-            e[1],
-            de[0],
-            de[1],
-            c.tau[0],
-            c.tau[1],
-            c.s[0],
-            c.s[1],
-            c.adaptive_bound[0],
-            c.adaptive_bound[1],
-            c.kp_hat[0],
-            c.kp_hat[1],
-            c.kd_hat[0],
-            c.kd_hat[1],
-            c.uncertainty[0],
-            c.uncertainty[1],
-            u8::from(c.clamped),
-            u8::from(answered)
-        )?;
-        Ok(())
-    }
-
-    pub fn finish(mut self) -> anyhow::Result<()> {
-        self.w.flush()?;
-        Ok(())
-    }
 }
 
 fn law_color(law: LawKind) -> plots::RGBColor {
