@@ -36,6 +36,9 @@ pub enum KinematicsError {
     LoopOpen { distance: f64 },
     #[error("the state is not finite")]
     NotFinite,
+    /// The robot's numbers overflow the model here (a parameter of 1e308, say).
+    #[error("the model's M, C q̇ or G is not finite at this state (a robot parameter out of range?)")]
+    ModelNotFinite,
 }
 
 /// Geometry of the two chains. A1 = (+l0, 0), A2 = (-l0, 0).
@@ -399,6 +402,9 @@ impl Robot {
         let m = 0.5 * (m + m.transpose());
         let c_dq = mc * w + va + st * (mp * w + vp);
         let g = ga + st * gp;
+        if !(m.iter().chain(c_dq.iter()).chain(g.iter()).all(|v| v.is_finite())) {
+            return Err(KinematicsError::ModelNotFinite);
+        }
         Ok(Dynamics { m, c_dq, g, dphi })
     }
 

@@ -74,3 +74,24 @@ pub fn in_process_trace(scenario_file: &Path, out: &Path) -> String {
     tightloop_study::study::write_trace(out, &record).expect("trace");
     std::fs::read_to_string(out).expect("read trace")
 }
+
+/// Whether this test may act as root with `tools` at hand (to switch users, to take rights
+/// away). Where it may not, the test says so and skips; but under `.ci/run`
+/// (`TIGHTLOOP_REQUIRE_ROOT_TESTS=1`) it fails instead, so that a test that needs root can
+/// never pass by skipping where it is meant to run.
+pub fn privileged(tools: &[&str], what: &str) -> bool {
+    // SAFETY: getuid only reads this process's uid.
+    let root = unsafe { libc::getuid() } == 0;
+    let missing: Vec<&str> =
+        tools.iter().copied().filter(|t| Command::new(t).arg("--version").output().is_err()).collect();
+    if root && missing.is_empty() {
+        return true;
+    }
+    let why = format!(
+        "{what} needs root{}",
+        if missing.is_empty() { String::new() } else { format!(" and {}", missing.join(", ")) }
+    );
+    assert!(std::env::var_os("TIGHTLOOP_REQUIRE_ROOT_TESTS").is_none(), "{why}, and .ci/run requires this test to run");
+    eprintln!("skipped: {why}");
+    false
+}

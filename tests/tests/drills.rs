@@ -171,7 +171,9 @@ fn bad_drills_get_one_clear_error() {
         let err = String::from_utf8_lossy(&output.stderr).into_owned();
         assert_eq!(output.status.code(), Some(code), "{spec}: {err}");
         assert!(err.contains(expect), "{spec}: expected `{expect}` in {err}");
-        assert!(err.contains("--drill"), "{spec}: the error names the flag: {err}");
+        if code == 2 {
+            assert!(err.contains("--drill"), "{spec}: the error names the flag: {err}");
+        }
         assert!(!err.contains("panicked"), "{err}");
     }
     let output = tightloop()

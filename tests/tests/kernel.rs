@@ -31,9 +31,7 @@ fn run(name: &str, flags: &[&str]) -> (std::path::PathBuf, Value) {
 #[test]
 fn a_fifo_90_hog_on_the_controllers_core_is_named_as_what_ran_instead() {
     let _serial = serial();
-    // SAFETY: getuid only reads this process's uid.
-    if unsafe { libc::getuid() } != 0 {
-        eprintln!("skipped: the kernel's record needs root (CI has it)");
+    if !tests::privileged(&[], "the kernel's record") {
         return;
     }
     let (out, report) = run("kernel_hog", &["--drill", "hog-controller-core@1:30"]);
@@ -86,10 +84,7 @@ fn without_the_kernels_record_the_run_runs_and_says_why() {
 #[test]
 fn a_run_without_the_rights_to_the_kernels_record_runs_and_says_why() {
     let _serial = serial();
-    let tools = ["unshare", "setpriv"].iter().all(|t| std::process::Command::new(t).arg("--version").output().is_ok());
-    // SAFETY: getuid only reads this process's uid.
-    if unsafe { libc::getuid() } != 0 || !tools {
-        eprintln!("skipped: needs root, unshare and setpriv to take the rights away (CI has them)");
+    if !tests::privileged(&["unshare", "setpriv"], "taking the kernel record's rights away") {
         return;
     }
     // In a mount namespace of its own, tracefs (and debugfs) are hidden under empty read-only

@@ -360,10 +360,8 @@ fn probe(prefix: &str, uid: Option<u32>) -> Value {
 #[test]
 fn another_user_cannot_read_a_run_and_a_killed_run_does_not_leak_into_another() {
     let _guard = serial();
-    // SAFETY: getuid only reads this process's uid.
-    if unsafe { libc::getuid() } != 0 || Command::new("setpriv").arg("--version").output().is_err() {
-        // Switching to a throwaway uid needs root and util-linux's setpriv; CI has both.
-        eprintln!("skipped: needs root and setpriv to act as another user");
+    // Switching to a throwaway uid needs root and util-linux's setpriv.
+    if !tests::privileged(&["setpriv"], "acting as another user") {
         return;
     }
     let (a_out, b_out) = (scratch("isolation_a"), scratch("isolation_b"));

@@ -233,8 +233,18 @@ mod tests {
     #[test]
     fn this_process_has_a_run_queue_record() {
         assert!(runq_wait_ns(std::process::id()).is_some());
-        let (_, involuntary) = context_switches(std::process::id()).unwrap();
-        let _ = involuntary;
         assert!(context_switches(u32::MAX).is_none());
+    }
+
+    #[test]
+    fn a_sleep_is_counted_as_a_voluntary_context_switch() {
+        // This test's own thread: /proc/TID/status counts that task's switches.
+        // SAFETY: gettid only reads this thread's id.
+        let tid = unsafe { libc::gettid() } as u32;
+        let (voluntary, involuntary) = context_switches(tid).expect("this thread's status");
+        std::thread::sleep(Duration::from_millis(2));
+        let (voluntary_after, involuntary_after) = context_switches(tid).unwrap();
+        assert!(voluntary_after > voluntary, "a sleep blocks: {voluntary} -> {voluntary_after}");
+        assert!(involuntary_after >= involuntary, "a counter: {involuntary} -> {involuntary_after}");
     }
 }

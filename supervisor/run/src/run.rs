@@ -1,7 +1,9 @@
-//! `tightloop run`: the supervised three-process loop. Validates the configuration, cleans
-//! stale iceoryx2 resources, launches controller and plant (or attaches to an external
-//! plant), injects the case schedule, records every cycle while the host is sampled, and
-//! hands the record to the accounting and the report.
+//! `tightloop run`: the supervised three-process loop, in phases that each fit a screen:
+//! prepare (the scenario for the peers, the session, the ports, stale resources cleaned),
+//! launch (controller, standby, plant), handshake (every peer up, the session accepted at the
+//! reference's start), start (the kernel's record, the recording's header, the host's sampler,
+//! START, the drills), observe (every cycle recorded and accounted while it runs), and end
+//! (RELEASE, the peers collected, the report).
 
 use std::fs;
 use std::path::PathBuf;
@@ -12,8 +14,8 @@ use iceoryx2::prelude::*;
 use serde_json::{json, Value};
 use tightloop::contract::pacing::{Pacing, Wait};
 use tightloop::contract::ports::SupervisorPorts;
-use tightloop::contract::session::fnv1a;
-use tightloop::contract::{self, command_kind, Command};
+use tightloop::contract::session::{fnv1a, Session, SessionReply};
+use tightloop::contract::{self, command_kind, Command, StateSample, Telemetry};
 use tightloop::{Robot, Scenario};
 
 use crate::analysis::Analysis;
@@ -59,484 +61,668 @@ fn cores() -> [usize; 2] {
     [0, if tightloop::realtime::online_cores() >= 2 { 1 } else { 0 }]
 }
 
-/// The supervised run. Returns the report (also written to DIR/report.json).
+/// The supervised run, in its phases: prepare, launch, handshake, record, observe, end. Returns
+/// the report (also written to DIR/report.json).
 pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
-    let scenario = &options.scenario;
-    let preset = controller::Preset::load(&scenario.controller.preset, scenario.rate_hz)?;
-    scenario.check_workspace(&options.robot)?;
-    fs::create_dir_all(&options.out).with_context(|| format!("creating {}", options.out.display()))?;
-    let scenario_path = options.out.join("scenario.toml");
-    let scenario_text = toml::to_string(scenario)?;
-    fs::write(&scenario_path, &scenario_text)?;
-    let session = tightloop::session::session_of(scenario, &options.robot, fnv1a(scenario_text.as_bytes()))
-        .map_err(|e| anyhow::anyhow!("the session: {e}"))?;
-
-    contract::quiet_logs();
-    let cleaned = contract::clean_stale_resources();
-    let node = NodeBuilder::new()
-        .name(&"supervisor".try_into()?)
-        .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
-        .create::<contract::Ipc>()
-        .map_err(|e| anyhow::anyhow!("iceoryx2 node: {e:?}"))?;
-    let prefix = options.prefix.as_str();
-    // It creates every service of the prefix, so that the peers open them with its QoS.
-    let ports = SupervisorPorts::open(node, prefix, contract::MAX_BUFFER)?;
-    let SupervisorPorts {
-        states: state_sub,
-        telemetry: telemetry_sub,
-        commands: command_pub,
-        sessions: session_pub,
-        replies: reply_sub,
-        node,
-        ..
-    } = &ports;
-
-    let [controller_core, plant_core] = cores();
-    let process = |core: usize| tightloop::process::ProcessArgs {
-        scenario: scenario_path.clone(),
-        robot: options.robot_file.clone(),
-        prefix: prefix.to_owned(),
-        core: Some(core),
-        fifo_priority: options.fifo_priority,
-        cpu_dma_latency: options.cpu_dma_latency_us,
-    };
-    let startup = Duration::from_secs(20);
-    // How long the supervisor waits for a plant to subscribe and answer the session; the
-    // controller's idle timeout and the plant's start timeout are set to agree with it.
-    let plant_wait = Duration::from_secs(if options.plant == PlantKind::External { 120 } else { 20 });
-    let patience = (plant_wait + Duration::from_secs(10)).as_secs_f64().to_string();
-    let mut controller_args = process(controller_core).to_args();
-    controller_args.extend(["--wait".into(), options.wait.to_string(), "--idle-timeout".into(), patience.clone()]);
+    let prepared = Prepared::new(options)?;
     let mut events = crate::events::Events::default();
-    events.push("INFO", "start", json!({"prefix": prefix, "rate_hz": scenario.rate_hz, "cycles": scenario.cycles(),
-        "wait": options.wait, "pacing": options.pacing, "fifo_priority": options.fifo_priority, "plant": format!("{:?}", options.plant)}));
-    let mut controller = Launched::start("controller", "tightloop-controller", &controller_args, startup, &events)?;
-    // The standby shares the primary's core one FIFO priority below it, so that the primary
-    // always answers first and the standby computes in the rest of the period.
-    let mut standby = None;
-    if scenario.standby.is_some() {
-        let mut args = tightloop::process::ProcessArgs {
-            fifo_priority: options.fifo_priority.map(|p| (p - 1).max(1)),
-            ..process(controller_core)
-        }
-        .to_args();
-        args.extend(["--wait".into(), options.wait.to_string(), "--idle-timeout".into(), patience.clone()]);
-        args.extend(["--role".into(), "standby".into()]);
-        match Launched::start("standby", "tightloop-controller", &args, startup, &events) {
-            Ok(s) => standby = Some(s),
-            Err(e) => {
-                controller.finish(Duration::ZERO);
-                return Err(e);
-            }
-        }
-    }
-    let mut plant = None;
-    if options.plant == PlantKind::Sim {
-        let mut plant_args = process(plant_core).to_args();
-        // The plant's --wait is how lockstep waits for a torque (spin or event); a predictive
-        // controller's plant waits as for event (there is no predictive lockstep).
-        plant_args.extend(["--pacing".into(), options.pacing.to_string(), "--wait".into(), options.wait.to_string()]);
-        plant_args.extend(["--die-with-parent".into(), "--start-timeout".into(), patience]);
-        if options.lockstep {
-            plant_args.push("--lockstep".into());
-        }
-        match Launched::start("plant", "tightloop-plant", &plant_args, startup, &events) {
-            Ok(p) => plant = Some(p),
-            Err(e) => {
-                controller.finish(Duration::ZERO);
-                if let Some(s) = standby.as_mut() {
-                    s.finish(Duration::ZERO);
-                }
-                return Err(e);
-            }
-        }
-    }
-    let pids = json!({
-        "supervisor": std::process::id(),
-        "controller": controller.pid(),
-        "standby": standby.as_ref().map(Launched::pid),
-        "plant": plant.as_ref().map(Launched::pid),
-    });
-    fs::write(options.out.join("pids.json"), pids.to_string())?;
+    let mut peers = Peers::launch(options, &prepared, &mut events)?;
+    let reply = match peers.handshake(options, &prepared, &mut events)? {
+        Handshake::Accepted(reply) => reply,
+        Handshake::Ended(report) => return Ok(report),
+    };
+    let mut live = Live::start(options, &prepared, &peers, &reply, &mut events)?;
+    let ending = live.observe(options, &prepared, &mut peers, &mut events)?;
+    live.end(options, &prepared, peers, ending, &mut events)
+}
 
-    // Controller and plant (simulated or external) subscribe to commands once they are
-    // ready; there is no history, so wait for both before the session and the start. A
-    // Ctrl-C or SIGTERM ends every wait, and the report says how far the run came.
-    let early = |phase: &str,
-                 reason: String,
-                 interrupted: bool,
-                 controller: &mut Launched,
-                 plant: &mut Option<Launched>,
-                 standby: &mut Option<Launched>| {
-        let _ = command_pub.send_copy(Command { kind: command_kind::STOP, case: 0, from_k: 0 });
+/// What the run is before anything is launched: the scenario as written for the peers, the
+/// session, and the supervisor's ports (which create every service of the prefix).
+struct Prepared {
+    preset: controller::Preset,
+    scenario_path: PathBuf,
+    scenario_text: String,
+    session: Session,
+    stale_nodes_cleaned: usize,
+    ports: SupervisorPorts,
+    /// Controller, plant.
+    cores: [usize; 2],
+    /// How long the supervisor waits for a plant to subscribe and answer the session; the
+    /// controller's idle timeout and the plant's start timeout are set to agree with it.
+    plant_wait: Duration,
+}
+
+impl Prepared {
+    fn new(options: &RunOptions) -> anyhow::Result<Self> {
+        let scenario = &options.scenario;
+        let preset = controller::Preset::load(&scenario.controller.preset, scenario.rate_hz)?;
+        scenario.check_workspace(&options.robot)?;
+        fs::create_dir_all(&options.out).with_context(|| format!("creating {}", options.out.display()))?;
+        let scenario_path = options.out.join("scenario.toml");
+        let scenario_text = toml::to_string(scenario)?;
+        fs::write(&scenario_path, &scenario_text)?;
+        let session = tightloop::session::session_of(scenario, &options.robot, fnv1a(scenario_text.as_bytes()))
+            .map_err(|e| anyhow::anyhow!("the session: {e}"))?;
+        contract::quiet_logs();
+        let stale_nodes_cleaned = contract::clean_stale_resources();
+        let node = NodeBuilder::new()
+            .name(&"supervisor".try_into()?)
+            .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+            .create::<contract::Ipc>()
+            .map_err(|e| anyhow::anyhow!("iceoryx2 node: {e:?}"))?;
+        let ports = SupervisorPorts::open(node, &options.prefix, contract::MAX_BUFFER)?;
+        let plant_wait = Duration::from_secs(if options.plant == PlantKind::External { 120 } else { 20 });
+        Ok(Self {
+            preset,
+            scenario_path,
+            scenario_text,
+            session,
+            stale_nodes_cleaned,
+            ports,
+            cores: cores(),
+            plant_wait,
+        })
+    }
+
+    fn command(&self, kind: u32) -> anyhow::Result<()> {
+        self.ports.commands.send_copy(Command { kind, case: 0, from_k: 0 })?;
+        Ok(())
+    }
+
+    /// Waits up to `timeout` for the node's events; false on Ctrl-C or SIGTERM.
+    fn wait(&self, timeout: Duration) -> bool {
+        self.ports.node.wait(timeout).is_ok()
+    }
+}
+
+/// The processes the supervisor launched.
+struct Peers {
+    controller: Launched,
+    standby: Option<Launched>,
+    /// None for an external plant.
+    plant: Option<Launched>,
+}
+
+/// How the handshake ended: a session the plant accepted at the reference's start, or the
+/// report of a run that ended before its loop.
+enum Handshake {
+    Accepted(Box<SessionReply>),
+    Ended(Value),
+}
+
+impl Peers {
+    /// Launches the controller, the standby and the simulated plant, and writes pids.json.
+    fn launch(options: &RunOptions, prepared: &Prepared, events: &mut crate::events::Events) -> anyhow::Result<Self> {
+        let scenario = &options.scenario;
+        let [controller_core, plant_core] = prepared.cores;
+        let process = |core: usize| tightloop::process::ProcessArgs {
+            scenario: prepared.scenario_path.clone(),
+            robot: options.robot_file.clone(),
+            prefix: options.prefix.clone(),
+            core: Some(core),
+            fifo_priority: options.fifo_priority,
+            cpu_dma_latency: options.cpu_dma_latency_us,
+        };
+        let startup = Duration::from_secs(20);
+        let patience = (prepared.plant_wait + Duration::from_secs(10)).as_secs_f64().to_string();
+        let mut controller_args = process(controller_core).to_args();
+        controller_args.extend(["--wait".into(), options.wait.to_string(), "--idle-timeout".into(), patience.clone()]);
+        events.push("INFO", "start", json!({"prefix": options.prefix, "rate_hz": scenario.rate_hz, "cycles": scenario.cycles(),
+            "wait": options.wait, "pacing": options.pacing, "fifo_priority": options.fifo_priority, "plant": format!("{:?}", options.plant)}));
+        let mut controller = Launched::start("controller", "tightloop-controller", &controller_args, startup, events)?;
+        // The standby shares the primary's core one FIFO priority below it, so that the primary
+        // always answers first and the standby computes in the rest of the period.
+        let mut standby = None;
+        if scenario.standby.is_some() {
+            let mut args = tightloop::process::ProcessArgs {
+                fifo_priority: options.fifo_priority.map(|p| (p - 1).max(1)),
+                ..process(controller_core)
+            }
+            .to_args();
+            args.extend(["--wait".into(), options.wait.to_string(), "--idle-timeout".into(), patience.clone()]);
+            args.extend(["--role".into(), "standby".into()]);
+            match Launched::start("standby", "tightloop-controller", &args, startup, events) {
+                Ok(s) => standby = Some(s),
+                Err(e) => {
+                    controller.finish(Duration::ZERO);
+                    return Err(e);
+                }
+            }
+        }
+        let mut plant = None;
+        if options.plant == PlantKind::Sim {
+            let mut plant_args = process(plant_core).to_args();
+            // The plant's --wait is how lockstep waits for a torque (spin or event); a predictive
+            // controller's plant waits as for event (there is no predictive lockstep).
+            plant_args.extend([
+                "--pacing".into(),
+                options.pacing.to_string(),
+                "--wait".into(),
+                options.wait.to_string(),
+            ]);
+            plant_args.extend(["--die-with-parent".into(), "--start-timeout".into(), patience]);
+            if options.lockstep {
+                plant_args.push("--lockstep".into());
+            }
+            match Launched::start("plant", "tightloop-plant", &plant_args, startup, events) {
+                Ok(p) => plant = Some(p),
+                Err(e) => {
+                    controller.finish(Duration::ZERO);
+                    if let Some(s) = standby.as_mut() {
+                        s.finish(Duration::ZERO);
+                    }
+                    return Err(e);
+                }
+            }
+        }
+        let pids = json!({
+            "supervisor": std::process::id(),
+            "controller": controller.pid(),
+            "standby": standby.as_ref().map(Launched::pid),
+            "plant": plant.as_ref().map(Launched::pid),
+        });
+        fs::write(options.out.join("pids.json"), pids.to_string())?;
+        Ok(Self { controller, standby, plant })
+    }
+
+    /// Controller and plant (simulated or external) subscribe to commands once they are
+    /// ready; there is no history, so wait for both before the session. Then the session:
+    /// the plant accepts what the run is, or refuses it with its reason, and the robot must
+    /// be where the reference starts. A Ctrl-C or SIGTERM ends every wait, and the report
+    /// says how far the run came.
+    fn handshake(
+        &mut self,
+        options: &RunOptions,
+        prepared: &Prepared,
+        events: &mut crate::events::Events,
+    ) -> anyhow::Result<Handshake> {
+        let (prefix, session, ports) = (&options.prefix, prepared.session, &prepared.ports);
+        let waiting = format!("waiting for a plant on {prefix}/command");
+        let ready_by = Instant::now() + prepared.plant_wait;
+        let peers = 2 + usize::from(self.standby.is_some());
+        while ports.command_service.subscribers() < peers {
+            if !prepared.wait(Duration::from_millis(2)) {
+                return self.end_early(options, prepared, &waiting, format!("interrupted while {waiting}"), true);
+            }
+            if Instant::now() > ready_by {
+                let reason =
+                    format!("no plant subscribed to {prefix}/command within {} s", prepared.plant_wait.as_secs());
+                return self.end_early(options, prepared, &waiting, reason, false);
+            }
+        }
+        ports.sessions.send_copy(session)?;
+        let reply = loop {
+            if let Some(r) = ports.replies.receive()? {
+                if r.session_id == session.session_id {
+                    break *r;
+                }
+            }
+            if !prepared.wait(Duration::from_millis(2)) {
+                let reason = "interrupted while waiting for the plant's answer to the session".to_owned();
+                return self.end_early(options, prepared, "session", reason, true);
+            }
+            if Instant::now() > ready_by + Duration::from_secs(5) {
+                let reason = "the plant did not answer the session (a plant of an older contract?)".to_owned();
+                return self.end_early(options, prepared, "session", reason, false);
+            }
+        };
+        events.push(
+            if reply.accepted == 1 { "INFO" } else { "ERROR" },
+            "session",
+            json!({"accepted": reply.accepted == 1, "reason": reply.reason_text(), "q_plant": reply.q, "q0": session.q0}),
+        );
+        if reply.accepted != 1 {
+            let reason = format!("the plant refused the session: {}", reply.reason_text());
+            eprintln!("error: {reason}");
+            return self.end_early(options, prepared, "session", reason, false);
+        }
+        // A NaN position fails the check too.
+        let at_start = (0..2).all(|i| (reply.q[i] - session.q0[i]).abs() <= session.q0_tolerance);
+        if !at_start {
+            let reason = format!(
+                "the robot is at q = [{:.4}, {:.4}] rad; the reference starts at q0 = [{:.4}, {:.4}] rad (tolerance {} rad): move it there first",
+                reply.q[0], reply.q[1], session.q0[0], session.q0[1], session.q0_tolerance
+            );
+            eprintln!("error: {reason}");
+            return self.end_early(options, prepared, "session", reason, false);
+        }
+        Ok(Handshake::Accepted(Box::new(reply)))
+    }
+
+    /// Stops and releases the peers of a run that ends before its loop, and writes its report.
+    fn end_early(
+        &mut self,
+        options: &RunOptions,
+        prepared: &Prepared,
+        phase: &str,
+        reason: String,
+        interrupted: bool,
+    ) -> anyhow::Result<Handshake> {
+        let _ = prepared.command(command_kind::STOP);
         std::thread::sleep(Duration::from_millis(20));
-        let _ = command_pub.send_copy(Command { kind: command_kind::RELEASE, case: 0, from_k: 0 });
-        let (controller_exit, _) = controller.finish(Duration::from_secs(2));
-        if let Some(s) = standby.as_mut() {
+        let _ = prepared.command(command_kind::RELEASE);
+        let (controller_exit, _) = self.controller.finish(Duration::from_secs(2));
+        if let Some(s) = self.standby.as_mut() {
             s.finish(Duration::from_secs(2));
         }
-        let plant_exit = plant.as_mut().map(|p| p.finish(Duration::from_secs(2)).0);
-        early_report(
-            options,
-            &preset.name,
-            phase,
-            reason,
-            interrupted,
-            json!({"controller_exit": controller_exit, "plant_exit": plant_exit}),
-        )
-    };
-    let waiting = format!("waiting for a plant on {prefix}/command");
-    let ready_by = Instant::now() + plant_wait;
-    let peers = 2 + usize::from(standby.is_some());
-    while ports.command_service.subscribers() < peers {
-        if node.wait(Duration::from_millis(2)).is_err() {
-            return early(
-                &waiting,
-                format!("interrupted while {waiting}"),
-                true,
-                &mut controller,
-                &mut plant,
-                &mut standby,
-            );
-        }
-        if Instant::now() > ready_by {
-            let reason = format!("no plant subscribed to {prefix}/command within {} s", plant_wait.as_secs());
-            return early(&waiting, reason, false, &mut controller, &mut plant, &mut standby);
-        }
+        let plant_exit = self.plant.as_mut().map(|p| p.finish(Duration::from_secs(2)).0);
+        let processes = json!({"controller_exit": controller_exit, "plant_exit": plant_exit});
+        early_report(options, &prepared.preset.name, phase, reason, interrupted, processes).map(Handshake::Ended)
     }
-    // The session: the plant accepts what the run is, or refuses it with its reason.
-    session_pub.send_copy(session)?;
-    let reply = loop {
-        if let Some(r) = reply_sub.receive()? {
-            if r.session_id == session.session_id {
-                break *r;
-            }
-        }
-        if node.wait(Duration::from_millis(2)).is_err() {
-            return early(
-                "session",
-                "interrupted while waiting for the plant's answer to the session".into(),
-                true,
-                &mut controller,
-                &mut plant,
-                &mut standby,
-            );
-        }
-        if Instant::now() > ready_by + Duration::from_secs(5) {
-            let reason = "the plant did not answer the session (a plant of an older contract?)".to_owned();
-            return early("session", reason, false, &mut controller, &mut plant, &mut standby);
-        }
-    };
-    events.push(
-        if reply.accepted == 1 { "INFO" } else { "ERROR" },
-        "session",
-        json!({"accepted": reply.accepted == 1, "reason": reply.reason_text(), "q_plant": reply.q, "q0": session.q0}),
-    );
-    if reply.accepted != 1 {
-        let reason = format!("the plant refused the session: {}", reply.reason_text());
-        eprintln!("error: {reason}");
-        return early("session", reason, false, &mut controller, &mut plant, &mut standby);
-    }
-    // A NaN position fails the check too.
-    let at_start = (0..2).all(|i| (reply.q[i] - session.q0[i]).abs() <= session.q0_tolerance);
-    if !at_start {
-        let reason = format!(
-            "the robot is at q = [{:.4}, {:.4}] rad; the reference starts at q0 = [{:.4}, {:.4}] rad (tolerance {} rad): move it there first",
-            reply.q[0], reply.q[1], session.q0[0], session.q0[1], session.q0_tolerance
-        );
-        eprintln!("error: {reason}");
-        return early("session", reason, false, &mut controller, &mut plant, &mut standby);
-    }
-    let plant_pid = plant.as_ref().map(Launched::pid).or(Some(reply.pid).filter(|&p| p != 0));
-    // An external plant pinned itself (or not): sample the core it runs on, not ours.
-    let plant_core = match plant {
-        Some(_) => plant_core,
-        None => plant_pid.and_then(host::last_cpu).unwrap_or(plant_core),
-    };
-    // The kernel's record of the loop's cores, opened before the start so that it covers
-    // cycle 0; where it cannot be, the run goes on and the report says why.
-    let tracer = if options.lockstep {
-        Err("a lockstep run has no deadlines to explain".to_owned())
-    } else if !options.kernel_record {
-        Err("turned off (--no-kernel-record)".to_owned())
-    } else {
-        use tightloop_kernel::{LoopTask, Role};
-        let mut tasks = vec![LoopTask { role: Role::Controller, pid: controller.pid() }];
-        tasks.extend(plant_pid.map(|pid| LoopTask { role: Role::Plant, pid }));
-        tasks.extend(standby.as_ref().map(|s| LoopTask { role: Role::Standby, pid: s.pid() }));
-        let mut cpus = vec![controller_core as u32, plant_core as u32];
-        cpus.dedup();
-        tightloop_kernel::Tracer::start(&tasks, &cpus)
-    };
-    let kernel_evidence = match &tracer {
-        Ok(t) => serde_json::to_value(t.status())?,
-        Err(reason) => {
-            events.push("WARN", "kernel_record", json!({"status": "unavailable", "reason": reason}));
-            json!({"status": "unavailable", "reason": reason})
-        }
-    };
-    // What the run is, first in the recording: `tightloop report` rebuilds the report from it.
-    let header = json!({
-        "kernel_evidence": kernel_evidence,
-        "scenario_toml": scenario_text,
-        "preset_name": preset.name,
-        "mode": if options.lockstep { "lockstep" } else { "realtime" },
-        "wait": options.wait,
-        "pacing": options.pacing,
-        "fifo_priority": options.fifo_priority,
-        "robot_file": options.robot_file,
-        "prefix": options.prefix,
-        "warnings": options.warnings,
-        "cores": [controller_core, plant_core],
-        "session": {"accepted": true, "q_plant": reply.q, "q0": session.q0, "period_ns": session.period_ns,
-            "cycles": session.cycles, "scenario_hash": format!("{:016x}", session.scenario_hash)},
-    });
-    let run_header = report::RunHeader::from_json(&header)?;
-    let mut recording = Writer::create(&options.out.join(crate::recording::FILE), &header, contract::monotonic_ns())?;
-    let mut analysis = Analysis::new(&run_header.scenario, &options.out)?;
-    if let Some(cores) = run_header.kernel_cores {
-        analysis.expect_kernel_record(cores);
-    }
-    let mut event_log = crate::events::EventLog::create(&options.out.join("events.jsonl"))?;
-    let log_events = |events: &mut crate::events::Events, log: &mut crate::events::EventLog, recording: &mut Writer| {
-        for e in events.take() {
-            recording.event(&e)?;
-            log.write(&e)?;
-        }
-        anyhow::Ok(())
-    };
-    let take = |item: Item, recording: &mut Writer, analysis: &mut Analysis| -> anyhow::Result<()> {
-        recording.item(&item)?;
-        analysis.push(&item)
-    };
-    let watched = Watched {
-        pids: [Some(controller.pid()), plant_pid],
-        cores: [controller_core, plant_core],
-        standby: standby.as_ref().map(Launched::pid),
-    };
-    let sampler = host::Sampler::start(watched);
-    command_pub.send_copy(Command { kind: command_kind::START, case: 0, from_k: 0 })?;
-    events.push("INFO", "started", json!({}));
-    // Drills: the controller's are commands it acts on at their cycle; signals go out as the
-    // run reaches theirs.
-    let mut drills = crate::drills::Runner::new(scenario);
-    let drill_pids = crate::drills::Pids { controller: controller.pid(), plant: plant_pid, controller_core };
-    let (drill_commands, drill_marks) = drills.commands();
-    for c in drill_commands {
-        command_pub.send_copy(c)?;
-    }
-    for m in drill_marks {
-        drill_event(&mut events, scenario, &m);
-        take(Item::Drill(m), &mut recording, &mut analysis)?;
+}
+
+/// The run's record while it goes: run.mcap, the analysis that accounts for every cycle,
+/// the event log, and the buffers a drain fills. Everything taken goes to the recording
+/// first, then to the analysis, so that `tightloop report` rebuilds the same report.
+struct Recorder {
+    recording: Writer,
+    analysis: Analysis,
+    event_log: crate::events::EventLog,
+    states: Vec<StateSample>,
+    answers: Vec<Telemetry>,
+}
+
+impl Recorder {
+    fn take(&mut self, item: Item) -> anyhow::Result<()> {
+        self.recording.item(&item)?;
+        self.analysis.push(&item)
     }
 
-    let progress = options.progress.then(|| {
-        let bar = indicatif::ProgressBar::new(scenario.cycles());
-        bar.set_style(
-            indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} cycles  {msg}")
-                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-        );
-        bar
-    });
-    let mut interrupted = false;
-    let started = Instant::now();
-    let limit = Duration::from_secs_f64(scenario.duration_s * if options.lockstep { 50.0 } else { 2.0 } + 30.0);
-    let mut plant_exit = None;
-    let mut ended_by = None;
-    // A plant that stops publishing is gone: 100 ms of silence on the clock (a plant stalled
-    // that long is as good as gone for a 1 kHz loop), 3 s in lockstep (where it waits for each
-    // torque), and `plant_wait` before its first state.
-    let silence = if options.lockstep { Duration::from_secs(3) } else { Duration::from_millis(100) };
-    let mut last_progress = (None, Instant::now());
-    let mut interrupted_at = None;
-    let mut warned = (0u64, Instant::now() - Duration::from_secs(1));
-    // Everything the subscribers and the sampler hold, states and telemetry merged by k (state
-    // k, its telemetry, state k+1, ...), then the host's readings: however far the supervisor
-    // fell behind (lockstep runs faster than the clock), a cycle's telemetry is taken before
-    // the states that would have it accounted without it.
-    let (mut states, mut answers) =
-        (Vec::with_capacity(contract::MAX_BUFFER), Vec::with_capacity(contract::MAX_BUFFER));
-    let mut drain = |recording: &mut Writer, analysis: &mut Analysis| -> anyhow::Result<()> {
-        states.clear();
-        answers.clear();
-        while let Some(s) = state_sub.receive()? {
-            states.push(*s);
-        }
-        while let Some(t) = telemetry_sub.receive()? {
-            answers.push(*t);
-        }
-        let (mut s, mut t) = (states.iter().peekable(), answers.iter().peekable());
-        loop {
-            let item = match (s.peek(), t.peek()) {
-                (Some(a), Some(b)) if a.k <= b.k => Item::State(*s.next().expect("peeked")),
-                (_, Some(_)) => Item::Telemetry(*t.next().expect("peeked")),
-                (Some(_), None) => Item::State(*s.next().expect("peeked")),
-                (None, None) => break,
-            };
-            take(item, recording, analysis)?;
-        }
-        for h in sampler.take() {
-            take(Item::Host(h), recording, analysis)?;
-        }
-        for k in tracer.iter().flat_map(|t| t.take()) {
-            take(Item::Kernel(k), recording, analysis)?;
+    fn log(&mut self, events: &mut crate::events::Events) -> anyhow::Result<()> {
+        for e in events.take() {
+            self.recording.event(&e)?;
+            self.event_log.write(&e)?;
         }
         Ok(())
-    };
-    while analysis.seen.final_state.is_none() && started.elapsed() < limit {
-        if node.wait(Duration::from_millis(5)).is_err() {
-            // Ctrl-C or SIGTERM: stop the plant by command, keep recording until its FINAL.
-            if !interrupted {
-                interrupted = true;
-                interrupted_at = Some(Instant::now());
-                events.push("WARN", "interrupted", json!({"at_k": analysis.newest().map(|s| s.k)}));
-                command_pub.send_copy(Command { kind: command_kind::STOP, case: 0, from_k: 0 })?;
-            }
-            std::thread::sleep(Duration::from_millis(5));
+    }
+
+    fn drill(
+        &mut self,
+        events: &mut crate::events::Events,
+        scenario: &Scenario,
+        m: crate::drills::DrillMark,
+    ) -> anyhow::Result<()> {
+        drill_event(events, scenario, &m);
+        self.take(Item::Drill(m))
+    }
+
+    /// Everything the subscribers, the sampler and the kernel's record hold, states and
+    /// telemetry merged by k (state k, its telemetry, state k+1, ...), then the host's
+    /// readings: however far the supervisor fell behind (lockstep runs faster than the clock),
+    /// a cycle's telemetry is taken before the states that would have it accounted without it.
+    fn drain(&mut self, ports: &SupervisorPorts, sampler: &host::Sampler, tracer: &Tracer) -> anyhow::Result<()> {
+        self.states.clear();
+        self.answers.clear();
+        while let Some(s) = ports.states.receive()? {
+            self.states.push(*s);
         }
-        if interrupted_at.is_some_and(|at| at.elapsed() > Duration::from_secs(2)) {
-            ended_by = Some("no FINAL state within 2 s of the STOP that the interruption sent".into());
-            break;
+        while let Some(t) = ports.telemetry.receive()? {
+            self.answers.push(*t);
         }
-        drain(&mut recording, &mut analysis)?;
-        log_events(&mut events, &mut event_log, &mut recording)?;
-        if let Some(newest) = analysis.newest() {
-            for m in drills.step(newest.k, &drill_pids) {
-                drill_event(&mut events, scenario, &m);
-                take(Item::Drill(m), &mut recording, &mut analysis)?;
-            }
-            for (index, hog) in drills.hogs.drain(..) {
-                let (level, detail) = match hog {
-                    Ok(pid) => (
-                        "WARN",
-                        json!({"drill": index, "comm": crate::drills::HOG_NAME, "pid": pid, "core": controller_core, "fifo_priority": 90}),
-                    ),
-                    Err(why) => ("ERROR", json!({"drill": index, "error": why})),
-                };
-                events.push(level, "hog", detail);
-            }
-        }
-        // Misses and skips are shown as they happen, at most once a second.
-        if let Some(n) = analysis
-            .newest()
-            .filter(|n| n.misses + n.skipped > warned.0 && warned.1.elapsed() >= Duration::from_secs(1))
-        {
-            events.push(
-                "WARN",
-                "misses",
-                json!({"k": n.k, "misses": n.misses, "skipped": n.skipped, "misses_in_row": n.misses_in_row}),
-            );
-            warned = (n.misses + n.skipped, Instant::now());
-        }
-        if let (Some(bar), Some(last)) = (&progress, analysis.newest()) {
-            bar.set_position(last.k);
-            bar.set_message(format!("misses {}  skipped {}  case {}", last.misses, last.skipped, last.case));
-        }
-        let newest = analysis.newest().map(|n| n.k);
-        if newest != last_progress.0 {
-            last_progress = (newest, Instant::now());
-        } else if let Some(k) = newest.filter(|_| last_progress.1.elapsed() > silence && !interrupted) {
-            ended_by = Some(format!("plant gone at cycle {k}: no state sample for {} ms", silence.as_millis()));
-            for m in drills.plant_gone(k) {
-                drill_event(&mut events, scenario, &m);
-                take(Item::Drill(m), &mut recording, &mut analysis)?;
-            }
-            break;
-        } else if newest.is_none() && last_progress.1.elapsed() > plant_wait {
-            ended_by = Some(format!("the plant sent no state within {} s of START", plant_wait.as_secs()));
-            break;
-        }
-        if let Some(p) = plant.as_mut() {
-            if let Ok(Some(status)) = p.child.try_wait() {
-                // A plant that exits without its FINAL sample (killed, crashed).
-                plant_exit = status.code();
-                ended_by = Some(match status.code() {
-                    Some(code) => format!("the plant exited with code {code} before its final sample"),
-                    None => "the plant was killed before its final sample".to_owned(),
-                });
-                drain(&mut recording, &mut analysis)?;
-                for m in drills.plant_gone(analysis.newest().map_or(0, |n| n.k)) {
-                    drill_event(&mut events, scenario, &m);
-                    take(Item::Drill(m), &mut recording, &mut analysis)?;
+        let (mut s, mut t) = (0, 0);
+        loop {
+            let item = match (self.states.get(s), self.answers.get(t)) {
+                (Some(a), Some(b)) if a.k <= b.k => {
+                    s += 1;
+                    Item::State(*a)
                 }
+                (_, Some(b)) => {
+                    t += 1;
+                    Item::Telemetry(*b)
+                }
+                (Some(a), None) => {
+                    s += 1;
+                    Item::State(*a)
+                }
+                (None, None) => break,
+            };
+            self.take(item)?;
+        }
+        for h in sampler.take() {
+            self.take(Item::Host(h))?;
+        }
+        for k in tracer.iter().flat_map(|t| t.take()) {
+            self.take(Item::Kernel(k))?;
+        }
+        Ok(())
+    }
+}
+
+/// The kernel's record, or why there is none.
+type Tracer = Result<tightloop_kernel::Tracer, String>;
+
+/// The loop as it runs: the record, the host's sampler, the kernel's record and the drills.
+struct Live {
+    recorder: Recorder,
+    run_header: report::RunHeader,
+    sampler: host::Sampler,
+    tracer: Tracer,
+    drills: crate::drills::Runner,
+    drill_pids: crate::drills::Pids,
+    plant_pid: Option<u32>,
+    cores: [usize; 2],
+}
+
+/// How the observed loop ended.
+#[derive(Default)]
+struct Ending {
+    interrupted: bool,
+    /// Why it ended without the plant's FINAL sample (None: it came).
+    ended_by: Option<String>,
+    plant_exit: Option<i32>,
+}
+
+impl Live {
+    /// Opens the kernel's record (before START, so that it covers cycle 0), writes what the
+    /// run is first in the recording, starts the host's sampler, sends START and the
+    /// controller's drills.
+    fn start(
+        options: &RunOptions,
+        prepared: &Prepared,
+        peers: &Peers,
+        reply: &SessionReply,
+        events: &mut crate::events::Events,
+    ) -> anyhow::Result<Self> {
+        let scenario = &options.scenario;
+        let session = &prepared.session;
+        let [controller_core, plant_core] = prepared.cores;
+        let plant_pid = peers.plant.as_ref().map(Launched::pid).or(Some(reply.pid).filter(|&p| p != 0));
+        // An external plant pinned itself (or not): sample the core it runs on, not ours.
+        let plant_core = match peers.plant {
+            Some(_) => plant_core,
+            None => plant_pid.and_then(host::last_cpu).unwrap_or(plant_core),
+        };
+        // Where the kernel's record cannot be opened, the run goes on and the report says why.
+        let tracer = if options.lockstep {
+            Err("a lockstep run has no deadlines to explain".to_owned())
+        } else if !options.kernel_record {
+            Err("turned off (--no-kernel-record)".to_owned())
+        } else {
+            use tightloop_kernel::{LoopTask, Role};
+            let mut tasks = vec![LoopTask { role: Role::Controller, pid: peers.controller.pid() }];
+            tasks.extend(plant_pid.map(|pid| LoopTask { role: Role::Plant, pid }));
+            tasks.extend(peers.standby.as_ref().map(|s| LoopTask { role: Role::Standby, pid: s.pid() }));
+            let mut cpus = vec![controller_core as u32, plant_core as u32];
+            cpus.dedup();
+            tightloop_kernel::Tracer::start(&tasks, &cpus)
+        };
+        let kernel_evidence = match &tracer {
+            Ok(t) => serde_json::to_value(t.status())?,
+            Err(reason) => {
+                events.push("WARN", "kernel_record", json!({"status": "unavailable", "reason": reason}));
+                json!({"status": "unavailable", "reason": reason})
+            }
+        };
+        // What the run is, first in the recording: `tightloop report` rebuilds the report from it.
+        let header = json!({
+            "kernel_evidence": kernel_evidence,
+            "scenario_toml": prepared.scenario_text,
+            "preset_name": prepared.preset.name,
+            "mode": if options.lockstep { "lockstep" } else { "realtime" },
+            "wait": options.wait,
+            "pacing": options.pacing,
+            "fifo_priority": options.fifo_priority,
+            "robot_file": options.robot_file,
+            "prefix": options.prefix,
+            "warnings": options.warnings,
+            "cores": [controller_core, plant_core],
+            "session": {"accepted": true, "q_plant": reply.q, "q0": session.q0, "period_ns": session.period_ns,
+                "cycles": session.cycles, "scenario_hash": format!("{:016x}", session.scenario_hash)},
+        });
+        let run_header = report::RunHeader::from_json(&header)?;
+        let recording = Writer::create(&options.out.join(crate::recording::FILE), &header, contract::monotonic_ns())?;
+        let mut analysis = Analysis::new(&run_header.scenario, &options.out)?;
+        if let Some(cores) = run_header.kernel_cores {
+            analysis.expect_kernel_record(cores);
+        }
+        let event_log = crate::events::EventLog::create(&options.out.join("events.jsonl"))?;
+        let mut recorder = Recorder {
+            recording,
+            analysis,
+            event_log,
+            states: Vec::with_capacity(contract::MAX_BUFFER),
+            answers: Vec::with_capacity(contract::MAX_BUFFER),
+        };
+        let watched = Watched {
+            pids: [Some(peers.controller.pid()), plant_pid],
+            cores: [controller_core, plant_core],
+            standby: peers.standby.as_ref().map(Launched::pid),
+        };
+        let sampler = host::Sampler::start(watched);
+        prepared.command(command_kind::START)?;
+        events.push("INFO", "started", json!({}));
+        // Drills: the controller's are commands it acts on at their cycle; signals go out as the
+        // run reaches theirs.
+        let drills = crate::drills::Runner::new(scenario);
+        let drill_pids = crate::drills::Pids { controller: peers.controller.pid(), plant: plant_pid, controller_core };
+        let (drill_commands, drill_marks) = drills.commands();
+        for c in drill_commands {
+            prepared.ports.commands.send_copy(c)?;
+        }
+        for m in drill_marks {
+            recorder.drill(events, scenario, m)?;
+        }
+        Ok(Self {
+            recorder,
+            run_header,
+            sampler,
+            tracer,
+            drills,
+            drill_pids,
+            plant_pid,
+            cores: [controller_core, plant_core],
+        })
+    }
+
+    fn drain(&mut self, prepared: &Prepared) -> anyhow::Result<()> {
+        self.recorder.drain(&prepared.ports, &self.sampler, &self.tracer)
+    }
+
+    /// The observed loop: until the plant's FINAL sample, an interruption, a plant gone or
+    /// the time limit. Each turn drains the record, logs events, steps the drills and shows
+    /// misses as they happen.
+    fn observe(
+        &mut self,
+        options: &RunOptions,
+        prepared: &Prepared,
+        peers: &mut Peers,
+        events: &mut crate::events::Events,
+    ) -> anyhow::Result<Ending> {
+        let scenario = &options.scenario;
+        let progress = options.progress.then(|| {
+            let bar = indicatif::ProgressBar::new(scenario.cycles());
+            bar.set_style(
+                indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} cycles  {msg}")
+                    .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+            );
+            bar
+        });
+        let mut ending = Ending::default();
+        let started = Instant::now();
+        let limit = Duration::from_secs_f64(scenario.duration_s * if options.lockstep { 50.0 } else { 2.0 } + 30.0);
+        // A plant that stops publishing is gone: 100 ms of silence on the clock (a plant stalled
+        // that long is as good as gone for a 1 kHz loop), 3 s in lockstep (where it waits for each
+        // torque), and `plant_wait` before its first state.
+        let silence = if options.lockstep { Duration::from_secs(3) } else { Duration::from_millis(100) };
+        let mut last_progress = (None, Instant::now());
+        let mut interrupted_at = None;
+        let mut warned = (0u64, Instant::now() - Duration::from_secs(1));
+        while self.recorder.analysis.seen.final_state.is_none() && started.elapsed() < limit {
+            if !prepared.wait(Duration::from_millis(5)) {
+                // Ctrl-C or SIGTERM: stop the plant by command, keep recording until its FINAL.
+                if !ending.interrupted {
+                    ending.interrupted = true;
+                    interrupted_at = Some(Instant::now());
+                    events.push("WARN", "interrupted", json!({"at_k": self.recorder.analysis.newest().map(|s| s.k)}));
+                    prepared.command(command_kind::STOP)?;
+                }
+                std::thread::sleep(Duration::from_millis(5));
+            }
+            if interrupted_at.is_some_and(|at| at.elapsed() > Duration::from_secs(2)) {
+                ending.ended_by = Some("no FINAL state within 2 s of the STOP that the interruption sent".into());
                 break;
             }
+            self.drain(prepared)?;
+            self.recorder.log(events)?;
+            if let Some(newest) = self.recorder.analysis.newest() {
+                for m in self.drills.step(newest.k, &self.drill_pids) {
+                    self.recorder.drill(events, scenario, m)?;
+                }
+                for (index, hog) in self.drills.hogs.drain(..) {
+                    let (level, detail) = match hog {
+                        Ok(pid) => (
+                            "WARN",
+                            json!({"drill": index, "comm": crate::drills::HOG_NAME, "pid": pid, "core": self.cores[0], "fifo_priority": 90}),
+                        ),
+                        Err(why) => ("ERROR", json!({"drill": index, "error": why})),
+                    };
+                    events.push(level, "hog", detail);
+                }
+            }
+            // Misses and skips are shown as they happen, at most once a second.
+            if let Some(n) = self
+                .recorder
+                .analysis
+                .newest()
+                .filter(|n| n.misses + n.skipped > warned.0 && warned.1.elapsed() >= Duration::from_secs(1))
+            {
+                events.push(
+                    "WARN",
+                    "misses",
+                    json!({"k": n.k, "misses": n.misses, "skipped": n.skipped, "misses_in_row": n.misses_in_row}),
+                );
+                warned = (n.misses + n.skipped, Instant::now());
+            }
+            if let (Some(bar), Some(last)) = (&progress, self.recorder.analysis.newest()) {
+                bar.set_position(last.k);
+                bar.set_message(format!("misses {}  skipped {}  case {}", last.misses, last.skipped, last.case));
+            }
+            let newest = self.recorder.analysis.newest().map(|n| n.k);
+            if newest != last_progress.0 {
+                last_progress = (newest, Instant::now());
+            } else if let Some(k) = newest.filter(|_| last_progress.1.elapsed() > silence && !ending.interrupted) {
+                ending.ended_by =
+                    Some(format!("plant gone at cycle {k}: no state sample for {} ms", silence.as_millis()));
+                for m in self.drills.plant_gone(k) {
+                    self.recorder.drill(events, scenario, m)?;
+                }
+                break;
+            } else if newest.is_none() && last_progress.1.elapsed() > prepared.plant_wait {
+                ending.ended_by =
+                    Some(format!("the plant sent no state within {} s of START", prepared.plant_wait.as_secs()));
+                break;
+            }
+            if let Some(p) = peers.plant.as_mut() {
+                if let Ok(Some(status)) = p.child.try_wait() {
+                    // A plant that exits without its FINAL sample (killed, crashed).
+                    ending.plant_exit = status.code();
+                    ending.ended_by = Some(match status.code() {
+                        Some(code) => format!("the plant exited with code {code} before its final sample"),
+                        None => "the plant was killed before its final sample".to_owned(),
+                    });
+                    self.drain(prepared)?;
+                    for m in self.drills.plant_gone(self.recorder.analysis.newest().map_or(0, |n| n.k)) {
+                        self.recorder.drill(events, scenario, m)?;
+                    }
+                    break;
+                }
+            }
         }
+        if self.recorder.analysis.seen.final_state.is_none() && ending.ended_by.is_none() && started.elapsed() >= limit
+        {
+            ending.ended_by = Some(format!("no final sample within the time limit of {:.0} s", limit.as_secs_f64()));
+        }
+        if let Some(bar) = progress {
+            bar.finish_and_clear();
+        }
+        Ok(ending)
     }
-    if analysis.seen.final_state.is_none() && ended_by.is_none() && started.elapsed() >= limit {
-        ended_by = Some(format!("no final sample within the time limit of {:.0} s", limit.as_secs_f64()));
-    }
-    if let Some(bar) = progress {
-        bar.finish_and_clear();
-    }
-    // The controller publishes its last telemetry before the plant's FINAL sample; give it a
-    // moment, take everything, then release the peers, which keep their ports open until now.
-    std::thread::sleep(Duration::from_millis(20));
-    drain(&mut recording, &mut analysis)?;
-    let switches = [
-        host::context_switches(controller.pid()).map(|(_, involuntary)| involuntary),
-        plant_pid.and_then(host::context_switches).map(|(_, involuntary)| involuntary),
-    ];
-    if ended_by.is_some() {
-        // The plant is gone or hung: the controller is stopped, not left waiting.
-        command_pub.send_copy(Command { kind: command_kind::STOP, case: 0, from_k: 0 })?;
-    }
-    for h in sampler.finish() {
-        take(Item::Host(h), &mut recording, &mut analysis)?;
-    }
-    for k in tracer.map(tightloop_kernel::Tracer::finish).unwrap_or_default() {
-        take(Item::Kernel(k), &mut recording, &mut analysis)?;
-    }
-    command_pub.send_copy(Command { kind: command_kind::RELEASE, case: 0, from_k: 0 })?;
-    events.push("INFO", "release", json!({"final_k": analysis.seen.final_state.map(|s| s.k), "ended_by": ended_by}));
-    let (controller_exit, controller_outcome) = controller.finish(Duration::from_secs(5));
-    let (standby_exit, standby_outcome) =
-        standby.as_mut().map_or((None, Value::Null), |s| s.finish(Duration::from_secs(5)));
-    let (plant_code, plant_outcome) = plant.as_mut().map_or((None, Value::Null), |p| p.finish(Duration::from_secs(5)));
-    plant_exit = plant_exit.or(plant_code);
-    let analysed = analysis.finish()?;
 
-    let processes = json!({
-        "stale_nodes_cleaned": cleaned,
-        "controller": controller.report,
-        "plant": plant.as_ref().map_or(Value::Null, |p| p.report.clone()),
-        "controller_outcome": controller_outcome,
-        "plant_outcome": plant_outcome,
-        "controller_exit": controller_exit,
-        "plant_exit": plant_exit,
-        "standby": standby.as_ref().map_or(Value::Null, |s| s.report.clone()),
-        "standby_outcome": standby_outcome,
-        "standby_exit": standby_exit,
-    });
-    let mut obtained = serde_json::Map::new();
-    for (role, r) in [("controller", &controller.report), ("plant", plant.as_ref().map_or(&Value::Null, |p| &p.report))]
-    {
-        if !r.is_null() {
-            obtained.insert(role.to_owned(), json!({"core": r["core"], "pinning": r["pinning"], "sched_fifo": r["sched_fifo"], "mlockall": r["mlockall"], "pm_qos": r["pm_qos"]}));
+    /// The end: the last samples, RELEASE, the peers collected, and the report.
+    fn end(
+        mut self,
+        options: &RunOptions,
+        prepared: &Prepared,
+        mut peers: Peers,
+        ending: Ending,
+        events: &mut crate::events::Events,
+    ) -> anyhow::Result<Value> {
+        // The controller publishes its last telemetry before the plant's FINAL sample; give it a
+        // moment, take everything, then release the peers, which keep their ports open until now.
+        std::thread::sleep(Duration::from_millis(20));
+        self.drain(prepared)?;
+        let switches = [
+            host::context_switches(peers.controller.pid()).map(|(_, involuntary)| involuntary),
+            self.plant_pid.and_then(host::context_switches).map(|(_, involuntary)| involuntary),
+        ];
+        if ending.ended_by.is_some() {
+            // The plant is gone or hung: the controller is stopped, not left waiting.
+            prepared.command(command_kind::STOP)?;
         }
+        let Live { mut recorder, run_header, sampler, tracer, .. } = self;
+        for h in sampler.finish() {
+            recorder.take(Item::Host(h))?;
+        }
+        for k in tracer.map(tightloop_kernel::Tracer::finish).unwrap_or_default() {
+            recorder.take(Item::Kernel(k))?;
+        }
+        prepared.command(command_kind::RELEASE)?;
+        let final_k = recorder.analysis.seen.final_state.map(|s| s.k);
+        events.push("INFO", "release", json!({"final_k": final_k, "ended_by": ending.ended_by}));
+        let (controller_exit, controller_outcome) = peers.controller.finish(Duration::from_secs(5));
+        let (standby_exit, standby_outcome) =
+            peers.standby.as_mut().map_or((None, Value::Null), |s| s.finish(Duration::from_secs(5)));
+        let (plant_code, plant_outcome) =
+            peers.plant.as_mut().map_or((None, Value::Null), |p| p.finish(Duration::from_secs(5)));
+        let plant_exit = ending.plant_exit.or(plant_code);
+        let Recorder { mut recording, analysis, mut event_log, .. } = recorder;
+        let analysed = analysis.finish()?;
+
+        let processes = json!({
+            "stale_nodes_cleaned": prepared.stale_nodes_cleaned,
+            "controller": peers.controller.report,
+            "plant": peers.plant.as_ref().map_or(Value::Null, |p| p.report.clone()),
+            "controller_outcome": controller_outcome,
+            "plant_outcome": plant_outcome,
+            "controller_exit": controller_exit,
+            "plant_exit": plant_exit,
+            "standby": peers.standby.as_ref().map_or(Value::Null, |s| s.report.clone()),
+            "standby_outcome": standby_outcome,
+            "standby_exit": standby_exit,
+        });
+        let mut obtained = serde_json::Map::new();
+        let plant_report = peers.plant.as_ref().map_or(&Value::Null, |p| &p.report);
+        for (role, r) in [("controller", &peers.controller.report), ("plant", plant_report)] {
+            if !r.is_null() {
+                obtained.insert(role.to_owned(), json!({"core": r["core"], "pinning": r["pinning"], "sched_fifo": r["sched_fifo"], "mlockall": r["mlockall"], "pm_qos": r["pm_qos"]}));
+            }
+        }
+        // How the run ended, last in the recording.
+        let end = json!({
+            "interrupted": ending.interrupted,
+            "ended_by": ending.ended_by,
+            "processes": processes,
+            "obtained": obtained,
+            "switches": switches,
+            "supervisor_peak_rss_bytes": host::peak_rss_bytes(),
+        });
+        let report = report::assemble(&run_header, &end, &analysed)?;
+        events.add_episodes(&analysed.acc);
+        events.push(
+            "INFO",
+            "exit",
+            json!({"verdict": report["verdict"], "reasons": report["verdict_reasons"],
+                "controller_exit": controller_exit, "plant_exit": plant_exit}),
+        );
+        for e in events.take() {
+            recording.event(&e)?;
+            event_log.write(&e)?;
+        }
+        event_log.finish()?;
+        recording.finish(&end, contract::monotonic_ns())?;
+        report::write_files(&options.out, &run_header, &analysed, &report)?;
+        Ok(report)
     }
-    // How the run ended, last in the recording.
-    let end = json!({
-        "interrupted": interrupted,
-        "ended_by": ended_by,
-        "processes": processes,
-        "obtained": obtained,
-        "switches": switches,
-        "supervisor_peak_rss_bytes": host::peak_rss_bytes(),
-    });
-    let report = report::assemble(&run_header, &end, &analysed)?;
-    events.add_episodes(&analysed.acc);
-    events.push(
-        "INFO",
-        "exit",
-        json!({"verdict": report["verdict"], "reasons": report["verdict_reasons"],
-            "controller_exit": controller_exit, "plant_exit": plant_exit}),
-    );
-    log_events(&mut events, &mut event_log, &mut recording)?;
-    event_log.finish()?;
-    recording.finish(&end, contract::monotonic_ns())?;
-    report::write_files(&options.out, &run_header, &analysed, &report)?;
-    Ok(report)
 }
 
 /// A drill's injection or detection, in the event log and on the terminal.
