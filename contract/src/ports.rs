@@ -46,6 +46,28 @@ macro_rules! port {
     };
 }
 
+fn publisher<T: ZeroCopySend + core::fmt::Debug + 'static>(
+    node: &Node<Ipc>,
+    prefix: &str,
+    topic: &str,
+) -> Result<Publisher<T>, PortError> {
+    port!(opened(pubsub::<T>(node, prefix, topic), topic)?.publisher_builder(), format!("{topic} publisher"))
+}
+
+fn subscriber<T: ZeroCopySend + core::fmt::Debug + 'static>(
+    node: &Node<Ipc>,
+    prefix: &str,
+    topic: &str,
+    buffer: usize,
+) -> Result<Subscriber<T>, PortError> {
+    let service = opened(pubsub::<T>(node, prefix, topic), topic)?;
+    port!(service.subscriber_builder().buffer_size(buffer), format!("{topic} subscriber"))
+}
+
+fn listener(node: &Node<Ipc>, prefix: &str, topic: &str) -> Result<Listener<Ipc>, PortError> {
+    port!(opened(event(node, prefix, topic), topic)?.listener_builder(), format!("{topic} listener"))
+}
+
 /// The command service, kept to count its peers: a plant reads "the supervisor is gone" off
 /// its publishers, a supervisor "the plant is up" off its subscribers.
 pub struct Commands {
@@ -87,34 +109,12 @@ pub struct PlantPorts {
 impl PlantPorts {
     pub fn open(prefix: &str, listen_for_torques: bool) -> Result<Self, PortError> {
         let node = opened(node("plant"), "node plant")?;
-        let states = port!(
-            opened(pubsub::<StateSample>(&node, prefix, topic::STATE), "state")?.publisher_builder(),
-            "state publisher"
-        )?;
-        let torques = port!(
-            opened(pubsub::<TorqueSample>(&node, prefix, topic::TORQUE), "torque")?
-                .subscriber_builder()
-                .buffer_size(PLANT_TORQUE_BUFFER),
-            "torque subscriber"
-        )?;
-        let sessions = port!(
-            opened(pubsub::<Session>(&node, prefix, topic::SESSION), "session")?
-                .subscriber_builder()
-                .buffer_size(SESSION_BUFFER),
-            "session subscriber"
-        )?;
-        let replies = port!(
-            opened(pubsub::<SessionReply>(&node, prefix, topic::SESSION_REPLY), "session-reply")?.publisher_builder(),
-            "session-reply publisher"
-        )?;
-        let state_ready = opened(Wake::new(&node, prefix, topic::STATE_READY, false), "state-ready")?;
-        let torque_ready = match listen_for_torques {
-            true => Some(port!(
-                opened(event(&node, prefix, topic::TORQUE_READY), "torque-ready")?.listener_builder(),
-                "torque-ready listener"
-            )?),
-            false => None,
-        };
+        let states = publisher(&node, prefix, topic::STATE)?;
+        let torques = subscriber(&node, prefix, topic::TORQUE, PLANT_TORQUE_BUFFER)?;
+        let sessions = subscriber(&node, prefix, topic::SESSION, SESSION_BUFFER)?;
+        let replies = publisher(&node, prefix, topic::SESSION_REPLY)?;
+        let state_ready = opened(Wake::new(&node, prefix, topic::STATE_READY, false), topic::STATE_READY)?;
+        let torque_ready = listen_for_torques.then(|| listener(&node, prefix, topic::TORQUE_READY)).transpose()?;
         let command_service = Commands::open(&node, prefix)?;
         // Subscribed last: the supervisor counts command subscribers to know the plant is up.
         let commands =
@@ -151,34 +151,12 @@ impl ControllerPorts {
         notify_always: bool,
     ) -> Result<Self, PortError> {
         let node = opened(node(name), "node controller")?;
-        let states = port!(
-            opened(pubsub::<StateSample>(&node, prefix, topic::STATE), "state")?
-                .subscriber_builder()
-                .buffer_size(state_buffer),
-            "state subscriber"
-        )?;
-        let torques = port!(
-            opened(pubsub::<TorqueSample>(&node, prefix, topic::TORQUE), "torque")?.publisher_builder(),
-            "torque publisher"
-        )?;
-        let telemetry = port!(
-            opened(pubsub::<Telemetry>(&node, prefix, topic::TELEMETRY), "telemetry")?.publisher_builder(),
-            "telemetry publisher"
-        )?;
-        let state_ready = match listen_for_states {
-            true => Some(port!(
-                opened(event(&node, prefix, topic::STATE_READY), "state-ready")?.listener_builder(),
-                "state-ready listener"
-            )?),
-            false => None,
-        };
-        let torque_ready = opened(Wake::new(&node, prefix, topic::TORQUE_READY, notify_always), "torque-ready")?;
-        let commands = port!(
-            opened(pubsub::<Command>(&node, prefix, topic::COMMAND), "command")?
-                .subscriber_builder()
-                .buffer_size(COMMAND_BUFFER),
-            "command subscriber"
-        )?;
+        let states = subscriber(&node, prefix, topic::STATE, state_buffer)?;
+        let torques = publisher(&node, prefix, topic::TORQUE)?;
+        let telemetry = publisher(&node, prefix, topic::TELEMETRY)?;
+        let state_ready = listen_for_states.then(|| listener(&node, prefix, topic::STATE_READY)).transpose()?;
+        let torque_ready = opened(Wake::new(&node, prefix, topic::TORQUE_READY, notify_always), topic::TORQUE_READY)?;
+        let commands = subscriber(&node, prefix, topic::COMMAND, COMMAND_BUFFER)?;
         Ok(Self { states, torques, telemetry, commands, state_ready, torque_ready, node })
     }
 }
@@ -199,33 +177,15 @@ impl SupervisorPorts {
     /// `node` is the caller's (the supervisor handles termination signals through it);
     /// `buffer` the samples held between two drains.
     pub fn open(node: Node<Ipc>, prefix: &str, buffer: usize) -> Result<Self, PortError> {
-        let states = port!(
-            opened(pubsub::<StateSample>(&node, prefix, topic::STATE), "state")?
-                .subscriber_builder()
-                .buffer_size(buffer),
-            "state subscriber"
-        )?;
-        let telemetry = port!(
-            opened(pubsub::<Telemetry>(&node, prefix, topic::TELEMETRY), "telemetry")?
-                .subscriber_builder()
-                .buffer_size(buffer),
-            "telemetry subscriber"
-        )?;
+        let states = subscriber(&node, prefix, topic::STATE, buffer)?;
+        let telemetry = subscriber(&node, prefix, topic::TELEMETRY, buffer)?;
         let command_service = Commands::open(&node, prefix)?;
         let commands = port!(command_service.service.publisher_builder(), "command publisher")?;
-        let sessions = port!(
-            opened(pubsub::<Session>(&node, prefix, topic::SESSION), "session")?.publisher_builder(),
-            "session publisher"
-        )?;
-        let replies = port!(
-            opened(pubsub::<SessionReply>(&node, prefix, topic::SESSION_REPLY), "session-reply")?
-                .subscriber_builder()
-                .buffer_size(SESSION_BUFFER),
-            "session-reply subscriber"
-        )?;
-        opened(pubsub::<TorqueSample>(&node, prefix, topic::TORQUE), "torque")?;
-        opened(event(&node, prefix, topic::STATE_READY), "state-ready")?;
-        opened(event(&node, prefix, topic::TORQUE_READY), "torque-ready")?;
+        let sessions = publisher(&node, prefix, topic::SESSION)?;
+        let replies = subscriber(&node, prefix, topic::SESSION_REPLY, SESSION_BUFFER)?;
+        opened(pubsub::<TorqueSample>(&node, prefix, topic::TORQUE), topic::TORQUE)?;
+        opened(event(&node, prefix, topic::STATE_READY), topic::STATE_READY)?;
+        opened(event(&node, prefix, topic::TORQUE_READY), topic::TORQUE_READY)?;
         Ok(Self { states, telemetry, commands, command_service, sessions, replies, node })
     }
 
@@ -237,7 +197,7 @@ impl SupervisorPorts {
 
 /// A state subscriber alone, for an observer of a run (a probe, a bench).
 pub fn state_subscriber(node: &Node<Ipc>, prefix: &str) -> Result<Subscriber<StateSample>, PortError> {
-    port!(opened(pubsub::<StateSample>(node, prefix, topic::STATE), "state")?.subscriber_builder(), "state subscriber")
+    subscriber(node, prefix, topic::STATE, crate::MAX_BUFFER)
 }
 
 /// A command publisher alone, for a benchmark that plays the plant and releases its peer.
@@ -264,34 +224,18 @@ pub struct FakePeers {
 impl FakePeers {
     pub fn open(name: &str, prefix: &str, state_buffer: usize) -> Result<Self, PortError> {
         let node = opened(node(name), "node")?;
-        let states = port!(
-            opened(pubsub::<StateSample>(&node, prefix, topic::STATE), "state")?
-                .subscriber_builder()
-                .buffer_size(state_buffer),
-            "state subscriber"
-        )?;
-        let sessions = port!(
-            opened(pubsub::<Session>(&node, prefix, topic::SESSION), "session")?.publisher_builder(),
-            "session publisher"
-        )?;
-        let replies = port!(
-            opened(pubsub::<SessionReply>(&node, prefix, topic::SESSION_REPLY), "session-reply")?
-                .subscriber_builder()
-                .buffer_size(SESSION_BUFFER),
-            "session-reply subscriber"
-        )?;
+        let states = subscriber(&node, prefix, topic::STATE, state_buffer)?;
+        let sessions = publisher(&node, prefix, topic::SESSION)?;
+        let replies = subscriber(&node, prefix, topic::SESSION_REPLY, SESSION_BUFFER)?;
         let command_service = Commands::open(&node, prefix)?;
         let commands = Some(port!(command_service.service.publisher_builder(), "command publisher")?);
-        let torques = port!(
-            opened(pubsub::<TorqueSample>(&node, prefix, topic::TORQUE), "torque")?.publisher_builder(),
-            "torque publisher"
-        )?;
+        let torques = publisher(&node, prefix, topic::TORQUE)?;
         let torque_ready = port!(
-            opened(event(&node, prefix, topic::TORQUE_READY), "torque-ready")?.notifier_builder(),
+            opened(event(&node, prefix, topic::TORQUE_READY), topic::TORQUE_READY)?.notifier_builder(),
             "torque-ready notifier"
         )?;
-        opened(pubsub::<Telemetry>(&node, prefix, topic::TELEMETRY), "telemetry")?;
-        opened(event(&node, prefix, topic::STATE_READY), "state-ready")?;
+        opened(pubsub::<Telemetry>(&node, prefix, topic::TELEMETRY), topic::TELEMETRY)?;
+        opened(event(&node, prefix, topic::STATE_READY), topic::STATE_READY)?;
         Ok(Self {
             states,
             sessions,

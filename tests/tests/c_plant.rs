@@ -1,7 +1,7 @@
 //! The C example plant, compiled with `cc` against include/tightloop.h and the workspace's
 //! static library, under a supervised run and under `tightloop conformance`.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 
 use serde_json::Value;
@@ -35,24 +35,33 @@ fn build_c_plant() -> PathBuf {
     out
 }
 
+/// A supervised run with `flags` and the C plant beside it, under prefix `p`: both end well,
+/// and the run reaches its end. Returns the report.
+fn run_beside(plant: &Path, p: &str, out: &Path, flags: &[&str]) -> Value {
+    let sup = tightloop()
+        .args(["run", "--plant", "external", "--quiet", "--prefix", p])
+        .args(flags)
+        .arg("--out")
+        .arg(out)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let status = Command::new(plant).args(["--prefix", p]).stderr(Stdio::piped()).output().unwrap();
+    let output = sup.wait_with_output().unwrap();
+    let report: Value = serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    assert!(status.status.success(), "{}", String::from_utf8_lossy(&status.stderr));
+    assert_eq!(report["phase"], "done", "{report}\n{}", String::from_utf8_lossy(&output.stderr));
+    report
+}
+
 #[test]
 fn the_c_plant_runs_a_supervised_loop() {
     let _guard = serial();
     let plant = build_c_plant();
     let out = scratch("c_plant_run");
     let p = prefix("c-plant");
-    let sup = tightloop()
-        .args(["run", "--plant", "external", "--duration", "1", "--quiet", "--prefix", &p, "--out"])
-        .arg(&out)
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let status = Command::new(&plant).args(["--prefix", &p]).stderr(Stdio::piped()).output().unwrap();
-    let output = sup.wait_with_output().unwrap();
-    let report: Value = serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
-    assert!(status.status.success(), "{}", String::from_utf8_lossy(&status.stderr));
-    assert_eq!(report["phase"], "done", "{report}\n{}", String::from_utf8_lossy(&output.stderr));
+    let report = run_beside(&plant, &p, &out, &["--duration", "1"]);
     assert_eq!((report["cycles"].as_u64(), report["last_k"].as_u64()), (Some(1000), Some(1000)), "{report}");
     assert_eq!(report["lost_cycles"], 0);
     let rmse = report["per_case"]["0"]["rmse_settled"][0].as_f64().unwrap();
@@ -86,21 +95,8 @@ fn the_c_plant_takes_a_hot_standby_over_from_a_killed_primary() {
     let scenario = scratch("c_plant_standby_cfg").join("s.toml");
     let text = std::fs::read_to_string(workspace_root().join("config/scenarios/default.toml")).unwrap();
     std::fs::write(&scenario, text.replace("trip_after_misses = 20", "trip_after_misses = 1000")).unwrap();
-    let sup = tightloop()
-        .args(["run", "--plant", "external", "--duration", "3", "--quiet", "--prefix", &p])
-        .args(["--takeover-after", "3", "--drill", "kill-controller@1", "--scenario"])
-        .arg(&scenario)
-        .arg("--out")
-        .arg(&out)
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let status = Command::new(&plant).args(["--prefix", &p]).stderr(Stdio::piped()).output().unwrap();
-    let output = sup.wait_with_output().unwrap();
-    let report: Value = serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
-    assert!(status.status.success(), "{}", String::from_utf8_lossy(&status.stderr));
-    assert_eq!(report["phase"], "done", "{report}\n{}", String::from_utf8_lossy(&output.stderr));
+    let flags = ["--duration", "3", "--takeover-after", "3", "--drill", "kill-controller@1", "--scenario"];
+    let report = run_beside(&plant, &p, &out, &[&flags[..], &[scenario.to_str().unwrap()]].concat());
     assert_eq!(report["trips"], 0, "{report}");
     let standby = &report["standby"];
     assert_eq!(standby["took_over"], true, "{standby}");
