@@ -71,6 +71,47 @@ pub fn load_robot(path: Option<&Path>) -> Result<Robot, ConfigError> {
 
 pub use tightloop_contract::report_line;
 
+/// The memory this machine has available now (MemAvailable), bytes.
+pub fn memory_available_bytes() -> Option<u64> {
+    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let kb: u64 = text
+        .lines()
+        .find_map(|l| l.strip_prefix("MemAvailable:"))?
+        .trim()
+        .trim_end_matches("kB")
+        .trim()
+        .parse()
+        .ok()?;
+    Some(kb * 1024)
+}
+
+/// The bytes free to this user on the file system that holds `path` (or, for a path that does
+/// not exist yet, its nearest existing ancestor).
+pub fn disk_free_bytes(path: &Path) -> Option<u64> {
+    use std::os::unix::ffi::OsStrExt;
+    let mut dir = if path.as_os_str().is_empty() { Path::new(".") } else { path };
+    while !dir.exists() {
+        dir = dir.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    }
+    let c = std::ffi::CString::new(dir.as_os_str().as_bytes()).ok()?;
+    // SAFETY: a NUL-terminated path and a statvfs we own.
+    let mut st: libc::statvfs = unsafe { std::mem::zeroed() };
+    // SAFETY: as above; statvfs only writes into `st`.
+    if unsafe { libc::statvfs(c.as_ptr(), &mut st) } != 0 {
+        return None;
+    }
+    Some(st.f_bavail as u64 * st.f_frsize as u64)
+}
+
+/// Bytes for people: GB with one decimal, or MB.
+pub fn fmt_bytes(bytes: u64) -> String {
+    if bytes >= 1_000_000_000 {
+        format!("{:.1} GB", bytes as f64 / 1e9)
+    } else {
+        format!("{:.1} MB", bytes as f64 / 1e6)
+    }
+}
+
 /// Waits up to `grace` for a child to exit, then kills it. Returns its exit code (None when
 /// it was killed or died by a signal).
 pub fn stop_child(child: &mut std::process::Child, grace: std::time::Duration) -> Option<i32> {

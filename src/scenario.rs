@@ -18,6 +18,8 @@ pub const SHIPPED_SCENARIOS: [(&str, &str); 4] = [
 
 /// The control rates the service supports, Hz.
 pub const RATE_RANGE_HZ: std::ops::RangeInclusive<u32> = 1_000..=10_000;
+/// The longest run a scenario may ask for, s (11.6 days; at 10 kHz, 10^10 cycles).
+pub const MAX_DURATION_S: f64 = 1e6;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Hash, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
@@ -481,6 +483,12 @@ impl Validate for Scenario {
             return Err(ConfigError::field("case", format!("must be 1, 2 or 3, got {}", self.case)));
         }
         require_positive("duration_s", &[self.duration_s])?;
+        if self.duration_s > MAX_DURATION_S {
+            return Err(ConfigError::field(
+                "duration_s",
+                format!("must be at most {MAX_DURATION_S:e} s, got {:e}", self.duration_s),
+            ));
+        }
         if !RATE_RANGE_HZ.contains(&self.rate_hz) {
             return Err(ConfigError::field(
                 "rate_hz",
@@ -494,6 +502,12 @@ impl Validate for Scenario {
         }
         if !(1..=1000).contains(&self.substeps) {
             return Err(ConfigError::field("substeps", format!("must be between 1 and 1000, got {}", self.substeps)));
+        }
+        if self.cycles() == 0 {
+            return Err(ConfigError::field(
+                "duration_s",
+                format!("{:e} s at {} Hz is less than one cycle", self.duration_s, self.rate_hz),
+            ));
         }
         require_non_negative("settle_s", &[self.settle_s])?;
         if self.settle_s >= self.duration_s {

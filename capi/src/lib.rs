@@ -92,6 +92,11 @@ fn failure(what: &str, code: c_int) -> String {
     DRIVER_ERROR.with(|e| e.borrow_mut().take()).unwrap_or_else(|| format!("{what} returned {code}"))
 }
 
+/// Forgets a text left by a callback that then succeeded, before the next call.
+fn fresh() {
+    DRIVER_ERROR.with(|e| e.borrow_mut().take());
+}
+
 fn checked(what: &str, code: c_int) -> Result<(), DriverError> {
     match code {
         0 => Ok(()),
@@ -103,6 +108,7 @@ impl Driver for Callbacks {
     fn configure(&mut self, session: &Session) -> Result<(), DriverError> {
         let Some(configure) = self.configure else { return Ok(()) };
         let mut reason = [0 as c_char; TL_REASON_LEN];
+        fresh();
         match configure(self.user, session, reason.as_mut_ptr()) {
             0 => Ok(()),
             code => {
@@ -117,25 +123,30 @@ impl Driver for Callbacks {
     fn position(&mut self) -> Result<JointState, DriverError> {
         let Some(position) = self.position else { return self.read() };
         let mut state = JointState::default();
+        fresh();
         checked("position", position(self.user, &mut state))?;
         Ok(state)
     }
 
     fn activate(&mut self) -> Result<(), DriverError> {
+        fresh();
         self.activate.map_or(Ok(()), |activate| checked("activate", activate(self.user)))
     }
 
     fn read(&mut self) -> Result<JointState, DriverError> {
         let mut state = JointState::default();
+        fresh();
         checked("read", (self.read)(self.user, &mut state))?;
         Ok(state)
     }
 
     fn write(&mut self, tau: [f64; 2]) -> Result<(), DriverError> {
+        fresh();
         checked("write", (self.write)(self.user, tau.as_ptr()))
     }
 
     fn deactivate(&mut self) -> Result<(), DriverError> {
+        fresh();
         self.deactivate.map_or(Ok(()), |deactivate| checked("deactivate", deactivate(self.user)))
     }
 
@@ -163,7 +174,8 @@ pub extern "C" fn tl_run_plant(driver: *const tl_driver, argc: c_int, argv: *con
         return 1;
     };
     let mut args = Vec::new();
-    for i in 0..usize::try_from(argc).unwrap_or(0) {
+    let argc = if argv.is_null() { 0 } else { usize::try_from(argc).unwrap_or(0) };
+    for i in 0..argc {
         // SAFETY: argv holds argc pointers, as main's does; each NULL or NUL-terminated.
         let arg = unsafe { *argv.add(i) };
         if !arg.is_null() {

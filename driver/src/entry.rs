@@ -61,8 +61,8 @@ pub struct SimulationArgs {
     /// Step when each torque has arrived (no wall clock).
     #[arg(long)]
     pub lockstep: bool,
-    /// How lockstep waits for a torque (spin, or event; predictive needs a clock and waits
-    /// as event).
+    /// How lockstep waits for a torque: spin or event (predictive needs a clock, which
+    /// lockstep has not).
     #[arg(long, value_enum, default_value = "event")]
     pub wait: Wait,
     /// A plant broken on purpose for conformance's own test: it never trips.
@@ -138,6 +138,12 @@ pub fn run_simulation<S: Simulation>(
     simulation: &SimulationArgs,
     allocations: Option<fn() -> u64>,
 ) -> Exit {
+    if simulation.lockstep && simulation.wait == Wait::Predictive {
+        eprintln!(
+            "{role}: --wait predictive: it predicts from the clock, and a lockstep run has none; use spin or event"
+        );
+        return Exit::Failed;
+    }
     let mut config = set_up(role, args, simulation.config(args));
     config.allocations = allocations;
     finish(role, runtime::serve_simulation(sim, &config))

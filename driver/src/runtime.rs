@@ -139,9 +139,11 @@ pub(crate) fn handle_termination_signals() {
 }
 
 /// What the runtime drives: a driver, and for a simulated plant what only a simulation
-/// knows. A hardware driver has no uncertainty to report and no case to switch.
+/// knows. A hardware driver has no uncertainty to report and no case to switch. The driver's
+/// type stays known, so that its calls in the loop are static.
 trait Device {
-    fn driver(&mut self) -> &mut dyn Driver;
+    type Driver: Driver;
+    fn driver(&mut self) -> &mut Self::Driver;
     fn uncertainty(&self) -> Option<[f64; 2]> {
         None
     }
@@ -156,7 +158,8 @@ trait Device {
 struct Hardware<'a, D: Driver>(&'a mut D);
 
 impl<D: Driver> Device for Hardware<'_, D> {
-    fn driver(&mut self) -> &mut dyn Driver {
+    type Driver = D;
+    fn driver(&mut self) -> &mut D {
         self.0
     }
 }
@@ -164,7 +167,8 @@ impl<D: Driver> Device for Hardware<'_, D> {
 struct Simulated<'a, S: Simulation>(&'a mut S);
 
 impl<S: Simulation> Device for Simulated<'_, S> {
-    fn driver(&mut self) -> &mut dyn Driver {
+    type Driver = S;
+    fn driver(&mut self) -> &mut S {
         self.0
     }
     fn uncertainty(&self) -> Option<[f64; 2]> {
@@ -186,7 +190,7 @@ struct SafeStop<P: Device> {
 }
 
 impl<P: Device> SafeStop<P> {
-    fn driver(&mut self) -> &mut dyn Driver {
+    fn driver(&mut self) -> &mut P::Driver {
         self.device.driver()
     }
 
@@ -233,10 +237,7 @@ fn run_guarded<P: Device>(guard: &mut SafeStop<P>, config: &RunConfig) -> Result
     let allocations = config.allocations;
     // A listener only where the plant blocks on torques: a spinning plant polls, and the
     // controller then notifies nobody.
-    let blocks = matches!(
-        config.mode,
-        Mode::Realtime(Pacing::Sleep | Pacing::Hybrid) | Mode::Lockstep(Wait::Event | Wait::Predictive)
-    );
+    let blocks = matches!(config.mode, Mode::Realtime(Pacing::Sleep | Pacing::Hybrid) | Mode::Lockstep(Wait::Event));
     let ports = PlantPorts::open(&config.prefix, blocks).map_err(|e| RunError::Ipc(e.to_string()))?;
     let PlantPorts {
         states: state_pub,
@@ -687,7 +688,7 @@ fn lockstep_answer(
             return Ok(None);
         }
         match (wait, listener) {
-            (Wait::Event | Wait::Predictive, Some(listener)) => {
+            (Wait::Event, Some(listener)) => {
                 contract::wait_event_until(listener, contract::monotonic_ns() + 10_000_000)?;
             }
             _ => std::hint::spin_loop(),

@@ -11,7 +11,6 @@
  *      -lpthread -ldl -lm -o c-plant
  * Run: ./c-plant --prefix PREFIX   (beside `tightloop run --plant external --prefix PREFIX`)
  */
-#include <stdio.h>
 #include <string.h>
 
 #include "tightloop.h"
@@ -27,11 +26,7 @@ struct rotors {
 
 static int configure(void *user, const tl_session *s, char *reason) {
     struct rotors *r = user;
-    if (s->contract_version != TL_CONTRACT_VERSION) {
-        snprintf(reason, TL_REASON_LEN, "contract version %u offered, this plant speaks %d", s->contract_version,
-                 TL_CONTRACT_VERSION);
-        return 1;
-    }
+    (void)reason; /* this device takes every session the runtime accepts */
     /* A simulated device: it starts where the reference starts. */
     memcpy(r->q, s->q0, sizeof r->q);
     memcpy(r->dq, s->dq0, sizeof r->dq);

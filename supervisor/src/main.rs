@@ -412,8 +412,49 @@ fn scenario_of(args: &RunArgs) -> anyhow::Result<Scenario> {
         }
         s.standby = Some(standby);
     }
-    s.validate().map_err(|e| anyhow::anyhow!("{e}")).context("the scenario with the command-line flags")?;
+    s.validate().map_err(|e| anyhow::anyhow!("{e}")).with_context(|| format!("the scenario {}", flags_given(args)))?;
     Ok(s)
+}
+
+/// "`default` with --rate 10000 --duration 5", as the user gave it.
+fn flags_given(args: &RunArgs) -> String {
+    let mut given = Vec::new();
+    if let Some(case) = args.case {
+        given.push(format!("--case {case}"));
+    }
+    if let Some(rate) = args.rate {
+        given.push(format!("--rate {rate}"));
+    }
+    if let Some(d) = args.duration {
+        // As typed, near enough: 0.5, 10, 1e-9, 1e19.
+        let text = if (1e-3..1e7).contains(&d.abs()) { format!("{d}") } else { format!("{d:e}") };
+        given.push(format!("--duration {text}"));
+    }
+    given.extend(args.drills.iter().map(|d| format!("--drill {}", d.label())));
+    if let Some(m) = args.takeover_after {
+        given.push(format!("--takeover-after {m}"));
+    }
+    match given.is_empty() {
+        true => format!("`{}`", args.scenario),
+        false => format!("`{}` with {}", args.scenario, given.join(" ")),
+    }
+}
+
+/// The run's record must fit where it goes: refused before launch, with the numbers.
+fn check_disk(s: &Scenario, args: &RunArgs) -> anyhow::Result<()> {
+    let need = s.cycles().saturating_mul(tightloop_run::run::RECORD_BYTES_PER_CYCLE);
+    let Some(free) = tightloop::process::disk_free_bytes(&args.out) else { return Ok(()) };
+    anyhow::ensure!(
+        need <= free,
+        "the scenario {}: {} cycles; their record (run.mcap, trace.csv, outcomes.csv, about {} bytes a cycle) needs {}, and {} has {} free",
+        flags_given(args),
+        s.cycles(),
+        tightloop_run::run::RECORD_BYTES_PER_CYCLE,
+        tightloop::process::fmt_bytes(need),
+        args.out.display(),
+        tightloop::process::fmt_bytes(free)
+    );
+    Ok(())
 }
 
 /// The controller's wait: the flag's, or the default for the run's clock, checked against
@@ -463,6 +504,7 @@ fn dry_run(s: &Scenario, robot: &tightloop::Robot) -> anyhow::Result<()> {
 fn run_supervised(args: RunArgs) -> anyhow::Result<bool> {
     let s = scenario_of(&args)?;
     let wait = wait_of(&args, &s)?;
+    check_disk(&s, &args)?;
     let robot = tightloop::process::load_robot(args.robot.as_deref())?;
     if args.dry_run {
         dry_run(&s, &robot)?;

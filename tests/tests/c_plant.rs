@@ -79,7 +79,9 @@ fn the_c_plant_passes_conformance() {
         .output()
         .unwrap();
     let report: Value = serde_json::from_str(&std::fs::read_to_string(out.join("conformance.json")).unwrap()).unwrap();
-    let failed: Vec<&Value> = report["checks"].as_array().unwrap().iter().filter(|c| c["passed"] != true).collect();
+    let checks = report["checks"].as_array().unwrap();
+    assert_eq!(checks.len(), 13, "{report}");
+    let failed: Vec<&Value> = checks.iter().filter(|c| c["passed"] != true).collect();
     assert!(failed.is_empty(), "{failed:?}");
     assert_eq!(output.status.code(), Some(0));
 }
@@ -94,7 +96,9 @@ fn the_c_plant_takes_a_hot_standby_over_from_a_killed_primary() {
     // kill at 1 s of 3 s trips it without a standby (2000 cycles of silence).
     let scenario = scratch("c_plant_standby_cfg").join("s.toml");
     let text = std::fs::read_to_string(workspace_root().join("config/scenarios/default.toml")).unwrap();
-    std::fs::write(&scenario, text.replace("trip_after_misses = 20", "trip_after_misses = 1000")).unwrap();
+    let raised = text.replace("trip_after_misses = 20", "trip_after_misses = 1000");
+    assert_ne!(raised, text, "the default scenario's trip rule moved: raise it here again");
+    std::fs::write(&scenario, raised).unwrap();
     let flags = ["--duration", "3", "--takeover-after", "3", "--drill", "kill-controller@1", "--scenario"];
     let report = run_beside(&plant, &p, &out, &[&flags[..], &[scenario.to_str().unwrap()]].concat());
     assert_eq!(report["trips"], 0, "{report}");

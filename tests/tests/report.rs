@@ -61,20 +61,24 @@ fn the_report_rebuilt_from_a_real_runs_recording_equals_the_original() {
     assert_eq!(read_json(&out.join("report.json")), original);
     assert_eq!(std::fs::read(out.join("run.mcap")).unwrap(), mcap);
 
-    // The recording cut short: one error, and nothing written where the rebuild would go.
+    // The recording cut short (a supervisor killed mid-write): recovered. Every complete chunk
+    // is read, the report covers the cycles they hold, and it says the recording was cut off.
     let cut = scratch("report_cut");
     std::fs::write(cut.join("run.mcap"), &mcap[..mcap.len() * 3 / 5]).unwrap();
     let target = scratch("report_cut_out");
     let output = report(&cut, &target);
     let err = String::from_utf8_lossy(&output.stderr).into_owned();
-    assert!(!output.status.success() && err.contains("truncated"), "{err}");
+    assert!(output.status.success(), "{err}");
     assert!(!err.contains("panicked"), "{err}");
-    assert!(
-        output.stdout.is_empty(),
-        "no partial report passed off as whole: {}",
-        String::from_utf8_lossy(&output.stdout)
-    );
-    assert_eq!(std::fs::read_dir(&target).unwrap().count(), 0, "no files left behind");
+    let recovered = read_json(&target.join("report.json"));
+    assert_eq!(recovered["recording"]["truncated"], true, "{}", recovered["recording"]);
+    let k = recovered["recording"]["truncated_after_k"].as_u64().expect("the cycle of the cut");
+    assert!(k > 0 && k < original["last_k"].as_u64().unwrap(), "cut at {k} of {}", original["last_k"]);
+    assert_eq!(recovered["last_k"].as_u64(), Some(k));
+    assert_eq!(recovered["verdict"], "fail", "a run whose end is unknown does not pass");
+    let reasons = recovered["verdict_reasons"].to_string();
+    assert!(reasons.contains("cut off") && reasons.contains(&format!("cycle {k}")), "{reasons}");
+    assert!(summary(&output.stdout).contains("cut off"), "{}", summary(&output.stdout));
 }
 
 #[test]
@@ -134,4 +138,48 @@ fn bad_folders_and_recordings_get_one_clear_error() {
     w.finish().unwrap();
     drop(w);
     check(&other, "a recording of version 99 (written by tightloop 9.9.9)");
+    // An --out folder that did not exist is not left behind, empty, by a failed rebuild.
+    let fresh = scratch("report_fresh_out").join("new");
+    let output = report(&other, &fresh);
+    assert!(!output.status.success());
+    assert!(!fresh.exists(), "report left an empty {}", fresh.display());
+}
+
+#[test]
+fn a_killed_supervisors_recording_is_recovered_up_to_its_last_second() {
+    let _guard = serial();
+    let out = scratch("report_killed");
+    let mut sup = tightloop()
+        .args(["run", "--duration", "10", "--quiet", "--prefix", &prefix("report-killed"), "--out"])
+        .arg(&out)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let pids: Value = (0..200)
+        .find_map(|_| {
+            std::thread::sleep(std::time::Duration::from_millis(50));
+            std::fs::read_to_string(out.join("pids.json")).ok().and_then(|t| serde_json::from_str(&t).ok())
+        })
+        .expect("pids.json");
+    // Two and a half seconds in: the loop has run for about two, and its chunks were closed
+    // every second. SIGKILL leaves the supervisor no moment to finish anything.
+    std::thread::sleep(std::time::Duration::from_millis(2500));
+    sup.kill().unwrap();
+    sup.wait().unwrap();
+    for role in ["controller", "plant"] {
+        if let Some(pid) = pids[role].as_i64() {
+            // SAFETY: signalling a child of the run we started; it may be gone already.
+            unsafe { libc::kill(pid as i32, libc::SIGKILL) };
+        }
+    }
+    let rebuilt = scratch("report_killed_out");
+    let output = report(&out, &rebuilt);
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    let r = read_json(&rebuilt.join("report.json"));
+    assert_eq!(r["recording"]["truncated"], true, "{}", r["recording"]);
+    let k = r["recording"]["truncated_after_k"].as_u64().unwrap();
+    assert!((100..10_000).contains(&k), "recovered up to cycle {k}");
+    assert_eq!(r["cycles"].as_u64(), Some(k), "every recovered cycle accounted: {r}");
+    assert_eq!(r["verdict"], "fail");
 }

@@ -1,5 +1,5 @@
-//! Timing statistics shared by the run, the doctor and the bench: one histogram layout, its
-//! percentiles, and durations written for people.
+//! Timing statistics shared by the run and the doctor: one histogram layout, its percentiles,
+//! and durations written for people.
 
 use hdrhistogram::Histogram;
 use serde::Serialize;

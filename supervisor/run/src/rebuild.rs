@@ -1,8 +1,9 @@
 //! `tightloop report DIR`: the report rebuilt from a run's recording (run.mcap), through the
 //! accounting of this tightloop, so that an old run can be re-analysed with a newer one. The
 //! files are made in a scratch folder and moved into place only when the whole recording
-//! has been read: a recording that is cut off or of another version gets one error and
-//! leaves the folder as it was.
+//! has been read: a recording of another version gets one error and leaves the folder as it
+//! was. A recording cut off (the supervisor killed, the disk full) is recovered: the report
+//! covers every cycle it holds and says `recording.truncated`.
 
 use std::fs;
 use std::path::{Path, PathBuf};
@@ -34,6 +35,8 @@ pub fn rebuild(dir: &Path, out: Option<&Path>) -> anyhow::Result<Value> {
         anyhow::bail!("{}: no such run folder", dir.display());
     }
     let out = out.unwrap_or(dir);
+    // A folder made for the rebuild goes again if the rebuild fails.
+    let made = !out.exists();
     fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let scratch: PathBuf = out.join(format!(".report-{}", std::process::id()));
     fs::create_dir_all(&scratch).with_context(|| format!("creating {}", scratch.display()))?;
@@ -45,6 +48,9 @@ pub fn rebuild(dir: &Path, out: Option<&Path>) -> anyhow::Result<Value> {
         Ok(report)
     });
     let _ = fs::remove_dir_all(&scratch);
+    if result.is_err() && made {
+        let _ = fs::remove_dir(out);
+    }
     result
 }
 

@@ -2,7 +2,8 @@
 //! supervisor took them, the event log, and what the run was (`/run`) and how it ended
 //! (`/run_end`). JSON messages with JSON schemas, so that Foxglove and PlotJuggler open it;
 //! full samples in arrival order, so that `tightloop report` feeds them through the same
-//! accounting again. Written as the run goes (zstd chunks of 4 MiB), read back as a stream: memory
+//! accounting again. Written as the run goes (zstd chunks of 4 MiB at most, closed every second
+//! so that a killed run loses at most the last second), read back as a stream: memory
 //! depends on neither the run's length nor the file's.
 
 use std::collections::{BTreeMap, HashMap};
@@ -136,7 +137,16 @@ impl Writer {
         header["contract_version"] = json!(tightloop::contract::session::CONTRACT_VERSION);
         header["tightloop_version"] = json!(env!("CARGO_PKG_VERSION"));
         writer.put(RUN, origin_ns, &header)?;
+        // The header in a chunk of its own on disk at once: a run killed at any moment after
+        // this leaves a recording that `report` recovers.
+        writer.flush()?;
         Ok(writer)
+    }
+
+    /// Closes the current chunk and hands it to the file: what was recorded so far survives
+    /// the supervisor's death (a SIGKILL; not a power cut, for which it would be fsync'ed).
+    pub fn flush(&mut self) -> anyhow::Result<()> {
+        self.w.flush().map_err(|e| anyhow::anyhow!("{}: {e}", self.path.display()))
     }
 
     fn put(&mut self, topic: usize, at_ns: u64, message: &impl Serialize) -> anyhow::Result<()> {
@@ -194,12 +204,19 @@ impl Writer {
 #[derive(Debug, Clone)]
 pub struct Recording {
     pub header: Value,
+    /// How the run ended (`/run_end`); for a recording cut off, what is known of it:
+    /// `truncated`, and `ended_by` saying where the record stops.
     pub end: Value,
+    /// Why the recording stops before its `/run_end` (the supervisor killed, the disk full),
+    /// where it does. Every complete chunk before the cut has been read (the MCAP tools call
+    /// this recovering a file).
+    pub truncated: Option<String>,
 }
 
 /// Reads a run folder's recording, handing every sample to `on_item` in the order it was
-/// recorded. A file that is not a recording of this version, or one cut short, is refused
-/// with one error, and `on_item` must then be taken to have seen a partial stream.
+/// recorded. A file that is not a recording of this version is refused with one error. One
+/// cut short after its header (a supervisor killed, a full disk) is recovered: every
+/// complete chunk before the cut is read, and the recording says it was truncated.
 pub fn read(dir: &Path, on_item: impl FnMut(Item) -> anyhow::Result<()>) -> anyhow::Result<Recording> {
     read_with_header(dir, |_| Ok(()), on_item)
 }
@@ -230,8 +247,23 @@ pub fn read_with_header(
     let mut topics: HashMap<u16, usize> = HashMap::new();
     let (mut header, mut end) = (None::<Value>, None::<Value>);
     let mut messages = 0u64;
+    let mut truncated = None;
+    // A fault in the file itself: before the header, not a recording; after it, the cut.
+    let mut cut = |why: String, header: &Option<Value>| match header {
+        Some(_) => {
+            truncated = Some(why);
+            Ok(())
+        }
+        None => Err(bad(format!("not a readable MCAP file ({why})"))),
+    };
     while let Some(event) = reader.next_event() {
-        let event = event.map_err(|e| bad(format!("not a readable MCAP file ({e}); truncated?")))?;
+        let event = match event {
+            Ok(event) => event,
+            Err(e) => {
+                cut(format!("{e}; truncated?"), &header)?;
+                break;
+            }
+        };
         match event {
             mcap::sans_io::linear_reader::LinearReadEvent::ReadRequest(need) => {
                 // 0 bytes is the end of the file, which the reader reports as an error if
@@ -240,7 +272,13 @@ pub fn read_with_header(
                 reader.notify_read(n);
             }
             mcap::sans_io::linear_reader::LinearReadEvent::Record { opcode, data } => {
-                let record = mcap::parse_record(opcode, data).map_err(|e| bad(format!("a bad record ({e})")))?;
+                let record = match mcap::parse_record(opcode, data) {
+                    Ok(record) => record,
+                    Err(e) => {
+                        cut(format!("a bad record ({e})"), &header)?;
+                        break;
+                    }
+                };
                 match record {
                     mcap::records::Record::Channel(c) => {
                         if let Some(i) = TOPICS.iter().position(|t| *t == c.topic) {
@@ -281,8 +319,18 @@ pub fn read_with_header(
         }
     }
     let header = header.ok_or_else(|| bad("no /run header: not a tightloop recording".into()))?;
-    let end = end.ok_or_else(|| bad("no /run_end: the recording was cut off before the run ended".into()))?;
-    Ok(Recording { header, end })
+    let (end, truncated) = match (end, truncated) {
+        (Some(end), None) => (end, None),
+        (end, cut) => {
+            let why = cut.unwrap_or_else(|| "it ends before /run_end".to_owned());
+            let why = format!("the recording {} was cut off before the run ended ({why})", path.display());
+            let mut end = end.unwrap_or_else(|| serde_json::json!({}));
+            end["truncated"] = Value::Bool(true);
+            end["ended_by"] = Value::String(why.clone());
+            (end, Some(why))
+        }
+    };
+    Ok(Recording { header, end, truncated })
 }
 
 fn parse<T: serde::de::DeserializeOwned>(data: &[u8]) -> serde_json::Result<T> {

@@ -210,7 +210,7 @@ pub fn tracking_png(out: &Path, records: &[CycleRecord]) -> anyhow::Result<()> {
 
 /// The text summary printed at the end.
 pub fn summary(report: &Value) -> String {
-    if report["phase"].as_str().is_some_and(|p| p != "done") {
+    if report["phase"].as_str().is_some_and(|p| p != "done" && p != "loop") {
         let reasons: Vec<&str> =
             report["verdict_reasons"].as_array().into_iter().flatten().filter_map(Value::as_str).collect();
         return format!(
@@ -445,6 +445,7 @@ pub fn assemble(run: &RunHeader, end: &Value, a: &crate::analysis::Analysed) -> 
     let period_ns = scenario.period_ns();
     let lockstep = h["mode"] == "lockstep";
     let interrupted = end["interrupted"].as_bool().unwrap_or(false);
+    let truncated = end["truncated"].as_bool().unwrap_or(false);
     let last_k = seen.newest.map_or(0, |s| s.k);
     let facts = RunFacts {
         planned_cycles: scenario.cycles(),
@@ -524,7 +525,8 @@ pub fn assemble(run: &RunHeader, end: &Value, a: &crate::analysis::Analysed) -> 
         "pacing": h["pacing"],
         "fifo_priority": h["fifo_priority"],
         "robot_file": h["robot_file"],
-        "phase": "done",
+        // A recording cut off says only that the loop was running when it stops.
+        "phase": if truncated { "loop" } else { "done" },
         "session": h["session"],
         "prefix": h["prefix"],
         "planned_cycles": scenario.cycles(),
@@ -546,7 +548,8 @@ pub fn assemble(run: &RunHeader, end: &Value, a: &crate::analysis::Analysed) -> 
         "processes": end["processes"],
         "drills": crate::drills::report(scenario, &a.drills, seen.tripped_at, a.shadow.takeover_k(), acc.t0_ns, period_ns),
         "standby": standby,
-        "recording": {"file": crate::recording::FILE, "supervisor_peak_rss_bytes": end["supervisor_peak_rss_bytes"]},
+        "recording": {"file": crate::recording::FILE, "supervisor_peak_rss_bytes": end["supervisor_peak_rss_bytes"],
+            "truncated": truncated, "truncated_after_k": truncated.then_some(last_k)},
     });
     if let (Some(map), Value::Object(acc_fields)) = (report.as_object_mut(), accounting_json(acc, 200)) {
         map.extend(acc_fields);

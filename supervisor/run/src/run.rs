@@ -24,6 +24,14 @@ use crate::recording::{Item, Writer};
 use crate::report;
 use tightloop_host::host::{self, Watched};
 
+/// What a run writes per cycle, bytes, rounded up: run.mcap about 425, trace.csv about 480,
+/// outcomes.csv about 16 (a 10^6-cycle run at 1 kHz, 2026-12-17).
+pub const RECORD_BYTES_PER_CYCLE: u64 = 1024;
+
+/// How often the recording's chunk is closed and handed to the file: a killed supervisor
+/// loses at most this much of its record.
+const RECORDING_FLUSH: Duration = Duration::from_secs(1);
+
 /// Which plant the run has.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum PlantKind {
@@ -192,13 +200,14 @@ impl Peers {
         let mut plant = None;
         if options.plant == PlantKind::Sim {
             let mut plant_args = process(plant_core).to_args();
-            // The plant's --wait is how lockstep waits for a torque (spin or event); a predictive
-            // controller's plant waits as for event (there is no predictive lockstep).
+            // The plant's --wait is how lockstep waits for a torque: spin, or else event (a
+            // lockstep run refuses a predictive controller; on the clock the plant ignores it).
+            let lockstep_wait = if options.wait == Wait::Spin { Wait::Spin } else { Wait::Event };
             plant_args.extend([
                 "--pacing".into(),
                 options.pacing.to_string(),
                 "--wait".into(),
-                options.wait.to_string(),
+                lockstep_wait.to_string(),
             ]);
             plant_args.extend(["--die-with-parent".into(), "--start-timeout".into(), patience]);
             if options.lockstep {
@@ -547,6 +556,7 @@ impl Live {
         let mut last_progress = (None, Instant::now());
         let mut interrupted_at = None;
         let mut warned = (0u64, Instant::now() - Duration::from_secs(1));
+        let mut last_flush = Instant::now();
         while self.recorder.analysis.seen.final_state.is_none() && started.elapsed() < limit {
             if !prepared.wait(Duration::from_millis(5)) {
                 // Ctrl-C or SIGTERM: stop the plant by command, keep recording until its FINAL.
@@ -564,6 +574,10 @@ impl Live {
             }
             self.drain(prepared)?;
             self.recorder.log(events)?;
+            if last_flush.elapsed() >= RECORDING_FLUSH {
+                self.recorder.recording.flush()?;
+                last_flush = Instant::now();
+            }
             if let Some(newest) = self.recorder.analysis.newest() {
                 for m in self.drills.step(newest.k, &self.drill_pids) {
                     self.recorder.drill(events, scenario, m)?;

@@ -17,6 +17,20 @@ pub struct RunRecord {
     pub diverged: Option<String>,
 }
 
+/// A lockstep run keeps every cycle in memory: refuses `runs` runs of `cycles` cycles that
+/// would take more than half of what this machine has available, before allocating any.
+pub fn check_memory(cycles: u64, runs: u64) -> anyhow::Result<()> {
+    let need = cycles.saturating_mul(std::mem::size_of::<CycleRecord>() as u64).saturating_mul(runs);
+    let available = tightloop::process::memory_available_bytes().unwrap_or(u64::MAX);
+    anyhow::ensure!(
+        need <= available / 2,
+        "--duration: {runs} run(s) of {cycles} cycles keep every cycle in memory, {} in all; this machine has {} available",
+        tightloop::process::fmt_bytes(need),
+        tightloop::process::fmt_bytes(available)
+    );
+    Ok(())
+}
+
 /// Runs a scenario with one law, in lockstep, to the end or to divergence. The controller's
 /// nominal model is the robot description, as in the paper.
 pub fn run(robot: &Robot, scenario: &Scenario, law: LawKind, preset: &Preset) -> anyhow::Result<RunRecord> {
@@ -37,6 +51,7 @@ pub fn run_with_model(
     let mut plant = Simulator::new(true_robot, q0, dq0, scenario.period_s(), scenario.substeps);
     let mut controller = Controller::new(model.clone(), scenario.clone(), Law::from_preset(law, preset));
     let total = scenario.cycles();
+    check_memory(total, 1)?;
     let mut cycles = Vec::with_capacity(total as usize);
     let mut diverged = None;
     let switches: Vec<(u64, u8)> = scenario.switch_cycles().collect();

@@ -71,10 +71,13 @@ pub fn scenarios(robot: &Robot, options: &StudyOptions) -> anyhow::Result<Vec<Sc
             scenario.duration_s = duration;
             scenario.settle_s = scenario.settle_s.min(duration / 2.0);
         }
-        tightloop::config::Validate::validate(&scenario).context("the options make an invalid scenario")?;
+        tightloop::config::Validate::validate(&scenario).context("--rate and --duration make an invalid scenario")?;
         scenario.check_workspace(robot)?;
         out.push(scenario);
     }
+    // Every run of the study (3 cases, 2 laws) is kept until its figures are drawn.
+    let longest = out.iter().map(Scenario::cycles).max().unwrap_or(0);
+    lockstep::check_memory(longest, 3 * LawKind::ALL.len() as u64)?;
     Ok(out)
 }
 
