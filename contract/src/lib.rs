@@ -6,6 +6,7 @@
 //! when it opens the service, instead of misreading bytes. Times are CLOCK_MONOTONIC
 //! nanoseconds. docs/contract.md spells the fields out for drivers written in C or C++.
 
+pub mod lock;
 pub mod log;
 pub mod pacing;
 pub mod ports;

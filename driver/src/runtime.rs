@@ -7,6 +7,7 @@ use std::time::{Duration, Instant};
 
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::subscriber::Subscriber;
+use tightloop_contract::lock::PrefixLock;
 use tightloop_contract::pacing::{wait_until, Pacing, Wait, WakeUp, HYBRID_MARGIN_NS};
 use tightloop_contract::ports::PlantPorts;
 use tightloop_contract::session::{Session, SessionReply};
@@ -97,6 +98,9 @@ pub struct RunOutcome {
 pub enum RunError {
     #[error("iceoryx2: {0}")]
     Ipc(String),
+    /// Another plant runs under this prefix.
+    #[error("{0}")]
+    PrefixInUse(String),
     #[error("no session from the supervisor within {0:?}")]
     NoSession(Duration),
     #[error("the session was refused: {0}")]
@@ -238,6 +242,8 @@ fn run_guarded<P: Device>(guard: &mut SafeStop<P>, config: &RunConfig) -> Result
     // A listener only where the plant blocks on torques: a spinning plant polls, and the
     // controller then notifies nobody.
     let blocks = matches!(config.mode, Mode::Realtime(Pacing::Sleep | Pacing::Hybrid) | Mode::Lockstep(Wait::Event));
+    // One plant per prefix, before any port: a second one would take the first one's torques.
+    let _lock = PrefixLock::take(&config.prefix, "plant").map_err(|e| RunError::PrefixInUse(e.to_string()))?;
     let ports = PlantPorts::open(&config.prefix, blocks).map_err(|e| RunError::Ipc(e.to_string()))?;
     let PlantPorts {
         states: state_pub,

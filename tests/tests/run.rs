@@ -423,3 +423,42 @@ fn another_user_cannot_read_a_run_and_a_killed_run_does_not_leak_into_another() 
     assert!(output.status.success(), "{report}");
     assert_eq!(report["cycles"], 500);
 }
+
+#[test]
+fn a_second_run_or_plant_on_a_live_prefix_is_refused_at_once() {
+    let _guard = serial();
+    let p = prefix("one-per-prefix");
+    let out = scratch("one_per_prefix");
+    let (first, pids) = start_realtime_run(&out, &p, "3", Duration::from_millis(300));
+    let supervisor = pids["supervisor"].as_u64().unwrap().to_string();
+    let plant = pids["plant"].as_u64().unwrap().to_string();
+
+    // A second supervisor: refused before it writes or opens anything, naming the holder.
+    let second_out = scratch("one_per_prefix_second");
+    let started = std::time::Instant::now();
+    let second = tightloop()
+        .args(["run", "--duration", "1", "--quiet", "--prefix", &p, "--out"])
+        .arg(&second_out)
+        .output()
+        .unwrap();
+    let took = started.elapsed();
+    let err = String::from_utf8_lossy(&second.stderr);
+    assert_eq!(second.status.code(), Some(1), "{err}");
+    assert!(err.contains(&format!("prefix `{p}` is in use")) && err.contains(&supervisor), "{err}");
+    assert!(took < Duration::from_secs(1), "refused after {took:?}");
+    assert!(!second_out.join("scenario.toml").exists(), "the refused run wrote into its folder");
+
+    // A second plant: refused by the plant runtime, naming the first plant.
+    let plant_exe = tests::binary("tightloop-plant");
+    let second_plant = Command::new(plant_exe).args(["--prefix", &p]).output().unwrap();
+    let err = String::from_utf8_lossy(&second_plant.stderr);
+    assert_eq!(second_plant.status.code(), Some(1), "{err}");
+    assert!(err.contains("is in use") && err.contains(&plant), "{err}");
+
+    // The first run went on undisturbed: every sample its own.
+    let output = first.wait_with_output().unwrap();
+    assert!(matches!(output.status.code(), Some(0 | 2)), "{}", String::from_utf8_lossy(&output.stderr));
+    let report: Value = serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    assert_eq!(report["duplicate_samples"], 0, "{report}");
+    assert_eq!(report["phase"], "done", "{report}");
+}

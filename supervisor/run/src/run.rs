@@ -12,6 +12,7 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use iceoryx2::prelude::*;
 use serde_json::{json, Value};
+use tightloop::contract::lock::PrefixLock;
 use tightloop::contract::pacing::{Pacing, Wait};
 use tightloop::contract::ports::SupervisorPorts;
 use tightloop::contract::session::{fnv1a, Session, SessionReply};
@@ -98,10 +99,15 @@ struct Prepared {
     /// How long the supervisor waits for a plant to subscribe and answer the session; the
     /// controller's idle timeout and the plant's start timeout are set to agree with it.
     plant_wait: Duration,
+    /// Last, so that the prefix is free only once everything above is closed.
+    _lock: PrefixLock,
 }
 
 impl Prepared {
     fn new(options: &RunOptions) -> anyhow::Result<Self> {
+        // One run per prefix, before anything is written or opened: a second supervisor
+        // would record the first one's samples as its own.
+        let lock = PrefixLock::take(&options.prefix, "supervisor")?;
         let scenario = &options.scenario;
         let preset = controller::Preset::load(&scenario.controller.preset, scenario.rate_hz)?;
         scenario.check_workspace(&options.robot)?;
@@ -129,6 +135,7 @@ impl Prepared {
             ports,
             cores: cores(),
             plant_wait,
+            _lock: lock,
         })
     }
 
