@@ -12,6 +12,7 @@ pub mod pacing;
 pub mod ports;
 pub mod realtime;
 pub mod session;
+pub mod signals;
 
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::{event, publish_subscribe};

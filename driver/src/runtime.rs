@@ -2,7 +2,6 @@
 //! acceptance by cycle number, hold and trip, commands, and a safe stop on every way out,
 //! around a [`Driver`]. A hardware driver reuses all of this unchanged.
 
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use iceoryx2::port::listener::Listener;
@@ -11,6 +10,7 @@ use tightloop_contract::lock::PrefixLock;
 use tightloop_contract::pacing::{wait_until, Pacing, Wait, WakeUp, HYBRID_MARGIN_NS};
 use tightloop_contract::ports::PlantPorts;
 use tightloop_contract::session::{Session, SessionReply};
+use tightloop_contract::signals;
 use tightloop_contract::{self as contract, command_kind, state_flags, torque_flags, Ipc, StateSample, TorqueSample};
 
 use crate::{Driver, DriverError, JointState, Simulation};
@@ -123,23 +123,14 @@ macro_rules! ipc {
     };
 }
 
-static STOP_REQUESTED: AtomicBool = AtomicBool::new(false);
-
 /// Asks a running plant to stop safely, as SIGTERM and SIGINT do.
 pub fn request_stop() {
-    STOP_REQUESTED.store(true, Ordering::SeqCst);
-}
-
-extern "C" fn on_termination_signal(_: libc::c_int) {
-    STOP_REQUESTED.store(true, Ordering::SeqCst);
+    signals::request();
 }
 
 /// SIGTERM and SIGINT then end the run with a safe stop and a FINAL sample.
 pub(crate) fn handle_termination_signals() {
-    for signal in [libc::SIGTERM, libc::SIGINT] {
-        // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
-        unsafe { libc::signal(signal, on_termination_signal as *const () as libc::sighandler_t) };
-    }
+    signals::catch();
 }
 
 /// What the runtime drives: a driver, and for a simulated plant what only a simulation
@@ -233,7 +224,7 @@ fn serve_device<P: Device>(device: P, config: &RunConfig) -> Result<RunOutcome, 
     let mut guard = SafeStop { device, stops: 0 };
     let result = run_guarded(&mut guard, config);
     // A stop request belongs to this run only.
-    STOP_REQUESTED.store(false, Ordering::SeqCst);
+    signals::clear();
     result
 }
 
@@ -266,7 +257,7 @@ fn run_guarded<P: Device>(guard: &mut SafeStop<P>, config: &RunConfig) -> Result
         if let Some(s) = ipc!(session_sub.receive())? {
             break *s;
         }
-        if STOP_REQUESTED.load(Ordering::SeqCst) {
+        if signals::requested() {
             outcome.stopped_by_signal = true;
             return Ok(finish(guard, outcome));
         }
@@ -327,7 +318,7 @@ fn run_guarded<P: Device>(guard: &mut SafeStop<P>, config: &RunConfig) -> Result
         if started {
             break;
         }
-        if STOP_REQUESTED.load(Ordering::SeqCst) {
+        if signals::requested() {
             outcome.stopped_by_signal = true;
             return Ok(finish(guard, outcome));
         }
@@ -371,7 +362,7 @@ fn run_guarded<P: Device>(guard: &mut SafeStop<P>, config: &RunConfig) -> Result
                 _ => {}
             }
         }
-        if STOP_REQUESTED.load(Ordering::Relaxed) {
+        if signals::requested() {
             stop = true;
             outcome.stopped_by_signal = true;
         }
@@ -495,7 +486,7 @@ fn run_guarded<P: Device>(guard: &mut SafeStop<P>, config: &RunConfig) -> Result
                 flags |= state_flags::REJECTED | state_flags::MISSED;
             }
             // A stop requested while waiting is a stop, not a miss.
-            None if STOP_REQUESTED.load(Ordering::Relaxed) => {}
+            None if signals::requested() => {}
             None => {
                 // In lockstep a missing torque means the controller is gone: trip at once.
                 misses_in_row = if matches!(config.mode, Mode::Lockstep(_)) {
@@ -690,7 +681,7 @@ fn lockstep_answer(
         if let Some(answer) = take_answer(sub, k, arbiter)? {
             return Ok(Some(answer));
         }
-        if Instant::now() > deadline || STOP_REQUESTED.load(Ordering::Relaxed) {
+        if Instant::now() > deadline || signals::requested() {
             return Ok(None);
         }
         match (wait, listener) {

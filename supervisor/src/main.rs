@@ -11,6 +11,7 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 use serde_json::json;
 use tightloop::contract::pacing::{Pacing, Wait};
+use tightloop::contract::signals;
 use tightloop::scenario::Drill;
 use tightloop::{LawKind, Scenario, Vec2};
 use tightloop_run::run::{PlantKind, RunOptions};
@@ -541,8 +542,27 @@ fn run_supervised(args: RunArgs) -> anyhow::Result<bool> {
     Ok(report["verdict"] == "pass")
 }
 
+/// SIGINT and SIGTERM are held from before `main`: the loader runs this as soon as the
+/// libraries are in place, which shortens the moment in which a signal still kills the
+/// process outright (it has created nothing then) to the dynamic loader's own.
+#[used]
+#[link_section = ".init_array"]
+static HOLD_SIGNALS_BEFORE_MAIN: extern "C" fn() = hold_signals_before_main;
+
+extern "C" fn hold_signals_before_main() {
+    signals::block();
+}
+
 fn main() -> ExitCode {
+    // SIGINT and SIGTERM wait until the run can stop safely on them (a run that is
+    // interrupted at any moment writes its report and leaves no IPC files behind); every
+    // other command takes them as usual.
+    signals::block();
     let cli = Cli::parse();
+    match cli.command {
+        Command::Run(_) => signals::catch(),
+        _ => signals::unblock(),
+    }
     // The terminal shows warnings and errors as they happen; RUST_LOG chooses otherwise.
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));

@@ -462,3 +462,67 @@ fn a_second_run_or_plant_on_a_live_prefix_is_refused_at_once() {
     assert_eq!(report["duplicate_samples"], 0, "{report}");
     assert_eq!(report["phase"], "done", "{report}");
 }
+
+/// The iceoryx2 files of this machine: its shared memory and its node and service records.
+fn ipc_files() -> std::collections::BTreeSet<std::path::PathBuf> {
+    let mut files = std::collections::BTreeSet::new();
+    let mut dirs = vec![std::path::PathBuf::from("/tmp/iceoryx2")];
+    while let Some(dir) = dirs.pop() {
+        for entry in std::fs::read_dir(&dir).into_iter().flatten().flatten() {
+            match entry.file_type() {
+                Ok(t) if t.is_dir() => dirs.push(entry.path()),
+                _ => drop(files.insert(entry.path())),
+            }
+        }
+    }
+    for entry in std::fs::read_dir("/dev/shm").into_iter().flatten().flatten() {
+        if entry.file_name().to_string_lossy().starts_with("iox2_") {
+            files.insert(entry.path());
+        }
+    }
+    files
+}
+
+#[test]
+fn an_interrupt_at_any_moment_of_the_start_leaves_a_report_and_no_ipc_files() {
+    use std::os::unix::process::CommandExt;
+    let _guard = serial();
+    let before = ipc_files();
+    for ms in [0u64, 1, 2, 5, 10, 20, 40, 70, 100] {
+        let out = scratch(&format!("interrupt_at_{ms}"));
+        let mut command = tightloop();
+        command
+            .args(["run", "--duration", "2", "--quiet", "--prefix", &prefix(&format!("intr-{ms}")), "--out"])
+            .arg(&out)
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null());
+        // The interrupt held pending from exec on, as the program holds it from its first
+        // instruction: what is tested is the program's handling in every phase, not how long
+        // this machine's loader takes before that first instruction (a signal in that moment
+        // kills any process, which has then created nothing).
+        // SAFETY: only sigprocmask, which is async-signal-safe, between fork and exec.
+        unsafe {
+            command.pre_exec(|| {
+                let mut set: libc::sigset_t = std::mem::zeroed();
+                libc::sigemptyset(&mut set);
+                libc::sigaddset(&mut set, libc::SIGINT);
+                libc::sigprocmask(libc::SIG_BLOCK, &set, std::ptr::null_mut());
+                Ok(())
+            });
+        }
+        let mut child = command.spawn().unwrap();
+        std::thread::sleep(Duration::from_millis(ms));
+        // SAFETY: signalling the child we started.
+        assert_eq!(unsafe { libc::kill(child.id() as i32, libc::SIGINT) }, 0);
+        let status = child.wait().unwrap();
+        let left: Vec<_> = ipc_files().difference(&before).cloned().collect();
+        assert!(left.is_empty(), "{ms} ms: iceoryx2 files left behind: {left:?}");
+        let text = std::fs::read_to_string(out.join("report.json"))
+            .unwrap_or_else(|e| panic!("{ms} ms: no report.json ({e}), exit {status:?}"));
+        let report: Value = serde_json::from_str(&text).unwrap();
+        assert_eq!(status.code(), Some(2), "{ms} ms: an interrupted run does not pass: {report}");
+        assert_eq!(report["interrupted"], true, "{ms} ms: {report}");
+        let phase = report["phase"].as_str().unwrap_or_default();
+        assert!(!phase.is_empty() && phase != "done", "{ms} ms: the phase it reached: {report}");
+    }
+}

@@ -525,8 +525,9 @@ pub fn assemble(run: &RunHeader, end: &Value, a: &crate::analysis::Analysed) -> 
         "pacing": h["pacing"],
         "fifo_priority": h["fifo_priority"],
         "robot_file": h["robot_file"],
-        // A recording cut off says only that the loop was running when it stops.
-        "phase": if truncated { "loop" } else { "done" },
+        // The loop ran to its end (done), or was interrupted, or its recording stops while it
+        // ran (loop).
+        "phase": if truncated || interrupted { "loop" } else { "done" },
         "session": h["session"],
         "prefix": h["prefix"],
         "planned_cycles": scenario.cycles(),

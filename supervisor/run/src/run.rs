@@ -16,6 +16,7 @@ use tightloop::contract::lock::PrefixLock;
 use tightloop::contract::pacing::{Pacing, Wait};
 use tightloop::contract::ports::SupervisorPorts;
 use tightloop::contract::session::{fnv1a, Session, SessionReply};
+use tightloop::contract::signals;
 use tightloop::contract::{self, command_kind, Command, StateSample, Telemetry};
 use tightloop::{Robot, Scenario};
 
@@ -73,7 +74,20 @@ fn cores() -> [usize; 2] {
 /// The supervised run, in its phases: prepare, launch, handshake, record, observe, end. Returns
 /// the report (also written to DIR/report.json).
 pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
+    // An interrupt (SIGINT, SIGTERM) at any moment ends the run in the phase it reached, with
+    // a report that says so; what the run created is closed on the way out.
+    let interrupted = |phase: &str| {
+        fs::create_dir_all(&options.out).with_context(|| format!("creating {}", options.out.display()))?;
+        let reason = format!("interrupted in phase `{phase}`, before the loop started");
+        early_report(options, &options.scenario.controller.preset, phase, reason, true, Value::Null)
+    };
+    if signals::requested() {
+        return interrupted("start");
+    }
     let prepared = Prepared::new(options)?;
+    if signals::requested() {
+        return interrupted("prepare");
+    }
     let mut events = crate::events::Events::default();
     let mut peers = Peers::launch(options, &prepared, &mut events)?;
     let reply = match peers.handshake(options, &prepared, &mut events)? {
@@ -119,9 +133,11 @@ impl Prepared {
             .map_err(|e| anyhow::anyhow!("the session: {e}"))?;
         contract::quiet_logs();
         let stale_nodes_cleaned = contract::clean_stale_resources();
+        // The process's own handler (contract::signals) sees SIGINT and SIGTERM from its first
+        // instruction; iceoryx2's would only from here on.
         let node = NodeBuilder::new()
             .name(&"supervisor".try_into()?)
-            .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+            .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<contract::Ipc>()
             .map_err(|e| anyhow::anyhow!("iceoryx2 node: {e:?}"))?;
         let ports = SupervisorPorts::open(node, &options.prefix, contract::MAX_BUFFER)?;
@@ -144,9 +160,10 @@ impl Prepared {
         Ok(())
     }
 
-    /// Waits up to `timeout` for the node's events; false on Ctrl-C or SIGTERM.
+    /// Waits up to `timeout` (a signal ends it early); false once Ctrl-C or SIGTERM came.
     fn wait(&self, timeout: Duration) -> bool {
-        self.ports.node.wait(timeout).is_ok()
+        let _ = self.ports.node.wait(timeout);
+        !signals::requested()
     }
 }
 
