@@ -367,6 +367,9 @@ pub struct Drill {
     pub cycles: Option<u32>,
 }
 
+/// The longest stop a drill may inject, ms.
+pub const MAX_STOP_MS: f64 = 60_000.0;
+
 impl Drill {
     /// `KIND@T[:ARG]`, e.g. `stop-controller@2:10` (10 ms at t = 2 s) or
     /// `delay-controller@1.5:800x5` (800 µs on 5 cycles).
@@ -409,6 +412,10 @@ impl Drill {
             (Some(unit), None) => return Err(format!("`{}` needs an argument in {unit}", self.kind)),
             (Some(unit), Some(a)) if !(a.is_finite() && a > 0.0 && a <= 1e7) => {
                 return Err(format!("the argument must be between 0 and 1e7 {unit}, got {a}"))
+            }
+            // A stop is a fault of a moment: one that outlasts a minute is a hang, not a drill.
+            (Some("ms"), Some(a)) if a > MAX_STOP_MS => {
+                return Err(format!("`{}` stops for at most {MAX_STOP_MS} ms, got {a}", self.kind))
             }
             _ => {}
         }

@@ -239,6 +239,19 @@ pub fn service_name(prefix: &str, topic: &str) -> Result<ServiceName, Box<dyn co
     Ok(format!("{prefix}/{topic}").as_str().try_into()?)
 }
 
+/// Checks that `prefix` makes a service name for every topic (iceoryx2's rules), for
+/// `--prefix`: an error names the prefix and why, instead of iceoryx2's own words later.
+pub fn parse_prefix(prefix: &str) -> Result<String, String> {
+    if prefix.is_empty() {
+        return Err("the prefix is empty".into());
+    }
+    for topic in [topic::SESSION_REPLY, topic::STATE_READY, topic::TORQUE_READY, topic::TELEMETRY] {
+        service_name(prefix, topic)
+            .map_err(|e| format!("`{prefix}` does not make an iceoryx2 service name (`{prefix}/{topic}`: {e})"))?;
+    }
+    Ok(prefix.to_owned())
+}
+
 /// A node for one process, named after its role; signal handling is left to the caller.
 pub fn node(role: &str) -> Result<Node<Ipc>, Box<dyn core::error::Error>> {
     quiet_logs();

@@ -31,7 +31,7 @@ use crate::{Driver, Pacing, Simulation};
 #[derive(Debug, Clone, clap::Parser)]
 pub struct DriverArgs {
     /// Service prefix of this robot instance (the supervisor's `--prefix`).
-    #[arg(long, default_value = "tightloop")]
+    #[arg(long, default_value = "tightloop", value_parser = tightloop_contract::parse_prefix)]
     pub prefix: String,
     /// Pin to this core.
     #[arg(long)]

@@ -148,7 +148,7 @@ struct RunArgs {
     #[arg(long, value_enum, default_value = "sim")]
     plant: PlantKind,
     /// Service prefix of this robot instance.
-    #[arg(long, default_value = "tightloop")]
+    #[arg(long, default_value = "tightloop", value_parser = tightloop::contract::parse_prefix)]
     prefix: String,
     /// SCHED_FIFO priority for plant and controller; 0 for none. On by default: with the
     /// defaults (a predictive wait, asleep but for about 50 µs a period; sleep pacing) FIFO

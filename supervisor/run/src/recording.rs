@@ -320,11 +320,13 @@ pub fn read_with_header(
     }
     let header = header.ok_or_else(|| bad("no /run header: not a tightloop recording".into()))?;
     let (end, truncated) = match (end, truncated) {
-        (Some(end), None) => (end, None),
-        (end, cut) => {
+        // Damage past `/run_end` is in the file's index, which this reader does not need:
+        // the run's record is whole.
+        (Some(end), _) => (end, None),
+        (None, cut) => {
             let why = cut.unwrap_or_else(|| "it ends before /run_end".to_owned());
             let why = format!("the recording {} was cut off before the run ended ({why})", path.display());
-            let mut end = end.unwrap_or_else(|| serde_json::json!({}));
+            let mut end = serde_json::json!({});
             end["truncated"] = Value::Bool(true);
             end["ended_by"] = Value::String(why.clone());
             (end, Some(why))
