@@ -75,6 +75,7 @@ pub struct Inertia {
 #[serde(deny_unknown_fields)]
 pub struct Actuators {
     /// Symmetric torque limit of each active joint, N m.
+    #[serde(deserialize_with = "crate::config::pair")]
     pub torque_limit: [f64; 2],
 }
 

@@ -62,6 +62,7 @@ pub enum ReferenceDerivatives {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CirclePath {
+    #[serde(deserialize_with = "crate::config::pair")]
     pub center: [f64; 2],
     pub radius: f64,
     /// rad/s
@@ -87,9 +88,11 @@ impl CirclePath {
 pub struct Initial {
     /// Added to q_a(0), rad.
     #[serde(default)]
+    #[serde(deserialize_with = "crate::config::pair")]
     pub offset: [f64; 2],
     /// q̇(0), rad/s. The paper starts at rest, hence with a velocity error.
     #[serde(default)]
+    #[serde(deserialize_with = "crate::config::pair")]
     pub velocity: [f64; 2],
     /// How far (rad, each joint) a hardware plant may be from q(0) for the run to start.
     #[serde(default = "default_start_tolerance")]
@@ -148,8 +151,10 @@ pub struct Uncertainty {
     /// ΔC = coriolis_scale C (eq. 27).
     pub coriolis_scale: f64,
     /// Coulomb friction per joint, N m (eq. 28).
+    #[serde(deserialize_with = "crate::config::pair")]
     pub coulomb: [f64; 2],
     /// Viscous friction per joint, N m s/rad (eq. 28).
+    #[serde(deserialize_with = "crate::config::pair")]
     pub viscous: [f64; 2],
     pub disturbance: Disturbance,
 }

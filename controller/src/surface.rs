@@ -38,7 +38,9 @@ pub struct Surface {
     pub phi: f64,
     pub a: u32,
     pub b: u32,
+    #[serde(deserialize_with = "tightloop::config::pair")]
     pub alpha: [f64; 2],
+    #[serde(deserialize_with = "tightloop::config::pair")]
     pub beta: [f64; 2],
 }
 

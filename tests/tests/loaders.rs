@@ -192,3 +192,24 @@ proptest! {
         }
     }
 }
+
+#[test]
+fn a_pair_with_more_or_fewer_than_two_numbers_is_refused() {
+    for (file, key, line) in [
+        ("config/scenarios/default.toml", "offset", "offset = [0.0, 0.0]"),
+        ("config/scenarios/default.toml", "coulomb", "coulomb = [0.4976, 0.4570]"),
+        ("config/robots/five-bar.toml", "torque_limit", "torque_limit = [100.0, 100.0]"),
+    ] {
+        let text = shipped(file);
+        assert!(text.contains(line), "{file} has no `{line}`");
+        for values in ["[0.1, 0.2, 0.3]", "[0.1]"] {
+            let bad = text.replace(line, &format!("{key} = {values}"));
+            let err = if file.contains("robots") {
+                from_toml_str::<tightloop::RobotParams>(&bad, file).map(drop).unwrap_err().to_string()
+            } else {
+                from_toml_str::<Scenario>(&bad, file).map(drop).unwrap_err().to_string()
+            };
+            assert!(err.contains(key) && err.contains("exactly 2 numbers"), "{key} = {values}: {err}");
+        }
+    }
+}
