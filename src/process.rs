@@ -91,7 +91,12 @@ pub fn disk_free_bytes(path: &Path) -> Option<u64> {
     use std::os::unix::ffi::OsStrExt;
     let mut dir = if path.as_os_str().is_empty() { Path::new(".") } else { path };
     while !dir.exists() {
-        dir = dir.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+        // Up to the root, or to "." for a relative path; neither there: nothing to say.
+        dir = match dir.parent().filter(|p| !p.as_os_str().is_empty()) {
+            Some(parent) => parent,
+            None if dir != Path::new(".") && dir.is_relative() => Path::new("."),
+            None => return None,
+        };
     }
     let c = std::ffi::CString::new(dir.as_os_str().as_bytes()).ok()?;
     // SAFETY: a NUL-terminated path and a statvfs we own.

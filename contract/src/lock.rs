@@ -31,7 +31,11 @@ pub enum LockError {
 /// The lock file of `role` under `prefix`: the prefix spelt in hex, so that any prefix makes
 /// one plain file name.
 pub fn lock_path(prefix: &str, role: &str) -> PathBuf {
-    let hex: String = prefix.bytes().map(|b| format!("{b:02x}")).collect();
+    let mut hex: String = prefix.bytes().map(|b| format!("{b:02x}")).collect();
+    if hex.len() > 200 {
+        // A file name holds 255 bytes: a long prefix goes by its hash.
+        hex = format!("fnv{:016x}", crate::session::fnv1a(prefix.as_bytes()));
+    }
     PathBuf::from(format!("/tmp/tightloop-{hex}.{role}.lock"))
 }
 
@@ -50,6 +54,8 @@ impl PrefixLock {
             .create(true)
             .truncate(false)
             .mode(0o644)
+            // A symlink planted in /tmp is not followed (and truncated).
+            .custom_flags(libc::O_NOFOLLOW)
             .open(&path)
             .map_err(io)?;
         // SAFETY: flock on a descriptor this File owns.

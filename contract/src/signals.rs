@@ -43,6 +43,9 @@ pub fn catch() {
             let mut action: libc::sigaction = std::mem::zeroed();
             action.sa_sigaction = on_termination as *const () as libc::sighandler_t;
             libc::sigemptyset(&mut action.sa_mask);
+            // A driver's blocking read() goes on; the waits that must end on a request
+            // (nanosleep, ppoll, clock_nanosleep) return early whatever this says.
+            action.sa_flags = libc::SA_RESTART;
             libc::sigaction(signal, &action, std::ptr::null_mut());
         }
     }

@@ -257,6 +257,21 @@ fn run_guarded<P: Device>(guard: &mut SafeStop<P>, config: &RunConfig) -> Result
         if let Some(s) = ipc!(session_sub.receive())? {
             break *s;
         }
+        // A supervisor that ends before its session (interrupted, its plant missing) stops
+        // the plant here too, and releases it.
+        while let Some(cmd) = ipc!(command_sub.receive())? {
+            match cmd.kind {
+                command_kind::STOP => outcome.stopped_by_command = true,
+                command_kind::RELEASE => released = true,
+                _ => {}
+            }
+        }
+        if outcome.stopped_by_command {
+            if !released {
+                contract::await_release(command_sub, RELEASE_TIMEOUT);
+            }
+            return Ok(finish(guard, outcome));
+        }
         if signals::requested() {
             outcome.stopped_by_signal = true;
             return Ok(finish(guard, outcome));

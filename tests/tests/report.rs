@@ -63,8 +63,13 @@ fn the_report_rebuilt_from_a_real_runs_recording_equals_the_original() {
 
     // The recording cut short (a supervisor killed mid-write): recovered. Every complete chunk
     // is read, the report covers the cycles they hold, and it says the recording was cut off.
+    // Cut inside the last chunk, which holds the end: the header's chunk and the chunk the
+    // run closed after its first second are whole before it.
+    let index = mcap::Summary::read(&mcap).unwrap().expect("a finished recording has a summary");
+    let chunks: Vec<u64> = index.chunk_indexes.iter().map(|c| c.chunk_start_offset).collect();
+    assert!(chunks.len() >= 3, "a chunk closed each second of a 1.5 s run: {chunks:?}");
     let cut = scratch("report_cut");
-    std::fs::write(cut.join("run.mcap"), &mcap[..mcap.len() * 3 / 5]).unwrap();
+    std::fs::write(cut.join("run.mcap"), &mcap[..*chunks.last().unwrap() as usize + 20]).unwrap();
     let target = scratch("report_cut_out");
     let output = report(&cut, &target);
     let err = String::from_utf8_lossy(&output.stderr).into_owned();

@@ -476,7 +476,9 @@ fn ipc_files() -> std::collections::BTreeSet<std::path::PathBuf> {
         }
     }
     for entry in std::fs::read_dir("/dev/shm").into_iter().flatten().flatten() {
-        if entry.file_name().to_string_lossy().starts_with("iox2_") {
+        // iceoryx2's one machine-wide management file is made by the first use and kept.
+        let name = entry.file_name().to_string_lossy().into_owned();
+        if name.starts_with("iox2_") && !name.ends_with("global_mgmt") {
             files.insert(entry.path());
         }
     }
@@ -514,7 +516,18 @@ fn an_interrupt_at_any_moment_of_the_start_leaves_a_report_and_no_ipc_files() {
         std::thread::sleep(Duration::from_millis(ms));
         // SAFETY: signalling the child we started.
         assert_eq!(unsafe { libc::kill(child.id() as i32, libc::SIGINT) }, 0);
-        let status = child.wait().unwrap();
+        // An interrupt that is lost would leave the run going: 30 s is far past any phase.
+        let by = std::time::Instant::now() + Duration::from_secs(30);
+        let status = loop {
+            if let Some(status) = child.try_wait().unwrap() {
+                break status;
+            }
+            if std::time::Instant::now() > by {
+                let _ = child.kill();
+                panic!("{ms} ms: the run did not end within 30 s of the interrupt");
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        };
         let left: Vec<_> = ipc_files().difference(&before).cloned().collect();
         assert!(left.is_empty(), "{ms} ms: iceoryx2 files left behind: {left:?}");
         let text = std::fs::read_to_string(out.join("report.json"))

@@ -242,7 +242,9 @@ pub fn read_with_header(
     // garbage length must be an error, not an allocation of whatever it says.
     let options = mcap::sans_io::linear_reader::LinearReaderOptions::default()
         .with_record_length_limit(256 << 20)
-        .with_validate_chunk_crcs(true);
+        // A chunk's CRC is checked before any of its records is handed on: a damaged chunk
+        // gives nothing, and the cut comes before it.
+        .with_prevalidate_chunk_crcs(true);
     let mut reader = mcap::sans_io::linear_reader::LinearReader::new_with_options(options);
     let mut topics: HashMap<u16, usize> = HashMap::new();
     let (mut header, mut end) = (None::<Value>, None::<Value>);

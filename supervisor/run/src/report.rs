@@ -458,6 +458,10 @@ pub fn assemble(run: &RunHeader, end: &Value, a: &crate::analysis::Analysed) -> 
         ended_by: end["ended_by"].as_str().map(str::to_owned),
     };
     let mut reasons = crate::accounting::verdict(acc, &facts, &scenario.deadline);
+    if truncated && facts.completed {
+        // The loop's last state is in the record, but not how the run ended after it.
+        reasons.push(end["ended_by"].as_str().unwrap_or("the recording was cut off").to_owned());
+    }
     if let Some(violation) = rate_violation(seen, period_ns) {
         reasons.push(violation);
     }
@@ -550,7 +554,7 @@ pub fn assemble(run: &RunHeader, end: &Value, a: &crate::analysis::Analysed) -> 
         "drills": crate::drills::report(scenario, &a.drills, seen.tripped_at, a.shadow.takeover_k(), acc.t0_ns, period_ns),
         "standby": standby,
         "recording": {"file": crate::recording::FILE, "supervisor_peak_rss_bytes": end["supervisor_peak_rss_bytes"],
-            "truncated": truncated, "truncated_after_k": truncated.then_some(last_k)},
+            "truncated": truncated, "truncated_after_k": seen.newest.filter(|_| truncated).map(|s| s.k)},
     });
     if let (Some(map), Value::Object(acc_fields)) = (report.as_object_mut(), accounting_json(acc, 200)) {
         map.extend(acc_fields);
