@@ -436,6 +436,47 @@ struct Live {
     cores: [usize; 2],
 }
 
+/// The observed loop's clocks: how long it may run, how long a plant may be silent, and
+/// when it last moved, warned and flushed.
+struct Watch {
+    progress: Option<indicatif::ProgressBar>,
+    started: Instant,
+    limit: Duration,
+    /// A plant that stops publishing is gone: 100 ms of silence on the clock (a plant stalled
+    /// that long is as good as gone for a 1 kHz loop), 3 s in lockstep (where it waits for each
+    /// torque), and `plant_wait` before its first state.
+    silence: Duration,
+    last_progress: (Option<u64>, Instant),
+    interrupted_at: Option<Instant>,
+    warned: (u64, Instant),
+    last_flush: Instant,
+}
+
+impl Watch {
+    fn new(options: &RunOptions) -> Self {
+        let scenario = &options.scenario;
+        let progress = options.progress.then(|| {
+            let bar = indicatif::ProgressBar::new(scenario.cycles());
+            bar.set_style(
+                indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} cycles  {msg}")
+                    .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+            );
+            bar
+        });
+        let now = Instant::now();
+        Self {
+            progress,
+            started: now,
+            limit: Duration::from_secs_f64(scenario.duration_s * if options.lockstep { 50.0 } else { 2.0 } + 30.0),
+            silence: if options.lockstep { Duration::from_secs(3) } else { Duration::from_millis(100) },
+            last_progress: (None, now),
+            interrupted_at: None,
+            warned: (0, now - Duration::from_secs(1)),
+            last_flush: now,
+        }
+    }
+}
+
 /// How the observed loop ended.
 #[derive(Default)]
 struct Ending {
@@ -552,8 +593,8 @@ impl Live {
     }
 
     /// The observed loop: until the plant's FINAL sample, an interruption, a plant gone or
-    /// the time limit. Each turn drains the record, logs events, steps the drills and shows
-    /// misses as they happen.
+    /// the time limit. Each turn drains the record, logs events, closes a chunk each second,
+    /// steps the drills and shows misses as they happen.
     fn observe(
         &mut self,
         options: &RunOptions,
@@ -562,118 +603,124 @@ impl Live {
         events: &mut crate::events::Events,
     ) -> anyhow::Result<Ending> {
         let scenario = &options.scenario;
-        let progress = options.progress.then(|| {
-            let bar = indicatif::ProgressBar::new(scenario.cycles());
-            bar.set_style(
-                indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} cycles  {msg}")
-                    .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-            );
-            bar
-        });
+        let mut watch = Watch::new(options);
         let mut ending = Ending::default();
-        let started = Instant::now();
-        let limit = Duration::from_secs_f64(scenario.duration_s * if options.lockstep { 50.0 } else { 2.0 } + 30.0);
-        // A plant that stops publishing is gone: 100 ms of silence on the clock (a plant stalled
-        // that long is as good as gone for a 1 kHz loop), 3 s in lockstep (where it waits for each
-        // torque), and `plant_wait` before its first state.
-        let silence = if options.lockstep { Duration::from_secs(3) } else { Duration::from_millis(100) };
-        let mut last_progress = (None, Instant::now());
-        let mut interrupted_at = None;
-        let mut warned = (0u64, Instant::now() - Duration::from_secs(1));
-        let mut last_flush = Instant::now();
-        while self.recorder.analysis.seen.final_state.is_none() && started.elapsed() < limit {
+        while self.recorder.analysis.seen.final_state.is_none() && watch.started.elapsed() < watch.limit {
             if !prepared.wait(Duration::from_millis(5)) {
                 // Ctrl-C or SIGTERM: stop the plant by command, keep recording until its FINAL.
                 if !ending.interrupted {
                     ending.interrupted = true;
-                    interrupted_at = Some(Instant::now());
+                    watch.interrupted_at = Some(Instant::now());
                     events.push("WARN", "interrupted", json!({"at_k": self.recorder.analysis.newest().map(|s| s.k)}));
                     prepared.command(command_kind::STOP)?;
                 }
                 std::thread::sleep(Duration::from_millis(5));
             }
-            if interrupted_at.is_some_and(|at| at.elapsed() > Duration::from_secs(2)) {
+            if watch.interrupted_at.is_some_and(|at| at.elapsed() > Duration::from_secs(2)) {
                 ending.ended_by = Some("no FINAL state within 2 s of the STOP that the interruption sent".into());
                 break;
             }
             self.drain(prepared)?;
             self.recorder.log(events)?;
-            if last_flush.elapsed() >= RECORDING_FLUSH {
+            if watch.last_flush.elapsed() >= RECORDING_FLUSH {
                 self.recorder.recording.flush()?;
-                last_flush = Instant::now();
+                watch.last_flush = Instant::now();
             }
-            if let Some(newest) = self.recorder.analysis.newest() {
-                for m in self.drills.step(newest.k, &self.drill_pids) {
-                    self.recorder.drill(events, scenario, m)?;
-                }
-                for (index, hog) in self.drills.hogs.drain(..) {
-                    let (level, detail) = match hog {
-                        Ok(pid) => (
-                            "WARN",
-                            json!({"drill": index, "comm": crate::drills::HOG_NAME, "pid": pid, "core": self.cores[0], "fifo_priority": 90}),
-                        ),
-                        Err(why) => ("ERROR", json!({"drill": index, "error": why})),
-                    };
-                    events.push(level, "hog", detail);
-                }
-            }
-            // Misses and skips are shown as they happen, at most once a second.
-            if let Some(n) = self
-                .recorder
-                .analysis
-                .newest()
-                .filter(|n| n.misses + n.skipped > warned.0 && warned.1.elapsed() >= Duration::from_secs(1))
-            {
-                events.push(
-                    "WARN",
-                    "misses",
-                    json!({"k": n.k, "misses": n.misses, "skipped": n.skipped, "misses_in_row": n.misses_in_row}),
-                );
-                warned = (n.misses + n.skipped, Instant::now());
-            }
-            if let (Some(bar), Some(last)) = (&progress, self.recorder.analysis.newest()) {
-                bar.set_position(last.k);
-                bar.set_message(format!("misses {}  skipped {}  case {}", last.misses, last.skipped, last.case));
-            }
-            let newest = self.recorder.analysis.newest().map(|n| n.k);
-            if newest != last_progress.0 {
-                last_progress = (newest, Instant::now());
-            } else if let Some(k) = newest.filter(|_| last_progress.1.elapsed() > silence && !ending.interrupted) {
-                ending.ended_by =
-                    Some(format!("plant gone at cycle {k}: no state sample for {} ms", silence.as_millis()));
-                for m in self.drills.plant_gone(k) {
-                    self.recorder.drill(events, scenario, m)?;
-                }
+            self.step_drills(scenario, events)?;
+            self.show(&mut watch, events);
+            if let Some(why) = self.plant_gone(prepared, peers, &mut watch, &ending, events, scenario)? {
+                ending.plant_exit = why.1;
+                ending.ended_by = Some(why.0);
                 break;
-            } else if newest.is_none() && last_progress.1.elapsed() > prepared.plant_wait {
-                ending.ended_by =
-                    Some(format!("the plant sent no state within {} s of START", prepared.plant_wait.as_secs()));
-                break;
-            }
-            if let Some(p) = peers.plant.as_mut() {
-                if let Ok(Some(status)) = p.child.try_wait() {
-                    // A plant that exits without its FINAL sample (killed, crashed).
-                    ending.plant_exit = status.code();
-                    ending.ended_by = Some(match status.code() {
-                        Some(code) => format!("the plant exited with code {code} before its final sample"),
-                        None => "the plant was killed before its final sample".to_owned(),
-                    });
-                    self.drain(prepared)?;
-                    for m in self.drills.plant_gone(self.recorder.analysis.newest().map_or(0, |n| n.k)) {
-                        self.recorder.drill(events, scenario, m)?;
-                    }
-                    break;
-                }
             }
         }
-        if self.recorder.analysis.seen.final_state.is_none() && ending.ended_by.is_none() && started.elapsed() >= limit
+        if self.recorder.analysis.seen.final_state.is_none()
+            && ending.ended_by.is_none()
+            && watch.started.elapsed() >= watch.limit
         {
-            ending.ended_by = Some(format!("no final sample within the time limit of {:.0} s", limit.as_secs_f64()));
+            ending.ended_by =
+                Some(format!("no final sample within the time limit of {:.0} s", watch.limit.as_secs_f64()));
         }
-        if let Some(bar) = progress {
+        if let Some(bar) = watch.progress {
             bar.finish_and_clear();
         }
         Ok(ending)
+    }
+
+    /// The drills that are due at the newest cycle, and the hogs they started.
+    fn step_drills(&mut self, scenario: &Scenario, events: &mut crate::events::Events) -> anyhow::Result<()> {
+        let Some(newest) = self.recorder.analysis.newest().map(|n| n.k) else { return Ok(()) };
+        for m in self.drills.step(newest, &self.drill_pids) {
+            self.recorder.drill(events, scenario, m)?;
+        }
+        for (index, hog) in self.drills.hogs.drain(..) {
+            let (level, detail) = match hog {
+                Ok(pid) => (
+                    "WARN",
+                    json!({"drill": index, "comm": crate::drills::HOG_NAME, "pid": pid, "core": self.cores[0], "fifo_priority": 90}),
+                ),
+                Err(why) => ("ERROR", json!({"drill": index, "error": why})),
+            };
+            events.push(level, "hog", detail);
+        }
+        Ok(())
+    }
+
+    /// Misses and skips as they happen (at most once a second), and the progress bar.
+    fn show(&self, watch: &mut Watch, events: &mut crate::events::Events) {
+        let Some(n) = self.recorder.analysis.newest() else { return };
+        if n.misses + n.skipped > watch.warned.0 && watch.warned.1.elapsed() >= Duration::from_secs(1) {
+            events.push(
+                "WARN",
+                "misses",
+                json!({"k": n.k, "misses": n.misses, "skipped": n.skipped, "misses_in_row": n.misses_in_row}),
+            );
+            watch.warned = (n.misses + n.skipped, Instant::now());
+        }
+        if let Some(bar) = &watch.progress {
+            bar.set_position(n.k);
+            bar.set_message(format!("misses {}  skipped {}  case {}", n.misses, n.skipped, n.case));
+        }
+    }
+
+    /// Whether the plant is gone: silent for `watch.silence` (or no first state within the
+    /// plant's wait), or exited without its FINAL sample. Returns why, and its exit code.
+    fn plant_gone(
+        &mut self,
+        prepared: &Prepared,
+        peers: &mut Peers,
+        watch: &mut Watch,
+        ending: &Ending,
+        events: &mut crate::events::Events,
+        scenario: &Scenario,
+    ) -> anyhow::Result<Option<(String, Option<i32>)>> {
+        let newest = self.recorder.analysis.newest().map(|n| n.k);
+        if newest != watch.last_progress.0 {
+            watch.last_progress = (newest, Instant::now());
+        } else if let Some(k) =
+            newest.filter(|_| watch.last_progress.1.elapsed() > watch.silence && !ending.interrupted)
+        {
+            for m in self.drills.plant_gone(k) {
+                self.recorder.drill(events, scenario, m)?;
+            }
+            let why = format!("plant gone at cycle {k}: no state sample for {} ms", watch.silence.as_millis());
+            return Ok(Some((why, None)));
+        } else if newest.is_none() && watch.last_progress.1.elapsed() > prepared.plant_wait {
+            let why = format!("the plant sent no state within {} s of START", prepared.plant_wait.as_secs());
+            return Ok(Some((why, None)));
+        }
+        let Some(p) = peers.plant.as_mut() else { return Ok(None) };
+        let Ok(Some(status)) = p.child.try_wait() else { return Ok(None) };
+        // A plant that exits without its FINAL sample (killed, crashed).
+        let why = match status.code() {
+            Some(code) => format!("the plant exited with code {code} before its final sample"),
+            None => "the plant was killed before its final sample".to_owned(),
+        };
+        self.drain(prepared)?;
+        for m in self.drills.plant_gone(self.recorder.analysis.newest().map_or(0, |n| n.k)) {
+            self.recorder.drill(events, scenario, m)?;
+        }
+        Ok(Some((why, status.code())))
     }
 
     /// The end: the last samples, RELEASE, the peers collected, and the report.
