@@ -188,3 +188,55 @@ fn a_killed_supervisors_recording_is_recovered_up_to_its_last_second() {
     assert_eq!(r["cycles"].as_u64(), Some(k), "every recovered cycle accounted: {r}");
     assert_eq!(r["verdict"], "fail");
 }
+
+#[test]
+fn a_disk_that_fills_during_a_run_stops_it_safely_and_names_the_file() {
+    if !tests::privileged(&["mount", "umount"], "mounting a small file system") {
+        return;
+    }
+    let _guard = serial();
+    let disk = scratch("report_full_disk").join("disk");
+    std::fs::create_dir_all(&disk).unwrap();
+    let mounted = std::process::Command::new("mount")
+        .args(["-t", "tmpfs", "-o", "size=16m", "tmpfs"])
+        .arg(&disk)
+        .status()
+        .unwrap();
+    assert!(mounted.success(), "mount a 16 MB tmpfs");
+    let out = disk.join("run");
+    let run = tightloop()
+        .args(["run", "--duration", "10", "--quiet", "--prefix", &prefix("report-full"), "--out"])
+        .arg(&out)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let up = (0..200).any(|_| {
+        std::thread::sleep(std::time::Duration::from_millis(50));
+        out.join("pids.json").exists()
+    });
+    assert!(up, "the run started");
+    // A second into the loop, something else fills the disk but for 300 kB.
+    std::thread::sleep(std::time::Duration::from_secs(1));
+    let free = tightloop::process::disk_free_bytes(&disk).unwrap();
+    let filler = vec![0u8; free.saturating_sub(300_000) as usize];
+    let _ = std::fs::write(disk.join("filler"), filler);
+    let output = run.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&output.stderr).into_owned();
+    // Kept before the file system goes: what was written, for the rebuild below.
+    let kept = scratch("report_full_disk_kept");
+    std::fs::copy(out.join("run.mcap"), kept.join("run.mcap")).unwrap();
+    let umounted = std::process::Command::new("umount").arg(&disk).status().unwrap();
+    assert!(umounted.success());
+    assert_eq!(output.status.code(), Some(1), "{err}");
+    assert!(err.contains("stopped safely at cycle") && err.contains("No space left"), "{err}");
+    assert!(err.contains(&disk.display().to_string()), "the file that filled is named: {err}");
+    assert!(!err.contains("panicked"), "{err}");
+    // What was written is recovered.
+    let rebuilt = scratch("report_full_disk_rebuilt");
+    let output = report(&kept, &rebuilt);
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    let r = read_json(&rebuilt.join("report.json"));
+    assert_eq!(r["recording"]["truncated"], true, "{}", r["recording"]);
+    assert!(r["recording"]["truncated_after_k"].as_u64().is_some_and(|k| k > 0), "{}", r["recording"]);
+}

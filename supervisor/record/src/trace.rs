@@ -17,19 +17,24 @@ pub const TRACE_HEADER: &str =
 /// (what PlotJuggler needs); floats written so that they read back bit for bit.
 pub struct TraceWriter {
     w: BufWriter<fs::File>,
+    path: std::path::PathBuf,
 }
 
 impl TraceWriter {
     pub fn create(path: &Path) -> anyhow::Result<Self> {
         let file = fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
         let mut w = BufWriter::new(file);
-        writeln!(w, "{TRACE_HEADER}")?;
-        Ok(Self { w })
+        writeln!(w, "{TRACE_HEADER}").with_context(|| format!("writing {}", path.display()))?;
+        Ok(Self { w, path: path.to_owned() })
     }
 
     /// One cycle; `answered` false for a state the controller passed over (it has no torque
     /// of its own, but the controller integrated it, so a replay must too).
     pub fn push(&mut self, c: &CycleRecord, answered: bool) -> anyhow::Result<()> {
+        self.write(c, answered).with_context(|| format!("writing {}", self.path.display()))
+    }
+
+    fn write(&mut self, c: &CycleRecord, answered: bool) -> std::io::Result<()> {
         let (e, de) = (c.e(), c.de());
         writeln!(
             self.w,
@@ -65,7 +70,6 @@ impl TraceWriter {
     }
 
     pub fn finish(mut self) -> anyhow::Result<()> {
-        self.w.flush()?;
-        Ok(())
+        self.w.flush().with_context(|| format!("writing {}", self.path.display()))
     }
 }

@@ -94,6 +94,7 @@ pub struct Analysis {
     accountant: Accountant,
     trace: TraceWriter,
     outcomes: BufWriter<fs::File>,
+    outcomes_path: std::path::PathBuf,
     per_case: BTreeMap<u32, IndicesAcc>,
     tracking: Vec<CycleRecord>,
     tracking_stride: u64,
@@ -134,6 +135,7 @@ impl Analysis {
             accountant: Accountant::new(scenario.period_ns()),
             trace: TraceWriter::create(&out.join("trace.csv"))?,
             outcomes,
+            outcomes_path,
             per_case: BTreeMap::new(),
             tracking: Vec::new(),
             tracking_stride: 1,
@@ -224,7 +226,8 @@ impl Analysis {
             r.k,
             r.outcome.name(),
             r.outcome.cause().map_or("", |c| c.name())
-        )?;
+        )
+        .with_context(|| format!("writing {}", self.outcomes_path.display()))?;
         self.timeline.outcome(r.k, r.outcome);
         self.drills.outcome(r.k, r.outcome);
         if r.outcome == Outcome::OnTime && self.seen.tripped_at.is_none_or(|trip| r.k < trip) {
@@ -304,7 +307,7 @@ impl Analysis {
             self.take(r)?;
         }
         self.trace.finish()?;
-        self.outcomes.flush()?;
+        self.outcomes.flush().with_context(|| format!("writing {}", self.outcomes_path.display()))?;
         Ok(Analysed {
             acc: self.accountant.into_accounting(),
             per_case: self.per_case.iter().map(|(c, i)| (*c, i.finish())).collect(),

@@ -101,22 +101,24 @@ impl Events {
 /// DIR/events.jsonl, one JSON object per line, written as events come.
 pub struct EventLog {
     w: std::io::BufWriter<std::fs::File>,
+    path: std::path::PathBuf,
 }
 
 impl EventLog {
     pub fn create(path: &std::path::Path) -> anyhow::Result<Self> {
         use anyhow::Context;
         let file = std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
-        Ok(Self { w: std::io::BufWriter::new(file) })
+        Ok(Self { w: std::io::BufWriter::new(file), path: path.to_owned() })
     }
 
     pub fn write(&mut self, e: &Value) -> anyhow::Result<()> {
-        writeln!(self.w, "{e}")?;
-        Ok(())
+        use anyhow::Context;
+        writeln!(self.w, "{e}").with_context(|| format!("writing {}", self.path.display()))
     }
 
     pub fn finish(mut self) -> anyhow::Result<()> {
-        self.w.flush()?;
+        use anyhow::Context;
+        self.w.flush().with_context(|| format!("writing {}", self.path.display()))?;
         Ok(())
     }
 }

@@ -120,16 +120,18 @@ impl Writer {
             // to about 100 kB an hour at 1 kHz.
             .chunk_size(Some(4 << 20))
             .profile("");
-        let mut w = options.create(BufWriter::new(file)).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        let mut w = options
+            .create(BufWriter::new(file))
+            .map_err(|e| anyhow::anyhow!("{}: {}", path.display(), with_causes(&e)))?;
         let mut channels = [0u16; TOPICS.len()];
         for (i, topic) in TOPICS.iter().enumerate() {
             let schema_name = format!("tightloop{}", topic.replace('/', "."));
             let schema = w
                 .add_schema(&schema_name, "jsonschema", &serde_json::to_vec(&schema(topic))?)
-                .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+                .map_err(|e| anyhow::anyhow!("{}: {}", path.display(), with_causes(&e)))?;
             channels[i] = w
                 .add_channel(schema, topic, "json", &BTreeMap::new())
-                .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+                .map_err(|e| anyhow::anyhow!("{}: {}", path.display(), with_causes(&e)))?;
         }
         let mut writer = Self { w, channels, sequence: [0; TOPICS.len()], origin_ns, path: path.to_owned() };
         let mut header = header.clone();
@@ -146,7 +148,7 @@ impl Writer {
     /// Closes the current chunk and hands it to the file: what was recorded so far survives
     /// the supervisor's death (a SIGKILL; not a power cut, for which it would be fsync'ed).
     pub fn flush(&mut self) -> anyhow::Result<()> {
-        self.w.flush().map_err(|e| anyhow::anyhow!("{}: {e}", self.path.display()))
+        self.w.flush().map_err(|e| anyhow::anyhow!("{}: {}", self.path.display(), with_causes(&e)))
     }
 
     fn put(&mut self, topic: usize, at_ns: u64, message: &impl Serialize) -> anyhow::Result<()> {
@@ -158,7 +160,9 @@ impl Writer {
         };
         self.sequence[topic] = self.sequence[topic].wrapping_add(1);
         let bytes = serde_json::to_vec(message)?;
-        self.w.write_to_known_channel(&header, &bytes).map_err(|e| anyhow::anyhow!("{}: {e}", self.path.display()))
+        self.w
+            .write_to_known_channel(&header, &bytes)
+            .map_err(|e| anyhow::anyhow!("{}: {}", self.path.display(), with_causes(&e)))
     }
 
     fn t(&self, ns: u64) -> f64 {
@@ -195,7 +199,7 @@ impl Writer {
     /// cut off.
     pub fn finish(mut self, end: &Value, at_ns: u64) -> anyhow::Result<()> {
         self.put(RUN_END, at_ns, end)?;
-        self.w.finish().map_err(|e| anyhow::anyhow!("{}: {e}", self.path.display()))?;
+        self.w.finish().map_err(|e| anyhow::anyhow!("{}: {}", self.path.display(), with_causes(&e)))?;
         Ok(())
     }
 }
@@ -335,6 +339,18 @@ pub fn read_with_header(
         }
     };
     Ok(Recording { header, end, truncated })
+}
+
+/// An error and what caused it, as one line: mcap's I/O error says only "I/O error from
+/// writing"; its cause says "No space left on device".
+fn with_causes(e: &dyn std::error::Error) -> String {
+    let mut text = e.to_string();
+    let mut cause = e.source();
+    while let Some(c) = cause {
+        text = format!("{text}: {c}");
+        cause = c.source();
+    }
+    text
 }
 
 fn parse<T: serde::de::DeserializeOwned>(data: &[u8]) -> serde_json::Result<T> {

@@ -96,6 +96,9 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
     };
     let mut live = Live::start(options, &prepared, &peers, &reply, &mut events)?;
     let ending = live.observe(options, &prepared, &mut peers, &mut events)?;
+    if let Some(why) = ending.record_failed {
+        return live.abandon(options, &prepared, peers, why);
+    }
     live.end(options, &prepared, peers, ending, &mut events)
 }
 
@@ -484,6 +487,8 @@ struct Ending {
     /// Why it ended without the plant's FINAL sample (None: it came).
     ended_by: Option<String>,
     plant_exit: Option<i32>,
+    /// The record could not be written: the loop was stopped, and why.
+    record_failed: Option<String>,
 }
 
 impl Live {
@@ -620,11 +625,12 @@ impl Live {
                 ending.ended_by = Some("no FINAL state within 2 s of the STOP that the interruption sent".into());
                 break;
             }
-            self.drain(prepared)?;
-            self.recorder.log(events)?;
-            if watch.last_flush.elapsed() >= RECORDING_FLUSH {
-                self.recorder.recording.flush()?;
-                watch.last_flush = Instant::now();
+            if let Err(e) = self.record_turn(prepared, events, &mut watch) {
+                // The record cannot be kept (a full disk, say): the loop is stopped safely
+                // rather than run on unrecorded.
+                let _ = prepared.command(command_kind::STOP);
+                ending.record_failed = Some(format!("{e:#}"));
+                break;
             }
             self.step_drills(scenario, events)?;
             self.show(&mut watch, events);
@@ -645,6 +651,54 @@ impl Live {
             bar.finish_and_clear();
         }
         Ok(ending)
+    }
+
+    /// One turn of the record: drain, log, and close a chunk each second.
+    fn record_turn(
+        &mut self,
+        prepared: &Prepared,
+        events: &mut crate::events::Events,
+        watch: &mut Watch,
+    ) -> anyhow::Result<()> {
+        self.drain(prepared)?;
+        self.recorder.log(events)?;
+        if watch.last_flush.elapsed() >= RECORDING_FLUSH {
+            self.recorder.recording.flush()?;
+            watch.last_flush = Instant::now();
+        }
+        Ok(())
+    }
+
+    /// The end of a run whose record could not be kept: the plant was sent STOP; the peers
+    /// are released and collected, and the run ends with one error that says why, at which
+    /// cycle, and where what was written is (run.mcap's complete chunks, which `report`
+    /// recovers). No report is written: there is no room for one, or no trust in it.
+    fn abandon(
+        self,
+        options: &RunOptions,
+        prepared: &Prepared,
+        mut peers: Peers,
+        why: String,
+    ) -> anyhow::Result<Value> {
+        let at_k = self.recorder.analysis.newest().map(|n| n.k);
+        std::thread::sleep(Duration::from_millis(20));
+        let _ = prepared.command(command_kind::RELEASE);
+        peers.controller.finish(Duration::from_secs(5));
+        if let Some(s) = peers.standby.as_mut() {
+            s.finish(Duration::from_secs(5));
+        }
+        if let Some(p) = peers.plant.as_mut() {
+            p.finish(Duration::from_secs(5));
+        }
+        let Live { sampler, tracer, .. } = self;
+        drop(sampler.finish());
+        drop(tracer.map(tightloop_kernel::Tracer::finish));
+        anyhow::bail!(
+            "the run was stopped safely at cycle {}: its record could not be written ({why}); what was written stays in {} (`tightloop report {}` recovers run.mcap up to its last complete chunk)",
+            at_k.map_or("?".to_owned(), |k| k.to_string()),
+            options.out.display(),
+            options.out.display()
+        )
     }
 
     /// The drills that are due at the newest cycle, and the hogs they started.
