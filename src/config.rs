@@ -88,10 +88,15 @@ pub fn require_finite(field: &str, values: &[f64]) -> Result<(), ConfigError> {
     Ok(())
 }
 
-/// A pair from a TOML array of exactly two numbers, for `#[serde(deserialize_with)]`: serde's
-/// fixed-size arrays take the first two of a longer one and drop the rest unsaid.
-pub fn pair<'de, D: serde::Deserializer<'de>>(d: D) -> Result<[f64; 2], D::Error> {
-    let values = <Vec<f64> as serde::Deserialize>::deserialize(d)?;
-    <[f64; 2]>::try_from(values.as_slice())
-        .map_err(|_| serde::de::Error::invalid_length(values.len(), &"exactly 2 numbers, one per joint"))
+/// A pair from a TOML array of exactly two values, one per joint, for
+/// `#[serde(deserialize_with)]`: serde's fixed-size arrays take the first two of a longer one
+/// and drop the rest unsaid.
+pub fn pair<'de, D, T>(d: D) -> Result<[T; 2], D::Error>
+where
+    D: serde::Deserializer<'de>,
+    T: serde::Deserialize<'de>,
+{
+    let values = <Vec<T> as serde::Deserialize>::deserialize(d)?;
+    let n = values.len();
+    values.try_into().map_err(|_| serde::de::Error::invalid_length(n, &"exactly 2 values, one per joint"))
 }

@@ -126,6 +126,7 @@ pub struct DisturbanceTerm {
 #[serde(deny_unknown_fields)]
 pub struct Disturbance {
     pub amplitude: f64,
+    #[serde(deserialize_with = "crate::config::pair")]
     pub joints: [DisturbanceTerm; 2],
 }
 

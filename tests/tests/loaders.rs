@@ -209,7 +209,17 @@ fn a_pair_with_more_or_fewer_than_two_numbers_is_refused() {
             } else {
                 from_toml_str::<Scenario>(&bad, file).map(drop).unwrap_err().to_string()
             };
-            assert!(err.contains(key) && err.contains("exactly 2 numbers"), "{key} = {values}: {err}");
+            assert!(err.contains(key) && err.contains("exactly 2 values"), "{key} = {values}: {err}");
         }
     }
+    // A table per joint, too: a third disturbance term is refused, not dropped.
+    let text = shipped("config/scenarios/case1.toml");
+    let last = "  { wave = \"cos\", frequency = 0.3, bias = 0.0, velocity_gain = 0.8 },\n]";
+    assert!(text.contains(last), "case1.toml's disturbance moved");
+    let three = text.replace(
+        last,
+        &last.replace("\n]", "\n  { wave = \"sin\", frequency = 1.0, bias = 0.0, velocity_gain = 0.0 },\n]"),
+    );
+    let err = from_toml_str::<Scenario>(&three, "case1.toml").map(drop).unwrap_err().to_string();
+    assert!(err.contains("joints") && err.contains("exactly 2"), "{err}");
 }

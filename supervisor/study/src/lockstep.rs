@@ -51,7 +51,9 @@ pub fn run_with_model(
     let mut plant = Simulator::new(true_robot, q0, dq0, scenario.period_s(), scenario.substeps);
     let mut controller = Controller::new(model.clone(), scenario.clone(), Law::from_preset(law, preset));
     let total = scenario.cycles();
-    check_memory(total, 1)?;
+    // The study and the tuner run one such run on each core at once.
+    let at_once = std::thread::available_parallelism().map_or(1, |n| n.get()) as u64;
+    check_memory(total, at_once)?;
     let mut cycles = Vec::with_capacity(total as usize);
     let mut diverged = None;
     let switches: Vec<(u64, u8)> = scenario.switch_cycles().collect();
