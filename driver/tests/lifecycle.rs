@@ -309,14 +309,16 @@ fn a_refused_session_is_answered_with_its_reason_and_stops_once() {
 #[test]
 fn the_plant_applies_the_active_controllers_torques_and_takes_the_standby_over_after_m_misses() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    let m = 4;
-    // A trip rule far above M, so that a stall of this test's own thread cannot trip it.
-    let mut s = session(400);
-    (s.trip_after_misses, s.takeover_after_misses) = (200, m);
+    // The mechanism, not the timing: a 10 ms period and M = 6 need a 60 ms stall of this
+    // test's own thread to take over early (this host's CPU gaps reach about 21 ms), and a
+    // trip rule far above M.
+    let (m, silent_from) = (6, 50);
+    let mut s = session(120);
+    (s.period_ns, s.trip_after_misses, s.takeover_after_misses) = (10_000_000, 100, m);
     let (p, reply, plant) = start_with(&prefix("standby"), Recording::default(), Mode::Realtime(Pacing::Sleep), s);
     assert_eq!(reply.accepted, 1);
     // Both controllers answer every state, with torques that tell them apart; the primary
-    // falls silent from cycle 100 on.
+    // falls silent from cycle `silent_from` on.
     let (primary, standby) = ([0.1; 2], [0.2; 2]);
     let mut states = Vec::new();
     let by = Instant::now() + Duration::from_secs(20);
@@ -332,7 +334,7 @@ fn the_plant_applies_the_active_controllers_torques_and_takes_the_standby_over_a
             break;
         }
         for (from, tau) in [(contract::sender::PRIMARY, primary), (contract::sender::STANDBY, standby)] {
-            if from == contract::sender::STANDBY || st.k < 100 {
+            if from == contract::sender::STANDBY || st.k < silent_from {
                 p.send_torque(st.k, contract::monotonic_ns(), tau, 0, from).unwrap();
             }
         }
@@ -343,8 +345,8 @@ fn the_plant_applies_the_active_controllers_torques_and_takes_the_standby_over_a
     let took = o.took_over_at.expect("the standby took over");
     let first_flagged = states.iter().find(|s| s.flags & state_flags::STANDBY_ACTIVE != 0).expect("a flagged state");
     assert_eq!(first_flagged.k, took);
-    // M misses in a row from cycle 100 on, then the takeover (later if this thread was slow).
-    assert!(took > 100 + u64::from(m) - 1, "took over at {took}");
+    // M misses in a row from `silent_from` on, then the takeover (later if this thread was slow).
+    assert!(took > silent_from + u64::from(m) - 1, "took over at {took}");
     assert!(first_flagged.misses_in_row >= m, "{first_flagged:?}");
     for st in &states {
         if st.k <= took {
