@@ -19,7 +19,6 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context};
 use controller::{Controller, Law, Preset};
 use hdrhistogram::Histogram;
-use iceoryx2::prelude::*;
 use serde::Serialize;
 use tightloop::contract::ports::PlantPorts;
 use tightloop::contract::{self, command_kind, state_flags, StateSample, TorqueSample};
@@ -381,29 +380,14 @@ fn contract_round_trip(
 
 type BarePing = [u64; STATE_BYTES / 8];
 type BarePong = [u64; TORQUE_BYTES / 8];
-type BareService<T> = iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>;
-
-fn bare_services(
-    node: &Node<ipc::Service>,
-    prefix: &str,
-) -> anyhow::Result<(BareService<BarePing>, BareService<BarePong>)> {
-    let ping = node
-        .service_builder(&format!("{prefix}/ping").as_str().try_into()?)
-        .publish_subscribe::<BarePing>()
-        .open_or_create()?;
-    let pong = node
-        .service_builder(&format!("{prefix}/pong").as_str().try_into()?)
-        .publish_subscribe::<BarePong>()
-        .open_or_create()?;
-    Ok((ping, pong))
-}
-
 fn bare_round_trip(settings: &RoundTripSettings) -> anyhow::Result<Histogram<u64>> {
     let prefix = format!("{}-bare", settings.prefix);
     let node = contract::node("bench-ping").map_err(|e| anyhow::anyhow!("{e}"))?;
-    let (ping, pong) = bare_services(&node, &prefix)?;
-    let publisher = ping.publisher_builder().create()?;
-    let subscriber = pong.subscriber_builder().create()?;
+    let (publisher, subscriber) = contract::ports::bare::fixed::<BarePing, BarePong>(
+        &node,
+        &format!("{prefix}/ping"),
+        &format!("{prefix}/pong"),
+    )?;
     let echo = spawn_echo(settings, Transport::Iceoryx2Bare, &prefix)?;
     // The echo's subscriber exists once it printed ready; iceoryx2 connects new ports on
     // the next send or receive.
@@ -612,9 +596,11 @@ pub fn echo(t: Transport, address: &str, core: usize) -> anyhow::Result<()> {
         }
         Transport::Iceoryx2Bare => {
             let node = contract::node("bench-pong").map_err(|e| anyhow::anyhow!("{e}"))?;
-            let (ping, pong) = bare_services(&node, address)?;
-            let subscriber = ping.subscriber_builder().create()?;
-            let publisher = pong.publisher_builder().create()?;
+            let (publisher, subscriber) = contract::ports::bare::fixed::<BarePong, BarePing>(
+                &node,
+                &format!("{address}/pong"),
+                &format!("{address}/ping"),
+            )?;
             println!("ready");
             loop {
                 if let Some(sample) = subscriber.receive()? {

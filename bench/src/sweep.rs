@@ -18,7 +18,6 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
-use iceoryx2::prelude::*;
 use serde::Serialize;
 use tightloop::contract;
 
@@ -195,19 +194,6 @@ const STALL: Duration = Duration::from_secs(10);
 /// The sequence number that ends an echo.
 const STOP_K: u64 = u64::MAX;
 
-type Slices = iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, [u8], ()>;
-
-fn slice_service(node: &Node<ipc::Service>, name: &str) -> anyhow::Result<Slices> {
-    Ok(node
-        .service_builder(&name.try_into()?)
-        .publish_subscribe::<[u8]>()
-        .max_publishers(1)
-        .max_subscribers(1)
-        .subscriber_max_buffer_size(2)
-        .history_size(0)
-        .open_or_create()?)
-}
-
 fn iceoryx2_loan(
     settings: &RoundTripSettings,
     bytes: usize,
@@ -216,10 +202,8 @@ fn iceoryx2_loan(
 ) -> anyhow::Result<hdrhistogram::Histogram<u64>> {
     let prefix = format!("{}-sweep-{bytes}", settings.prefix);
     let node = contract::node("sweep-ping").map_err(|e| anyhow::anyhow!("{e}"))?;
-    let ping = slice_service(&node, &format!("{prefix}/ping"))?;
-    let pong = slice_service(&node, &format!("{prefix}/pong"))?;
-    let publisher = ping.publisher_builder().initial_max_slice_len(bytes).create()?;
-    let subscriber = pong.subscriber_builder().buffer_size(2).create()?;
+    let (publisher, subscriber) =
+        contract::ports::bare::slices(&node, &format!("{prefix}/ping"), &format!("{prefix}/pong"), bytes)?;
     let echo = spawn(settings, SweepTransport::Iceoryx2Loan, &prefix, bytes)?;
     let send = |k: u64| -> anyhow::Result<()> {
         let mut sample = publisher.loan_slice_uninit(bytes)?;
@@ -425,10 +409,8 @@ pub fn echo(t: SweepTransport, address: &str, bytes: usize, core: usize) -> anyh
     match t {
         SweepTransport::Iceoryx2Loan => {
             let node = contract::node("sweep-pong").map_err(|e| anyhow::anyhow!("{e}"))?;
-            let ping = slice_service(&node, &format!("{address}/ping"))?;
-            let pong = slice_service(&node, &format!("{address}/pong"))?;
-            let subscriber = ping.subscriber_builder().buffer_size(2).create()?;
-            let publisher = pong.publisher_builder().initial_max_slice_len(bytes).create()?;
+            let (publisher, subscriber) =
+                contract::ports::bare::slices(&node, &format!("{address}/pong"), &format!("{address}/ping"), bytes)?;
             println!("ready");
             loop {
                 let Some(sample) = subscriber.receive()? else {

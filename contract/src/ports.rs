@@ -5,7 +5,6 @@
 
 use std::time::{Duration, Instant};
 
-use iceoryx2::port::listener::Listener;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 
@@ -14,6 +13,7 @@ use crate::{event, node, pubsub, topic, Command, Ipc, StateSample, Telemetry, To
 
 pub type Publisher<T> = iceoryx2::port::publisher::Publisher<Ipc, T, ()>;
 pub type Subscriber<T> = iceoryx2::port::subscriber::Subscriber<Ipc, T, ()>;
+pub type Listener = iceoryx2::port::listener::Listener<Ipc>;
 
 /// Torques a plant's subscriber holds: two controllers answer each state, and a plant takes
 /// them every cycle.
@@ -64,7 +64,7 @@ fn subscriber<T: ZeroCopySend + core::fmt::Debug + 'static>(
     port!(service.subscriber_builder().buffer_size(buffer), format!("{topic} subscriber"))
 }
 
-fn listener(node: &Node<Ipc>, prefix: &str, topic: &str) -> Result<Listener<Ipc>, PortError> {
+fn listener(node: &Node<Ipc>, prefix: &str, topic: &str) -> Result<Listener, PortError> {
     port!(opened(event(node, prefix, topic), topic)?.listener_builder(), format!("{topic} listener"))
 }
 
@@ -101,7 +101,7 @@ pub struct PlantPorts {
     pub state_ready: Wake,
     /// Present where the plant blocks on torques; a spinning plant polls, and a controller
     /// then notifies nobody.
-    pub torque_ready: Option<Listener<Ipc>>,
+    pub torque_ready: Option<Listener>,
     // Last: the ports above close before their node.
     pub node: Node<Ipc>,
 }
@@ -135,7 +135,7 @@ pub struct ControllerPorts {
     pub telemetry: Publisher<Telemetry>,
     pub commands: Subscriber<Command>,
     /// Present where the controller blocks on states.
-    pub state_ready: Option<Listener<Ipc>>,
+    pub state_ready: Option<Listener>,
     pub torque_ready: Wake,
     pub node: Node<Ipc>,
 }
@@ -302,5 +302,75 @@ impl FakePeers {
     pub fn answer(&self, k: u64, tau: [f64; 2]) -> Result<(), PortError> {
         self.send_torque(k, crate::monotonic_ns(), tau, 0, crate::sender::PRIMARY)?;
         self.wake_plant()
+    }
+}
+
+/// Ping-pong ports without the contract's QoS, sessions or events: the transport's own floor,
+/// against which the bench sets the contract's round trip. They are here so that every
+/// iceoryx2 port of the workspace is built in this crate.
+pub mod bare {
+    use super::{port_error, Ipc, Node, PortError, Publisher, Subscriber};
+    use iceoryx2::prelude::*;
+
+    /// This side's two ports: what it sends on, and what it receives on.
+    pub type PingPong<Out, In> = (Publisher<Out>, Subscriber<In>);
+
+    fn name(service: &str) -> Result<ServiceName, PortError> {
+        service.try_into().map_err(|e| port_error(format!("service {service}"))(&e))
+    }
+
+    /// A publisher on `send` and a subscriber on `receive`, of one fixed-size payload each,
+    /// with iceoryx2's default QoS.
+    pub fn fixed<Out, In>(node: &Node<Ipc>, send: &str, receive: &str) -> Result<PingPong<Out, In>, PortError>
+    where
+        Out: ZeroCopySend + core::fmt::Debug + 'static,
+        In: ZeroCopySend + core::fmt::Debug + 'static,
+    {
+        let out = node
+            .service_builder(&name(send)?)
+            .publish_subscribe::<Out>()
+            .open_or_create()
+            .map_err(|e| port_error(format!("service {send}"))(&e))?;
+        let inbound = node
+            .service_builder(&name(receive)?)
+            .publish_subscribe::<In>()
+            .open_or_create()
+            .map_err(|e| port_error(format!("service {receive}"))(&e))?;
+        Ok((
+            out.publisher_builder().create().map_err(|e| port_error(format!("{send} publisher"))(&e))?,
+            inbound.subscriber_builder().create().map_err(|e| port_error(format!("{receive} subscriber"))(&e))?,
+        ))
+    }
+
+    /// The same for byte slices of `bytes` each way, loaned and written in place: one
+    /// publisher and one subscriber per service, two samples buffered, no history.
+    pub fn slices(
+        node: &Node<Ipc>,
+        send: &str,
+        receive: &str,
+        bytes: usize,
+    ) -> Result<PingPong<[u8], [u8]>, PortError> {
+        let service = |service: &str| {
+            node.service_builder(&name(service)?)
+                .publish_subscribe::<[u8]>()
+                .max_publishers(1)
+                .max_subscribers(1)
+                .subscriber_max_buffer_size(2)
+                .history_size(0)
+                .open_or_create()
+                .map_err(|e| port_error(format!("service {service}"))(&e))
+        };
+        let (out, inbound) = (service(send)?, service(receive)?);
+        Ok((
+            out.publisher_builder()
+                .initial_max_slice_len(bytes)
+                .create()
+                .map_err(|e| port_error(format!("{send} publisher"))(&e))?,
+            inbound
+                .subscriber_builder()
+                .buffer_size(2)
+                .create()
+                .map_err(|e| port_error(format!("{receive} subscriber"))(&e))?,
+        ))
     }
 }

@@ -4,14 +4,12 @@
 
 use std::time::{Duration, Instant};
 
-use iceoryx2::port::listener::Listener;
-use iceoryx2::port::subscriber::Subscriber;
 use tightloop_contract::lock::PrefixLock;
 use tightloop_contract::pacing::{wait_until, Pacing, Wait, WakeUp, HYBRID_MARGIN_NS};
-use tightloop_contract::ports::PlantPorts;
+use tightloop_contract::ports::{Listener, PlantPorts, Subscriber};
 use tightloop_contract::session::{Session, SessionReply};
 use tightloop_contract::signals;
-use tightloop_contract::{self as contract, command_kind, state_flags, torque_flags, Ipc, StateSample, TorqueSample};
+use tightloop_contract::{self as contract, command_kind, state_flags, torque_flags, StateSample, TorqueSample};
 
 use crate::{Driver, DriverError, JointState, Simulation};
 
@@ -627,11 +625,7 @@ impl Arbiter {
 /// Drains the torque buffer; returns the active controller's sample answering k, if there
 /// is one, with the time it was taken. Older answers arrived too late and are dropped, and
 /// the other controller's are only noted (the standby's newest k).
-fn take_answer(
-    sub: &Subscriber<Ipc, TorqueSample, ()>,
-    k: u64,
-    arbiter: &mut Arbiter,
-) -> Result<Option<Taken>, RunError> {
+fn take_answer(sub: &Subscriber<TorqueSample>, k: u64, arbiter: &mut Arbiter) -> Result<Option<Taken>, RunError> {
     let mut answer = None;
     while let Some(sample) = ipc!(sub.receive())? {
         if sample.sender == contract::sender::STANDBY {
@@ -652,8 +646,8 @@ fn await_cycle(
     pacing: Pacing,
     deadline_ns: u64,
     period_ns: u64,
-    sub: &Subscriber<Ipc, TorqueSample, ()>,
-    listener: Option<&Listener<Ipc>>,
+    sub: &Subscriber<TorqueSample>,
+    listener: Option<&Listener>,
     k: u64,
     arbiter: &mut Arbiter,
 ) -> Result<(WakeUp, Option<Taken>), RunError> {
@@ -684,8 +678,8 @@ fn await_cycle(
 }
 
 fn lockstep_answer(
-    sub: &Subscriber<Ipc, TorqueSample, ()>,
-    listener: Option<&Listener<Ipc>>,
+    sub: &Subscriber<TorqueSample>,
+    listener: Option<&Listener>,
     wait: Wait,
     k: u64,
     timeout: Duration,

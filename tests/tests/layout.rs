@@ -28,3 +28,47 @@ fn docs_layout_names_every_workspace_member() {
         assert!(row.contains(&format!("`{name}`")), "docs/layout.md's row for `{path}` does not name `{name}`: {row}");
     }
 }
+
+/// Every Rust file of the workspace, but the build's own.
+fn sources(dir: &std::path::Path, out: &mut Vec<std::path::PathBuf>) {
+    for entry in std::fs::read_dir(dir).unwrap() {
+        let path = entry.unwrap().path();
+        let name = path.file_name().unwrap().to_string_lossy().into_owned();
+        if path.is_dir() {
+            if !matches!(name.as_str(), "target" | ".git" | "shared") {
+                sources(&path, out);
+            }
+        } else if name.ends_with(".rs") {
+            out.push(path);
+        }
+    }
+}
+
+#[test]
+fn iceoryx2_nodes_services_and_ports_are_built_in_the_contract_crate_alone() {
+    let root = workspace_root();
+    let mut files = Vec::new();
+    sources(&root, &mut files);
+    assert!(files.len() > 50, "the walk found only {} files", files.len());
+    let builders = [
+        "NodeBuilder",
+        "service_builder(",
+        "publisher_builder(",
+        "subscriber_builder(",
+        "listener_builder(",
+        "notifier_builder(",
+    ];
+    let mut outside = Vec::new();
+    let mut inside = 0;
+    for file in &files {
+        let text = std::fs::read_to_string(file).unwrap();
+        let found = builders.iter().filter(|b| text.contains(*b)).count();
+        if file.starts_with(root.join("contract/src")) {
+            inside += found;
+        } else if found > 0 && file != &root.join("tests/tests/layout.rs") {
+            outside.push(file.strip_prefix(&root).unwrap().display().to_string());
+        }
+    }
+    assert!(inside >= builders.len(), "the contract crate builds {inside} kinds of port: did the walk miss it?");
+    assert!(outside.is_empty(), "iceoryx2 builders outside the contract crate: {outside:?}");
+}

@@ -10,7 +10,6 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use iceoryx2::prelude::*;
 use serde_json::{json, Value};
 use tightloop::contract::lock::PrefixLock;
 use tightloop::contract::pacing::{Pacing, Wait};
@@ -138,11 +137,7 @@ impl Prepared {
         let stale_nodes_cleaned = contract::clean_stale_resources();
         // The process's own handler (contract::signals) sees SIGINT and SIGTERM from its first
         // instruction; iceoryx2's would only from here on.
-        let node = NodeBuilder::new()
-            .name(&"supervisor".try_into()?)
-            .signal_handling_mode(SignalHandlingMode::Disabled)
-            .create::<contract::Ipc>()
-            .map_err(|e| anyhow::anyhow!("iceoryx2 node: {e:?}"))?;
+        let node = contract::node("supervisor").map_err(|e| anyhow::anyhow!("iceoryx2 node: {e}"))?;
         let ports = SupervisorPorts::open(node, &options.prefix, contract::MAX_BUFFER)?;
         let plant_wait = Duration::from_secs(if options.plant == PlantKind::External { 120 } else { 20 });
         Ok(Self {
