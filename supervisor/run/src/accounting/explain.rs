@@ -1,0 +1,120 @@
+//! The evidence that explains an episode: the host's counters (steal, run-queue waits, spin
+//! gaps) and, where it was open, the kernel's own record.
+
+use tightloop_host::host::{HostSample, Role};
+use tightloop_kernel::KernelSample;
+
+use super::accountant::Pending;
+use super::vocabulary::{Cause, Explanation};
+
+/// The tolerance around an episode within which steal counts: /proc/stat reports steal in
+/// 10 ms ticks, so an episode's steal can show up to a tick before or after it.
+pub(super) const STEAL_TOLERANCE_NS: u64 = 10_000_000;
+/// The tolerance for run-queue waits and CPU gaps (the supervisor samples every few ms).
+const SAMPLE_TOLERANCE_NS: u64 = 3_000_000;
+/// A run-queue wait or CPU gap shorter than this does not explain a miss (at 10 kHz, a
+/// quarter period: see `min_evidence`).
+const MIN_EVIDENCE_NS: u64 = 50_000;
+
+fn min_evidence(period_ns: u64) -> u64 {
+    MIN_EVIDENCE_NS.min(period_ns / 4).max(1)
+}
+
+/// Growth of a host counter over [from, to]: the reading at or before `from` to the reading
+/// at or after `to`.
+fn growth(host: &[HostSample], from: u64, to: u64, pick: impl Fn(&HostSample) -> u64) -> u64 {
+    if host.is_empty() {
+        return 0;
+    }
+    let start = host.partition_point(|h| h.t_ns <= from).saturating_sub(1);
+    let end = host.partition_point(|h| h.t_ns < to).min(host.len() - 1);
+    pick(&host[end]).saturating_sub(pick(&host[start]))
+}
+
+/// The kernel's samples an episode is explained from, the cores of controller and plant, and
+/// whether the standby was the active controller by then (its evidence, not the primary's).
+pub(super) struct KernelWindow<'a> {
+    pub(super) samples: &'a [KernelSample],
+    pub(super) cores: [u32; 2],
+    pub(super) standby_active: bool,
+    /// The record covered the episode's window (false: it had stopped coming).
+    pub(super) complete: bool,
+}
+
+pub(super) fn explain(p: &mut Pending, host: &[HostSample], period_ns: u64, kernel: Option<KernelWindow>) {
+    let e = &mut p.episode;
+    if e.start_ns == 0 {
+        return; // lockstep: no clock, no host to blame
+    }
+    let roles = e.cause.late_roles();
+    let (from, to) = (e.start_ns, e.end_ns);
+    let steal = |r: Role| {
+        growth(host, from.saturating_sub(STEAL_TOLERANCE_NS), to.saturating_add(STEAL_TOLERANCE_NS), |h| {
+            h.steal_ns[r as usize]
+        })
+    };
+    let runq = |r: Role| {
+        growth(host, from.saturating_sub(SAMPLE_TOLERANCE_NS), to.saturating_add(SAMPLE_TOLERANCE_NS), |h| {
+            h.runq_wait_ns[r as usize]
+        })
+    };
+    let gap = |r: Role| p.gaps[r as usize];
+    e.steal_ns = roles.iter().map(|&r| steal(r)).max().unwrap_or(0);
+    e.runq_wait_ns = roles.iter().map(|&r| runq(r)).max().unwrap_or(0);
+    e.spin_gap_ns = roles.iter().map(|&r| gap(r)).max().unwrap_or(0);
+    // The kernel's record of the window, from a period before it (the wake-up for a cycle
+    // comes at its ideal start, a timer for it up to a period before) to its end: what came
+    // after the last deadline explains none of its misses.
+    let kernel_complete = kernel.as_ref().is_some_and(|w| w.complete);
+    e.kernel = kernel.map(|w| {
+        let kernel_roles: Vec<tightloop_kernel::Role> = roles
+            .iter()
+            .map(|r| match r {
+                Role::Controller if w.standby_active => tightloop_kernel::Role::Standby,
+                Role::Controller => tightloop_kernel::Role::Controller,
+                Role::Plant => tightloop_kernel::Role::Plant,
+            })
+            .collect();
+        let cpus: Vec<u32> = roles.iter().map(|&r| w.cores[r as usize]).collect();
+        let window = (from.saturating_sub(period_ns), to);
+        tightloop_kernel::evidence(w.samples, &kernel_roles, &cpus, window.0, window.1)
+    });
+    let min = min_evidence(period_ns);
+    // Steal explains an episode when it covers at least half of it (/proc/stat counts it in
+    // 10 ms ticks, so one tick covers any episode up to 20 ms).
+    let steal_needed = (e.length_ns(period_ns) / 2).max(1);
+    let k = e.kernel.unwrap_or_default();
+    let host_gap = roles.iter().filter(|&&r| gap(r) >= min && runq(r) < gap(r) / 2).map(|&r| gap(r)).max().unwrap_or(0);
+    // Without the kernel's record of the window (none, or it had stopped coming), a run-queue
+    // wait is the only sign of another task.
+    let runq_preempted = if kernel_complete { 0 } else { e.runq_wait_ns };
+    // Each kind of evidence with the time it accounts for; the largest explains the episode
+    // (ties go to the earlier: the host before this machine's tasks).
+    let candidates = [
+        (Explanation::HostSteal, if e.steal_ns >= steal_needed { e.steal_ns } else { 0 }),
+        (Explanation::TimerLate, k.timer_late_ns),
+        (Explanation::Preempted, k.culprit_ns.max(runq_preempted)),
+        (Explanation::WakeFromIdle, k.idle_ns),
+        (Explanation::Interrupts, k.irq_ns),
+        (Explanation::HostGap, host_gap),
+    ];
+    let best =
+        candidates.iter().filter(|(_, ns)| *ns >= min).fold(None, |best: Option<(Explanation, u64)>, &(x, ns)| {
+            if best.is_none_or(|(_, b)| ns > b) {
+                Some((x, ns))
+            } else {
+                best
+            }
+        });
+    e.explanation = match best {
+        Some((x, _)) => x,
+        // With the record open and nothing taking the CPU, a long compute or a page fault is
+        // the loop's own slowness.
+        None if e.kernel.is_some()
+            && ((e.cause == Cause::ComputeOverrun && p.compute_ns >= min) || k.page_faults > 0) =>
+        {
+            Explanation::OnCpu
+        }
+        None => Explanation::None,
+    };
+}
