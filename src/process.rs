@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 
 use crate::config::{from_toml_file, ConfigError};
 use crate::{Robot, RobotParams, Scenario};
+pub use tightloop_contract::realtime::InstanceArgs;
 
 /// The arguments every process of a robot instance takes.
 #[derive(Debug, Clone, PartialEq, clap::Args)]
@@ -16,41 +17,18 @@ pub struct ProcessArgs {
     /// Robot description file; default: the shipped five-bar.
     #[arg(long)]
     pub robot: Option<PathBuf>,
-    /// Service prefix of this robot instance.
-    #[arg(long)]
-    pub prefix: String,
-    /// Pin to this core.
-    #[arg(long)]
-    pub core: Option<usize>,
-    /// Ask for SCHED_FIFO at this priority.
-    #[arg(long)]
-    pub fifo_priority: Option<i32>,
-    /// Hold /dev/cpu_dma_latency (PM QoS) at this many µs for the process's life.
-    #[arg(long, value_name = "US")]
-    pub cpu_dma_latency: Option<u32>,
+    #[command(flatten)]
+    pub instance: InstanceArgs,
 }
 
 impl ProcessArgs {
     /// The same arguments as a command line, for launching a child.
     pub fn to_args(&self) -> Vec<String> {
-        let mut args = vec![
-            "--scenario".to_owned(),
-            self.scenario.display().to_string(),
-            "--prefix".to_owned(),
-            self.prefix.clone(),
-        ];
+        let mut args = vec!["--scenario".to_owned(), self.scenario.display().to_string()];
         if let Some(robot) = &self.robot {
             args.extend(["--robot".to_owned(), robot.display().to_string()]);
         }
-        if let Some(core) = self.core {
-            args.extend(["--core".to_owned(), core.to_string()]);
-        }
-        if let Some(priority) = self.fifo_priority {
-            args.extend(["--fifo-priority".to_owned(), priority.to_string()]);
-        }
-        if let Some(us) = self.cpu_dma_latency {
-            args.extend(["--cpu-dma-latency".to_owned(), us.to_string()]);
-        }
+        args.extend(self.instance.to_args());
         args
     }
 
@@ -150,14 +128,20 @@ mod tests {
         let args = ProcessArgs {
             scenario: "out/scenario.toml".into(),
             robot: Some("my robot.toml".into()),
-            prefix: "tightloop/a".into(),
-            core: Some(1),
-            fifo_priority: Some(80),
-            cpu_dma_latency: Some(0),
+            instance: InstanceArgs {
+                prefix: "tightloop/a".into(),
+                core: Some(1),
+                fifo_priority: Some(80),
+                cpu_dma_latency: Some(0),
+            },
         };
         let parsed = Cli::parse_from(std::iter::once("child".to_owned()).chain(args.to_args())).process;
         assert_eq!(parsed, args);
-        let bare = ProcessArgs { robot: None, core: None, fifo_priority: None, cpu_dma_latency: None, ..args };
+        let bare = ProcessArgs {
+            robot: None,
+            instance: InstanceArgs { core: None, fifo_priority: None, cpu_dma_latency: None, ..args.instance.clone() },
+            ..args
+        };
         assert_eq!(Cli::parse_from(std::iter::once("child".to_owned()).chain(bare.to_args())).process, bare);
     }
 }

@@ -380,10 +380,7 @@ pub fn await_release(
 /// to jiffies: a wait meant to end before a 1 ms deadline could end several ms late. This
 /// polls the listener's descriptor with ppoll, a high-resolution timer, instead. A signal
 /// (SIGSTOP/SIGCONT, a debugger) ends the wait early rather than failing it.
-pub fn wait_event_until(
-    listener: &iceoryx2::port::listener::Listener<Ipc>,
-    until_ns: u64,
-) -> Result<bool, Box<dyn core::error::Error>> {
+pub fn wait_event_until(listener: &ports::EventListener, until_ns: u64) -> Result<bool, Box<dyn core::error::Error>> {
     let now = monotonic_ns();
     if now >= until_ns {
         return Ok(false);

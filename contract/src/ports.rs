@@ -13,7 +13,7 @@ use crate::{event, node, pubsub, topic, Command, Ipc, StateSample, Telemetry, To
 
 pub type Publisher<T> = iceoryx2::port::publisher::Publisher<Ipc, T, ()>;
 pub type Subscriber<T> = iceoryx2::port::subscriber::Subscriber<Ipc, T, ()>;
-pub type Listener = iceoryx2::port::listener::Listener<Ipc>;
+pub type EventListener = iceoryx2::port::listener::Listener<Ipc>;
 
 /// Torques a plant's subscriber holds: two controllers answer each state, and a plant takes
 /// them every cycle.
@@ -64,7 +64,7 @@ fn subscriber<T: ZeroCopySend + core::fmt::Debug + 'static>(
     port!(service.subscriber_builder().buffer_size(buffer), format!("{topic} subscriber"))
 }
 
-fn listener(node: &Node<Ipc>, prefix: &str, topic: &str) -> Result<Listener, PortError> {
+fn listener(node: &Node<Ipc>, prefix: &str, topic: &str) -> Result<EventListener, PortError> {
     port!(opened(event(node, prefix, topic), topic)?.listener_builder(), format!("{topic} listener"))
 }
 
@@ -101,7 +101,7 @@ pub struct PlantPorts {
     pub state_ready: Wake,
     /// Present where the plant blocks on torques; a spinning plant polls, and a controller
     /// then notifies nobody.
-    pub torque_ready: Option<Listener>,
+    pub torque_ready: Option<EventListener>,
     // Last: the ports above close before their node.
     pub node: Node<Ipc>,
 }
@@ -135,7 +135,7 @@ pub struct ControllerPorts {
     pub telemetry: Publisher<Telemetry>,
     pub commands: Subscriber<Command>,
     /// Present where the controller blocks on states.
-    pub state_ready: Option<Listener>,
+    pub state_ready: Option<EventListener>,
     pub torque_ready: Wake,
     pub node: Node<Ipc>,
 }

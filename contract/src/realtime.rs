@@ -55,6 +55,47 @@ pub fn cpu_dma_latency_now() -> Option<i32> {
     Some(i32::from_ne_bytes(bytes))
 }
 
+/// The arguments that place one process of a robot instance, the same for the plant (or a
+/// driver in its place) and the controller: the robot's prefix, a core, a priority, PM QoS.
+#[derive(Debug, Clone, PartialEq, Eq, clap::Args)]
+pub struct InstanceArgs {
+    /// Service prefix of this robot instance (the supervisor's `--prefix`).
+    #[arg(long, default_value = "tightloop", value_parser = crate::parse_prefix)]
+    pub prefix: String,
+    /// Pin to this core.
+    #[arg(long)]
+    pub core: Option<usize>,
+    /// Ask for SCHED_FIFO at this priority.
+    #[arg(long)]
+    pub fifo_priority: Option<i32>,
+    /// Hold /dev/cpu_dma_latency (PM QoS) at this many µs while the process runs: the CPUs
+    /// stay out of deep idle states, so a wake-up is not also a wake from idle.
+    #[arg(long, value_name = "US")]
+    pub cpu_dma_latency: Option<u32>,
+}
+
+impl InstanceArgs {
+    /// The same arguments as a command line, for launching a child.
+    pub fn to_args(&self) -> Vec<String> {
+        let mut args = vec!["--prefix".to_owned(), self.prefix.clone()];
+        if let Some(core) = self.core {
+            args.extend(["--core".to_owned(), core.to_string()]);
+        }
+        if let Some(priority) = self.fifo_priority {
+            args.extend(["--fifo-priority".to_owned(), priority.to_string()]);
+        }
+        if let Some(us) = self.cpu_dma_latency {
+            args.extend(["--cpu-dma-latency".to_owned(), us.to_string()]);
+        }
+        args
+    }
+
+    /// [`set_up`] with these arguments.
+    pub fn set_up(&self, role: &str, die_with_parent: bool) -> RealtimeReport {
+        set_up(role, self.core, self.fifo_priority, self.cpu_dma_latency, die_with_parent)
+    }
+}
+
 /// Pins to `core` (if given), asks for SCHED_FIFO at `priority` (if requested), holds PM
 /// QoS at `cpu_dma_latency_us` (if requested) and locks memory. `die_with_parent` is for processes the supervisor launched: a `kill -9` of the
 /// supervisor then leaves no orphan holding the services. A hardware driver started on its

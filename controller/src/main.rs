@@ -90,13 +90,7 @@ struct Outcome {
 
 fn main() -> ExitCode {
     let args = Args::parse();
-    let report = tightloop::realtime::set_up(
-        args.role.name(),
-        args.process.core,
-        args.process.fifo_priority,
-        args.process.cpu_dma_latency,
-        true,
-    );
+    let report = args.process.instance.set_up(args.role.name(), true);
     tightloop::contract::log::init();
     match run(&args, &report) {
         Ok(mut outcome) => {
@@ -126,7 +120,7 @@ fn run(args: &Args, report: &tightloop::realtime::RealtimeReport) -> Result<Outc
     let mut controller = Controller::new(robot, scenario.clone(), Law::from_preset(scenario.controller.law, &preset));
 
     let sender = args.role.sender();
-    let prefix = &args.process.prefix;
+    let prefix = &args.process.instance.prefix;
     // 64 periods of states: a controller stalled for less than that integrates every one. A
     // listener only where this process blocks on it; the plant notifies only where one is
     // (--notify-always also keeps the listener a spinning controller used to create).

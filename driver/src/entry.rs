@@ -21,7 +21,8 @@
 use std::time::Duration;
 
 use tightloop_contract::pacing::Wait;
-use tightloop_contract::{realtime, report_line};
+use tightloop_contract::realtime::InstanceArgs;
+use tightloop_contract::report_line;
 
 use crate::runtime::{self, Mode, RunConfig, RunOutcome};
 use crate::{Driver, Pacing, Simulation};
@@ -30,19 +31,8 @@ use crate::{Driver, Pacing, Simulation};
 /// and what a driver started on its own is given by hand.
 #[derive(Debug, Clone, clap::Parser)]
 pub struct DriverArgs {
-    /// Service prefix of this robot instance (the supervisor's `--prefix`).
-    #[arg(long, default_value = "tightloop", value_parser = tightloop_contract::parse_prefix)]
-    pub prefix: String,
-    /// Pin to this core.
-    #[arg(long)]
-    pub core: Option<usize>,
-    /// Ask for SCHED_FIFO at this priority.
-    #[arg(long)]
-    pub fifo_priority: Option<i32>,
-    /// Hold /dev/cpu_dma_latency (PM QoS) at this many µs while the driver runs: the CPUs
-    /// stay out of deep idle states, so a wake-up is not also a wake from idle.
-    #[arg(long, value_name = "US")]
-    pub cpu_dma_latency: Option<u32>,
+    #[command(flatten)]
+    pub instance: InstanceArgs,
     /// How the plant paces its cycles.
     #[arg(long, value_enum, default_value = "sleep")]
     pub pacing: Pacing,
@@ -74,7 +64,7 @@ pub struct SimulationArgs {
 impl DriverArgs {
     /// The run these arguments ask for, on the wall clock.
     pub fn config(&self) -> RunConfig {
-        let mut config = RunConfig::new(&self.prefix, Mode::Realtime(self.pacing));
+        let mut config = RunConfig::new(&self.instance.prefix, Mode::Realtime(self.pacing));
         config.start_timeout = Duration::from_secs_f64(self.start_timeout.clamp(0.1, 86_400.0));
         config
     }
@@ -150,10 +140,10 @@ pub fn run_simulation<S: Simulation>(
 }
 
 fn set_up(role: &str, args: &DriverArgs, config: RunConfig) -> RunConfig {
-    let report = realtime::set_up(role, args.core, args.fifo_priority, args.cpu_dma_latency, args.die_with_parent);
+    let report = args.instance.set_up(role, args.die_with_parent);
     report_line(&report);
     tightloop_contract::log::init();
-    tracing::info!(event = "start", role, prefix = %args.prefix, core = ?report.core, pinning = %report.pinning,
+    tracing::info!(event = "start", role, prefix = %args.instance.prefix, core = ?report.core, pinning = %report.pinning,
         sched_fifo = %report.sched_fifo, mlockall = %report.mlockall);
     runtime::handle_termination_signals();
     config

@@ -6,7 +6,7 @@ use std::time::{Duration, Instant};
 
 use tightloop_contract::lock::PrefixLock;
 use tightloop_contract::pacing::{wait_until, Pacing, Wait, WakeUp, HYBRID_MARGIN_NS};
-use tightloop_contract::ports::{Listener, PlantPorts, Subscriber};
+use tightloop_contract::ports::{EventListener, PlantPorts, Subscriber};
 use tightloop_contract::session::{Session, SessionReply};
 use tightloop_contract::signals;
 use tightloop_contract::{self as contract, command_kind, state_flags, torque_flags, StateSample, TorqueSample};
@@ -647,7 +647,7 @@ fn await_cycle(
     deadline_ns: u64,
     period_ns: u64,
     sub: &Subscriber<TorqueSample>,
-    listener: Option<&Listener>,
+    listener: Option<&EventListener>,
     k: u64,
     arbiter: &mut Arbiter,
 ) -> Result<(WakeUp, Option<Taken>), RunError> {
@@ -679,7 +679,7 @@ fn await_cycle(
 
 fn lockstep_answer(
     sub: &Subscriber<TorqueSample>,
-    listener: Option<&Listener>,
+    listener: Option<&EventListener>,
     wait: Wait,
     k: u64,
     timeout: Duration,

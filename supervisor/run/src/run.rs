@@ -188,10 +188,12 @@ impl Peers {
         let process = |core: usize| tightloop::process::ProcessArgs {
             scenario: prepared.scenario_path.clone(),
             robot: options.robot_file.clone(),
-            prefix: options.prefix.clone(),
-            core: Some(core),
-            fifo_priority: options.fifo_priority,
-            cpu_dma_latency: options.cpu_dma_latency_us,
+            instance: tightloop::process::InstanceArgs {
+                prefix: options.prefix.clone(),
+                core: Some(core),
+                fifo_priority: options.fifo_priority,
+                cpu_dma_latency: options.cpu_dma_latency_us,
+            },
         };
         let startup = Duration::from_secs(20);
         let patience = (prepared.plant_wait + Duration::from_secs(10)).as_secs_f64().to_string();
@@ -204,11 +206,9 @@ impl Peers {
         // always answers first and the standby computes in the rest of the period.
         let mut standby = None;
         if scenario.standby.is_some() {
-            let mut args = tightloop::process::ProcessArgs {
-                fifo_priority: options.fifo_priority.map(|p| (p - 1).max(1)),
-                ..process(controller_core)
-            }
-            .to_args();
+            let mut standby_process = process(controller_core);
+            standby_process.instance.fifo_priority = options.fifo_priority.map(|p| (p - 1).max(1));
+            let mut args = standby_process.to_args();
             args.extend(["--wait".into(), options.wait.to_string(), "--idle-timeout".into(), patience.clone()]);
             args.extend(["--role".into(), "standby".into()]);
             match Launched::start("standby", "tightloop-controller", &args, startup, events) {
