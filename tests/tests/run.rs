@@ -539,3 +539,34 @@ fn an_interrupt_at_any_moment_of_the_start_leaves_a_report_and_no_ipc_files() {
         assert!(!phase.is_empty() && phase != "done", "{ms} ms: the phase it reached: {report}");
     }
 }
+
+#[test]
+fn a_lockstep_run_says_its_pace_and_how_long_it_has_to_go() {
+    let _guard = serial();
+    let out = scratch("lockstep_pace");
+    // Long enough in cycles to outlast the one second after which the pace is told, even on a
+    // fast machine (the supervised lockstep goes at some 28 000 cycles/s on 2 cores here, so about 1.8 s).
+    let (output, report) = run(&["--lockstep", "--duration", "50", "--prefix", &prefix("lockstep-pace")], &out);
+    assert!(output.status.success(), "{report}");
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    let events = std::fs::read_to_string(out.join("events.jsonl")).unwrap();
+    let pace: Vec<Value> =
+        events.lines().map(|l| serde_json::from_str::<Value>(l).unwrap()).filter(|e| e["event"] == "pace").collect();
+    if pace.is_empty() {
+        // Only a machine that ran the whole loop within about the second may say nothing.
+        let t: Vec<u64> =
+            events.lines().filter_map(|l| serde_json::from_str::<Value>(l).ok()?["t_ns"].as_u64()).collect();
+        let span = t.iter().max().unwrap() - t.iter().min().unwrap();
+        assert!(span < 2_000_000_000, "a run of {span} ns told no pace");
+        return;
+    }
+    assert_eq!(pace.len(), 1, "the pace is told once: {pace:?}");
+    let (k, per_s) = (pace[0]["k"].as_u64().unwrap(), pace[0]["cycles_per_s"].as_f64().unwrap());
+    assert_eq!(pace[0]["cycles"], 50_000);
+    assert!(k > 0 && k < 50_000 && per_s > 0.0, "{:?}", pace[0]);
+    // The time to go is what the pace gives for the cycles still to come.
+    let to_go = pace[0]["to_go_s"].as_f64().unwrap();
+    assert!((to_go - (50_000 - k) as f64 / per_s).abs() <= 1.0, "{:?}", pace[0]);
+    // Without a terminal, one plain line says it too.
+    assert!(stderr.contains("lockstep:") && stderr.contains("s to go"), "{stderr}");
+}

@@ -448,15 +448,26 @@ struct Watch {
     interrupted_at: Option<Instant>,
     warned: (u64, Instant),
     last_flush: Instant,
+    /// A lockstep run goes as fast as the loop does, so how long it takes is known only once
+    /// it runs: its pace is told once, after [`PACE_AFTER`] (the cycles still to come).
+    pace_to_tell: Option<u64>,
 }
+
+/// When a lockstep run tells its pace and how long it has to go.
+const PACE_AFTER: Duration = Duration::from_secs(1);
 
 impl Watch {
     fn new(options: &RunOptions) -> Self {
         let scenario = &options.scenario;
         let progress = options.progress.then(|| {
             let bar = indicatif::ProgressBar::new(scenario.cycles());
+            let template = if options.lockstep {
+                "{bar:40} {pos}/{len} cycles  {per_sec}, about {eta} to go  {msg}"
+            } else {
+                "{bar:40} {pos}/{len} cycles  {msg}"
+            };
             bar.set_style(
-                indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} cycles  {msg}")
+                indicatif::ProgressStyle::with_template(template)
                     .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
             );
             bar
@@ -471,6 +482,7 @@ impl Watch {
             interrupted_at: None,
             warned: (0, now - Duration::from_secs(1)),
             last_flush: now,
+            pace_to_tell: options.lockstep.then(|| scenario.cycles()),
         }
     }
 }
@@ -725,6 +737,22 @@ impl Live {
                 json!({"k": n.k, "misses": n.misses, "skipped": n.skipped, "misses_in_row": n.misses_in_row}),
             );
             watch.warned = (n.misses + n.skipped, Instant::now());
+        }
+        if let Some(cycles) = watch.pace_to_tell.filter(|_| watch.started.elapsed() >= PACE_AFTER) {
+            let elapsed = watch.started.elapsed().as_secs_f64();
+            let per_s = n.k as f64 / elapsed;
+            let to_go_s = if per_s > 0.0 { cycles.saturating_sub(n.k) as f64 / per_s } else { f64::INFINITY };
+            events.push(
+                "INFO",
+                "pace",
+                json!({"k": n.k, "cycles": cycles, "cycles_per_s": per_s.round(),
+                       "to_go_s": if to_go_s.is_finite() { json!(to_go_s.round()) } else { json!(null) }}),
+            );
+            if watch.progress.is_none() {
+                // Without a progress line (no terminal), the one line that says how long.
+                eprintln!("lockstep: {per_s:.0} cycles/s, {} of {cycles} cycles, about {to_go_s:.0} s to go", n.k);
+            }
+            watch.pace_to_tell = None;
         }
         if let Some(bar) = &watch.progress {
             bar.set_position(n.k);
