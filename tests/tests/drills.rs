@@ -23,6 +23,15 @@ fn run_with_flags(drills: &[&str], flags: &[&str], duration: &str, name: &str, t
     let output = cmd.output().unwrap();
     assert!(matches!(output.status.code(), Some(0 | 2)), "{}", String::from_utf8_lossy(&output.stderr));
     let report: Value = serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    // Whatever the drills did to them, the supervisor collected its children: none is left
+    // running, and none as a zombie.
+    let pids: Value = serde_json::from_str(&std::fs::read_to_string(out.join("pids.json")).unwrap()).unwrap();
+    for role in ["controller", "standby", "plant"] {
+        if let Some(pid) = pids[role].as_u64() {
+            let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
+            assert!(status.is_empty(), "the {role} (pid {pid}) is still there after the run: {status}");
+        }
+    }
     // The drills are in the recording: the rebuilt report has them the same.
     let rebuilt = scratch(&format!("{name}_rebuilt"));
     let status = tightloop().arg("report").arg(&out).arg("--out").arg(&rebuilt).output().unwrap();
@@ -162,6 +171,8 @@ fn bad_drills_get_one_clear_error() {
         ("nan-torque", "expected KIND@T[:ARG]", 2),
         ("delay-controller@1:500x0", "at least 1", 2),
         ("stop-controller@abc:5", "not a time", 2),
+        // A supervisor stopped for hours would leave its children unreaped all that time.
+        ("stop-supervisor@0.2:1e7", "stops for at most 60000 ms", 2),
     ] {
         let output = tightloop()
             .args(["run", "--duration", "2", "--quiet", "--drill", spec, "--out"])
