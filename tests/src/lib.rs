@@ -1,6 +1,8 @@
 //! Helpers for the end-to-end tests: the real `tightloop` binary, built by the same cargo
 //! and profile as the tests, and scratch folders.
 
+pub mod fuzz;
+
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::OnceLock;

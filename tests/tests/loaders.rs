@@ -4,6 +4,7 @@
 //! that a value the checks let through cannot panic later either.
 
 use proptest::prelude::*;
+use tests::fuzz::use_scenario;
 use tests::{tightloop, workspace_root};
 use tightloop::config::from_toml_str;
 use tightloop::robot::RobotParams;
@@ -107,28 +108,6 @@ fn apply(text: &str, m: &Mutation) -> String {
             bytes.insert(at % (bytes.len() + 1), *b);
             String::from_utf8_lossy(&bytes).into_owned()
         }
-    }
-}
-
-/// What a run does with a loaded scenario and robot, short of starting processes: a scenario
-/// that loaded is one a run can use, and what it refuses it refuses in words.
-fn use_scenario(s: &Scenario, robot: &Robot) {
-    // Validation held the rate to 1-10 kHz and the schedule to the paper's cases.
-    assert!((100_000..=1_000_000).contains(&s.period_ns()), "period {} ns", s.period_ns());
-    for (k, case) in s.switch_cycles() {
-        assert!((1..=3).contains(&case), "a switch to case {case} at cycle {k}");
-    }
-    match s.initial_state(robot) {
-        Ok((q0, dq0)) => {
-            assert!(q0.iter().chain(dq0.iter()).all(|v| v.is_finite()), "{q0} {dq0}");
-            if let Ok(d) = robot.dynamics(q0, dq0) {
-                assert!(d.m.iter().all(|v| v.is_finite()), "M at the initial state: {}", d.m);
-            }
-        }
-        Err(e) => assert!(!e.to_string().is_empty()),
-    }
-    if let Err(e) = s.check_workspace(robot) {
-        assert!(!e.to_string().is_empty());
     }
 }
 

@@ -55,6 +55,18 @@ pub fn rebuild(dir: &Path, out: Option<&Path>) -> anyhow::Result<Value> {
 }
 
 fn rebuild_into(dir: &Path, scratch: &Path) -> anyhow::Result<Value> {
+    let (run, analysed, report) = analyse(dir, scratch)?;
+    report::write_files(scratch, &run, &analysed, &report)?;
+    Ok(report)
+}
+
+/// The report of the recording in `dir`, without its figures: what `rebuild` reads and
+/// accounts, for the fuzz harness (the analysis writes its tables into `scratch`).
+pub fn report_of(dir: &Path, scratch: &Path) -> anyhow::Result<Value> {
+    Ok(analyse(dir, scratch)?.2)
+}
+
+fn analyse(dir: &Path, scratch: &Path) -> anyhow::Result<(RunHeader, crate::analysis::Analysed, Value)> {
     // The header is the recording's first message; the analysis starts once it is read.
     let state: std::cell::RefCell<Option<(RunHeader, Analysis)>> = std::cell::RefCell::new(None);
     let recording = recording::read_with_header(
@@ -78,6 +90,5 @@ fn rebuild_into(dir: &Path, scratch: &Path) -> anyhow::Result<Value> {
     };
     let analysed = analysis.finish()?;
     let report = report::assemble(&run, &recording.end, &analysed)?;
-    report::write_files(scratch, &run, &analysed, &report)?;
-    Ok(report)
+    Ok((run, analysed, report))
 }

@@ -118,7 +118,7 @@ impl Writer {
             .compression_threads(0)
             // The writer keeps one index entry per chunk until the end: 4 MiB chunks keep that
             // to about 100 kB an hour at 1 kHz.
-            .chunk_size(Some(4 << 20))
+            .chunk_size(Some(CHUNK_BYTES as u64))
             .profile("");
         let mut w = options
             .create(BufWriter::new(file))
@@ -217,6 +217,11 @@ pub struct Recording {
     pub truncated: Option<String>,
 }
 
+/// A chunk's size before compression, as written.
+const CHUNK_BYTES: usize = 4 << 20;
+/// The longest record the reader takes: twice a chunk as written.
+const RECORD_LENGTH_LIMIT: usize = 2 * CHUNK_BYTES;
+
 /// Reads a run folder's recording, handing every sample to `on_item` in the order it was
 /// recorded. A file that is not a recording of this version is refused with one error. One
 /// cut short after its header (a supervisor killed, a full disk) is recovered: every
@@ -228,8 +233,8 @@ pub fn read(dir: &Path, on_item: impl FnMut(Item) -> anyhow::Result<()>) -> anyh
 /// As [`read`], with the `/run` header handed to `on_header` before any sample.
 pub fn read_with_header(
     dir: &Path,
-    mut on_header: impl FnMut(&Value) -> anyhow::Result<()>,
-    mut on_item: impl FnMut(Item) -> anyhow::Result<()>,
+    on_header: impl FnMut(&Value) -> anyhow::Result<()>,
+    on_item: impl FnMut(Item) -> anyhow::Result<()>,
 ) -> anyhow::Result<Recording> {
     if !dir.is_dir() {
         bail!("{}: no such run folder", dir.display());
@@ -241,91 +246,85 @@ pub fn read_with_header(
             dir.display()
         )
     })?;
-    let bad = |why: String| anyhow::anyhow!("{}: {why}", path.display());
-    // A record longer than this is not one this tightloop wrote (its chunks are 4 MiB): a
-    // garbage length must be an error, not an allocation of whatever it says.
-    let options = mcap::sans_io::linear_reader::LinearReaderOptions::default()
-        .with_record_length_limit(256 << 20)
-        // A chunk's CRC is checked before any of its records is handed on: a damaged chunk
-        // gives nothing, and the cut comes before it.
-        .with_prevalidate_chunk_crcs(true);
-    let mut reader = mcap::sans_io::linear_reader::LinearReader::new_with_options(options);
-    let mut topics: HashMap<u16, usize> = HashMap::new();
-    let (mut header, mut end) = (None::<Value>, None::<Value>);
-    let mut messages = 0u64;
-    let mut truncated = None;
-    // A fault in the file itself: before the header, not a recording; after it, the cut.
-    let mut cut = |why: String, header: &Option<Value>| match header {
-        Some(_) => {
-            truncated = Some(why);
-            Ok(())
-        }
-        None => Err(bad(format!("not a readable MCAP file ({why})"))),
+    let mut r = Reading {
+        path: &path,
+        on_header,
+        on_item,
+        topics: HashMap::new(),
+        header: None,
+        end: None,
+        messages: 0,
+        truncated: None,
     };
-    while let Some(event) = reader.next_event() {
+    let mut left = file.metadata().map_err(|e| r.bad(e.to_string()))?.len() as usize;
+    // A record longer than this is not one this tightloop wrote (its chunks hold 4 MiB, and
+    // a message of under 1 KiB may overshoot): a garbage length must be an error, not an
+    // allocation of whatever it says. Chunks come whole, and are opened here (`unchunk`):
+    // mcap 0.24's own decompression spins for ever on a chunk whose compressed bytes end
+    // before its stated size (found by the fuzz harness, docs/fuzzing.md).
+    let options = mcap::sans_io::linear_reader::LinearReaderOptions::default()
+        .with_record_length_limit(RECORD_LENGTH_LIMIT)
+        .with_emit_chunks(true);
+    let mut reader = mcap::sans_io::linear_reader::LinearReader::new_with_options(options);
+    'file: while let Some(event) = reader.next_event() {
         let event = match event {
             Ok(event) => event,
             Err(e) => {
-                cut(format!("{e}; truncated?"), &header)?;
+                r.cut(format!("{e}; truncated?"))?;
                 break;
             }
         };
         match event {
             mcap::sans_io::linear_reader::LinearReadEvent::ReadRequest(need) => {
                 // 0 bytes is the end of the file, which the reader reports as an error if
-                // it comes mid-record (cut off).
-                let n = file.read(reader.insert(need)).map_err(|e| bad(e.to_string()))?;
+                // it comes mid-record (cut off). Never more than the file still holds (and 1
+                // at its end, to read the end): a length the bytes claim is not allocated
+                // before the bytes are there.
+                let n = file.read(reader.insert(need.min(left.max(1)))).map_err(|e| r.bad(e.to_string()))?;
+                left = left.saturating_sub(n);
                 reader.notify_read(n);
             }
             mcap::sans_io::linear_reader::LinearReadEvent::Record { opcode, data } => {
                 let record = match mcap::parse_record(opcode, data) {
                     Ok(record) => record,
                     Err(e) => {
-                        cut(format!("a bad record ({e})"), &header)?;
+                        r.cut(format!("a bad record ({e})"))?;
                         break;
                     }
                 };
-                match record {
-                    mcap::records::Record::Channel(c) => {
-                        if let Some(i) = TOPICS.iter().position(|t| *t == c.topic) {
-                            topics.insert(c.id, i);
+                let mcap::records::Record::Chunk { header: chunk, data } = record else {
+                    r.record(record)?;
+                    continue;
+                };
+                // The whole chunk is checked before any of its records is handed on: a
+                // damaged chunk gives nothing, and the cut comes before it.
+                let records = match unchunk(&chunk, &data) {
+                    Ok(records) => records,
+                    Err(why) => {
+                        r.cut(why)?;
+                        break;
+                    }
+                };
+                let mut rest = &records[..];
+                while !rest.is_empty() {
+                    let Some((opcode, body, after)) = next_record(rest) else {
+                        r.cut("a record cut inside its chunk".into())?;
+                        break 'file;
+                    };
+                    match mcap::parse_record(opcode, body) {
+                        Ok(record) => r.record(record)?,
+                        Err(e) => {
+                            r.cut(format!("a bad record in a chunk ({e})"))?;
+                            break 'file;
                         }
                     }
-                    mcap::records::Record::Message { header: h, data } => {
-                        messages += 1;
-                        let Some(&topic) = topics.get(&h.channel_id) else { continue };
-                        let at = || format!("message {messages} on {}", TOPICS[topic]);
-                        let json = || -> anyhow::Result<Value> {
-                            serde_json::from_slice(&data).map_err(|e| bad(format!("{}: {e}", at())))
-                        };
-                        match topic {
-                            RUN => {
-                                let h = json()?;
-                                check_version(&h).map_err(|e| bad(e.to_string()))?;
-                                on_header(&h)?;
-                                header = Some(h);
-                            }
-                            RUN_END => end = Some(json()?),
-                            STATE | TELEMETRY | HOST | DRILL | KERNEL if header.is_none() => {
-                                bail!(bad("samples before the /run header: not a tightloop recording".into()))
-                            }
-                            STATE => on_item(Item::State(parse(&data).map_err(|e| bad(format!("{}: {e}", at())))?))?,
-                            TELEMETRY => {
-                                on_item(Item::Telemetry(parse(&data).map_err(|e| bad(format!("{}: {e}", at())))?))?
-                            }
-                            HOST => on_item(Item::Host(parse(&data).map_err(|e| bad(format!("{}: {e}", at())))?))?,
-                            DRILL => on_item(Item::Drill(parse(&data).map_err(|e| bad(format!("{}: {e}", at())))?))?,
-                            KERNEL => on_item(Item::Kernel(parse(&data).map_err(|e| bad(format!("{}: {e}", at())))?))?,
-                            _ => {}
-                        }
-                    }
-                    _ => {}
+                    rest = after;
                 }
             }
         }
     }
-    let header = header.ok_or_else(|| bad("no /run header: not a tightloop recording".into()))?;
-    let (end, truncated) = match (end, truncated) {
+    let header = r.header.take().ok_or_else(|| r.bad("no /run header: not a tightloop recording".into()))?;
+    let (end, truncated) = match (r.end.take(), r.truncated.take()) {
         // Damage past `/run_end` is in the file's index, which this reader does not need:
         // the run's record is whole.
         (Some(end), _) => (end, None),
@@ -339,6 +338,120 @@ pub fn read_with_header(
         }
     };
     Ok(Recording { header, end, truncated })
+}
+
+/// What the reader has learnt of the recording so far, and where its samples go.
+struct Reading<'a, H, I> {
+    path: &'a Path,
+    on_header: H,
+    on_item: I,
+    topics: HashMap<u16, usize>,
+    header: Option<Value>,
+    end: Option<Value>,
+    messages: u64,
+    truncated: Option<String>,
+}
+
+impl<H, I> Reading<'_, H, I>
+where
+    H: FnMut(&Value) -> anyhow::Result<()>,
+    I: FnMut(Item) -> anyhow::Result<()>,
+{
+    fn bad(&self, why: String) -> anyhow::Error {
+        anyhow::anyhow!("{}: {why}", self.path.display())
+    }
+
+    /// A fault in the file itself: before the header, not a recording; after it, the cut.
+    fn cut(&mut self, why: String) -> anyhow::Result<()> {
+        match self.header {
+            Some(_) => {
+                self.truncated = Some(why);
+                Ok(())
+            }
+            None => Err(self.bad(format!("not a readable MCAP file ({why})"))),
+        }
+    }
+
+    /// One record, from the data section or from inside a chunk.
+    fn record(&mut self, record: mcap::records::Record) -> anyhow::Result<()> {
+        match record {
+            mcap::records::Record::Channel(c) => {
+                if let Some(i) = TOPICS.iter().position(|t| *t == c.topic) {
+                    self.topics.insert(c.id, i);
+                }
+            }
+            mcap::records::Record::Message { header: h, data } => {
+                self.messages += 1;
+                let Some(&topic) = self.topics.get(&h.channel_id) else { return Ok(()) };
+                let at = format!("message {} on {}", self.messages, TOPICS[topic]);
+                let item = |parsed: serde_json::Result<Item>| parsed.map_err(|e| self.bad(format!("{at}: {e}")));
+                match topic {
+                    RUN => {
+                        let h: Value = parse(&data).map_err(|e| self.bad(format!("{at}: {e}")))?;
+                        check_version(&h).map_err(|e| self.bad(e.to_string()))?;
+                        (self.on_header)(&h)?;
+                        self.header = Some(h);
+                    }
+                    RUN_END => self.end = Some(parse(&data).map_err(|e| self.bad(format!("{at}: {e}")))?),
+                    STATE | TELEMETRY | HOST | DRILL | KERNEL if self.header.is_none() => {
+                        bail!(self.bad("samples before the /run header: not a tightloop recording".into()))
+                    }
+                    STATE => {
+                        let it = item(parse(&data).map(Item::State))?;
+                        (self.on_item)(it)?
+                    }
+                    TELEMETRY => {
+                        let it = item(parse(&data).map(Item::Telemetry))?;
+                        (self.on_item)(it)?
+                    }
+                    HOST => {
+                        let it = item(parse(&data).map(Item::Host))?;
+                        (self.on_item)(it)?
+                    }
+                    DRILL => {
+                        let it = item(parse(&data).map(Item::Drill))?;
+                        (self.on_item)(it)?
+                    }
+                    KERNEL => {
+                        let it = item(parse(&data).map(Item::Kernel))?;
+                        (self.on_item)(it)?
+                    }
+                    _ => {}
+                }
+            }
+            _ => {}
+        }
+        Ok(())
+    }
+}
+
+/// A chunk's records, decompressed and checked against the sizes and the CRC it states.
+fn unchunk(chunk: &mcap::records::ChunkHeader, data: &[u8]) -> Result<Vec<u8>, String> {
+    let size = usize::try_from(chunk.uncompressed_size)
+        .ok()
+        .filter(|&n| n <= RECORD_LENGTH_LIMIT)
+        .ok_or_else(|| format!("a chunk that says it holds {} bytes", chunk.uncompressed_size))?;
+    let records = match chunk.compression.as_str() {
+        "" => data.to_vec(),
+        "zstd" => zstd::bulk::decompress(data, size).map_err(|e| format!("a chunk that does not decompress ({e})"))?,
+        other => return Err(format!("a chunk compressed with `{other}`, which this tightloop does not write")),
+    };
+    if records.len() != size {
+        return Err(format!("a chunk of {} bytes that says it holds {size}", records.len()));
+    }
+    if chunk.uncompressed_crc != 0 && crc32fast::hash(&records) != chunk.uncompressed_crc {
+        return Err("a chunk whose CRC does not match its bytes".into());
+    }
+    Ok(records)
+}
+
+/// The record at the start of `bytes` (opcode, 8-byte length, body) and what follows it,
+/// or None where the bytes end inside it.
+fn next_record(bytes: &[u8]) -> Option<(u8, &[u8], &[u8])> {
+    let (&opcode, rest) = bytes.split_first()?;
+    let (len, rest) = rest.split_first_chunk::<8>()?;
+    let len = usize::try_from(u64::from_le_bytes(*len)).ok()?;
+    (len <= rest.len()).then(|| (opcode, &rest[..len], &rest[len..]))
 }
 
 /// An error and what caused it, as one line: mcap's I/O error says only "I/O error from

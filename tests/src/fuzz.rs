@@ -1,0 +1,94 @@
+//! The bodies of the fuzz harness: bytes into the loaders and the recording's reader, each
+//! with the property that holds for every input: a valid result that a run can use, or one
+//! clear error, never a panic or an abort. `fuzz/` (cargo-fuzz, libFuzzer) calls them on
+//! generated inputs; `tests/tests/fuzz_corpus.rs` replays the kept corpus through them on
+//! stable, in CI; the proptests in `loaders.rs` and `recordings.rs` mutate the shipped files.
+
+use std::path::PathBuf;
+
+use tightloop::config::from_toml_str;
+use tightloop::robot::RobotParams;
+use tightloop::{Robot, Scenario, Vec2};
+
+/// One error: not empty, and short enough to be read as one.
+fn one_error(text: &str) {
+    assert!(!text.trim().is_empty(), "an empty error");
+    assert!(text.lines().count() < 40, "an error of {} lines: {text}", text.lines().count());
+}
+
+/// What a run does with a loaded scenario and robot, short of starting processes: a scenario
+/// that loaded is one a run can use, and what it refuses it refuses in words.
+pub fn use_scenario(s: &Scenario, robot: &Robot) {
+    // Validation held the rate to 1-10 kHz and the schedule to the paper's cases.
+    assert!((100_000..=1_000_000).contains(&s.period_ns()), "period {} ns", s.period_ns());
+    for (k, case) in s.switch_cycles() {
+        assert!((1..=3).contains(&case), "a switch to case {case} at cycle {k}");
+    }
+    match s.initial_state(robot) {
+        Ok((q0, dq0)) => {
+            assert!(q0.iter().chain(dq0.iter()).all(|v| v.is_finite()), "{q0} {dq0}");
+            if let Ok(d) = robot.dynamics(q0, dq0) {
+                assert!(d.m.iter().all(|v| v.is_finite()), "M at the initial state: {}", d.m);
+            }
+        }
+        Err(e) => one_error(&e.to_string()),
+    }
+    if let Err(e) = s.check_workspace(robot) {
+        one_error(&e.to_string());
+    }
+}
+
+/// Scenario TOML: loads and is usable with the shipped robot, or one error.
+pub fn scenario(data: &[u8]) {
+    let Ok(text) = std::str::from_utf8(data) else { return };
+    match from_toml_str::<Scenario>(text, "fuzz.toml") {
+        Ok(s) => use_scenario(&s, &Robot::new(RobotParams::default()).expect("the shipped robot")),
+        Err(e) => one_error(&e.to_string()),
+    }
+}
+
+/// Robot TOML: loads and is usable with the default scenario, its model finite or refused
+/// in words, or one error.
+pub fn robot(data: &[u8]) {
+    let Ok(text) = std::str::from_utf8(data) else { return };
+    let loaded = from_toml_str::<RobotParams>(text, "fuzz.toml")
+        .map_err(|e| e.to_string())
+        .and_then(|p| Robot::new(p).map_err(|e| e.to_string()));
+    match loaded {
+        Ok(robot) => {
+            use_scenario(&Scenario::shipped("default").expect("the shipped scenario"), &robot);
+            if let Err(e) = robot.dynamics(Vec2::new(3.6, 2.3), Vec2::new(1e3, -1e3)) {
+                one_error(&e.to_string());
+            }
+        }
+        Err(e) => one_error(&e),
+    }
+}
+
+/// A folder of this process's own for the recording's bytes (memory-backed where it can).
+fn run_folder() -> PathBuf {
+    let base = if std::path::Path::new("/dev/shm").is_dir() { PathBuf::from("/dev/shm") } else { std::env::temp_dir() };
+    let dir = base.join(format!("tightloop-fuzz-{}", std::process::id()));
+    std::fs::create_dir_all(dir.join("scratch")).expect("a scratch folder");
+    dir
+}
+
+/// run.mcap bytes: the report of what they hold (a truncated recording says so and fails
+/// its verdict), or one error.
+pub fn recording(data: &[u8]) {
+    let dir = run_folder();
+    std::fs::write(dir.join("run.mcap"), data).expect("writing the input");
+    match tightloop_run::rebuild::report_of(&dir, &dir.join("scratch")) {
+        Ok(report) => {
+            let truncated = report["recording"]["truncated"].as_bool();
+            assert!(truncated.is_some(), "recording.truncated missing: {}", report["recording"]);
+            if truncated == Some(true) {
+                assert_eq!(report["verdict"], "fail", "a truncated recording passed");
+            }
+        }
+        Err(e) => {
+            let text = format!("{e:#}");
+            assert!(!text.is_empty() && text.lines().count() < 10, "{text}");
+        }
+    }
+}

@@ -1,0 +1,44 @@
+//! The fuzz harness's kept corpus (fuzz/corpus/, the inputs cargo-fuzz found that reach new
+//! code, minimised) replayed through the same bodies on stable, so that CI checks every one
+//! of them without a nightly toolchain: each gives a valid result or one error.
+
+use std::path::PathBuf;
+
+use tests::workspace_root;
+
+fn corpus(target: &str) -> Vec<PathBuf> {
+    let dir = workspace_root().join("fuzz/corpus").join(target);
+    let mut files: Vec<PathBuf> = std::fs::read_dir(&dir)
+        .unwrap_or_else(|e| panic!("{}: {e}", dir.display()))
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.is_file())
+        .collect();
+    files.sort();
+    files
+}
+
+fn replay(target: &str, at_least: usize, body: fn(&[u8])) {
+    let files = corpus(target);
+    assert!(files.len() >= at_least, "{target}: {} inputs in the corpus, expected {at_least} or more", files.len());
+    for file in &files {
+        let data = std::fs::read(file).unwrap();
+        if std::panic::catch_unwind(|| body(&data)).is_err() {
+            panic!("{target}: {} broke the property", file.display());
+        }
+    }
+}
+
+#[test]
+fn every_scenario_in_the_corpus_loads_or_gets_one_error() {
+    replay("scenario", 4, tests::fuzz::scenario);
+}
+
+#[test]
+fn every_robot_in_the_corpus_loads_or_gets_one_error() {
+    replay("robot", 1, tests::fuzz::robot);
+}
+
+#[test]
+fn every_recording_in_the_corpus_gives_a_report_or_one_error() {
+    replay("recording", 1, tests::fuzz::recording);
+}
