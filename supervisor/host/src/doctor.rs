@@ -46,11 +46,36 @@ pub struct RateVerdict {
     /// `holds`, `marginal` or `cannot_hold`.
     pub verdict: String,
     pub reason: String,
-    /// The miss ratio the host's own gaps predict for a loop at this rate: the cycles the
-    /// gaps over half a period cover, on either loop core (a late plant or a late controller
-    /// is a miss), over the cycles of the sampled time.
+    /// The miss ratio the host's own gaps predict for the loop at this rate under the default
+    /// settings (sleep pacing, predictive wait): see [`blocking_misses`].
     #[serde(default)]
     pub predicted_miss_ratio: f64,
+    /// The same for `--wait event`: the controller's answer also waits for an event wake-up.
+    #[serde(default)]
+    pub predicted_miss_ratio_event: f64,
+    /// What the gaps would cost a loop that spins on both cores: every gap over half a period
+    /// costs the cycles it covers (the verdict's rule, and the upper bound).
+    #[serde(default)]
+    pub predicted_miss_ratio_spinning: f64,
+    /// The loop's path from its ideal start to the torque sent, ns, that the default's
+    /// prediction used: the plant's wake-up p50 (sleep pacing) and the answer of a controller
+    /// already spinning when the state comes.
+    #[serde(default)]
+    pub loop_path_ns: u64,
+}
+
+/// A predictive controller is awake and spinning when the state comes, so it answers in the
+/// contract's busy round trip (`bench round-trip`: 2.0-4.0 µs p50 on this project's VM) and
+/// its step (under 1 µs): 5 µs, rounded up.
+pub const PREDICTIVE_ANSWER_NS: u64 = 5_000;
+
+/// The cycles a gap of g ns costs a loop of period T whose path from its ideal start kT to the
+/// torque sent takes L: cycle k misses when the gap begins before kT + L (the torque not yet
+/// sent) and ends after (k+1)T (its deadline), so over a gap's uniformly placed start the
+/// expected misses are max(0, g + L - T) / T. A loop that sleeps between cycles loses nothing to
+/// a gap shorter than its slack T - L, however often a spinning sampler sees one.
+pub fn blocking_misses(gaps: &[u64], period_ns: u64, path_ns: u64) -> f64 {
+    gaps.iter().map(|&g| (g + path_ns).saturating_sub(period_ns)).sum::<u64>() as f64 / period_ns.max(1) as f64
 }
 
 /// One idle state of one core (/sys/devices/system/cpu/cpuN/cpuidle/stateM).
@@ -259,22 +284,48 @@ fn wake_up_test(
     h.join().map_err(|_| anyhow::anyhow!("the wake-up test panicked"))?.map_err(|e| anyhow::anyhow!(e))
 }
 
+/// The wake-ups the doctor measured, as the predictions use them.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct LoopWake {
+    /// The plant's wake-up after its deadline, sleep pacing, p50.
+    pub plant_p50_ns: u64,
+    /// An event wake-up across the loop cores (with PM QoS where it could be held), p50.
+    pub event_p50_ns: u64,
+    /// The best pacing's wake-up p99.
+    pub best_p99_ns: u64,
+}
+
 /// The verdict for one rate from the noise both cores saw at once.
 pub fn rate_verdict(
     hz: u32,
     noise: &[(CoreNoise, Vec<u64>)],
-    best_wake_p99_ns: u64,
+    wake: &LoopWake,
     seconds: f64,
     budget: &DeadlineBudget,
 ) -> RateVerdict {
+    let best_wake_p99_ns = wake.best_p99_ns;
     let period = 1_000_000_000 / u64::from(hz);
     let fmt = fmt_ns;
     let worst = noise.iter().max_by_key(|(n, _)| n.max_gap_ns);
     let trip = u64::from(budget.trip_after_misses) * period;
     let cycles = (seconds * f64::from(hz)).max(1.0);
     let covered = |gaps: &[u64]| gaps.iter().filter(|&&g| g > period / 2).map(|g| g.div_ceil(period)).sum::<u64>();
-    let predicted_miss_ratio = noise.iter().map(|(_, gaps)| covered(gaps)).sum::<u64>() as f64 / cycles;
-    let verdict = |v: &str, reason: String| RateVerdict { hz, verdict: v.to_owned(), reason, predicted_miss_ratio };
+    let spinning = noise.iter().map(|(_, gaps)| covered(gaps)).sum::<u64>() as f64 / cycles;
+    // Either core's gap makes a miss (a late plant or a late controller); gaps the host takes
+    // from both at once are counted on each, so this errs high.
+    let blocking =
+        |path_ns: u64| noise.iter().map(|(_, gaps)| blocking_misses(gaps, period, path_ns)).sum::<f64>() / cycles;
+    let path = (wake.plant_p50_ns + PREDICTIVE_ANSWER_NS).min(period);
+    let event_path = (wake.plant_p50_ns + wake.event_p50_ns).min(period);
+    let verdict = |v: &str, reason: String| RateVerdict {
+        hz,
+        verdict: v.to_owned(),
+        reason,
+        predicted_miss_ratio: blocking(path),
+        predicted_miss_ratio_event: blocking(event_path),
+        predicted_miss_ratio_spinning: spinning,
+        loop_path_ns: path,
+    };
     if let Some((n, _)) = worst.filter(|(n, _)| n.max_gap_ns >= trip) {
         return verdict(
             "cannot_hold",
@@ -480,9 +531,14 @@ pub fn check(seconds: f64, progress: &dyn Fn(&str)) -> anyhow::Result<Doctor> {
         tightloop_kernel::Status::Available { .. } => "available".to_owned(),
         tightloop_kernel::Status::Unavailable { reason } => format!("unavailable: {reason}"),
     };
-    let best = wake_up.iter().map(|w| w.p99_ns).min().unwrap_or(0);
+    let wake = LoopWake {
+        plant_p50_ns: wake_up.iter().find(|w| w.pacing == "sleep").map_or(0, |w| w.p50_ns),
+        // The loop holds PM QoS by default: its wake-up where it was held, else without.
+        event_p50_ns: wake_latency.last().map_or(0, |w| w.p50_ns),
+        best_p99_ns: wake_up.iter().map(|w| w.p99_ns).min().unwrap_or(0),
+    };
     let budget = DeadlineBudget::default();
-    let rates = RATES_HZ.iter().map(|&hz| rate_verdict(hz, &together, best, seconds, &budget)).collect();
+    let rates = RATES_HZ.iter().map(|&hz| rate_verdict(hz, &together, &wake, seconds, &budget)).collect();
     Ok(Doctor {
         kernel: format!("{} ({version})", read("/proc/sys/kernel/osrelease")),
         realtime_kernel,
@@ -614,9 +670,17 @@ pub fn table(d: &Doctor) -> String {
     for w in &d.wake_up {
         s += &format!("| {} | {} | {} | {} |\n", w.pacing, fmt(w.p50_ns), fmt(w.p99_ns), fmt(w.max_ns));
     }
-    s += "\n| rate | verdict | reason |\n|---|---|---|\n";
+    s += "\n| rate | verdict | reason | predicted miss ratio: default, event wait, spinning |\n|---|---|---|---|\n";
     for r in &d.rates {
-        s += &format!("| {} Hz | {} | {} |\n", r.hz, r.verdict, r.reason);
+        s += &format!(
+            "| {} Hz | {} | {} | {:.1e}, {:.1e}, {:.1e} |\n",
+            r.hz,
+            r.verdict,
+            r.reason,
+            r.predicted_miss_ratio,
+            r.predicted_miss_ratio_event,
+            r.predicted_miss_ratio_spinning
+        );
     }
     s
 }
@@ -651,4 +715,45 @@ pub fn run(seconds: f64, out: Option<&Path>, json: bool) -> anyhow::Result<Docto
         eprintln!("doctor: done in {:.1} s", started.elapsed().as_secs_f64());
     }
     Ok(d)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_sleeping_loop_loses_only_the_gaps_longer_than_its_slack() {
+        let (t, l) = (1_000_000, 20_000);
+        // Under the slack T - L: no miss, however many (a spinner would count each over T/2).
+        assert_eq!(blocking_misses(&[600_000, 900_000, 980_000], t, l), 0.0);
+        // Just over it: the share of starts that reach past the deadline.
+        assert!((blocking_misses(&[990_000], t, l) - 0.01).abs() < 1e-12);
+        // Three periods long: two cycles for sure, and a third for starts within L.
+        assert!((blocking_misses(&[3_000_000], t, l) - 2.02).abs() < 1e-12);
+    }
+
+    #[test]
+    fn the_prediction_grows_with_the_loops_path_and_stays_under_the_spinning_bound() {
+        let noise = |gaps: Vec<u64>| {
+            let n = CoreNoise {
+                core: 0,
+                stolen_fraction: 0.0,
+                max_gap_ns: *gaps.iter().max().unwrap(),
+                gaps_over_1ms: 0,
+                gaps: gaps.len() as u64,
+            };
+            (n, gaps)
+        };
+        let cores = [noise(vec![700_000, 1_500_000, 2_500_000]), noise(vec![950_000])];
+        let budget = DeadlineBudget::default();
+        let fast = LoopWake { plant_p50_ns: 10_000, event_p50_ns: 60_000, best_p99_ns: 50_000 };
+        let v = rate_verdict(1_000, &cores, &fast, 1.0, &budget);
+        assert_eq!(v.loop_path_ns, 15_000);
+        // 1.5 ms and 2.5 ms gaps: 0.515 + 1.515 cycles; the 0.7 and 0.95 ms gaps nothing.
+        assert!((v.predicted_miss_ratio - 2.03 / 1000.0).abs() < 1e-9, "{v:?}");
+        // The event wait's longer path also loses the 0.95 ms gap's share.
+        assert!(v.predicted_miss_ratio_event > v.predicted_miss_ratio, "{v:?}");
+        // Spinning: every gap over half a period, each the periods it covers: 1 + 2 + 3 + 1.
+        assert!((v.predicted_miss_ratio_spinning - 7.0 / 1000.0).abs() < 1e-12, "{v:?}");
+    }
 }
