@@ -2,7 +2,8 @@
 //! it says about a missed cycle.
 //!
 //! Three layers, each tested alone:
-//! - [`parse`]: one line of `trace_pipe` into a [`RawEvent`];
+//! - [`decode_page`]: a page of a CPU's binary `trace_pipe_raw` into [`RawEvent`]s (the
+//!   default reader), and [`parse`]: one line of the text `trace_pipe` into one;
 //! - [`Digest`]: the raw events into a few compact [`KernelSample`]s (a loop task that waited
 //!   to run and what ran instead, a timer that fired late, a long interrupt, a page fault), so
 //!   that what the supervisor keeps and records stays small however busy the machine is;
@@ -14,11 +15,13 @@
 mod digest;
 mod evidence;
 mod parse;
+mod raw;
 mod sample;
 mod tracer;
 
 pub use digest::{Digest, LoopTask, IRQ_THRESHOLD_NS, WAIT_THRESHOLD_NS};
 pub use evidence::{evidence, Evidence};
 pub use parse::{parse, RawEvent, RawKind};
+pub use raw::{decode_page, Formats};
 pub use sample::{Comm, KernelSample, Policy, Role, Task};
-pub use tracer::{probe, tracefs_root, Status, Tracer};
+pub use tracer::{probe, tracefs_root, Reader, Status, Tracer};

@@ -16,7 +16,8 @@ use std::time::Duration;
 use serde::Serialize;
 
 use crate::digest::{Digest, LoopTask};
-use crate::parse::parse;
+use crate::parse::{parse, RawEvent};
+use crate::raw::{decode_page, Formats};
 use crate::sample::{KernelSample, Policy};
 
 /// The kernel's ring buffer per traced CPU, KiB.
@@ -53,12 +54,37 @@ enum Filter {
     CommonPid,
 }
 
+/// How the record is read off the kernel's buffers.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, serde::Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum Reader {
+    /// The binary pages of each CPU's `trace_pipe_raw`, decoded here: the kernel only copies.
+    #[default]
+    Binary,
+    /// `trace_pipe`'s text, which the kernel formats event by event on the cores it reads
+    /// from (the loop's, on two cores): kept to measure what the binary reader saves.
+    Text,
+}
+
 /// Whether the kernel's record could be opened for a run, and why not.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize)]
 #[serde(tag = "status", rename_all = "snake_case")]
 pub enum Status {
-    Available { tracefs: String, instance: String, cpus: Vec<u32>, events: Vec<String>, missing_events: Vec<String> },
-    Unavailable { reason: String },
+    Available {
+        tracefs: String,
+        instance: String,
+        cpus: Vec<u32>,
+        events: Vec<String>,
+        missing_events: Vec<String>,
+        reader: Reader,
+        /// Why the binary reader could not be used, where it was asked for and the text one
+        /// read instead.
+        #[serde(skip_serializing_if = "Option::is_none")]
+        reader_fallback: Option<String>,
+    },
+    Unavailable {
+        reason: String,
+    },
 }
 
 /// Where tracefs is mounted, mounting it where it is not (as root).
@@ -151,7 +177,7 @@ fn remove_stale(root: &Path) {
 /// moment and says what it found (the `kernel_evidence` a run's report would carry).
 pub fn probe() -> Status {
     let me = LoopTask { role: crate::sample::Role::Controller, pid: std::process::id() };
-    match Tracer::start(&[me], &[0]) {
+    match Tracer::start(&[me], &[0], Reader::Binary) {
         Ok(t) => {
             let status = t.status().clone();
             t.finish();
@@ -161,9 +187,138 @@ pub fn probe() -> Status {
     }
 }
 
+/// Where the reader thread reads from.
+enum Source {
+    Text(fs::File),
+    Binary(Binary),
+}
+
+/// Each traced CPU's `trace_pipe_raw`, and the decoders of the enabled events.
+struct Binary {
+    cpus: Vec<(u32, fs::File)>,
+    formats: Formats,
+    page_size: usize,
+}
+
+fn binary_source(instance: &Path, events: &[String], cpus: &[u32]) -> Result<Binary, String> {
+    let enabled: Vec<(&str, &str)> = events.iter().filter_map(|e| e.split_once(':')).collect();
+    let formats = Formats::load(&instance.join("events"), &enabled)?;
+    let files = cpus
+        .iter()
+        .map(|&cpu| {
+            let path = instance.join("per_cpu").join(format!("cpu{cpu}")).join("trace_pipe_raw");
+            let file = fs::OpenOptions::new()
+                .read(true)
+                .custom_flags(libc::O_NONBLOCK)
+                .open(&path)
+                .map_err(|e| format!("opening {}: {e}", path.display()))?;
+            Ok((cpu, file))
+        })
+        .collect::<Result<Vec<_>, String>>()?;
+    // SAFETY: sysconf only reads a system constant.
+    let page_size = usize::try_from(unsafe { libc::sysconf(libc::_SC_PAGESIZE) }).unwrap_or(4096).max(4096);
+    Ok(Binary { cpus: files, formats, page_size })
+}
+
+fn monotonic_ns() -> u64 {
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: clock_gettime writes the timespec it is given.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+/// Events of a CPU may still be committed this long after their stamp (an interrupt that
+/// began before the read): the merge of the CPUs' streams waits for them.
+const COMMIT_MARGIN_NS: u64 = 1_000_000;
+
+/// The reader thread: drains the buffers every [`READ_EVERY`], digests the events in time
+/// order and sends the samples on, until `stop` (then drains once more).
+fn read_record(source: Source, mut digest: Digest, stop: &AtomicBool, tx: &std::sync::mpsc::Sender<KernelSample>) {
+    let mut text = TextLines::default();
+    let mut binary_pending: Vec<RawEvent> = Vec::new();
+    let (mut source, mut page) = (source, Vec::new());
+    loop {
+        let stopping = stop.load(Ordering::Relaxed);
+        match &mut source {
+            Source::Text(pipe) => text.drain(pipe, &mut digest),
+            Source::Binary(b) => {
+                page.resize(b.page_size, 0);
+                // Every CPU is read to its end after this instant: what is older is all here
+                // (but for commits in flight), so it can be handed on in time order.
+                let drained_from = monotonic_ns();
+                for (cpu, file) in &mut b.cpus {
+                    loop {
+                        match file.read(&mut page) {
+                            Ok(0) => break,
+                            Ok(n) => decode_page(&page[..n], *cpu, &b.formats, &mut binary_pending),
+                            Err(e) if e.kind() == ErrorKind::Interrupted => continue,
+                            Err(_) => break, // WouldBlock: caught up
+                        }
+                    }
+                }
+                // Each CPU's events are in order; the CPUs' streams are merged by stamp
+                // (stable: a lost-events mark stays before its CPU's page).
+                binary_pending.sort_by_key(|e| e.t_ns);
+                let ready = if stopping {
+                    binary_pending.len()
+                } else {
+                    let upto = drained_from.saturating_sub(COMMIT_MARGIN_NS);
+                    binary_pending.partition_point(|e| e.t_ns <= upto)
+                };
+                for e in binary_pending.drain(..ready) {
+                    digest.push(e);
+                }
+            }
+        }
+        digest.progress();
+        for s in digest.take() {
+            if tx.send(s).is_err() {
+                return;
+            }
+        }
+        if stopping {
+            return;
+        }
+        std::thread::sleep(READ_EVERY);
+    }
+}
+
+/// `trace_pipe`'s text, split into lines and parsed.
+#[derive(Default)]
+struct TextLines {
+    line: Vec<u8>,
+}
+
+impl TextLines {
+    fn drain(&mut self, pipe: &mut fs::File, digest: &mut Digest) {
+        // Small reads: the kernel formats each read's text in one go, on a loop core.
+        let mut buf = [0u8; 8 << 10];
+        loop {
+            match pipe.read(&mut buf) {
+                Ok(0) => break,
+                Ok(n) => {
+                    for &b in &buf[..n] {
+                        if b == b'\n' {
+                            if let Some(e) = std::str::from_utf8(&self.line).ok().and_then(parse) {
+                                digest.push(e);
+                            }
+                            self.line.clear();
+                        } else if self.line.len() < 4096 {
+                            self.line.push(b);
+                        }
+                    }
+                }
+                Err(e) if e.kind() == ErrorKind::Interrupted => continue,
+                Err(_) => break, // WouldBlock: caught up
+            }
+        }
+    }
+}
+
 impl Tracer {
-    /// Opens a record of `cpus` that follows `tasks`; Err says why it cannot be opened.
-    pub fn start(tasks: &[LoopTask], cpus: &[u32]) -> Result<Tracer, String> {
+    /// Opens a record of `cpus` that follows `tasks`, read the way `reader` says; Err says why
+    /// it cannot be opened.
+    pub fn start(tasks: &[LoopTask], cpus: &[u32], reader: Reader) -> Result<Tracer, String> {
         let root = tracefs_root()?;
         remove_stale(&root);
         static RUNS: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
@@ -212,54 +367,36 @@ impl Tracer {
             Ok((enabled, missing))
         };
         let (events, missing_events) = setup().map_err(remove)?;
-        let mut pipe = fs::OpenOptions::new()
-            .read(true)
-            .custom_flags(libc::O_NONBLOCK)
-            .open(instance.join("trace_pipe"))
-            .map_err(|e| remove(format!("opening {}: {e}", instance.join("trace_pipe").display())))?;
+        // The binary pages where they can be decoded (every enabled event's format read),
+        // else the text, and the report says why.
+        let (source, fallback) = match reader {
+            Reader::Text => (None, None),
+            Reader::Binary => match binary_source(&instance, &events, cpus) {
+                Ok(source) => (Some(source), None),
+                Err(why) => (None, Some(why)),
+            },
+        };
+        let source = match source {
+            Some(binary) => Source::Binary(binary),
+            None => Source::Text(
+                fs::OpenOptions::new()
+                    .read(true)
+                    .custom_flags(libc::O_NONBLOCK)
+                    .open(instance.join("trace_pipe"))
+                    .map_err(|e| remove(format!("opening {}: {e}", instance.join("trace_pipe").display())))?,
+            ),
+        };
+        let reader = match source {
+            Source::Binary(_) => Reader::Binary,
+            Source::Text(_) => Reader::Text,
+        };
         let stop = Arc::new(AtomicBool::new(false));
         let flag = stop.clone();
         let (tx, rx) = channel();
-        let mut digest = Digest::new(tasks, Box::new(policy_of));
+        let digest = Digest::new(tasks, Box::new(policy_of));
         let thread = std::thread::Builder::new()
             .name("kernel-record".into())
-            .spawn(move || {
-                // Small reads: the kernel formats each read's text in one go, on a loop core.
-                let mut buf = vec![0u8; 8 << 10];
-                let mut line = Vec::with_capacity(512);
-                loop {
-                    let stopping = flag.load(Ordering::Relaxed);
-                    loop {
-                        match pipe.read(&mut buf) {
-                            Ok(0) => break,
-                            Ok(n) => {
-                                for &b in &buf[..n] {
-                                    if b == b'\n' {
-                                        if let Some(e) = std::str::from_utf8(&line).ok().and_then(parse) {
-                                            digest.push(e);
-                                        }
-                                        line.clear();
-                                    } else if line.len() < 4096 {
-                                        line.push(b);
-                                    }
-                                }
-                            }
-                            Err(e) if e.kind() == ErrorKind::Interrupted => continue,
-                            Err(_) => break, // WouldBlock: caught up
-                        }
-                    }
-                    digest.progress();
-                    for s in digest.take() {
-                        if tx.send(s).is_err() {
-                            return;
-                        }
-                    }
-                    if stopping {
-                        return;
-                    }
-                    std::thread::sleep(READ_EVERY);
-                }
-            })
+            .spawn(move || read_record(source, digest, &flag, &tx))
             .map_err(|e| remove(format!("starting the reader thread: {e}")))?;
         let status = Status::Available {
             tracefs: root.display().to_string(),
@@ -267,6 +404,8 @@ impl Tracer {
             cpus: cpus.to_vec(),
             events,
             missing_events,
+            reader,
+            reader_fallback: fallback,
         };
         Ok(Tracer { stop, thread: Some(thread), rx, instance, status })
     }

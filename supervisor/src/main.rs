@@ -366,6 +366,10 @@ struct HostSetupArgs {
     /// (by default they are, where tracefs can be opened, to name each miss's cause).
     #[arg(long)]
     no_kernel_record: bool,
+    /// How the kernel's record is read: its binary pages (the kernel only copies them), or
+    /// its text, which the kernel formats on the loop's cores (to measure the difference).
+    #[arg(long, value_enum, default_value = "binary", conflicts_with = "no_kernel_record")]
+    kernel_reader: tightloop_kernel::Reader,
     /// Plant and controller hold PM QoS (/dev/cpu_dma_latency) at this many µs for the
     /// run, so that a wake-up is not also a wake from a deep idle state (0: the CPUs poll,
     /// as cyclictest sets them).
@@ -526,7 +530,7 @@ fn run_supervised(args: RunArgs) -> anyhow::Result<bool> {
         out: args.out,
         fifo_priority: (args.fifo_priority > 0).then_some(args.fifo_priority),
         progress: !args.quiet && std::io::IsTerminal::is_terminal(&std::io::stderr()),
-        kernel_record: !args.host.no_kernel_record,
+        kernel_record: (!args.host.no_kernel_record).then_some(args.host.kernel_reader),
         cpu_dma_latency_us: (!args.host.no_pm_qos).then_some(args.host.cpu_dma_latency),
         warnings,
     };

@@ -34,8 +34,16 @@ fn a_fifo_90_hog_on_the_controllers_core_is_named_as_what_ran_instead() {
     if !tests::privileged(&[], "the kernel's record") {
         return;
     }
-    let (out, report) = run("kernel_hog", &["--drill", "hog-controller-core@1:30"]);
+    // The default reader decodes the binary pages; the text reader names the hog the same.
+    hog_is_named("kernel_hog", "binary");
+    hog_is_named("kernel_hog_text", "text");
+}
+
+fn hog_is_named(name: &str, reader: &str) {
+    let (out, report) = run(name, &["--drill", "hog-controller-core@1:30", "--kernel-reader", reader]);
     assert_eq!(report["kernel_evidence"]["status"], "available", "{}", report["kernel_evidence"]);
+    assert_eq!(report["kernel_evidence"]["reader"], reader, "{}", report["kernel_evidence"]);
+    assert!(report["kernel_evidence"]["events_read"].as_u64().unwrap() > 1000, "{}", report["kernel_evidence"]);
     let events = std::fs::read_to_string(out.join("events.jsonl")).unwrap();
     let hog: Value = events
         .lines()
@@ -55,7 +63,7 @@ fn a_fifo_90_hog_on_the_controllers_core_is_named_as_what_ran_instead() {
     let culprits = report["misses_by_culprit"].as_object().unwrap();
     assert!(culprits.keys().any(|k| k.starts_with(&format!("tightloop-hog (pid {pid}, "))), "{culprits:?}");
     // The evidence is in the recording: the rebuilt report has it the same.
-    let rebuilt = scratch("kernel_hog_rebuilt");
+    let rebuilt = scratch(&format!("{name}_rebuilt"));
     let status = tightloop().arg("report").arg(&out).arg("--out").arg(&rebuilt).output().unwrap();
     assert!(status.status.success(), "{}", String::from_utf8_lossy(&status.stderr));
     let again = read(&rebuilt.join("report.json"));

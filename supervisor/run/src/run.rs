@@ -56,8 +56,9 @@ pub struct RunOptions {
     pub fifo_priority: Option<i32>,
     pub progress: bool,
     /// Record the kernel's scheduling, timer and interrupt events of the loop's cores, to
-    /// explain each miss (needs root; where it cannot be opened the report says why).
-    pub kernel_record: bool,
+    /// explain each miss, read the way given (needs root; where it cannot be opened the
+    /// report says why); None: not.
+    pub kernel_record: Option<tightloop_kernel::Reader>,
     /// Plant and controller hold PM QoS (/dev/cpu_dma_latency) at this many µs; None: not.
     pub cpu_dma_latency_us: Option<u32>,
     /// Printed before the run and kept in the report (from `doctor`'s facts).
@@ -521,16 +522,16 @@ impl Live {
         // Where the kernel's record cannot be opened, the run goes on and the report says why.
         let tracer = if options.lockstep {
             Err("a lockstep run has no deadlines to explain".to_owned())
-        } else if !options.kernel_record {
-            Err("turned off (--no-kernel-record)".to_owned())
-        } else {
+        } else if let Some(reader) = options.kernel_record {
             use tightloop_kernel::{LoopTask, Role};
             let mut tasks = vec![LoopTask { role: Role::Controller, pid: peers.controller.pid() }];
             tasks.extend(plant_pid.map(|pid| LoopTask { role: Role::Plant, pid }));
             tasks.extend(peers.standby.as_ref().map(|s| LoopTask { role: Role::Standby, pid: s.pid() }));
             let mut cpus = vec![controller_core as u32, plant_core as u32];
             cpus.dedup();
-            tightloop_kernel::Tracer::start(&tasks, &cpus)
+            tightloop_kernel::Tracer::start(&tasks, &cpus, reader)
+        } else {
+            Err("turned off (--no-kernel-record)".to_owned())
         };
         let kernel_evidence = match &tracer {
             Ok(t) => serde_json::to_value(t.status())?,
