@@ -8,7 +8,8 @@ interleaved (A B C D, then D C B A, ...), the same build:
   record       --no-pm-qos                    (PM QoS's effect: against record+qos)
   neither      --no-kernel-record --no-pm-qos (the defaults before issue 18)
 With --set waits: the controller's wait, event / predictive / spin, with its CPU time.
-Usage: bench/kernel/ab.py [--set record|waits] [--rate HZ] [--seconds S] [--rounds N] [--out FILE]
+With --set readers: the kernel's record read as binary pages / as text / not at all.
+Usage: bench/kernel/ab.py [--set record|readers|waits] [--rate HZ] [--seconds S] [--rounds N] [--out FILE]
 Run nothing else meanwhile: two cores are easily filled.
 """
 import argparse, json, os, platform, subprocess, sys, tempfile, time
@@ -20,6 +21,13 @@ SETS = {
         "qos": ["--no-kernel-record"],
         "record": ["--no-pm-qos"],
         "neither": ["--no-kernel-record", "--no-pm-qos"],
+    },
+    # How the kernel's record is read (the binary pages by default since 2026-12-18), against
+    # no record at all.
+    "readers": {
+        "binary": ["--kernel-reader", "binary"],
+        "text": ["--kernel-reader", "text"],
+        "off": ["--no-kernel-record"],
     },
     # The controller's wait, with the other defaults (spin without SCHED_FIFO, as the docs
     # advise on two cores, where RT throttling stalls a FIFO spinner).
@@ -53,6 +61,8 @@ def one(exe, rate, seconds, flags, out):
         "jitter_p99_ns": r.get("jitter_ns", {}).get("p99"),
         "steal": r.get("host", {}).get("steal_fraction"),
         "kernel_events": r.get("kernel_evidence", {}).get("events_read"),
+        # The record's reader thread on CPU over the run (the kernel's text formatting included).
+        "reader_cpu_ns": r.get("kernel_evidence", {}).get("reader_cpu_ns"),
         "kernel_lost": r.get("kernel_evidence", {}).get("events_lost"),
         "verdict": r.get("verdict"),
         "controller_cpu_ns": (r.get("processes", {}).get("controller_outcome") or {}).get("cpu_ns"),
@@ -98,6 +108,8 @@ def main():
             "trips": sum(r["tripped"] for r in rs),
             "bad_cycles": bad,
             "unexplained_share": (sum(r["unexplained"] for r in rs) / bad) if bad else 0.0,
+            "median_reader_cpu_share": median(
+                [r["reader_cpu_ns"] / (r["run_s"] * 1e9) if r.get("reader_cpu_ns") and r["run_s"] else None for r in rs]),
             "median_controller_cpu_share": median(
                 [r["controller_cpu_ns"] / (r["run_s"] * 1e9) if r["controller_cpu_ns"] else None for r in rs]),
         }

@@ -24,4 +24,4 @@ pub use evidence::{evidence, Evidence};
 pub use parse::{parse, RawEvent, RawKind};
 pub use raw::{decode_page, Formats};
 pub use sample::{Comm, KernelSample, Policy, Role, Task};
-pub use tracer::{probe, tracefs_root, Reader, Status, Tracer};
+pub use tracer::{probe, tracefs_root, Finished, Reader, Status, Tracer};

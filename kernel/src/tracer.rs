@@ -115,9 +115,17 @@ pub fn tracefs_root() -> Result<PathBuf, String> {
 }
 
 /// A running record; `finish` stops it and removes its instance.
+/// What a record's end gives: the samples made since the last take, and the reader
+/// thread's time on CPU over the whole record (the kernel's formatting of text included).
+#[derive(Debug, Default)]
+pub struct Finished {
+    pub samples: Vec<KernelSample>,
+    pub reader_cpu_ns: u64,
+}
+
 pub struct Tracer {
     stop: Arc<AtomicBool>,
-    thread: Option<JoinHandle<()>>,
+    thread: Option<JoinHandle<u64>>,
     rx: Receiver<KernelSample>,
     instance: PathBuf,
     status: Status,
@@ -180,7 +188,7 @@ pub fn probe() -> Status {
     match Tracer::start(&[me], &[0], Reader::Binary) {
         Ok(t) => {
             let status = t.status().clone();
-            t.finish();
+            drop(t.finish());
             status
         }
         Err(reason) => Status::Unavailable { reason },
@@ -233,7 +241,27 @@ const COMMIT_MARGIN_NS: u64 = 1_000_000;
 
 /// The reader thread: drains the buffers every [`READ_EVERY`], digests the events in time
 /// order and sends the samples on, until `stop` (then drains once more).
-fn read_record(source: Source, mut digest: Digest, stop: &AtomicBool, tx: &std::sync::mpsc::Sender<KernelSample>) {
+fn read_record(source: Source, digest: Digest, stop: &AtomicBool, tx: &std::sync::mpsc::Sender<KernelSample>) -> u64 {
+    drain_until_stopped(source, digest, stop, tx);
+    // The kernel formats trace_pipe's text inside this thread's reads: its time on CPU is
+    // what reading the record cost, the kernel's share included.
+    thread_cpu_ns()
+}
+
+/// This thread's time on CPU so far (/proc/thread-self/schedstat's first field), ns.
+fn thread_cpu_ns() -> u64 {
+    fs::read_to_string("/proc/thread-self/schedstat")
+        .ok()
+        .and_then(|s| s.split_whitespace().next()?.parse().ok())
+        .unwrap_or(0)
+}
+
+fn drain_until_stopped(
+    source: Source,
+    mut digest: Digest,
+    stop: &AtomicBool,
+    tx: &std::sync::mpsc::Sender<KernelSample>,
+) {
     let mut text = TextLines::default();
     let mut binary_pending: Vec<RawEvent> = Vec::new();
     let (mut source, mut page) = (source, Vec::new());
@@ -419,16 +447,15 @@ impl Tracer {
         self.rx.try_iter()
     }
 
-    /// Drains the buffers a last time, stops the reader and removes the instance.
-    pub fn finish(mut self) -> Vec<KernelSample> {
+    /// Drains the buffers a last time, stops the reader and removes the instance: the last
+    /// samples, and what reading the record cost.
+    pub fn finish(mut self) -> Finished {
         self.stop.store(true, Ordering::Relaxed);
-        if let Some(t) = self.thread.take() {
-            let _ = t.join();
-        }
-        let rest = self.rx.try_iter().collect();
+        let reader_cpu_ns = self.thread.take().and_then(|t| t.join().ok()).unwrap_or(0);
+        let samples = self.rx.try_iter().collect();
         let _ = fs::write(self.instance.join("tracing_on"), "0");
         let _ = fs::remove_dir(&self.instance);
-        rest
+        Finished { samples, reader_cpu_ns }
     }
 }
 

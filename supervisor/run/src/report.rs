@@ -419,7 +419,7 @@ impl RunHeader {
 }
 
 /// Whether the run had the kernel's record, and what it read.
-fn kernel_json(h: &Value, acc: &Accounting) -> Value {
+fn kernel_json(h: &Value, end: &Value, acc: &Accounting) -> Value {
     let mut k = if h["kernel_evidence"].is_object() {
         h["kernel_evidence"].clone()
     } else {
@@ -429,6 +429,11 @@ fn kernel_json(h: &Value, acc: &Accounting) -> Value {
         k["events_read"] = json!(acc.kernel_events);
         k["events_lost"] = json!(acc.kernel_lost);
         k["episodes_explained_without_it"] = json!(acc.kernel_gave_up);
+        // The reader thread's time on CPU (the kernel's formatting of text included), where
+        // the recording has it.
+        if let Some(ns) = end["kernel_reader_cpu_ns"].as_u64() {
+            k["reader_cpu_ns"] = json!(ns);
+        }
     }
     k
 }
@@ -547,7 +552,7 @@ pub fn assemble(run: &RunHeader, end: &Value, a: &crate::analysis::Analysed) -> 
         "budget": budget_json(&scenario.deadline, period_ns),
         "host": host,
         "obtained": end["obtained"],
-        "kernel_evidence": kernel_json(h, acc),
+        "kernel_evidence": kernel_json(h, end, acc),
         "per_case": per_case,
         "warnings": h["warnings"],
         "processes": end["processes"],

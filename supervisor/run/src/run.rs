@@ -826,7 +826,8 @@ impl Live {
         for h in sampler.finish() {
             recorder.take(Item::Host(h))?;
         }
-        for k in tracer.map(tightloop_kernel::Tracer::finish).unwrap_or_default() {
+        let kernel = tracer.map(tightloop_kernel::Tracer::finish).unwrap_or_default();
+        for k in kernel.samples {
             recorder.take(Item::Kernel(k))?;
         }
         prepared.command(command_kind::RELEASE)?;
@@ -868,6 +869,7 @@ impl Live {
             "obtained": obtained,
             "switches": switches,
             "supervisor_peak_rss_bytes": host::peak_rss_bytes(),
+            "kernel_reader_cpu_ns": kernel.reader_cpu_ns,
         });
         let report = report::assemble(&run_header, &end, &analysed)?;
         events.add_episodes(&analysed.acc);
