@@ -396,24 +396,15 @@ where
                     STATE | TELEMETRY | HOST | DRILL | KERNEL if self.header.is_none() => {
                         bail!(self.bad("samples before the /run header: not a tightloop recording".into()))
                     }
-                    STATE => {
-                        let it = item(parse(&data).map(Item::State))?;
-                        (self.on_item)(it)?
-                    }
-                    TELEMETRY => {
-                        let it = item(parse(&data).map(Item::Telemetry))?;
-                        (self.on_item)(it)?
-                    }
-                    HOST => {
-                        let it = item(parse(&data).map(Item::Host))?;
-                        (self.on_item)(it)?
-                    }
-                    DRILL => {
-                        let it = item(parse(&data).map(Item::Drill))?;
-                        (self.on_item)(it)?
-                    }
-                    KERNEL => {
-                        let it = item(parse(&data).map(Item::Kernel))?;
+                    STATE | TELEMETRY | HOST | DRILL | KERNEL => {
+                        let parsed = match topic {
+                            STATE => parse(&data).map(Item::State),
+                            TELEMETRY => parse(&data).map(Item::Telemetry),
+                            HOST => parse(&data).map(Item::Host),
+                            DRILL => parse(&data).map(Item::Drill),
+                            _ => parse(&data).map(Item::Kernel),
+                        };
+                        let it = item(parsed)?;
                         (self.on_item)(it)?
                     }
                     _ => {}
