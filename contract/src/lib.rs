@@ -58,6 +58,10 @@ pub mod state_flags {
     /// was silent for the session's `takeover_after_misses`, and from this state on accepts
     /// torques from [`sender::STANDBY`] only.
     pub const STANDBY_ACTIVE: u32 = 1 << 5;
+    /// Set with FINAL on a run the plant ended early on its own side: a termination signal
+    /// (SIGTERM, SIGINT), or the supervisor found gone. The run did not complete, but the
+    /// plant kept the contract.
+    pub const ENDED_BY_PLANT: u32 = 1 << 6;
 }
 
 /// Who sent a torque or telemetry sample ([`TorqueSample::sender`], [`Telemetry::sender`]).

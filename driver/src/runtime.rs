@@ -408,6 +408,9 @@ fn run_guarded<P: Device>(guard: &mut SafeStop<P>, config: &RunConfig) -> Result
         let uncertainty = guard.device.uncertainty().unwrap_or([f64::NAN; 2]);
         if last {
             flags |= state_flags::FINAL;
+            if outcome.stopped_by_signal || outcome.supervisor_gone {
+                flags |= state_flags::ENDED_BY_PLANT;
+            }
             if !guard.stopped() {
                 if let Err(e) = guard.driver().deactivate() {
                     outcome.fault.get_or_insert(e.to_string());

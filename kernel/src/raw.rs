@@ -250,7 +250,9 @@ pub fn decode_page(page: &[u8], cpu: u32, formats: &Formats, out: &mut Vec<RawEv
     let data = &page[PAGE_HEADER..PAGE_HEADER + size];
     if commit & MISSED_EVENTS != 0 {
         let stored = if commit & MISSED_STORED != 0 { u64_at(page, PAGE_HEADER + size) } else { None };
-        out.push(RawEvent { cpu, t_ns: 0, common_pid: 0, kind: RawKind::Lost { n: stored.unwrap_or(1).max(1) } });
+        // At the page's own stamp: after the events before the loss (of every CPU, once the
+        // streams are merged) and before this page's.
+        out.push(RawEvent { cpu, t_ns: ts, common_pid: 0, kind: RawKind::Lost { n: stored.unwrap_or(1).max(1) } });
     }
     let mut at = 0usize;
     while let Some(header) = u32_at(data, at) {
@@ -262,7 +264,7 @@ pub fn decode_page(page: &[u8], cpu: u32, formats: &Formats, out: &mut Vec<RawEv
                 if delta == 0 {
                     return;
                 }
-                ts += delta;
+                ts = ts.wrapping_add(delta);
                 let Some(len) = u32_at(data, at) else { return };
                 at = at.saturating_add(len as usize);
                 continue;
@@ -271,7 +273,7 @@ pub fn decode_page(page: &[u8], cpu: u32, formats: &Formats, out: &mut Vec<RawEv
                 let Some(high) = u32_at(data, at) else { return };
                 let t = (u64::from(high) << TS_SHIFT) + delta;
                 if type_len == TYPE_TIME_EXTEND {
-                    ts += t;
+                    ts = ts.wrapping_add(t);
                 } else {
                     // An absolute stamp holds the low 59 bits; the page's stamp the rest.
                     ts = (ts & !((1u64 << 59) - 1)) | t;
@@ -286,7 +288,7 @@ pub fn decode_page(page: &[u8], cpu: u32, formats: &Formats, out: &mut Vec<RawEv
             }
             words => (at, at + words as usize * 4),
         };
-        ts += delta;
+        ts = ts.wrapping_add(delta);
         let Some(event) = data.get(payload..next) else { return };
         at = next;
         let (Some(id), Some(pid)) = (event.get(0..2), event.get(4..8)) else { continue };
@@ -375,6 +377,7 @@ mod tests {
         decode_page(&p, 1, &formats, &mut out);
         assert_eq!(out.len(), 3, "{out:?}");
         assert_eq!(out[0].kind, RawKind::Lost { n: 7 });
+        assert_eq!(out[0].t_ns, 1_000_000_000, "the loss is marked at the page's stamp");
         assert_eq!(out[1].t_ns, 1_000_000_500);
         assert_eq!(out[1].common_pid, 41);
         let RawKind::Switch { prev, prev_runnable, next } = out[1].kind else { panic!("{:?}", out[1]) };
@@ -401,6 +404,9 @@ mod tests {
             decode_page(&p[..cut], 0, &formats, &mut out);
             assert!(out.len() <= 1);
         }
+        // A stamp at the end of u64 wraps, as the kernel's own arithmetic would, not a panic.
+        let late = page(u64::MAX - 1, &[(5, switch_payload("c", 3, 0, "d", 4, 120))], None);
+        decode_page(&late, 0, &formats, &mut Vec::new());
         // Garbage: any bytes decode to something or nothing.
         let mut out = Vec::new();
         let noise: Vec<u8> = (0..4096u32).map(|i| (i.wrapping_mul(2654435761) >> 13) as u8).collect();

@@ -225,6 +225,13 @@ fn binary_source(instance: &Path, events: &[String], cpus: &[u32]) -> Result<Bin
         .collect::<Result<Vec<_>, String>>()?;
     // SAFETY: sysconf only reads a system constant.
     let page_size = usize::try_from(unsafe { libc::sysconf(libc::_SC_PAGESIZE) }).unwrap_or(4096).max(4096);
+    // Since Linux 6.8 the buffer's pages (sub-buffers) may be larger than a memory page, and a
+    // read must take a whole one: a part would be decoded as a page of its own.
+    let subbuf = fs::read_to_string(instance.join("buffer_subbuf_size_kb"))
+        .ok()
+        .and_then(|s| s.trim().parse::<usize>().ok())
+        .map_or(0, |kb| kb * 1024);
+    let page_size = page_size.max(subbuf);
     Ok(Binary { cpus: files, formats, page_size })
 }
 
@@ -236,7 +243,9 @@ fn monotonic_ns() -> u64 {
 }
 
 /// Events of a CPU may still be committed this long after their stamp (an interrupt that
-/// began before the read): the merge of the CPUs' streams waits for them.
+/// began before the read): the merge of the CPUs' streams waits for them. A commit held up
+/// longer (an interrupt of over 1 ms between the kernel's reserve and commit) reaches the
+/// digest after later events of the other CPU: out of order, and rare.
 const COMMIT_MARGIN_NS: u64 = 1_000_000;
 
 /// The reader thread: drains the buffers every [`READ_EVERY`], digests the events in time
@@ -248,12 +257,12 @@ fn read_record(source: Source, digest: Digest, stop: &AtomicBool, tx: &std::sync
     thread_cpu_ns()
 }
 
-/// This thread's time on CPU so far (/proc/thread-self/schedstat's first field), ns.
+/// This thread's time on CPU so far, ns.
 fn thread_cpu_ns() -> u64 {
-    fs::read_to_string("/proc/thread-self/schedstat")
-        .ok()
-        .and_then(|s| s.split_whitespace().next()?.parse().ok())
-        .unwrap_or(0)
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: clock_gettime writes the timespec it is given.
+    unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
 }
 
 fn drain_until_stopped(

@@ -1,4 +1,5 @@
-//! The bodies of the fuzz harness: bytes into the loaders and the recording's reader, each
+//! The bodies of the fuzz harness: bytes into the loaders, the recording's reader and the
+//! kernel record's page decoder, each
 //! with the property that holds for every input: a valid result that a run can use, or one
 //! clear error, never a panic or an abort. `fuzz/` (cargo-fuzz, libFuzzer) calls them on
 //! generated inputs; `tests/tests/fuzz_corpus.rs` replays the kept corpus through them on
@@ -91,4 +92,34 @@ pub fn recording(data: &[u8]) {
             assert!(!text.is_empty() && text.lines().count() < 10, "{text}");
         }
     }
+}
+
+/// sched_switch's format as Linux 6.18 on x86_64 gives it: the fields the kernel page target
+/// decodes.
+const SCHED_SWITCH_FORMAT: &str = "name: sched_switch\nID: 372\nformat:\n\
+    \tfield:unsigned short common_type;\toffset:0;\tsize:2;\tsigned:0;\n\
+    \tfield:int common_pid;\toffset:4;\tsize:4;\tsigned:1;\n\
+    \tfield:char prev_comm[16];\toffset:8;\tsize:16;\tsigned:0;\n\
+    \tfield:pid_t prev_pid;\toffset:24;\tsize:4;\tsigned:1;\n\
+    \tfield:int prev_prio;\toffset:28;\tsize:4;\tsigned:1;\n\
+    \tfield:long prev_state;\toffset:32;\tsize:8;\tsigned:1;\n\
+    \tfield:char next_comm[16];\toffset:40;\tsize:16;\tsigned:0;\n\
+    \tfield:pid_t next_pid;\toffset:56;\tsize:4;\tsigned:1;\n\
+    \tfield:int next_prio;\toffset:60;\tsize:4;\tsigned:1;\n";
+
+/// A page of the kernel's binary record (trace_pipe_raw): its events, or fewer, never a
+/// panic; every event decoded is one of the CPU it was read for.
+pub fn kernel_page(data: &[u8]) {
+    let out = decode_kernel_page(data);
+    assert!(out.len() <= data.len() / 4 + 1, "{} events from {} bytes", out.len(), data.len());
+    assert!(out.iter().all(|e| e.cpu == 3));
+}
+
+/// The events of one page, decoded with [`SCHED_SWITCH_FORMAT`], read for CPU 3.
+pub fn decode_kernel_page(data: &[u8]) -> Vec<tightloop_kernel::RawEvent> {
+    let mut formats = tightloop_kernel::Formats::default();
+    formats.add("sched", "sched_switch", SCHED_SWITCH_FORMAT).expect("the format");
+    let mut out = Vec::new();
+    tightloop_kernel::decode_page(data, 3, &formats, &mut out);
+    out
 }

@@ -26,10 +26,15 @@ fn run_with_flags(drills: &[&str], flags: &[&str], duration: &str, name: &str, t
     // Whatever the drills did to them, the supervisor collected its children: none is left
     // running, and none as a zombie.
     let pids: Value = serde_json::from_str(&std::fs::read_to_string(out.join("pids.json")).unwrap()).unwrap();
-    for role in ["controller", "standby", "plant"] {
+    for (role, binary) in
+        [("controller", "tightloop-contr"), ("standby", "tightloop-contr"), ("plant", "tightloop-plant")]
+    {
         if let Some(pid) = pids[role].as_u64() {
+            // A pid taken again by another process since is not the child (the kernel cuts a
+            // command name to 15 bytes).
             let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
-            assert!(status.is_empty(), "the {role} (pid {pid}) is still there after the run: {status}");
+            let ours = status.lines().any(|l| l.strip_prefix("Name:").is_some_and(|n| n.trim() == binary));
+            assert!(!ours, "the {role} (pid {pid}) is still there after the run: {status}");
         }
     }
     // The drills are in the recording: the rebuilt report has them the same.

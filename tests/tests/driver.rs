@@ -1,5 +1,6 @@
 //! A plant started on its own (`--plant external`): the session, a UDP hardware driver, a
-//! mismatched plant, a plant killed mid-run, and Ctrl-C while the supervisor waits.
+//! mismatched plant, a plant killed mid-run, one stopped by SIGTERM, and Ctrl-C while the
+//! supervisor waits.
 
 use std::io::{BufRead, BufReader};
 use std::path::Path;
@@ -55,7 +56,18 @@ fn a_udp_hardware_driver_runs_a_supervised_loop() {
     BufReader::new(device.stdout.take().unwrap()).read_line(&mut address).unwrap();
     let sup = supervisor(&scenario(&dir, "s.toml", &[("duration_s = 10.0", "duration_s = 1.0")]), &p, &out);
     let mut driver = Command::new(binary("udp-driver"))
-        .args(["--prefix", &p, "--core", "1", "--start-timeout", "20", "--device", address.trim()])
+        .args([
+            "--prefix",
+            &p,
+            "--core",
+            "1",
+            "--cpu-dma-latency",
+            "0",
+            "--start-timeout",
+            "20",
+            "--device",
+            address.trim(),
+        ])
         .stdout(Stdio::null())
         .spawn()
         .unwrap();
@@ -69,6 +81,14 @@ fn a_udp_hardware_driver_runs_a_supervised_loop() {
     assert_eq!(report["last_k"], 1000, "{report}");
     assert_eq!(report["lost_cycles"], 0, "{report}");
     assert!(driver_status.success(), "the driver ends cleanly: {driver_status}");
+    // What the external driver obtained, read off its process by the supervisor: pinned to
+    // the core it was given, its memory locked, PM QoS held.
+    let obtained = &report["obtained"]["plant"];
+    assert_eq!(report["processes"]["plant"]["pid"], driver.id(), "{}", report["processes"]);
+    assert_eq!(obtained["core"], 1, "{obtained}");
+    assert!(obtained["pinning"].as_str().unwrap().starts_with("ok (observed"), "{obtained}");
+    assert!(obtained["mlockall"].as_str().unwrap().starts_with("ok (observed"), "{obtained}");
+    assert!(obtained["pm_qos"].as_str().unwrap().starts_with("held (observed"), "{obtained}");
     // The loop closed over UDP: the robot tracked the reference. (A hardware plant does not
     // know the disturbance case; its samples say case 0.)
     let rmse = report["per_case"]["0"]["rmse_settled"][0].as_f64().unwrap();
@@ -135,6 +155,38 @@ fn a_plant_killed_mid_run_is_reported_gone_within_100_ms() {
     assert!(reasons.contains("plant gone at cycle") && reasons.contains("100 ms"), "{reasons}");
     // Detection is 100 ms of silence; the rest is the teardown (RELEASE, the controller's exit).
     assert!(took < Duration::from_secs(4), "the supervisor took {took:?} after the kill");
+    let last_k = report["last_k"].as_u64().unwrap();
+    assert!((500..9000).contains(&last_k), "{last_k}");
+}
+
+#[test]
+fn an_external_plant_that_takes_sigterm_ends_the_run_on_its_side_without_a_contract_violation() {
+    let _guard = serial();
+    let dir = scratch("sigterm");
+    let out = dir.join("run");
+    let p = prefix("sigterm");
+    let sup = supervisor(&scenario(&dir, "s.toml", &[]), &p, &out);
+    let mut plant = Command::new(binary("tightloop-plant"))
+        .args(["--prefix", &p, "--core", "1", "--start-timeout", "20"])
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(1500));
+    // SAFETY: kill sends a signal to the child this test started.
+    assert_eq!(unsafe { libc::kill(plant.id() as i32, libc::SIGTERM) }, 0);
+    let plant_status = plant.wait().unwrap();
+    let output = sup.wait_with_output().unwrap();
+    let report = read_report(&out);
+    assert!(plant_status.success(), "the plant stops safely on SIGTERM: {plant_status}");
+    assert_eq!(output.status.code(), Some(2), "{report}");
+    let reasons = report["verdict_reasons"].to_string();
+    assert!(
+        reasons.contains("the plant ended the run at cycle") && reasons.contains("termination signal"),
+        "{reasons}"
+    );
+    assert!(!reasons.contains("contract violation"), "{reasons}");
+    // Its FINAL state came, with the flag, and nothing was lost before it.
+    assert_eq!(report["lost_cycles"], 0, "{report}");
     let last_k = report["last_k"].as_u64().unwrap();
     assert!((500..9000).contains(&last_k), "{last_k}");
 }

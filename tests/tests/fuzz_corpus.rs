@@ -42,3 +42,23 @@ fn every_robot_in_the_corpus_loads_or_gets_one_error() {
 fn every_recording_in_the_corpus_gives_a_report_or_one_error() {
     replay("recording", 1, tests::fuzz::recording);
 }
+
+#[test]
+fn every_kernel_page_in_the_corpus_decodes_without_a_panic() {
+    replay("kernel_page", 1, tests::fuzz::kernel_page);
+}
+
+#[test]
+fn a_real_page_of_sched_switches_decodes_in_time_order() {
+    // Read off this project's VM (Linux 6.18) from a tracefs instance with sched_switch on.
+    let page = std::fs::read(workspace_root().join("fuzz/corpus/kernel_page/sched-switch-cpu0")).unwrap();
+    let events = tests::fuzz::decode_kernel_page(&page);
+    assert!(events.len() >= 5, "{} events: {events:?}", events.len());
+    assert!(events.windows(2).all(|w| w[0].t_ns <= w[1].t_ns), "{events:?}");
+    for e in &events {
+        let tightloop_kernel::RawKind::Switch { prev, next, .. } = e.kind else { panic!("{e:?}") };
+        // The task leaving is the one the event was recorded in, and priorities are the kernel's 0-139.
+        assert_eq!(prev.pid, e.common_pid, "{e:?}");
+        assert!((0..140).contains(&prev.prio) && (0..140).contains(&next.prio), "{e:?}");
+    }
+}

@@ -211,6 +211,60 @@ impl HostReport {
     }
 }
 
+/// What a process started elsewhere (an external plant) obtained, read from outside: the
+/// same fields as the report a launched process prints, each saying it was observed. Its
+/// main thread's core mask and policy, its locked memory, and whether it holds
+/// /dev/cpu_dma_latency open (the value it wrote is not visible from outside).
+pub fn observe_process(pid: u32) -> Option<serde_json::Value> {
+    let status = fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    let field = |name: &str| status.lines().find_map(|l| l.strip_prefix(name)).map(str::trim);
+    let cpus = field("Cpus_allowed_list:").unwrap_or("?").to_owned();
+    let single: Option<usize> = cpus.parse().ok();
+    let pinning = match single {
+        Some(_) => format!("ok (observed: allowed cpus {cpus})"),
+        None => format!("not pinned (observed: allowed cpus {cpus})"),
+    };
+    // SAFETY: both calls only read another process's scheduling attributes.
+    let (policy, priority) = unsafe {
+        let mut param = libc::sched_param { sched_priority: 0 };
+        let policy = libc::sched_getscheduler(pid as libc::pid_t);
+        libc::sched_getparam(pid as libc::pid_t, &mut param);
+        (policy, param.sched_priority)
+    };
+    let sched_fifo = match policy {
+        libc::SCHED_FIFO => format!("ok (observed: priority {priority})"),
+        libc::SCHED_RR => format!("SCHED_RR (observed: priority {priority})"),
+        p if p < 0 => "unknown (observed: the policy could not be read)".to_owned(),
+        _ => "not requested (observed: SCHED_OTHER)".to_owned(),
+    };
+    let locked_kb: u64 = field("VmLck:").and_then(|v| v.trim_end_matches("kB").trim().parse().ok()).unwrap_or(0);
+    let mlockall = if locked_kb > 0 {
+        format!("ok (observed: {locked_kb} kB locked)")
+    } else {
+        "none (observed: 0 kB locked)".to_owned()
+    };
+    let holds_qos = fs::read_dir(format!("/proc/{pid}/fd")).ok().is_some_and(|fds| {
+        fds.flatten()
+            .any(|fd| fs::read_link(fd.path()).is_ok_and(|t| t == std::path::Path::new("/dev/cpu_dma_latency")))
+    });
+    let pm_qos = if holds_qos {
+        "held (observed: /dev/cpu_dma_latency open; its value is not visible)".to_owned()
+    } else {
+        "not held (observed)".to_owned()
+    };
+    Some(serde_json::json!({
+        "role": "plant",
+        "pid": pid,
+        "comm": field("Name:").unwrap_or("?"),
+        "observed": true,
+        "core": single,
+        "pinning": pinning,
+        "sched_fifo": sched_fifo,
+        "mlockall": mlockall,
+        "pm_qos": pm_qos,
+    }))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -246,5 +300,17 @@ mod tests {
         let (voluntary_after, involuntary_after) = context_switches(tid).unwrap();
         assert!(voluntary_after > voluntary, "a sleep blocks: {voluntary} -> {voluntary_after}");
         assert!(involuntary_after >= involuntary, "a counter: {involuntary} -> {involuntary_after}");
+    }
+
+    #[test]
+    fn a_process_is_observed_from_outside_and_a_missing_one_is_none() {
+        let me = observe_process(std::process::id()).expect("this process");
+        assert_eq!(me["pid"], std::process::id());
+        assert_eq!(me["observed"], true);
+        for key in ["pinning", "sched_fifo", "mlockall", "pm_qos"] {
+            assert!(me[key].as_str().is_some_and(|v| v.contains("observed")), "{key}: {me}");
+        }
+        // pid_max is at most 2^22: this pid is no process.
+        assert!(observe_process(1 << 23).is_none());
     }
 }

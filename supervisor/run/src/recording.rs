@@ -285,20 +285,20 @@ pub fn read_with_header(
                 reader.notify_read(n);
             }
             mcap::sans_io::linear_reader::LinearReadEvent::Record { opcode, data } => {
-                let record = match mcap::parse_record(opcode, data) {
+                let record = match Rec::of(opcode, data) {
                     Ok(record) => record,
-                    Err(e) => {
-                        r.cut(format!("a bad record ({e})"))?;
+                    Err(why) => {
+                        r.cut(format!("a bad record ({why})"))?;
                         break;
                     }
                 };
-                let mcap::records::Record::Chunk { header: chunk, data } = record else {
+                let Rec::Chunk { uncompressed_size, uncompressed_crc, compression, records } = record else {
                     r.record(record)?;
                     continue;
                 };
                 // The whole chunk is checked before any of its records is handed on: a
                 // damaged chunk gives nothing, and the cut comes before it.
-                let records = match unchunk(&chunk, &data) {
+                let records = match unchunk(uncompressed_size, uncompressed_crc, compression, records) {
                     Ok(records) => records,
                     Err(why) => {
                         r.cut(why)?;
@@ -311,10 +311,10 @@ pub fn read_with_header(
                         r.cut("a record cut inside its chunk".into())?;
                         break 'file;
                     };
-                    match mcap::parse_record(opcode, body) {
+                    match Rec::of(opcode, body) {
                         Ok(record) => r.record(record)?,
-                        Err(e) => {
-                            r.cut(format!("a bad record in a chunk ({e})"))?;
+                        Err(why) => {
+                            r.cut(format!("a bad record in a chunk ({why})"))?;
                             break 'file;
                         }
                     }
@@ -373,36 +373,36 @@ where
     }
 
     /// One record, from the data section or from inside a chunk.
-    fn record(&mut self, record: mcap::records::Record) -> anyhow::Result<()> {
+    fn record(&mut self, record: Rec) -> anyhow::Result<()> {
         match record {
-            mcap::records::Record::Channel(c) => {
-                if let Some(i) = TOPICS.iter().position(|t| *t == c.topic) {
-                    self.topics.insert(c.id, i);
+            Rec::Channel { id, topic } => {
+                if let Some(i) = TOPICS.iter().position(|t| t.as_bytes() == topic) {
+                    self.topics.insert(id, i);
                 }
             }
-            mcap::records::Record::Message { header: h, data } => {
+            Rec::Message { channel_id, data } => {
                 self.messages += 1;
-                let Some(&topic) = self.topics.get(&h.channel_id) else { return Ok(()) };
+                let Some(&topic) = self.topics.get(&channel_id) else { return Ok(()) };
                 let at = format!("message {} on {}", self.messages, TOPICS[topic]);
                 let item = |parsed: serde_json::Result<Item>| parsed.map_err(|e| self.bad(format!("{at}: {e}")));
                 match topic {
                     RUN => {
-                        let h: Value = parse(&data).map_err(|e| self.bad(format!("{at}: {e}")))?;
+                        let h: Value = parse(data).map_err(|e| self.bad(format!("{at}: {e}")))?;
                         check_version(&h).map_err(|e| self.bad(e.to_string()))?;
                         (self.on_header)(&h)?;
                         self.header = Some(h);
                     }
-                    RUN_END => self.end = Some(parse(&data).map_err(|e| self.bad(format!("{at}: {e}")))?),
+                    RUN_END => self.end = Some(parse(data).map_err(|e| self.bad(format!("{at}: {e}")))?),
                     STATE | TELEMETRY | HOST | DRILL | KERNEL if self.header.is_none() => {
                         bail!(self.bad("samples before the /run header: not a tightloop recording".into()))
                     }
                     STATE | TELEMETRY | HOST | DRILL | KERNEL => {
                         let parsed = match topic {
-                            STATE => parse(&data).map(Item::State),
-                            TELEMETRY => parse(&data).map(Item::Telemetry),
-                            HOST => parse(&data).map(Item::Host),
-                            DRILL => parse(&data).map(Item::Drill),
-                            _ => parse(&data).map(Item::Kernel),
+                            STATE => parse(data).map(Item::State),
+                            TELEMETRY => parse(data).map(Item::Telemetry),
+                            HOST => parse(data).map(Item::Host),
+                            DRILL => parse(data).map(Item::Drill),
+                            _ => parse(data).map(Item::Kernel),
                         };
                         let it = item(parsed)?;
                         (self.on_item)(it)?
@@ -416,21 +416,109 @@ where
     }
 }
 
-/// A chunk's records, decompressed and checked against the sizes and the CRC it states.
-fn unchunk(chunk: &mcap::records::ChunkHeader, data: &[u8]) -> Result<Vec<u8>, String> {
-    let size = usize::try_from(chunk.uncompressed_size)
+/// The three records the reader uses, read by hand (MCAP's layout, little-endian): mcap's own
+/// parser reserves what a string's length field says before it checks it against the record.
+#[derive(Debug, PartialEq, Eq)]
+enum Rec<'a> {
+    Channel {
+        id: u16,
+        topic: &'a [u8],
+    },
+    Message {
+        channel_id: u16,
+        data: &'a [u8],
+    },
+    Chunk {
+        uncompressed_size: u64,
+        uncompressed_crc: u32,
+        compression: &'a [u8],
+        records: &'a [u8],
+    },
+    /// Any other record: the header, schemas, indexes, statistics, the footer.
+    Other,
+}
+
+/// A little-endian reader over one record's body that says which field ran past its end.
+struct Body<'a>(&'a [u8]);
+
+impl<'a> Body<'a> {
+    fn take(&mut self, n: usize, what: &str) -> Result<&'a [u8], String> {
+        if n > self.0.len() {
+            return Err(format!("{what} runs past the record's end"));
+        }
+        let (head, rest) = self.0.split_at(n);
+        self.0 = rest;
+        Ok(head)
+    }
+    fn u16(&mut self, what: &str) -> Result<u16, String> {
+        Ok(u16::from_le_bytes(self.take(2, what)?.try_into().expect("2 bytes")))
+    }
+    fn u32(&mut self, what: &str) -> Result<u32, String> {
+        Ok(u32::from_le_bytes(self.take(4, what)?.try_into().expect("4 bytes")))
+    }
+    fn u64(&mut self, what: &str) -> Result<u64, String> {
+        Ok(u64::from_le_bytes(self.take(8, what)?.try_into().expect("8 bytes")))
+    }
+    /// A string or bytes with a u32 length first.
+    fn text(&mut self, what: &str) -> Result<&'a [u8], String> {
+        let n = self.u32(what)? as usize;
+        self.take(n, what)
+    }
+}
+
+impl<'a> Rec<'a> {
+    fn of(opcode: u8, body: &'a [u8]) -> Result<Self, String> {
+        use mcap::records::op;
+        let mut b = Body(body);
+        Ok(match opcode {
+            op::CHANNEL => {
+                let id = b.u16("a channel's id")?;
+                b.u16("a channel's schema id")?;
+                Rec::Channel { id, topic: b.text("a channel's topic")? }
+            }
+            op::MESSAGE => {
+                let channel_id = b.u16("a message's channel")?;
+                b.take(4 + 8 + 8, "a message's sequence and times")?;
+                Rec::Message { channel_id, data: b.0 }
+            }
+            op::CHUNK => {
+                b.take(16, "a chunk's times")?;
+                let uncompressed_size = b.u64("a chunk's size")?;
+                let uncompressed_crc = b.u32("a chunk's CRC")?;
+                let compression = b.text("a chunk's compression")?;
+                let n = usize::try_from(b.u64("a chunk's length")?).unwrap_or(usize::MAX);
+                Rec::Chunk {
+                    uncompressed_size,
+                    uncompressed_crc,
+                    compression,
+                    records: b.take(n, "a chunk's records")?,
+                }
+            }
+            _ => Rec::Other,
+        })
+    }
+}
+
+/// A chunk's records, decompressed and checked against the size and the CRC it states.
+fn unchunk(size: u64, crc: u32, compression: &[u8], data: &[u8]) -> Result<Vec<u8>, String> {
+    let size = usize::try_from(size)
         .ok()
         .filter(|&n| n <= RECORD_LENGTH_LIMIT)
-        .ok_or_else(|| format!("a chunk that says it holds {} bytes", chunk.uncompressed_size))?;
-    let records = match chunk.compression.as_str() {
-        "" => data.to_vec(),
-        "zstd" => zstd::bulk::decompress(data, size).map_err(|e| format!("a chunk that does not decompress ({e})"))?,
-        other => return Err(format!("a chunk compressed with `{other}`, which this tightloop does not write")),
+        .ok_or_else(|| format!("a chunk that says it holds {size} bytes"))?;
+    let records = match compression {
+        b"" => data.to_vec(),
+        b"zstd" => zstd::bulk::decompress(data, size).map_err(|e| format!("a chunk that does not decompress ({e})"))?,
+        other => {
+            return Err(format!(
+                "a chunk compressed with `{}`, which this tightloop does not write",
+                String::from_utf8_lossy(other)
+            ))
+        }
     };
     if records.len() != size {
         return Err(format!("a chunk of {} bytes that says it holds {size}", records.len()));
     }
-    if chunk.uncompressed_crc != 0 && crc32fast::hash(&records) != chunk.uncompressed_crc {
+    if crc != 0 && crc32fast::hash(&records) != crc {
         return Err("a chunk whose CRC does not match its bytes".into());
     }
     Ok(records)

@@ -476,8 +476,16 @@ pub fn assemble(run: &RunHeader, end: &Value, a: &crate::analysis::Analysed) -> 
         reasons.push(format!("the plant faulted at cycle {}{said}", f.k));
     }
     if let Some(f) = seen.final_state {
-        let by = f.flags & (state_flags::TRIPPED | state_flags::FAULT) != 0 || interrupted;
-        if f.k != scenario.cycles() && !by && plant_outcome["stopped_by_signal"] != true {
+        let ended_by_plant = f.flags & state_flags::ENDED_BY_PLANT != 0 || plant_outcome["stopped_by_signal"] == true;
+        if ended_by_plant && f.k != scenario.cycles() && !interrupted {
+            reasons.push(format!(
+                "the plant ended the run at cycle {} of {} on its own side (a termination signal)",
+                f.k,
+                scenario.cycles()
+            ));
+        }
+        let by = f.flags & (state_flags::TRIPPED | state_flags::FAULT) != 0 || interrupted || ended_by_plant;
+        if f.k != scenario.cycles() && !by {
             reasons.push(format!(
                 "contract violation: the plant ended at cycle {} of the session's {}",
                 f.k,

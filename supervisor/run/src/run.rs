@@ -432,6 +432,8 @@ struct Live {
     drills: crate::drills::Runner,
     drill_pids: crate::drills::Pids,
     plant_pid: Option<u32>,
+    /// What an external plant obtained, read off its process at the start.
+    observed_plant: Option<Value>,
     cores: [usize; 2],
 }
 
@@ -514,11 +516,13 @@ impl Live {
         let session = &prepared.session;
         let [controller_core, plant_core] = prepared.cores;
         let plant_pid = peers.plant.as_ref().map(Launched::pid).or(Some(reply.pid).filter(|&p| p != 0));
-        // An external plant pinned itself (or not): sample the core it runs on, not ours.
+        // An external plant pinned itself (or not): sample the core it runs on, not ours, and
+        // read off its process what it obtained (it prints its report where we cannot see).
         let plant_core = match peers.plant {
             Some(_) => plant_core,
             None => plant_pid.and_then(host::last_cpu).unwrap_or(plant_core),
         };
+        let observed_plant = if peers.plant.is_none() { plant_pid.and_then(host::observe_process) } else { None };
         // Where the kernel's record cannot be opened, the run goes on and the report says why.
         let tracer = if options.lockstep {
             Err("a lockstep run has no deadlines to explain".to_owned())
@@ -597,6 +601,7 @@ impl Live {
             drills,
             drill_pids,
             plant_pid,
+            observed_plant,
             cores: [controller_core, plant_core],
         })
     }
@@ -822,7 +827,7 @@ impl Live {
             // The plant is gone or hung: the controller is stopped, not left waiting.
             prepared.command(command_kind::STOP)?;
         }
-        let Live { mut recorder, run_header, sampler, tracer, .. } = self;
+        let Live { mut recorder, run_header, sampler, tracer, observed_plant, .. } = self;
         for h in sampler.finish() {
             recorder.take(Item::Host(h))?;
         }
@@ -845,7 +850,7 @@ impl Live {
         let processes = json!({
             "stale_nodes_cleaned": prepared.stale_nodes_cleaned,
             "controller": peers.controller.report,
-            "plant": peers.plant.as_ref().map_or(Value::Null, |p| p.report.clone()),
+            "plant": peers.plant.as_ref().map(|p| p.report.clone()).or(observed_plant.clone()).unwrap_or(Value::Null),
             "controller_outcome": controller_outcome,
             "plant_outcome": plant_outcome,
             "controller_exit": controller_exit,
@@ -855,7 +860,7 @@ impl Live {
             "standby_exit": standby_exit,
         });
         let mut obtained = serde_json::Map::new();
-        let plant_report = peers.plant.as_ref().map_or(&Value::Null, |p| &p.report);
+        let plant_report = peers.plant.as_ref().map(|p| &p.report).or(observed_plant.as_ref()).unwrap_or(&Value::Null);
         for (role, r) in [("controller", &peers.controller.report), ("plant", plant_report)] {
             if !r.is_null() {
                 obtained.insert(role.to_owned(), json!({"core": r["core"], "pinning": r["pinning"], "sched_fifo": r["sched_fifo"], "mlockall": r["mlockall"], "pm_qos": r["pm_qos"]}));
