@@ -66,10 +66,12 @@ pub fn robot(data: &[u8]) {
     }
 }
 
-/// A folder of this process's own for the recording's bytes (memory-backed where it can).
+/// A folder of this thread's own for the recording's bytes (memory-backed where it can): the
+/// tests replay inputs on several threads of one process at once.
 fn run_folder() -> PathBuf {
     let base = if std::path::Path::new("/dev/shm").is_dir() { PathBuf::from("/dev/shm") } else { std::env::temp_dir() };
-    let dir = base.join(format!("tightloop-fuzz-{}", std::process::id()));
+    let thread: String = format!("{:?}", std::thread::current().id()).chars().filter(char::is_ascii_digit).collect();
+    let dir = base.join(format!("tightloop-fuzz-{}-{thread}", std::process::id()));
     std::fs::create_dir_all(dir.join("scratch")).expect("a scratch folder");
     dir
 }
@@ -79,7 +81,10 @@ fn run_folder() -> PathBuf {
 pub fn recording(data: &[u8]) {
     let dir = run_folder();
     std::fs::write(dir.join("run.mcap"), data).expect("writing the input");
-    match tightloop_run::rebuild::report_of(&dir, &dir.join("scratch")) {
+    let result = tightloop_run::rebuild::report_of(&dir, &dir.join("scratch"));
+    // Nothing left behind, whatever came of it.
+    let _ = std::fs::remove_dir_all(&dir);
+    match result {
         Ok(report) => {
             let truncated = report["recording"]["truncated"].as_bool();
             assert!(truncated.is_some(), "recording.truncated missing: {}", report["recording"]);

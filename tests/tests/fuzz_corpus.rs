@@ -62,3 +62,21 @@ fn a_real_page_of_sched_switches_decodes_in_time_order() {
         assert!((0..140).contains(&prev.prio) && (0..140).contains(&next.prio), "{e:?}");
     }
 }
+
+#[test]
+fn the_recording_that_hung_the_reader_now_ends_in_a_report_or_an_error() {
+    // Found by the fuzz harness: a zstd chunk that ends before its stated size made mcap
+    // 0.24's own decompression spin for ever (docs/fuzzing.md).
+    let path = workspace_root().join("fuzz/corpus/recording/hang-zstd-chunk-shorter-than-stated");
+    let data = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        tests::fuzz::recording(&data);
+        let _ = tx.send(());
+    });
+    assert!(
+        rx.recv_timeout(std::time::Duration::from_secs(30)).is_ok(),
+        "the reader still hangs on {}",
+        path.display()
+    );
+}
