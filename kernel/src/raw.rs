@@ -304,18 +304,8 @@ pub fn decode_page(page: &[u8], cpu: u32, formats: &Formats, out: &mut Vec<RawEv
 mod tests {
     use super::*;
 
-    const SWITCH: &str = "name: sched_switch\nID: 372\nformat:\n\
-        \tfield:unsigned short common_type;\toffset:0;\tsize:2;\tsigned:0;\n\
-        \tfield:unsigned char common_flags;\toffset:2;\tsize:1;\tsigned:0;\n\
-        \tfield:unsigned char common_preempt_count;\toffset:3;\tsize:1;\tsigned:0;\n\
-        \tfield:int common_pid;\toffset:4;\tsize:4;\tsigned:1;\n\n\
-        \tfield:char prev_comm[16];\toffset:8;\tsize:16;\tsigned:0;\n\
-        \tfield:pid_t prev_pid;\toffset:24;\tsize:4;\tsigned:1;\n\
-        \tfield:int prev_prio;\toffset:28;\tsize:4;\tsigned:1;\n\
-        \tfield:long prev_state;\toffset:32;\tsize:8;\tsigned:1;\n\
-        \tfield:char next_comm[16];\toffset:40;\tsize:16;\tsigned:0;\n\
-        \tfield:pid_t next_pid;\toffset:56;\tsize:4;\tsigned:1;\n\
-        \tfield:int next_prio;\toffset:60;\tsize:4;\tsigned:1;\n\nprint fmt: \"...\"\n";
+    /// sched_switch's format file as this project's VM (Linux 6.18, x86_64) gives it.
+    const SWITCH: &str = include_str!("../tests/sched_switch.format");
 
     fn switch_payload(prev: &str, prev_pid: i32, state: i64, next: &str, next_pid: i32, next_prio: i32) -> Vec<u8> {
         let mut p = vec![0u8; 64];

@@ -101,16 +101,7 @@ pub fn recording(data: &[u8]) {
 
 /// sched_switch's format as Linux 6.18 on x86_64 gives it: the fields the kernel page target
 /// decodes.
-const SCHED_SWITCH_FORMAT: &str = "name: sched_switch\nID: 372\nformat:\n\
-    \tfield:unsigned short common_type;\toffset:0;\tsize:2;\tsigned:0;\n\
-    \tfield:int common_pid;\toffset:4;\tsize:4;\tsigned:1;\n\
-    \tfield:char prev_comm[16];\toffset:8;\tsize:16;\tsigned:0;\n\
-    \tfield:pid_t prev_pid;\toffset:24;\tsize:4;\tsigned:1;\n\
-    \tfield:int prev_prio;\toffset:28;\tsize:4;\tsigned:1;\n\
-    \tfield:long prev_state;\toffset:32;\tsize:8;\tsigned:1;\n\
-    \tfield:char next_comm[16];\toffset:40;\tsize:16;\tsigned:0;\n\
-    \tfield:pid_t next_pid;\toffset:56;\tsize:4;\tsigned:1;\n\
-    \tfield:int next_prio;\toffset:60;\tsize:4;\tsigned:1;\n";
+const SCHED_SWITCH_FORMAT: &str = include_str!("../../kernel/tests/sched_switch.format");
 
 /// A page of the kernel's binary record (trace_pipe_raw): its events, or fewer, never a
 /// panic; every event decoded is one of the CPU it was read for.

@@ -39,6 +39,22 @@ fn supervisor(scenario: &str, prefix: &str, out: &Path) -> Child {
         .unwrap()
 }
 
+/// A supervisor waiting for an external plant, and the simulator started beside it as that
+/// plant, 1.5 s into the default scenario's 10 s: the run's folder and both processes.
+fn plant_beside(name: &str) -> (std::path::PathBuf, Child, Child) {
+    let dir = scratch(name);
+    let out = dir.join("run");
+    let p = prefix(name);
+    let sup = supervisor(&scenario(&dir, "s.toml", &[]), &p, &out);
+    let plant = Command::new(binary("tightloop-plant"))
+        .args(["--prefix", &p, "--core", "1", "--start-timeout", "20"])
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(1500));
+    (out, sup, plant)
+}
+
 fn kill(child: &mut Child) {
     let _ = child.kill();
     let _ = child.wait();
@@ -134,16 +150,7 @@ fn a_plant_whose_run_disagrees_is_refused_with_a_report() {
 #[test]
 fn a_plant_killed_mid_run_is_reported_gone_within_100_ms() {
     let _guard = serial();
-    let dir = scratch("gone");
-    let out = dir.join("run");
-    let p = prefix("gone");
-    let sup = supervisor(&scenario(&dir, "s.toml", &[]), &p, &out);
-    let mut plant = Command::new(binary("tightloop-plant"))
-        .args(["--prefix", &p, "--core", "1", "--start-timeout", "20"])
-        .stdout(Stdio::null())
-        .spawn()
-        .unwrap();
-    std::thread::sleep(Duration::from_millis(1500));
+    let (out, sup, mut plant) = plant_beside("gone");
     plant.kill().unwrap();
     let killed = Instant::now();
     let _ = plant.wait();
@@ -162,16 +169,7 @@ fn a_plant_killed_mid_run_is_reported_gone_within_100_ms() {
 #[test]
 fn an_external_plant_that_takes_sigterm_ends_the_run_on_its_side_without_a_contract_violation() {
     let _guard = serial();
-    let dir = scratch("sigterm");
-    let out = dir.join("run");
-    let p = prefix("sigterm");
-    let sup = supervisor(&scenario(&dir, "s.toml", &[]), &p, &out);
-    let mut plant = Command::new(binary("tightloop-plant"))
-        .args(["--prefix", &p, "--core", "1", "--start-timeout", "20"])
-        .stdout(Stdio::null())
-        .spawn()
-        .unwrap();
-    std::thread::sleep(Duration::from_millis(1500));
+    let (out, sup, mut plant) = plant_beside("sigterm");
     // SAFETY: kill sends a signal to the child this test started.
     assert_eq!(unsafe { libc::kill(plant.id() as i32, libc::SIGTERM) }, 0);
     let plant_status = plant.wait().unwrap();
