@@ -479,7 +479,7 @@ pub fn assemble(run: &RunHeader, end: &Value, a: &crate::analysis::Analysed) -> 
         let ended_by_plant = f.flags & state_flags::ENDED_BY_PLANT != 0 || plant_outcome["stopped_by_signal"] == true;
         if ended_by_plant && f.k != scenario.cycles() && !interrupted {
             reasons.push(format!(
-                "the plant ended the run at cycle {} of {} on its own side (a termination signal)",
+                "the plant ended the run at cycle {} of {} on its own side (a termination signal, or it found the supervisor gone)",
                 f.k,
                 scenario.cycles()
             ));
