@@ -34,6 +34,8 @@ pub mod topic {
     pub const SESSION: &str = "session";
     /// The plant's acceptance or refusal of the session.
     pub const SESSION_REPLY: &str = "session-reply";
+    /// Why the plant faulted, in its driver's words, before its last state.
+    pub const FAULT: &str = "fault";
     /// Event: the plant published a state sample.
     pub const STATE_READY: &str = "state-ready";
     /// Event: the controller published a torque sample.

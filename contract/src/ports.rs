@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 
-use crate::session::{Session, SessionReply};
+use crate::session::{PlantFault, Session, SessionReply};
 use crate::{event, node, pubsub, topic, Command, Ipc, StateSample, Telemetry, TorqueSample, Wake};
 
 pub type Publisher<T> = iceoryx2::port::publisher::Publisher<Ipc, T, ()>;
@@ -96,6 +96,7 @@ pub struct PlantPorts {
     pub torques: Subscriber<TorqueSample>,
     pub sessions: Subscriber<Session>,
     pub replies: Publisher<SessionReply>,
+    pub faults: Publisher<PlantFault>,
     pub commands: Subscriber<Command>,
     pub command_service: Commands,
     pub state_ready: Wake,
@@ -108,18 +109,45 @@ pub struct PlantPorts {
 
 impl PlantPorts {
     pub fn open(prefix: &str, listen_for_torques: bool) -> Result<Self, PortError> {
+        Self::open_subscribing(prefix, listen_for_torques, Duration::ZERO)
+    }
+
+    /// As [`PlantPorts::open`], with the session subscriber opened `session_late` after the
+    /// command subscriber instead of before it, as a plant written by hand may do: what the
+    /// supervisor's re-offer of the session is tested against.
+    pub fn open_subscribing(prefix: &str, listen_for_torques: bool, session_late: Duration) -> Result<Self, PortError> {
         let node = opened(node("plant"), "node plant")?;
         let states = publisher(&node, prefix, topic::STATE)?;
         let torques = subscriber(&node, prefix, topic::TORQUE, PLANT_TORQUE_BUFFER)?;
-        let sessions = subscriber(&node, prefix, topic::SESSION, SESSION_BUFFER)?;
+        let early = session_late.is_zero();
+        let sessions_now = early.then(|| subscriber(&node, prefix, topic::SESSION, SESSION_BUFFER)).transpose()?;
         let replies = publisher(&node, prefix, topic::SESSION_REPLY)?;
+        let faults = publisher(&node, prefix, topic::FAULT)?;
         let state_ready = opened(Wake::new(&node, prefix, topic::STATE_READY, false), topic::STATE_READY)?;
         let torque_ready = listen_for_torques.then(|| listener(&node, prefix, topic::TORQUE_READY)).transpose()?;
         let command_service = Commands::open(&node, prefix)?;
         // Subscribed last: the supervisor counts command subscribers to know the plant is up.
         let commands =
             port!(command_service.service.subscriber_builder().buffer_size(COMMAND_BUFFER), "command subscriber")?;
-        Ok(Self { states, torques, sessions, replies, commands, command_service, state_ready, torque_ready, node })
+        let sessions = match sessions_now {
+            Some(sessions) => sessions,
+            None => {
+                std::thread::sleep(session_late);
+                subscriber(&node, prefix, topic::SESSION, SESSION_BUFFER)?
+            }
+        };
+        Ok(Self {
+            states,
+            torques,
+            sessions,
+            replies,
+            faults,
+            commands,
+            command_service,
+            state_ready,
+            torque_ready,
+            node,
+        })
     }
 
     /// Whether the supervisor's command publisher is there (a plant stops safely without it).
@@ -170,6 +198,7 @@ pub struct SupervisorPorts {
     pub command_service: Commands,
     pub sessions: Publisher<Session>,
     pub replies: Subscriber<SessionReply>,
+    pub faults: Subscriber<PlantFault>,
     pub node: Node<Ipc>,
 }
 
@@ -183,10 +212,11 @@ impl SupervisorPorts {
         let commands = port!(command_service.service.publisher_builder(), "command publisher")?;
         let sessions = publisher(&node, prefix, topic::SESSION)?;
         let replies = subscriber(&node, prefix, topic::SESSION_REPLY, SESSION_BUFFER)?;
+        let faults = subscriber(&node, prefix, topic::FAULT, SESSION_BUFFER)?;
         opened(pubsub::<TorqueSample>(&node, prefix, topic::TORQUE), topic::TORQUE)?;
         opened(event(&node, prefix, topic::STATE_READY), topic::STATE_READY)?;
         opened(event(&node, prefix, topic::TORQUE_READY), topic::TORQUE_READY)?;
-        Ok(Self { states, telemetry, commands, command_service, sessions, replies, node })
+        Ok(Self { states, telemetry, commands, command_service, sessions, replies, faults, node })
     }
 
     /// Whether a plant has subscribed to commands (it subscribes last, once it is up).
@@ -212,6 +242,7 @@ pub struct FakePeers {
     pub states: Subscriber<StateSample>,
     pub sessions: Publisher<Session>,
     pub replies: Subscriber<SessionReply>,
+    pub faults: Subscriber<PlantFault>,
     /// None once the supervisor has "gone" ([`FakePeers::supervisor_leaves`]).
     commands: Option<Publisher<Command>>,
     pub command_service: Commands,
@@ -227,6 +258,7 @@ impl FakePeers {
         let states = subscriber(&node, prefix, topic::STATE, state_buffer)?;
         let sessions = publisher(&node, prefix, topic::SESSION)?;
         let replies = subscriber(&node, prefix, topic::SESSION_REPLY, SESSION_BUFFER)?;
+        let faults = subscriber(&node, prefix, topic::FAULT, SESSION_BUFFER)?;
         let command_service = Commands::open(&node, prefix)?;
         let commands = Some(port!(command_service.service.publisher_builder(), "command publisher")?);
         let torques = publisher(&node, prefix, topic::TORQUE)?;
@@ -240,6 +272,7 @@ impl FakePeers {
             states,
             sessions,
             replies,
+            faults,
             commands,
             command_service,
             torques,

@@ -132,20 +132,70 @@ impl SessionReply {
     }
 
     pub fn refuse(session_id: u64, reason: &str) -> Self {
-        let mut bytes = [0u8; REASON_BYTES];
-        // Cut on a character boundary so that the text stays valid UTF-8.
-        let mut end = reason.len().min(REASON_BYTES);
-        while !reason.is_char_boundary(end) {
-            end -= 1;
-        }
-        bytes[..end].copy_from_slice(&reason.as_bytes()[..end]);
-        Self { session_id, accepted: 0, pid: std::process::id(), q: [f64::NAN; 2], dq: [f64::NAN; 2], reason: bytes }
+        let reason = text_head(reason);
+        Self { session_id, accepted: 0, pid: std::process::id(), q: [f64::NAN; 2], dq: [f64::NAN; 2], reason }
     }
 
     pub fn reason_text(&self) -> String {
-        let end = self.reason.iter().position(|&b| b == 0).unwrap_or(REASON_BYTES);
-        String::from_utf8_lossy(&self.reason[..end]).into_owned()
+        text_of(&self.reason)
     }
+}
+
+/// Bytes of a fault's text.
+pub const FAULT_TEXT_BYTES: usize = 2048;
+
+/// Why the plant faulted, in its driver's own words (a device error, a Python traceback),
+/// plant -> supervisor on `fault`, sent once before the state flagged FAULT | FINAL. The
+/// report names the fault of a plant the supervisor did not launch from it.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("tightloop.PlantFault.v1")]
+pub struct PlantFault {
+    pub session_id: u64,
+    /// The cycle whose read or write failed.
+    pub k: u64,
+    /// UTF-8, NUL-padded. A longer text keeps its end (a traceback's last line is the
+    /// exception), after "…".
+    pub text: [u8; FAULT_TEXT_BYTES],
+}
+
+impl PlantFault {
+    pub fn new(session_id: u64, k: u64, text: &str) -> Self {
+        Self { session_id, k, text: text_tail(text) }
+    }
+
+    pub fn text(&self) -> String {
+        text_of(&self.text)
+    }
+}
+
+/// `text`'s first bytes that fit, cut on a character boundary so that it stays UTF-8.
+fn text_head<const N: usize>(text: &str) -> [u8; N] {
+    let mut bytes = [0u8; N];
+    let mut end = text.len().min(N);
+    while !text.is_char_boundary(end) {
+        end -= 1;
+    }
+    bytes[..end].copy_from_slice(&text.as_bytes()[..end]);
+    bytes
+}
+
+/// `text`'s last bytes that fit, after "…" where some were left off.
+fn text_tail<const N: usize>(text: &str) -> [u8; N] {
+    if text.len() <= N {
+        return text_head(text);
+    }
+    const MORE: &str = "…";
+    let mut start = text.len() - (N - MORE.len());
+    while !text.is_char_boundary(start) {
+        start += 1;
+    }
+    text_head(&format!("{MORE}{}", &text[start..]))
+}
+
+fn text_of(bytes: &[u8]) -> String {
+    let end = bytes.iter().position(|&b| b == 0).unwrap_or(bytes.len());
+    String::from_utf8_lossy(&bytes[..end]).into_owned()
 }
 
 /// FNV-1a, 64 bits: the scenario's fingerprint in the session.
@@ -156,6 +206,18 @@ pub fn fnv1a(bytes: &[u8]) -> u64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_long_fault_keeps_its_end_and_stays_utf8() {
+        let short = PlantFault::new(1, 7, "encoder bus down");
+        assert_eq!(short.text(), "encoder bus down");
+        let long = format!("Traceback (most recent call last):\n{}ZeroDivisionError: é", "  x\n".repeat(1000));
+        let text = PlantFault::new(1, 7, &long).text();
+        assert!(text.starts_with('…') && text.ends_with("ZeroDivisionError: é"), "{text}");
+        assert!(text.len() <= FAULT_TEXT_BYTES);
+        let refused = SessionReply::refuse(1, &"é".repeat(200)).reason_text();
+        assert!(refused.len() <= REASON_BYTES && refused.chars().all(|c| c == 'é'));
+    }
 
     #[test]
     fn a_refusal_keeps_its_reason_and_cuts_long_ones_on_a_character() {

@@ -59,6 +59,11 @@ pub struct SimulationArgs {
     #[cfg(feature = "broken-on-purpose")]
     #[arg(long, hide = true)]
     pub never_trip_broken_on_purpose: bool,
+    /// A plant that subscribes to the session this many ms after commands, for the test of
+    /// the supervisor's re-offer.
+    #[cfg(feature = "broken-on-purpose")]
+    #[arg(long, hide = true, default_value_t = 0)]
+    pub session_late_ms: u64,
 }
 
 impl DriverArgs {
@@ -80,6 +85,7 @@ impl SimulationArgs {
         #[cfg(feature = "broken-on-purpose")]
         {
             config.never_trip = self.never_trip_broken_on_purpose;
+            config.session_late = Duration::from_millis(self.session_late_ms);
         }
         config
     }

@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 use tightloop_contract::lock::PrefixLock;
 use tightloop_contract::pacing::{wait_until, Pacing, Wait, WakeUp, HYBRID_MARGIN_NS};
 use tightloop_contract::ports::{EventListener, PlantPorts, Subscriber};
-use tightloop_contract::session::{Session, SessionReply};
+use tightloop_contract::session::{PlantFault, Session, SessionReply};
 use tightloop_contract::signals;
 use tightloop_contract::{self as contract, command_kind, state_flags, torque_flags, StateSample, TorqueSample};
 
@@ -42,6 +42,10 @@ pub struct RunConfig {
     /// Broken on purpose (conformance's own test only): never trip.
     #[cfg(feature = "broken-on-purpose")]
     pub never_trip: bool,
+    /// Opens the session subscriber this long after the command subscriber (the
+    /// supervisor's re-offer is tested against it); zero: in the contract's order.
+    #[cfg(feature = "broken-on-purpose")]
+    pub session_late: Duration,
 }
 
 impl RunConfig {
@@ -56,7 +60,16 @@ impl RunConfig {
             steady_from: 100,
             #[cfg(feature = "broken-on-purpose")]
             never_trip: false,
+            #[cfg(feature = "broken-on-purpose")]
+            session_late: Duration::ZERO,
         }
+    }
+
+    fn session_late(&self) -> Duration {
+        #[cfg(feature = "broken-on-purpose")]
+        return self.session_late;
+        #[cfg(not(feature = "broken-on-purpose"))]
+        Duration::ZERO
     }
 
     fn never_trip(&self) -> bool {
@@ -233,7 +246,8 @@ fn run_guarded<P: Device>(guard: &mut SafeStop<P>, config: &RunConfig) -> Result
     let blocks = matches!(config.mode, Mode::Realtime(Pacing::Sleep | Pacing::Hybrid) | Mode::Lockstep(Wait::Event));
     // One plant per prefix, before any port: a second one would take the first one's torques.
     let _lock = PrefixLock::take(&config.prefix, "plant").map_err(|e| RunError::PrefixInUse(e.to_string()))?;
-    let ports = PlantPorts::open(&config.prefix, blocks).map_err(|e| RunError::Ipc(e.to_string()))?;
+    let ports = PlantPorts::open_subscribing(&config.prefix, blocks, config.session_late())
+        .map_err(|e| RunError::Ipc(e.to_string()))?;
     let PlantPorts {
         states: state_pub,
         torques: torque_sub,
@@ -437,6 +451,10 @@ fn run_guarded<P: Device>(guard: &mut SafeStop<P>, config: &RunConfig) -> Result
             case: guard.device.case(),
             skipped_before,
         };
+        if let (true, Some(fault)) = (last, &outcome.fault) {
+            // The words before the flag, so that a supervisor that sees FAULT has them.
+            ipc!(ports.faults.send_copy(PlantFault::new(session.session_id, k, fault)))?;
+        }
         let before_send = allocations.map(|count| count());
         ipc!(state_pub.send_copy(sample))?;
         state_ready.notify()?;

@@ -190,6 +190,28 @@ fn an_external_plant_that_takes_sigterm_ends_the_run_on_its_side_without_a_contr
 }
 
 #[test]
+fn a_plant_that_subscribes_to_the_session_after_commands_still_gets_it() {
+    let _guard = serial();
+    let dir = scratch("late-session");
+    let out = dir.join("run");
+    let p = prefix("late-session");
+    let sup = supervisor(&scenario(&dir, "s.toml", &[("duration_s = 10.0", "duration_s = 1.0")]), &p, &out);
+    // Commands first, the session 700 ms later: the supervisor's first offer goes to nobody.
+    let mut plant = Command::new(binary("tightloop-plant"))
+        .args(["--prefix", &p, "--start-timeout", "20", "--session-late-ms", "700"])
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    let output = sup.wait_with_output().unwrap();
+    let plant_status = plant.wait().unwrap();
+    let report = read_report(&out);
+    assert!(plant_status.success(), "{plant_status}");
+    assert!(output.status.code().is_some_and(|c| c == 0 || c == 2), "{report}");
+    assert_eq!(report["phase"], "done", "{report}");
+    assert_eq!(report["last_k"], 1000, "{report}");
+}
+
+#[test]
 fn ctrl_c_while_waiting_for_a_plant_still_writes_a_report() {
     let _guard = serial();
     let dir = scratch("waiting");

@@ -32,6 +32,8 @@ pub const RECORD_BYTES_PER_CYCLE: u64 = 1024;
 /// How often the recording's chunk is closed and handed to the file: a killed supervisor
 /// loses at most this much of its record.
 const RECORDING_FLUSH: Duration = Duration::from_secs(1);
+/// How often an unanswered session is offered again (docs/contract.md, start-up).
+pub const SESSION_REOFFER: Duration = Duration::from_millis(250);
 
 /// Which plant the run has.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -282,12 +284,20 @@ impl Peers {
                 return self.end_early(options, prepared, &waiting, reason, false);
             }
         }
+        // The session service keeps no history: a plant that subscribes to it after its command
+        // subscriber (the order is the plant author's) would miss a single offer. The same
+        // session is offered again until it is answered; a plant answers each id once.
         ports.sessions.send_copy(session)?;
+        let mut offered = Instant::now();
         let reply = loop {
             if let Some(r) = ports.replies.receive()? {
                 if r.session_id == session.session_id {
                     break *r;
                 }
+            }
+            if offered.elapsed() >= SESSION_REOFFER {
+                ports.sessions.send_copy(session)?;
+                offered = Instant::now();
             }
             if !prepared.wait(Duration::from_millis(2)) {
                 let reason = "interrupted while waiting for the plant's answer to the session".to_owned();
@@ -841,8 +851,20 @@ impl Live {
         let (controller_exit, controller_outcome) = peers.controller.finish(Duration::from_secs(5));
         let (standby_exit, standby_outcome) =
             peers.standby.as_mut().map_or((None, Value::Null), |s| s.finish(Duration::from_secs(5)));
-        let (plant_code, plant_outcome) =
+        let (plant_code, mut plant_outcome) =
             peers.plant.as_mut().map_or((None, Value::Null), |p| p.finish(Duration::from_secs(5)));
+        // A plant's fault in its own words, over the contract: the only account of it from a
+        // plant this supervisor did not launch (an outcome line says the same of its own).
+        while let Some(note) = prepared.ports.faults.receive()? {
+            if note.session_id == prepared.session.session_id && plant_outcome["fault"].is_null() {
+                let text = note.text();
+                events.push("ERROR", "plant_fault", json!({"k": note.k, "fault": text}));
+                if !plant_outcome.is_object() {
+                    plant_outcome = json!({});
+                }
+                plant_outcome["fault"] = Value::String(text);
+            }
+        }
         let plant_exit = ending.plant_exit.or(plant_code);
         let Recorder { mut recording, analysis, mut event_log, .. } = recorder;
         let analysed = analysis.finish()?;
