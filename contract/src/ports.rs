@@ -20,6 +20,9 @@ pub type EventListener = iceoryx2::port::listener::Listener<Ipc>;
 const PLANT_TORQUE_BUFFER: usize = 16;
 /// Sessions and replies held: one is offered at a time.
 const SESSION_BUFFER: usize = 4;
+/// How often a session not yet answered is offered again: the session service keeps no
+/// history, and a plant may subscribe to it after its command subscriber.
+pub const SESSION_REOFFER: Duration = Duration::from_millis(250);
 /// Commands a peer holds between two looks (a burst of drills and case switches).
 const COMMAND_BUFFER: usize = 64;
 
@@ -303,11 +306,16 @@ impl FakePeers {
         }
     }
 
-    /// Offers `session` and waits up to `timeout` for the reply to it.
+    /// Offers `session` and waits up to `timeout` for the reply to it, offering it again
+    /// every [`SESSION_REOFFER`] as the supervisor does (the service keeps no history).
     pub fn offer(&self, session: Session, timeout: Duration) -> Result<SessionReply, String> {
-        self.sessions.send_copy(session).map_err(|e| format!("session: {e:?}"))?;
         let by = Instant::now() + timeout;
+        let mut offered: Option<Instant> = None;
         loop {
+            if offered.is_none_or(|at| at.elapsed() >= SESSION_REOFFER) {
+                self.sessions.send_copy(session).map_err(|e| format!("session: {e:?}"))?;
+                offered = Some(Instant::now());
+            }
             if let Ok(Some(r)) = self.replies.receive() {
                 if r.session_id == session.session_id {
                     return Ok(*r);

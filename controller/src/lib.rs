@@ -1,10 +1,12 @@
 //! The controller: the two sliding-mode laws of the paper as pure functions over nalgebra
 //! fixed-size types, and [`Controller`], which turns one state sample into one torque
-//! sample (reference, nominal model, law, clamp). No IPC here; the process binary wraps it.
+//! sample (reference, nominal model, law, clamp). No IPC in any of it: [`process`] is the
+//! process around it, which the binary and the Python package run.
 
 pub mod anftsmc;
 pub mod nftsmc;
 pub mod preset;
+pub mod process;
 pub mod surface;
 
 use tightloop::{Dynamics, JointTarget, KinematicsError, LawKind, ReferenceDerivatives, Robot, Scenario, Vec2};

@@ -121,8 +121,19 @@ impl From<Exit> for std::process::ExitCode {
 /// Sets the process up, runs `driver` under the contract, prints the outcome line and
 /// returns how the process ends.
 pub fn run<D: Driver>(role: &str, driver: &mut D, args: &DriverArgs) -> Exit {
+    run_to_outcome(role, driver, args).0
+}
+
+/// As [`run`], with what the run came to besides: its outcome, or why there was none (for a
+/// driver host that hands it on, such as the Python package).
+pub fn run_to_outcome<D: Driver>(
+    role: &str,
+    driver: &mut D,
+    args: &DriverArgs,
+) -> (Exit, Result<RunOutcome, runtime::RunError>) {
     let config = set_up(role, args, args.config());
-    finish(role, runtime::serve(driver, &config))
+    let result = runtime::serve(driver, &config);
+    (finish(role, &result), result)
 }
 
 /// As [`run`], for a simulated plant, with its lockstep and an allocation counter for the
@@ -142,7 +153,7 @@ pub fn run_simulation<S: Simulation>(
     }
     let mut config = set_up(role, args, simulation.config(args));
     config.allocations = allocations;
-    finish(role, runtime::serve_simulation(sim, &config))
+    finish(role, &runtime::serve_simulation(sim, &config))
 }
 
 fn set_up(role: &str, args: &DriverArgs, config: RunConfig) -> RunConfig {
@@ -155,7 +166,7 @@ fn set_up(role: &str, args: &DriverArgs, config: RunConfig) -> RunConfig {
     config
 }
 
-fn finish(role: &str, result: Result<RunOutcome, runtime::RunError>) -> Exit {
+fn finish(role: &str, result: &Result<RunOutcome, runtime::RunError>) -> Exit {
     match result {
         Ok(outcome) => {
             tracing::info!(
@@ -169,7 +180,7 @@ fn finish(role: &str, result: Result<RunOutcome, runtime::RunError>) -> Exit {
                 supervisor_gone = outcome.supervisor_gone,
                 fault = outcome.fault.as_deref().unwrap_or("")
             );
-            report_line(&outcome);
+            report_line(outcome);
             if outcome.tripped || outcome.fault.is_some() {
                 Exit::Tripped
             } else {

@@ -12,7 +12,7 @@
 mod entry;
 mod runtime;
 
-pub use entry::{run, run_simulation, DriverArgs, Exit, SimulationArgs};
+pub use entry::{run, run_simulation, run_to_outcome, DriverArgs, Exit, SimulationArgs};
 pub use runtime::{request_stop, serve, serve_simulation, Mode, RunConfig, RunError, RunOutcome};
 pub use tightloop_contract::pacing::{Pacing, Wait};
 pub use tightloop_contract::session::Session;

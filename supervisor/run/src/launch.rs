@@ -10,10 +10,22 @@ use serde_json::Value;
 
 pub use tightloop::process::stop_child;
 
-/// Starts `bin` from the supervisor's folder.
+/// Where the loop's programs are, where it is not the supervisor's own folder.
+static PROGRAMS: std::sync::OnceLock<std::path::PathBuf> = std::sync::OnceLock::new();
+
+/// Launches the plant and controller from `dir` instead of the supervisor's own folder: the
+/// Python package's `tightloop` runs inside the interpreter, and its `tightloop-plant` and
+/// `tightloop-controller` are the scripts beside it. Set once, before a run.
+pub fn launch_from(dir: std::path::PathBuf) {
+    let _ = PROGRAMS.set(dir);
+}
+
+/// Starts `bin` from the supervisor's folder (or [`launch_from`]'s).
 pub fn spawn(bin: &str, args: &[String]) -> anyhow::Result<Child> {
-    let exe = std::env::current_exe()?;
-    let path = exe.parent().context("the executable has a folder")?.join(bin);
+    let path = match PROGRAMS.get() {
+        Some(dir) => dir.join(bin),
+        None => std::env::current_exe()?.parent().context("the executable has a folder")?.join(bin),
+    };
     if !path.exists() {
         bail!("{} is missing: build the workspace with `cargo build --release`", path.display());
     }

@@ -236,6 +236,17 @@ pub fn read_with_header(
     on_header: impl FnMut(&Value) -> anyhow::Result<()>,
     on_item: impl FnMut(Item) -> anyhow::Result<()>,
 ) -> anyhow::Result<Recording> {
+    read_all(dir, on_header, on_item, |_| Ok(()))
+}
+
+/// As [`read_with_header`], with each `/events` entry handed to `on_event` in its place
+/// among the samples (the Python package's `events`).
+pub fn read_all(
+    dir: &Path,
+    on_header: impl FnMut(&Value) -> anyhow::Result<()>,
+    on_item: impl FnMut(Item) -> anyhow::Result<()>,
+    on_event: impl FnMut(Value) -> anyhow::Result<()>,
+) -> anyhow::Result<Recording> {
     if !dir.is_dir() {
         bail!("{}: no such run folder", dir.display());
     }
@@ -250,6 +261,7 @@ pub fn read_with_header(
         path: &path,
         on_header,
         on_item,
+        on_event,
         topics: HashMap::new(),
         header: None,
         end: None,
@@ -341,10 +353,11 @@ pub fn read_with_header(
 }
 
 /// What the reader has learnt of the recording so far, and where its samples go.
-struct Reading<'a, H, I> {
+struct Reading<'a, H, I, E> {
     path: &'a Path,
     on_header: H,
     on_item: I,
+    on_event: E,
     topics: HashMap<u16, usize>,
     header: Option<Value>,
     end: Option<Value>,
@@ -352,10 +365,11 @@ struct Reading<'a, H, I> {
     truncated: Option<String>,
 }
 
-impl<H, I> Reading<'_, H, I>
+impl<H, I, E> Reading<'_, H, I, E>
 where
     H: FnMut(&Value) -> anyhow::Result<()>,
     I: FnMut(Item) -> anyhow::Result<()>,
+    E: FnMut(Value) -> anyhow::Result<()>,
 {
     fn bad(&self, why: String) -> anyhow::Error {
         anyhow::anyhow!("{}: {why}", self.path.display())
@@ -393,6 +407,10 @@ where
                         self.header = Some(h);
                     }
                     RUN_END => self.end = Some(parse(data).map_err(|e| self.bad(format!("{at}: {e}")))?),
+                    EVENTS if self.header.is_some() => {
+                        let event = parse(data).map_err(|e| self.bad(format!("{at}: {e}")))?;
+                        (self.on_event)(event)?
+                    }
                     STATE | TELEMETRY | HOST | DRILL | KERNEL if self.header.is_none() => {
                         bail!(self.bad("samples before the /run header: not a tightloop recording".into()))
                     }

@@ -32,8 +32,6 @@ pub const RECORD_BYTES_PER_CYCLE: u64 = 1024;
 /// How often the recording's chunk is closed and handed to the file: a killed supervisor
 /// loses at most this much of its record.
 const RECORDING_FLUSH: Duration = Duration::from_secs(1);
-/// How often an unanswered session is offered again (docs/contract.md, start-up).
-pub const SESSION_REOFFER: Duration = Duration::from_millis(250);
 
 /// Which plant the run has.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -295,7 +293,7 @@ impl Peers {
                     break *r;
                 }
             }
-            if offered.elapsed() >= SESSION_REOFFER {
+            if offered.elapsed() >= tightloop::contract::ports::SESSION_REOFFER {
                 ports.sessions.send_copy(session)?;
                 offered = Instant::now();
             }
@@ -845,6 +843,16 @@ impl Live {
         for k in kernel.samples {
             recorder.take(Item::Kernel(k))?;
         }
+        // A plant's fault in its own words, over the contract: the only account of it from a
+        // plant this supervisor did not launch (its outcome line says the same of one it
+        // did). Read before RELEASE: a sample goes with its publisher when the plant exits.
+        let mut fault = None;
+        while let Some(note) = prepared.ports.faults.receive()? {
+            if note.session_id == prepared.session.session_id && fault.is_none() {
+                events.push("ERROR", "plant_fault", json!({"k": note.k, "fault": note.text()}));
+                fault = Some(*note);
+            }
+        }
         prepared.command(command_kind::RELEASE)?;
         let final_k = recorder.analysis.seen.final_state.map(|s| s.k);
         events.push("INFO", "release", json!({"final_k": final_k, "ended_by": ending.ended_by}));
@@ -853,17 +861,11 @@ impl Live {
             peers.standby.as_mut().map_or((None, Value::Null), |s| s.finish(Duration::from_secs(5)));
         let (plant_code, mut plant_outcome) =
             peers.plant.as_mut().map_or((None, Value::Null), |p| p.finish(Duration::from_secs(5)));
-        // A plant's fault in its own words, over the contract: the only account of it from a
-        // plant this supervisor did not launch (an outcome line says the same of its own).
-        while let Some(note) = prepared.ports.faults.receive()? {
-            if note.session_id == prepared.session.session_id && plant_outcome["fault"].is_null() {
-                let text = note.text();
-                events.push("ERROR", "plant_fault", json!({"k": note.k, "fault": text}));
-                if !plant_outcome.is_object() {
-                    plant_outcome = json!({});
-                }
-                plant_outcome["fault"] = Value::String(text);
+        if let (Some(note), true) = (fault, plant_outcome["fault"].is_null()) {
+            if !plant_outcome.is_object() {
+                plant_outcome = json!({});
             }
+            plant_outcome["fault"] = Value::String(note.text());
         }
         let plant_exit = ending.plant_exit.or(plant_code);
         let Recorder { mut recording, analysis, mut event_log, .. } = recorder;

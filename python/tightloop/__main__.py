@@ -1,0 +1,5 @@
+"""`python -m tightloop ...`: the `tightloop` command."""
+
+from ._cli import tightloop
+
+tightloop()

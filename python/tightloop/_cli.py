@@ -1,0 +1,31 @@
+"""The console scripts pip installs: the Rust programs, in this interpreter."""
+
+import os
+import sys
+import sysconfig
+
+from . import _native
+
+
+def _programs() -> str:
+    """The folder of the console scripts, from which `tightloop run` launches its peers."""
+    here = os.path.dirname(os.path.abspath(sys.argv[0]))
+    if os.path.exists(os.path.join(here, "tightloop-plant")):
+        return here
+    return sysconfig.get_path("scripts")
+
+
+def _run(program, name):
+    sys.exit(_native.main(program, [name] + sys.argv[1:], _programs()))
+
+
+def tightloop():
+    _run(_native.Program.Tightloop, "tightloop")
+
+
+def plant():
+    _run(_native.Program.Plant, "tightloop-plant")
+
+
+def controller():
+    _run(_native.Program.Controller, "tightloop-controller")
