@@ -17,7 +17,10 @@ use clap::Parser;
 use pyo3::exceptions::{PyOSError, PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyBytes, PyDict, PyList, PyTuple};
+use tightloop::contract::monotonic_ns;
 use tightloop::contract::session::Session;
+use hdrhistogram::Histogram;
+use tightloop_record::measure::{histogram, percentiles};
 use tightloop::realtime::CountingAllocator;
 use tightloop_driver::{Driver, DriverArgs, DriverError, JointState};
 use tightloop_run::recording::{self, Item};
@@ -55,6 +58,10 @@ struct PyDriver {
     device: Py<PyAny>,
     /// `tightloop.Refused`: a refusal, not a fault.
     refused: Py<PyAny>,
+    /// What each cycle's `read` and `write` cost the loop, interpreter entry and conversions
+    /// included, ns (the histograms are made before the loop: recording allocates nothing).
+    read_ns: Histogram<u64>,
+    write_ns: Histogram<u64>,
 }
 
 impl PyDriver {
@@ -157,11 +164,17 @@ impl Driver for PyDriver {
     }
 
     fn read(&mut self) -> Result<JointState, DriverError> {
-        self.call("read", no_args, joint_state)
+        let start = monotonic_ns();
+        let state = self.call("read", no_args, joint_state);
+        let _ = self.read_ns.record(monotonic_ns().saturating_sub(start).max(1));
+        state
     }
 
     fn write(&mut self, tau: [f64; 2]) -> Result<(), DriverError> {
-        self.call("write", move |py| PyTuple::new(py, [PyTuple::new(py, tau)?]), |_| Ok(()))
+        let start = monotonic_ns();
+        let written = self.call("write", move |py| PyTuple::new(py, [PyTuple::new(py, tau)?]), |_| Ok(()));
+        let _ = self.write_ns.record(monotonic_ns().saturating_sub(start).max(1));
+        written
     }
 
     fn deactivate(&mut self) -> Result<(), DriverError> {
@@ -223,13 +236,17 @@ fn run_driver(
         }
     };
     let role = argv.first().map_or("python-plant", |s| s.as_str()).to_owned();
-    let mut driver = PyDriver { device, refused };
+    let mut driver = PyDriver { device, refused, read_ns: histogram(), write_ns: histogram() };
     let _saved = SavedSignals::save();
     let (exit, result) = py.detach(|| tightloop_driver::run_to_outcome(&role, &mut driver, &args));
     match result {
         Ok(outcome) => {
-            let json = serde_json::to_string(&outcome).map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
-            Ok((exit.code(), Some(json), None))
+            let mut json = serde_json::to_value(&outcome).map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
+            json["callback_ns"] = serde_json::json!({
+                "read": percentiles(&driver.read_ns),
+                "write": percentiles(&driver.write_ns),
+            });
+            Ok((exit.code(), Some(json.to_string()), None))
         }
         Err(e) => Ok((exit.code(), None, Some(e.to_string()))),
     }

@@ -153,6 +153,21 @@ def test_a_truncated_recording_is_read_as_far_as_it_goes(simulated_run, tmp_path
     assert run.state.tobytes() == whole.state[: len(run.state)].tobytes()
 
 
+def test_the_examples_run_on_a_real_run(simulated_run, tmp_path):
+    done = subprocess.run([sys.executable, str(EXAMPLE_PLANT.parent / "plot_run.py"), str(simulated_run)],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert (simulated_run / "python-errors.png").stat().st_size > 10_000
+    # The notebook's code cells, in order, as a script (headless).
+    notebook = json.loads((EXAMPLE_PLANT.parent / "run.ipynb").read_text())
+    code = "\n".join("".join(c["source"]) for c in notebook["cells"] if c["cell_type"] == "code")
+    script = tmp_path / "notebook.py"
+    script.write_text("import matplotlib\nmatplotlib.use('Agg')\n" + code + "\nprint('NOTEBOOK DONE')\n")
+    env = dict(os.environ, TIGHTLOOP_RUN=str(simulated_run))
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120, env=env)
+    assert done.returncode == 0 and "NOTEBOOK DONE" in done.stdout, done.stderr
+
+
 def test_open_run_names_what_is_wrong():
     with pytest.raises(FileNotFoundError, match="no such run folder"):
         tightloop.open_run("/nonexistent/run")

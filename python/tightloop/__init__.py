@@ -114,6 +114,9 @@ class Outcome:
     fault: Optional[str] = None
     safe_stops: int = 0
     took_over_at: Optional[int] = None
+    #: What the callbacks cost the loop per call, interpreter entry included: percentiles of
+    #: ``read`` and ``write`` in ns (``count``, ``p50``, ``p90``, ``p99``, ``p999``, ``max``).
+    callback_ns: Optional[dict] = None
 
 
 _OUTCOME_FIELDS = {f.name for f in dataclasses.fields(Outcome)}
