@@ -277,13 +277,27 @@ pub(crate) fn pubsub<T: ZeroCopySend + core::fmt::Debug + 'static>(
     prefix: &str,
     topic: &str,
 ) -> Result<publish_subscribe::PortFactory<Ipc, T, ()>, Box<dyn core::error::Error>> {
+    pubsub_buffered(node, prefix, topic, MAX_BUFFER)
+}
+
+/// Sends once or a few times per run (`fault`): a publisher reserves its subscribers'
+/// whole buffers, and 2 KiB notes in buffers of 8192 would be 68 MB of shared memory.
+pub const SMALL_BUFFER: usize = 4;
+
+/// As [`pubsub`], with subscribers' buffers of at most `buffer` samples.
+pub(crate) fn pubsub_buffered<T: ZeroCopySend + core::fmt::Debug + 'static>(
+    node: &Node<Ipc>,
+    prefix: &str,
+    topic: &str,
+    buffer: usize,
+) -> Result<publish_subscribe::PortFactory<Ipc, T, ()>, Box<dyn core::error::Error>> {
     let name = service_name(prefix, topic)?;
     Ok(node
         .service_builder(&name)
         .publish_subscribe::<T>()
         .enable_safe_overflow(true)
         .history_size(0)
-        .subscriber_max_buffer_size(MAX_BUFFER)
+        .subscriber_max_buffer_size(buffer)
         .subscriber_max_borrowed_samples(4)
         .max_publishers(2)
         .max_subscribers(4)

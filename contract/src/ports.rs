@@ -9,7 +9,7 @@ use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 
 use crate::session::{PlantFault, Session, SessionReply};
-use crate::{event, node, pubsub, topic, Command, Ipc, StateSample, Telemetry, TorqueSample, Wake};
+use crate::{event, node, pubsub, pubsub_buffered, topic, Command, Ipc, StateSample, Telemetry, TorqueSample, Wake};
 
 pub type Publisher<T> = iceoryx2::port::publisher::Publisher<Ipc, T, ()>;
 pub type Subscriber<T> = iceoryx2::port::subscriber::Subscriber<Ipc, T, ()>;
@@ -65,6 +65,17 @@ fn subscriber<T: ZeroCopySend + core::fmt::Debug + 'static>(
 ) -> Result<Subscriber<T>, PortError> {
     let service = opened(pubsub::<T>(node, prefix, topic), topic)?;
     port!(service.subscriber_builder().buffer_size(buffer), format!("{topic} subscriber"))
+}
+
+/// The `fault` service's ports: small buffers ([`crate::SMALL_BUFFER`]).
+fn fault_publisher(node: &Node<Ipc>, prefix: &str) -> Result<Publisher<PlantFault>, PortError> {
+    let service = opened(pubsub_buffered::<PlantFault>(node, prefix, topic::FAULT, crate::SMALL_BUFFER), topic::FAULT)?;
+    port!(service.publisher_builder(), "fault publisher")
+}
+
+fn fault_subscriber(node: &Node<Ipc>, prefix: &str) -> Result<Subscriber<PlantFault>, PortError> {
+    let service = opened(pubsub_buffered::<PlantFault>(node, prefix, topic::FAULT, crate::SMALL_BUFFER), topic::FAULT)?;
+    port!(service.subscriber_builder().buffer_size(crate::SMALL_BUFFER), "fault subscriber")
 }
 
 fn listener(node: &Node<Ipc>, prefix: &str, topic: &str) -> Result<EventListener, PortError> {
@@ -125,7 +136,7 @@ impl PlantPorts {
         let early = session_late.is_zero();
         let sessions_now = early.then(|| subscriber(&node, prefix, topic::SESSION, SESSION_BUFFER)).transpose()?;
         let replies = publisher(&node, prefix, topic::SESSION_REPLY)?;
-        let faults = publisher(&node, prefix, topic::FAULT)?;
+        let faults = fault_publisher(&node, prefix)?;
         let state_ready = opened(Wake::new(&node, prefix, topic::STATE_READY, false), topic::STATE_READY)?;
         let torque_ready = listen_for_torques.then(|| listener(&node, prefix, topic::TORQUE_READY)).transpose()?;
         let command_service = Commands::open(&node, prefix)?;
@@ -215,7 +226,7 @@ impl SupervisorPorts {
         let commands = port!(command_service.service.publisher_builder(), "command publisher")?;
         let sessions = publisher(&node, prefix, topic::SESSION)?;
         let replies = subscriber(&node, prefix, topic::SESSION_REPLY, SESSION_BUFFER)?;
-        let faults = subscriber(&node, prefix, topic::FAULT, SESSION_BUFFER)?;
+        let faults = fault_subscriber(&node, prefix)?;
         opened(pubsub::<TorqueSample>(&node, prefix, topic::TORQUE), topic::TORQUE)?;
         opened(event(&node, prefix, topic::STATE_READY), topic::STATE_READY)?;
         opened(event(&node, prefix, topic::TORQUE_READY), topic::TORQUE_READY)?;
@@ -261,7 +272,7 @@ impl FakePeers {
         let states = subscriber(&node, prefix, topic::STATE, state_buffer)?;
         let sessions = publisher(&node, prefix, topic::SESSION)?;
         let replies = subscriber(&node, prefix, topic::SESSION_REPLY, SESSION_BUFFER)?;
-        let faults = subscriber(&node, prefix, topic::FAULT, SESSION_BUFFER)?;
+        let faults = fault_subscriber(&node, prefix)?;
         let command_service = Commands::open(&node, prefix)?;
         let commands = Some(port!(command_service.service.publisher_builder(), "command publisher")?);
         let torques = publisher(&node, prefix, topic::TORQUE)?;

@@ -131,8 +131,9 @@ impl SessionReply {
         Self { session_id, accepted: 1, pid: std::process::id(), q, dq, reason: [0; REASON_BYTES] }
     }
 
+    /// A longer reason keeps its end (a traceback's last line is the exception), after "…".
     pub fn refuse(session_id: u64, reason: &str) -> Self {
-        let reason = text_head(reason);
+        let reason = text_tail(reason);
         Self { session_id, accepted: 0, pid: std::process::id(), q: [f64::NAN; 2], dq: [f64::NAN; 2], reason }
     }
 
@@ -215,18 +216,19 @@ mod tests {
         let text = PlantFault::new(1, 7, &long).text();
         assert!(text.starts_with('…') && text.ends_with("ZeroDivisionError: é"), "{text}");
         assert!(text.len() <= FAULT_TEXT_BYTES);
-        let refused = SessionReply::refuse(1, &"é".repeat(200)).reason_text();
-        assert!(refused.len() <= REASON_BYTES && refused.chars().all(|c| c == 'é'));
+        let refused = SessionReply::refuse(1, &format!("{}the last line", "é".repeat(200))).reason_text();
+        assert!(refused.len() <= REASON_BYTES && refused.ends_with("the last line"), "{refused}");
     }
 
     #[test]
-    fn a_refusal_keeps_its_reason_and_cuts_long_ones_on_a_character() {
+    fn a_refusal_keeps_its_reason_and_cuts_long_ones_on_a_character_keeping_the_end() {
         let r = SessionReply::refuse(7, "period 2000000 ns: this plant runs at 1 kHz");
         assert_eq!(r.accepted, 0);
         assert_eq!(r.reason_text(), "period 2000000 ns: this plant runs at 1 kHz");
         let long = "é".repeat(200);
         let cut = SessionReply::refuse(7, &long).reason_text();
-        assert!(cut.len() <= REASON_BYTES && cut.chars().all(|c| c == 'é'), "{cut}");
+        assert!(cut.len() <= REASON_BYTES && cut.starts_with('…'), "{cut}");
+        assert!(cut.chars().skip(1).all(|c| c == 'é'), "{cut}");
     }
 
     #[test]

@@ -406,13 +406,19 @@ fn run_guarded<P: Device>(guard: &mut SafeStop<P>, config: &RunConfig) -> Result
             guard.device.set_case(slot.1);
             *slot = (u64::MAX, 0);
         }
-        let read = guard.driver().read();
+        // A device that faulted on its write is stopped: it is not read again, and the first
+        // fault is the one reported.
+        let read = if flags & state_flags::FAULT != 0 {
+            Err(DriverError::Fault("stopped after a fault".into()))
+        } else {
+            guard.driver().read()
+        };
         let JointState { q, dq } = match read {
             Ok(state) => state,
             Err(e) => {
                 // The last sample still goes out, flagged, so that the supervisor knows why.
                 guard.stop();
-                outcome.fault = Some(e.to_string());
+                outcome.fault.get_or_insert(e.to_string());
                 flags |= state_flags::FAULT;
                 JointState { q: [f64::NAN; 2], dq: [f64::NAN; 2] }
             }
@@ -428,6 +434,7 @@ fn run_guarded<P: Device>(guard: &mut SafeStop<P>, config: &RunConfig) -> Result
             if !guard.stopped() {
                 if let Err(e) = guard.driver().deactivate() {
                     outcome.fault.get_or_insert(e.to_string());
+                    flags |= state_flags::FAULT;
                 }
                 guard.stop();
             }
@@ -452,8 +459,9 @@ fn run_guarded<P: Device>(guard: &mut SafeStop<P>, config: &RunConfig) -> Result
             skipped_before,
         };
         if let (true, Some(fault)) = (last, &outcome.fault) {
-            // The words before the flag, so that a supervisor that sees FAULT has them.
-            ipc!(ports.faults.send_copy(PlantFault::new(session.session_id, k, fault)))?;
+            // The words before the flag, so that a supervisor that sees FAULT has them. A note
+            // that cannot be sent must not keep the FINAL state from going out.
+            let _ = ports.faults.send_copy(PlantFault::new(session.session_id, k, fault));
         }
         let before_send = allocations.map(|count| count());
         ipc!(state_pub.send_copy(sample))?;

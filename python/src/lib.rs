@@ -14,15 +14,15 @@ use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
 use std::sync::Mutex;
 
 use clap::Parser;
+use hdrhistogram::Histogram;
 use pyo3::exceptions::{PyOSError, PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyBytes, PyDict, PyList, PyTuple};
 use tightloop::contract::monotonic_ns;
 use tightloop::contract::session::Session;
-use hdrhistogram::Histogram;
-use tightloop_record::measure::{histogram, percentiles};
 use tightloop::realtime::CountingAllocator;
 use tightloop_driver::{Driver, DriverArgs, DriverError, JointState};
+use tightloop_record::measure::{histogram, percentiles};
 use tightloop_run::recording::{self, Item};
 
 // The steady-loop check counts the Rust side's allocations (Python's own go elsewhere).
@@ -330,6 +330,18 @@ impl Filler {
         Row { filler: self, i: 0 }
     }
 
+    /// Empties every column, keeping them.
+    fn clear(&mut self) {
+        self.rows = 0;
+        for column in &mut self.columns {
+            match column {
+                Column::F64(v) => v.clear(),
+                Column::U64(v) => v.clear(),
+                Column::Text(v) => v.clear(),
+            }
+        }
+    }
+
     fn take(&mut self) -> Batch {
         self.rows = 0;
         Batch { names: std::mem::take(&mut self.names), columns: std::mem::take(&mut self.columns) }
@@ -440,11 +452,14 @@ struct Stream {
     batches: Mutex<Option<Receiver<Sent>>>,
 }
 
-fn send_full(tx: &SyncSender<Sent>, filler: &mut Filler, rows: usize) -> anyhow::Result<()> {
-    if filler.rows >= rows {
-        tx.send(Ok(filler.take())).map_err(|_| anyhow::anyhow!("the reader was dropped"))?;
+/// Sends the batch once it is full; whether it did. An error once the reader has gone ends
+/// the reading.
+fn send_full(tx: &SyncSender<Sent>, filler: &mut Filler, rows: usize) -> anyhow::Result<bool> {
+    if filler.rows < rows {
+        return Ok(false);
     }
-    Ok(())
+    tx.send(Ok(filler.take())).map_err(|_| anyhow::anyhow!("the reader was dropped"))?;
+    Ok(true)
 }
 
 #[pymethods]
@@ -456,49 +471,7 @@ impl Stream {
         let (tx, rx) = sync_channel::<Sent>(2);
         std::thread::Builder::new()
             .name("tightloop-read".into())
-            .spawn(move || {
-                let mut filler = Filler::new();
-                let events = std::cell::RefCell::new(Filler::new());
-                let result = recording::read_all(
-                    &dir,
-                    |_| Ok(()),
-                    |item| {
-                        if wants(topic, &item) {
-                            fill(&mut filler, &item);
-                            send_full(&tx, &mut filler, rows)?;
-                        }
-                        Ok(())
-                    },
-                    |event| {
-                        if topic == Topic::Events {
-                            let mut events = events.borrow_mut();
-                            events
-                                .row()
-                                .u("t_ns", event["t_ns"].as_u64().unwrap_or(0))
-                                .text("process", event["process"].as_str().unwrap_or("").to_owned())
-                                .text("level", event["level"].as_str().unwrap_or("").to_owned())
-                                .text("event", event["event"].as_str().unwrap_or("").to_owned())
-                                .text("json", event.to_string());
-                            send_full(&tx, &mut events, rows)?;
-                        }
-                        Ok(())
-                    },
-                );
-                let last = if topic == Topic::Events { events.into_inner() } else { filler };
-                let mut last = last;
-                match result {
-                    Ok(_) if last.rows > 0 => {
-                        let _ = tx.send(Ok(last.take()));
-                    }
-                    Ok(_) => {}
-                    Err(e) => {
-                        if last.rows > 0 {
-                            let _ = tx.send(Ok(last.take()));
-                        }
-                        let _ = tx.send(Err(format!("{e:#}")));
-                    }
-                }
-            })
+            .spawn(move || read_stream(&dir, topic, rows, &tx))
             .map_err(|e| PyOSError::new_err(e.to_string()))?;
         Ok(Self { batches: Mutex::new(Some(rx)) })
     }
@@ -509,26 +482,82 @@ impl Stream {
 
     /// The next batch: a list of (name, dtype, bytes or list of str); StopIteration at the end.
     fn __next__<'py>(&self, py: Python<'py>) -> PyResult<Option<Bound<'py, PyList>>> {
-        let mut guard = self.batches.lock().map_err(|_| PyRuntimeError::new_err("the stream's lock was poisoned"))?;
-        let Some(rx) = guard.take() else { return Ok(None) };
-        let (rx, received) = py.detach(move || {
-            let received = rx.recv();
-            (rx, received)
+        // The lock is taken with the interpreter released: a second thread waiting on it must
+        // not hold the interpreter that this one needs back.
+        let received = py.detach(|| {
+            let mut guard = self.batches.lock().map_err(|_| "the stream's lock was poisoned".to_owned())?;
+            let Some(rx) = guard.as_ref() else { return Ok(None) };
+            match rx.recv() {
+                Ok(Ok(batch)) => Ok(Some(batch)),
+                Ok(Err(e)) => {
+                    *guard = None;
+                    Err(e)
+                }
+                Err(_) => {
+                    *guard = None;
+                    Ok(None)
+                }
+            }
         });
-        *guard = Some(rx);
-        let batch = match received {
-            Ok(Ok(batch)) => batch,
-            Ok(Err(e)) => {
-                *guard = None;
-                return Err(PyOSError::new_err(e));
-            }
-            Err(_) => {
-                *guard = None;
-                return Ok(None);
-            }
-        };
-        batch_to_python(py, batch).map(Some)
+        match received {
+            Ok(Some(batch)) => batch_to_python(py, batch).map(Some),
+            Ok(None) => Ok(None),
+            Err(e) => Err(PyOSError::new_err(e)),
+        }
     }
+}
+
+/// The reading thread of a [`Stream`]: batches go out as they fill, then the last one. A
+/// stream with no sample at all still sends its columns, empty, so that its array has fields.
+fn read_stream(dir: &std::path::Path, topic: Topic, rows: usize, tx: &SyncSender<Sent>) {
+    let mut filler = Filler::new();
+    let mut events = Filler::new();
+    let sent = std::cell::Cell::new(false);
+    let result = recording::read_all(
+        dir,
+        |_| Ok(()),
+        |item| {
+            if wants(topic, &item) {
+                fill(&mut filler, &item);
+                sent.set(sent.get() | send_full(tx, &mut filler, rows)?);
+            }
+            Ok(())
+        },
+        |data| {
+            if topic == Topic::Events {
+                fill_event(&mut events, &serde_json::from_slice(data).unwrap_or_default());
+                sent.set(sent.get() | send_full(tx, &mut events, rows)?);
+            }
+            Ok(())
+        },
+    );
+    let mut last = if topic == Topic::Events { events } else { filler };
+    if last.rows > 0 || !sent.get() {
+        if last.rows == 0 {
+            // One row of defaults makes the columns; it is taken out again.
+            match topic {
+                Topic::State => fill(&mut last, &Item::State(Default::default())),
+                Topic::Telemetry => fill(&mut last, &Item::Telemetry(Default::default())),
+                Topic::Host => fill(&mut last, &Item::Host(Default::default())),
+                Topic::Events => fill_event(&mut last, &serde_json::Value::Null),
+            }
+            last.clear();
+        }
+        let _ = tx.send(Ok(last.take()));
+    }
+    if let Err(e) = result {
+        let _ = tx.send(Err(format!("{e:#}")));
+    }
+}
+
+fn fill_event(filler: &mut Filler, event: &serde_json::Value) {
+    filler
+        .row()
+        .u("t_ns", event["t_ns"].as_u64().unwrap_or(0))
+        .text("process", event["process"].as_str().unwrap_or("").to_owned())
+        .text("level", event["level"].as_str().unwrap_or("").to_owned())
+        .text("event", event["event"].as_str().unwrap_or("").to_owned())
+        .text("json", event.to_string());
 }
 
 /// The run in `dir` through this tightloop's accounting: its report (JSON), with trace.csv
@@ -570,6 +599,17 @@ impl Table {
     }
 
     fn __next__<'py>(&self, py: Python<'py>) -> PyResult<Option<Bound<'py, PyList>>> {
+        // Read with the interpreter released (and the lock taken without it).
+        let batch = py.detach(|| self.next_rows())?;
+        match batch {
+            Some(batch) => batch_to_python(py, batch).map(Some),
+            None => Ok(None),
+        }
+    }
+}
+
+impl Table {
+    fn next_rows(&self) -> PyResult<Option<Batch>> {
         let mut guard = self.lines.lock().map_err(|_| PyRuntimeError::new_err("the table's lock was poisoned"))?;
         let (lines, line_no) = &mut *guard;
         let mut filler = Filler::new();
@@ -579,20 +619,41 @@ impl Table {
             *line_no += 1;
             let mut row = filler.row();
             for (name, field) in self.header.iter().zip(line.split(',')) {
-                match name.as_str() {
-                    "outcome" | "cause" => row.text(name, field.to_owned()),
-                    "k" | "lateness_ns" | "clamped" | "answered" => {
-                        row.u(name, field.parse().map_err(|_| bad_field(&self.path, *line_no, name, field))?)
-                    }
+                match Self::kind(name) {
+                    'S' => row.text(name, field.to_owned()),
+                    'U' => row.u(name, field.parse().map_err(|_| bad_field(&self.path, *line_no, name, field))?),
                     _ if field.is_empty() => row.f(name, f64::NAN),
                     _ => row.f(name, field.parse().map_err(|_| bad_field(&self.path, *line_no, name, field))?),
                 };
             }
         }
-        if filler.rows == 0 {
-            return Ok(None);
+        if filler.rows > 0 {
+            return Ok(Some(filler.take()));
         }
-        batch_to_python(py, filler.take()).map(Some)
+        if *line_no == 1 {
+            // A table with no rows still gives its columns, once.
+            *line_no += 1;
+            let mut row = filler.row();
+            for name in &self.header {
+                match Self::kind(name) {
+                    'S' => row.text(name, String::new()),
+                    'U' => row.u(name, 0),
+                    _ => row.f(name, 0.0),
+                };
+            }
+            filler.clear();
+            return Ok(Some(filler.take()));
+        }
+        Ok(None)
+    }
+
+    /// A column's type by its name: text, unsigned, or (the rest) float.
+    fn kind(name: &str) -> char {
+        match name {
+            "outcome" | "cause" => 'S',
+            "k" | "lateness_ns" | "clamped" | "answered" => 'U',
+            _ => 'F',
+        }
     }
 }
 

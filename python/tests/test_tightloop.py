@@ -53,13 +53,13 @@ def scenario(tmp: Path, duration_s: float = 2.0, trip_after_misses: int = 1000) 
 
 
 def supervise(tmp: Path, name: str, *extra: str) -> subprocess.Popen:
-    """`tightloop run` of the short scenario with an external plant on its own prefix."""
+    """`tightloop run` of the short scenario with an external plant on its own prefix; its
+    output goes to files (a pipe nobody reads could fill and stall it)."""
     return subprocess.Popen(
         [program("tightloop"), "run", "--plant", "external", "--scenario", str(scenario(tmp)), "--quiet",
          "--prefix", prefix(name), "--out", str(tmp / "run"), *extra],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
+        stdout=open(tmp / "supervisor.out", "w"),
+        stderr=open(tmp / "supervisor.err", "w"),
     )
 
 
@@ -191,7 +191,7 @@ def run_plant_beside(tmp: Path, name: str, body: str):
         [sys.executable, str(plant_script(tmp, body)), "--prefix", prefix(name), "--start-timeout", "60"],
         capture_output=True, text=True, timeout=300,
     )
-    sup.communicate(timeout=120)
+    sup.wait(timeout=120)
     return plant, read_report(tmp / "run")
 
 
@@ -257,6 +257,14 @@ def test_a_refusal_reaches_the_report_in_the_drivers_words(tmp_path):
     assert plant.returncode == 1, plant.stderr
     assert "this arm runs at 500 Hz, not 1000" in plant.stdout
     assert "this arm runs at 500 Hz, not 1000" in " ".join(report["verdict_reasons"]), report["verdict_reasons"]
+    assert not (tmp_path / "run" / "run.mcap").exists(), "a run refused before its loop records nothing"
+
+
+def test_a_table_with_no_rows_still_has_its_columns(tmp_path):
+    (tmp_path / "outcomes.csv").write_text("k,outcome,cause,lateness_ns\n")
+    batches = [tightloop._structured(b) for b in tightloop._native.Table(tmp_path / "outcomes.csv", 10)]
+    assert len(batches) == 1 and len(batches[0]) == 0
+    assert batches[0].dtype.names == ("k", "outcome", "cause", "lateness_ns")
 
 
 def test_bad_arguments_and_a_wrong_driver_are_named():

@@ -18,11 +18,12 @@ import os
 import shutil
 import tempfile
 import weakref
-from typing import Iterator, Optional, Sequence
-
-import numpy as np
+from typing import TYPE_CHECKING, Iterator, Optional, Sequence
 
 from . import _native
+
+if TYPE_CHECKING:  # numpy is imported where arrays are made: a launched plant needs none
+    import numpy as np
 
 __all__ = [
     "CONTRACT_VERSION",
@@ -98,7 +99,8 @@ class Driver:
 class Outcome:
     """How a plant's run ended."""
 
-    #: The process's exit status: 0 done, 3 trip or fault, 1 error, 2 bad arguments.
+    #: The process's exit status: 0 done (or ``--help``, with nothing run), 3 trip or fault,
+    #: 1 error. Bad arguments raise ``ValueError`` instead.
     exit_code: int
     #: Why there was no run (no supervisor, a refused session), or None.
     error: Optional[str] = None
@@ -139,6 +141,11 @@ def run_driver(
     ``args`` is a plant's command line (``sys.argv[1:]``: ``--prefix``, ``--core``,
     ``--fifo-priority``, ``--cpu-dma-latency``, ``--pacing``, ``--start-timeout``); the
     keywords say the same from Python. Bad arguments raise ``ValueError`` naming them.
+
+    The process is set up for real time as any plant is, and stays so after the call: pinned
+    to ``core``, SCHED_FIFO, its memory locked, PM QoS held. Run a plant as a process of its
+    own, and run no other Python thread in it: one that holds the interpreter delays each
+    callback by up to ``sys.getswitchinterval()`` (5 ms).
     """
     if not isinstance(driver, Driver):
         raise TypeError(f"run_driver takes a tightloop.Driver, not {type(driver).__name__}")
@@ -167,8 +174,10 @@ _STREAMS = ("state", "telemetry", "host", "events")
 _TABLES = ("trace", "outcomes")
 
 
-def _structured(batch) -> np.ndarray:
+def _structured(batch) -> "np.ndarray":
     """A batch from the native reader, [(name, dtype, data)], as a structured array."""
+    import numpy as np
+
     columns = []
     for name, dtype, data in batch:
         if dtype == "str":
@@ -183,11 +192,11 @@ def _structured(batch) -> np.ndarray:
     return out
 
 
-def _concatenate(batches: Iterator[np.ndarray]) -> np.ndarray:
-    parts = list(batches)
-    if not parts:
-        return np.empty(0, dtype=[])
-    return np.concatenate(parts)
+def _concatenate(batches: Iterator["np.ndarray"]) -> "np.ndarray":
+    import numpy as np
+
+    # The reader always sends one batch at least (an empty one has the columns).
+    return np.concatenate(list(batches))
 
 
 class Run:
@@ -225,7 +234,7 @@ class Run:
         self._analysed()
         return self._report
 
-    def batches(self, name: str, rows: int = BATCH_ROWS) -> Iterator[np.ndarray]:
+    def batches(self, name: str, rows: int = BATCH_ROWS) -> Iterator["np.ndarray"]:
         """``name`` (state, telemetry, host, events, outcomes or trace) as structured arrays
         of at most ``rows`` rows each, in recorded order."""
         if name in _STREAMS:
@@ -237,7 +246,7 @@ class Run:
         for batch in source:
             yield _structured(batch)
 
-    def array(self, name: str) -> np.ndarray:
+    def array(self, name: str) -> "np.ndarray":
         """``name`` whole, as one structured array."""
         if name not in self._cache:
             self._cache[name] = _concatenate(self.batches(name))
@@ -260,6 +269,8 @@ class Run:
         """The report's headline figures computed here, from the arrays: the outcome counts,
         the jitter and latency percentiles, and the RMSE per case. They agree with
         :attr:`report` (the percentiles to its histograms' 3 significant digits)."""
+        import numpy as np
+
         outcomes = self.outcomes
         names, counts = np.unique(outcomes["outcome"].astype(str), return_counts=True)
         count = dict(zip(names.tolist(), counts.tolist()))
@@ -308,9 +319,11 @@ class Run:
         return f"tightloop.Run({self.path!r})"
 
 
-def _percentiles(values: np.ndarray) -> dict:
+def _percentiles(values: "np.ndarray") -> dict:
     """Nearest-rank percentiles (what an HDR histogram's value_at_quantile reads, before its
     3-digit rounding)."""
+    import numpy as np
+
     if len(values) == 0:
         return {"count": 0}
     ordered = np.sort(values)

@@ -1,6 +1,7 @@
 """The console scripts pip installs: the Rust programs, in this interpreter."""
 
 import os
+import signal
 import sys
 import sysconfig
 
@@ -16,6 +17,11 @@ def _programs() -> str:
 
 
 def _run(program, name):
+    # The programs take SIGINT and SIGTERM themselves (a run stops safely on them) or leave
+    # them to their default action, as the binaries do: Python's handler would never run
+    # while the program holds the interpreter released.
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_DFL)
     sys.exit(_native.main(program, [name] + sys.argv[1:], _programs()))
 
 

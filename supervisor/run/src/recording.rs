@@ -239,13 +239,13 @@ pub fn read_with_header(
     read_all(dir, on_header, on_item, |_| Ok(()))
 }
 
-/// As [`read_with_header`], with each `/events` entry handed to `on_event` in its place
-/// among the samples (the Python package's `events`).
+/// As [`read_with_header`], with each `/events` entry's JSON handed to `on_event` in its
+/// place among the samples, unparsed (the Python package's `events`).
 pub fn read_all(
     dir: &Path,
     on_header: impl FnMut(&Value) -> anyhow::Result<()>,
     on_item: impl FnMut(Item) -> anyhow::Result<()>,
-    on_event: impl FnMut(Value) -> anyhow::Result<()>,
+    on_event: impl FnMut(&[u8]) -> anyhow::Result<()>,
 ) -> anyhow::Result<Recording> {
     if !dir.is_dir() {
         bail!("{}: no such run folder", dir.display());
@@ -369,7 +369,7 @@ impl<H, I, E> Reading<'_, H, I, E>
 where
     H: FnMut(&Value) -> anyhow::Result<()>,
     I: FnMut(Item) -> anyhow::Result<()>,
-    E: FnMut(Value) -> anyhow::Result<()>,
+    E: FnMut(&[u8]) -> anyhow::Result<()>,
 {
     fn bad(&self, why: String) -> anyhow::Error {
         anyhow::anyhow!("{}: {why}", self.path.display())
@@ -407,10 +407,7 @@ where
                         self.header = Some(h);
                     }
                     RUN_END => self.end = Some(parse(data).map_err(|e| self.bad(format!("{at}: {e}")))?),
-                    EVENTS if self.header.is_some() => {
-                        let event = parse(data).map_err(|e| self.bad(format!("{at}: {e}")))?;
-                        (self.on_event)(event)?
-                    }
+                    EVENTS if self.header.is_some() => (self.on_event)(data)?,
                     STATE | TELEMETRY | HOST | DRILL | KERNEL if self.header.is_none() => {
                         bail!(self.bad("samples before the /run header: not a tightloop recording".into()))
                     }

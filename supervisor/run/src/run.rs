@@ -847,7 +847,7 @@ impl Live {
         // plant this supervisor did not launch (its outcome line says the same of one it
         // did). Read before RELEASE: a sample goes with its publisher when the plant exits.
         let mut fault = None;
-        while let Some(note) = prepared.ports.faults.receive()? {
+        while let Ok(Some(note)) = prepared.ports.faults.receive() {
             if note.session_id == prepared.session.session_id && fault.is_none() {
                 events.push("ERROR", "plant_fault", json!({"k": note.k, "fault": note.text()}));
                 fault = Some(*note);
