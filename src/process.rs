@@ -39,6 +39,21 @@ impl ProcessArgs {
 }
 
 /// The robot of a description file, or the shipped default.
+/// A program's command line parsed, or the exit status after clap has printed why not (0
+/// after `--help`): the one way the programs' `main`s, run by a binary or by the Python
+/// package, read their arguments.
+pub fn parse_command_line<P, I, T>(args: I) -> Result<P, u8>
+where
+    P: clap::Parser,
+    I: IntoIterator<Item = T>,
+    T: Into<std::ffi::OsString> + Clone,
+{
+    P::try_parse_from(args).map_err(|e| {
+        let _ = e.print();
+        u8::try_from(e.exit_code()).unwrap_or(2)
+    })
+}
+
 pub fn load_robot(path: Option<&Path>) -> Result<Robot, ConfigError> {
     let params: RobotParams = match path {
         Some(p) => from_toml_file(p)?,

@@ -32,12 +32,9 @@ where
     I: IntoIterator<Item = T>,
     T: Into<OsString> + Clone,
 {
-    let args = match Args::try_parse_from(args) {
+    let args: Args = match tightloop::process::parse_command_line(args) {
         Ok(args) => args,
-        Err(e) => {
-            let _ = e.print();
-            return u8::try_from(e.exit_code()).unwrap_or(2);
-        }
+        Err(code) => return code,
     };
     let driver = tightloop::process::load_robot(args.robot.as_deref())
         .map_err(|e| e.to_string())

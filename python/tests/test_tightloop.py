@@ -177,9 +177,9 @@ def test_open_run_names_what_is_wrong():
         next(tightloop.Run.__new__(tightloop.Run).batches("torques"))
 
 
-def plant_script(tmp: Path, body: str) -> Path:
+def plant_script(tmp: Path, *parts: str) -> Path:
     path = tmp / "plant.py"
-    path.write_text(textwrap.dedent(body))
+    path.write_text("".join(textwrap.dedent(part) for part in parts))
     return path
 
 
@@ -232,19 +232,24 @@ def test_an_exception_in_write_stops_safely_and_the_report_has_its_traceback(tmp
     assert "contract violation" not in reasons, reasons
 
 
-REFUSING = """
-    import sys
+# A device that stays where it is: a driver for the tests that are not about motion.
+STILL = """
+    import os, signal, sys, time
     import tightloop
 
-    class Picky(tightloop.Driver):
-        def configure(self, session):
-            raise tightloop.Refused(f"this arm runs at 500 Hz, not {session['rate_hz']:.0f}")
+    class Still(tightloop.Driver):
         def read(self):
             return (0.0, 0.0), (0.0, 0.0)
         def write(self, tau):
             pass
         def safe_stop(self):
             pass
+"""
+
+REFUSING = STILL + """
+    class Picky(Still):
+        def configure(self, session):
+            raise tightloop.Refused(f"this arm runs at 500 Hz, not {session['rate_hz']:.0f}")
 
     outcome = tightloop.run_driver(Picky(), args=sys.argv[1:])
     print("ERROR", outcome.error)
@@ -282,17 +287,6 @@ def test_bad_arguments_and_a_wrong_driver_are_named():
 def test_keyboard_interrupt_works_again_after_a_run(tmp_path):
     """The runtime takes SIGINT to stop safely; Python's own handling is back afterwards."""
     body = """
-        import os, signal, sys, time
-        import tightloop
-
-        class Still(tightloop.Driver):
-            def read(self):
-                return (0.0, 0.0), (0.0, 0.0)
-            def write(self, tau):
-                pass
-            def safe_stop(self):
-                pass
-
         # No supervisor: the run ends with an error after its start timeout.
         outcome = tightloop.run_driver(Still(), args=sys.argv[1:])
         assert outcome.exit_code == 1 and "session" in outcome.error, outcome
@@ -303,7 +297,7 @@ def test_keyboard_interrupt_works_again_after_a_run(tmp_path):
             print("KEYBOARD INTERRUPT")
     """
     done = subprocess.run(
-        [sys.executable, str(plant_script(tmp_path, body)), "--prefix", prefix("sigint"), "--start-timeout", "0.5"],
+        [sys.executable, str(plant_script(tmp_path, STILL, body)), "--prefix", prefix("sigint"), "--start-timeout", "0.5"],
         capture_output=True, text=True, timeout=60,
     )
     assert "KEYBOARD INTERRUPT" in done.stdout, (done.stdout, done.stderr)

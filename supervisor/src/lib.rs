@@ -557,12 +557,11 @@ where
     // interrupted at any moment writes its report and leaves no IPC files behind); every
     // other command takes them as usual.
     signals::block();
-    let cli = match Cli::try_parse_from(args) {
+    let cli: Cli = match tightloop::process::parse_command_line(args) {
         Ok(cli) => cli,
-        Err(e) => {
+        Err(code) => {
             signals::unblock();
-            let _ = e.print();
-            return u8::try_from(e.exit_code()).unwrap_or(2);
+            return code;
         }
     };
     match cli.command {
