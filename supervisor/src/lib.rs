@@ -6,7 +6,7 @@
 
 use std::ffi::OsString;
 use std::path::PathBuf;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
@@ -15,6 +15,7 @@ use tightloop::contract::pacing::{Pacing, Wait};
 use tightloop::contract::signals;
 use tightloop::scenario::Drill;
 use tightloop::{LawKind, Scenario, Vec2};
+use tightloop_fleet::{CommandKind, Loop, ZenohArgs};
 use tightloop_run::run::{PlantKind, RunOptions};
 use tightloop_study::study::{self, StudyOptions};
 
@@ -96,6 +97,35 @@ enum Command {
         /// The run's output folder (scenario.toml, trace.csv, report.json).
         dir: PathBuf,
     },
+    /// Every live loop this host can see on Zenoh: a table refreshed in place, or one JSON
+    /// line per loop per second; a loop whose status stops is marked stale (docs/fleet.md).
+    Watch {
+        /// One JSON line per loop per second instead of the table.
+        #[arg(long)]
+        json: bool,
+        /// End after this many seconds (default: until Ctrl-C).
+        #[arg(long)]
+        seconds: Option<f64>,
+        #[command(flatten)]
+        zenoh: ZenohArgs,
+    },
+    /// Sends a running loop a command over Zenoh, as USER; its access control decides.
+    #[command(name = "command")]
+    Remote {
+        /// The loop, HOST/PREFIX as `tightloop watch` names it.
+        #[arg(long, value_parser = Loop::parse)]
+        to: Loop,
+        /// Who sends it: the user of your Zenoh credentials (the key it goes on says so).
+        #[arg(long = "as", value_name = "USER")]
+        user: String,
+        #[command(subcommand)]
+        command: RemoteVerb,
+        /// Seconds to wait for the loop's answer.
+        #[arg(long, default_value_t = 3.0)]
+        timeout: f64,
+        #[command(flatten)]
+        zenoh: ZenohArgs,
+    },
     /// Prints the nominal model at one state as JSON: M, C q̇, G, the end effector, φ.
     Model {
         /// Active joint angles θ1,θ2 in rad.
@@ -107,6 +137,18 @@ enum Command {
         /// Robot description file; default: the shipped five-bar.
         #[arg(long)]
         robot: Option<PathBuf>,
+    },
+}
+
+/// What `tightloop command` asks of a loop.
+#[derive(Subcommand, Clone, Copy)]
+enum RemoteVerb {
+    /// Stop now: the plant stops safely, and the report names who stopped it.
+    Stop,
+    /// Switch the disturbance case from the next cycle on.
+    SetCase {
+        #[arg(value_parser = clap::value_parser!(u32).range(1..=3))]
+        case: u32,
     },
 }
 
@@ -188,6 +230,22 @@ struct RunArgs {
     quiet: bool,
     #[command(flatten)]
     host: HostSetupArgs,
+    #[command(flatten)]
+    zenoh: ZenohArgs,
+}
+
+/// `tightloop watch`: until `seconds` or Ctrl-C.
+fn watch(zenoh: &ZenohArgs, json: bool, seconds: Option<f64>) -> anyhow::Result<()> {
+    if !zenoh.enabled() {
+        anyhow::bail!("watch needs Zenoh: --zenoh-connect ENDPOINT, --zenoh-listen ENDPOINT or --zenoh-config FILE");
+    }
+    if seconds.is_some_and(|s| !(s.is_finite() && s >= 0.0)) {
+        anyhow::bail!("--seconds must be a number of seconds, 0 or more");
+    }
+    signals::catch();
+    let options = tightloop_fleet::WatchOptions { json, seconds };
+    tightloop_fleet::watch(zenoh, &options, &signals::requested)?;
+    Ok(())
 }
 
 fn parse_drill(text: &str) -> Result<Drill, String> {
@@ -533,6 +591,7 @@ fn run_supervised(args: RunArgs) -> anyhow::Result<bool> {
         progress: !args.quiet && std::io::IsTerminal::is_terminal(&std::io::stderr()),
         kernel_record: (!args.host.no_kernel_record).then_some(args.host.kernel_reader),
         cpu_dma_latency_us: (!args.host.no_pm_qos).then_some(args.host.cpu_dma_latency),
+        zenoh: args.zenoh,
         warnings,
     };
     for w in &options.warnings {
@@ -582,6 +641,28 @@ where
         ),
         Command::Tune(args) => run_tune(args),
         Command::Model { q, dq, robot } => model(q, dq, robot),
+        Command::Watch { json, seconds, zenoh } => watch(&zenoh, json, seconds),
+        Command::Remote { to, user, command, timeout, zenoh } => {
+            let kind = match command {
+                RemoteVerb::Stop => CommandKind::Stop,
+                RemoteVerb::SetCase { case } => CommandKind::SetCase(case),
+            };
+            match tightloop_fleet::command(&zenoh, &to, &user, kind, Duration::from_secs_f64(timeout.clamp(0.1, 600.0)))
+            {
+                Ok(answer) if answer["accepted"] == true => {
+                    println!("{answer}");
+                    Ok(())
+                }
+                Ok(answer) => {
+                    println!("{answer}");
+                    return 2;
+                }
+                Err(e) => {
+                    eprintln!("error: {e:#}");
+                    return 2;
+                }
+            }
+        }
         Command::Doctor { seconds, json, out } => doctor(seconds, json, out),
         Command::Report { dir, out } => match tightloop_run::rebuild::rebuild(&dir, out.as_deref()) {
             Ok(report) => {

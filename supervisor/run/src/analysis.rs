@@ -296,6 +296,11 @@ impl Analysis {
         Ok(())
     }
 
+    /// The accounting so far (for the fleet's status).
+    pub fn accounting(&self) -> &crate::accounting::Accounting {
+        self.accountant.accounting()
+    }
+
     /// The newest state so far (for the progress line).
     pub fn newest(&self) -> Option<StateSample> {
         self.seen.newest

@@ -467,6 +467,9 @@ pub fn assemble(run: &RunHeader, end: &Value, a: &crate::analysis::Analysed) -> 
         // The loop's last state is in the record, but not how the run ended after it.
         reasons.push(end["ended_by"].as_str().unwrap_or("the recording was cut off").to_owned());
     }
+    if let Some(by) = end["stopped_by"].as_str() {
+        reasons.push(format!("stopped at cycle {last_k} by a remote command from `{by}` (Zenoh)"));
+    }
     if let Some(violation) = rate_violation(seen, period_ns) {
         reasons.push(violation);
     }
@@ -555,6 +558,8 @@ pub fn assemble(run: &RunHeader, end: &Value, a: &crate::analysis::Analysed) -> 
         "trips": u64::from(facts.tripped_at.is_some()),
         "trip": trip,
         "interrupted": interrupted,
+        // Who stopped the run from the fleet (a user Zenoh's access control let through).
+        "stopped_by": end["stopped_by"],
         "verdict": if reasons.is_empty() { "pass" } else { "fail" },
         "verdict_reasons": reasons,
         "budget": budget_json(&scenario.deadline, period_ns),

@@ -23,6 +23,7 @@ use crate::analysis::Analysis;
 use crate::launch::Launched;
 use crate::recording::{Item, Writer};
 use crate::report;
+use tightloop_fleet::{Beacon, CommandKind, RemoteCommand};
 use tightloop_host::host::{self, Watched};
 
 /// What a run writes per cycle, bytes, rounded up: run.mcap about 425, trace.csv about 480,
@@ -61,6 +62,8 @@ pub struct RunOptions {
     pub kernel_record: Option<tightloop_kernel::Reader>,
     /// Plant and controller hold PM QoS (/dev/cpu_dma_latency) at this many µs; None: not.
     pub cpu_dma_latency_us: Option<u32>,
+    /// The fleet: status, events and report on Zenoh, and remote commands (off unless given).
+    pub zenoh: tightloop_fleet::ZenohArgs,
     /// Printed before the run and kept in the report (from `doctor`'s facts).
     pub warnings: Vec<String>,
 }
@@ -116,6 +119,8 @@ struct Prepared {
     /// How long the supervisor waits for a plant to subscribe and answer the session; the
     /// controller's idle timeout and the plant's start timeout are set to agree with it.
     plant_wait: Duration,
+    /// The run on Zenoh, where asked for.
+    beacon: Option<Beacon>,
     /// Last, so that the prefix is free only once everything above is closed.
     _lock: PrefixLock,
 }
@@ -141,6 +146,9 @@ impl Prepared {
         let node = contract::node("supervisor").map_err(|e| anyhow::anyhow!("iceoryx2 node: {e}"))?;
         let ports = SupervisorPorts::open(node, &options.prefix, contract::MAX_BUFFER)?;
         let plant_wait = Duration::from_secs(if options.plant == PlantKind::External { 120 } else { 20 });
+        // A bad Zenoh flag is one error before anything is launched; the network itself is
+        // met on the beacon's own thread.
+        let beacon = options.zenoh.enabled().then(|| Beacon::start(&options.zenoh, &options.prefix)).transpose()?;
         Ok(Self {
             preset,
             scenario_path,
@@ -150,6 +158,7 @@ impl Prepared {
             ports,
             cores: cores(),
             plant_wait,
+            beacon,
             _lock: lock,
         })
     }
@@ -368,10 +377,13 @@ impl Recorder {
         self.analysis.push(&item)
     }
 
-    fn log(&mut self, events: &mut crate::events::Events) -> anyhow::Result<()> {
+    fn log(&mut self, events: &mut crate::events::Events, beacon: Option<&Beacon>) -> anyhow::Result<()> {
         for e in events.take() {
             self.recording.event(&e)?;
             self.event_log.write(&e)?;
+            if let Some(b) = beacon {
+                b.event(&e);
+            }
         }
         Ok(())
     }
@@ -462,7 +474,12 @@ struct Watch {
     /// A lockstep run goes as fast as the loop does, so how long it takes is known only once
     /// it runs: its pace is told once, after [`PACE_AFTER`] (the cycles still to come).
     pace_to_tell: Option<u64>,
+    /// When the fleet was last told the run's status.
+    last_status: Instant,
 }
+
+/// How often the fleet is told the status.
+const STATUS_EVERY: Duration = Duration::from_secs(1);
 
 /// When a lockstep run tells its pace and how long it has to go.
 const PACE_AFTER: Duration = Duration::from_secs(1);
@@ -494,6 +511,7 @@ impl Watch {
             warned: (0, now - Duration::from_secs(1)),
             last_flush: now,
             pace_to_tell: options.lockstep.then(|| scenario.cycles()),
+            last_status: now,
         }
     }
 }
@@ -502,6 +520,8 @@ impl Watch {
 #[derive(Default)]
 struct Ending {
     interrupted: bool,
+    /// The user whose remote command stopped the run.
+    stopped_by: Option<String>,
     /// Why it ended without the plant's FINAL sample (None: it came).
     ended_by: Option<String>,
     plant_exit: Option<i32>,
@@ -568,6 +588,9 @@ impl Live {
             "session": {"accepted": true, "q_plant": reply.q, "q0": session.q0, "period_ns": session.period_ns,
                 "cycles": session.cycles, "scenario_hash": format!("{:016x}", session.scenario_hash)},
         });
+        if let Some(b) = &prepared.beacon {
+            b.run_header(&header);
+        }
         let run_header = report::RunHeader::from_json(&header)?;
         let recording = Writer::create(&options.out.join(crate::recording::FILE), &header, contract::monotonic_ns())?;
         let mut analysis = Analysis::new(&run_header.scenario, &options.out)?;
@@ -655,6 +678,7 @@ impl Live {
             }
             self.step_drills(scenario, events)?;
             self.show(&mut watch, events);
+            self.fleet(prepared, &mut watch, &mut ending, events)?;
             if let Some(why) = self.plant_gone(prepared, peers, &mut watch, &ending, events, scenario)? {
                 ending.plant_exit = why.1;
                 ending.ended_by = Some(why.0);
@@ -682,7 +706,7 @@ impl Live {
         watch: &mut Watch,
     ) -> anyhow::Result<()> {
         self.drain(prepared)?;
-        self.recorder.log(events)?;
+        self.recorder.log(events, prepared.beacon.as_ref())?;
         if watch.last_flush.elapsed() >= RECORDING_FLUSH {
             self.recorder.recording.flush()?;
             watch.last_flush = Instant::now();
@@ -739,6 +763,89 @@ impl Live {
             events.push(level, "hog", detail);
         }
         Ok(())
+    }
+
+    /// The fleet: the status once a second, and the remote commands that came. A stop is
+    /// sent as Ctrl-C's is (the plant stops safely, FINAL), and the report names its sender.
+    fn fleet(
+        &self,
+        prepared: &Prepared,
+        watch: &mut Watch,
+        ending: &mut Ending,
+        events: &mut crate::events::Events,
+    ) -> anyhow::Result<()> {
+        let Some(beacon) = &prepared.beacon else { return Ok(()) };
+        if watch.last_status.elapsed() >= STATUS_EVERY {
+            watch.last_status = Instant::now();
+            beacon.status(&self.status(prepared));
+        }
+        for c in beacon.commands() {
+            match c {
+                RemoteCommand::Accepted { kind: CommandKind::Stop, by } => {
+                    events.push(
+                        "WARN",
+                        "remote_command",
+                        json!({"command": "stop", "by": by, "accepted": true,
+                        "at_k": self.recorder.analysis.newest().map(|s| s.k)}),
+                    );
+                    if !ending.interrupted {
+                        ending.interrupted = true;
+                        ending.stopped_by = Some(by);
+                        watch.interrupted_at = Some(Instant::now());
+                        prepared.command(command_kind::STOP)?;
+                    }
+                }
+                RemoteCommand::Accepted { kind: CommandKind::SetCase(case), by } => {
+                    let from_k = self.recorder.analysis.newest().map_or(0, |s| s.k + 1);
+                    events.push(
+                        "WARN",
+                        "remote_command",
+                        json!({"command": "set-case", "case": case, "by": by,
+                        "accepted": true, "from_k": from_k}),
+                    );
+                    prepared.ports.commands.send_copy(Command { kind: command_kind::SET_CASE, case, from_k })?;
+                }
+                RemoteCommand::Refused { command, by } => {
+                    events.push(
+                        "WARN",
+                        "remote_command",
+                        json!({"command": command, "by_claimed": by,
+                        "accepted": false, "why": "announced, then refused by the access control (it never arrived)"}),
+                    );
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// The run so far, for the fleet: what `tightloop watch` shows.
+    fn status(&self, prepared: &Prepared) -> Value {
+        let a = &self.recorder.analysis;
+        let acc = a.accounting();
+        let steal_pct = match (a.seen.host_first, a.seen.host_last) {
+            (Some(first), Some(last)) if last.t_ns > first.t_ns => {
+                let span = (last.t_ns - first.t_ns) as f64;
+                let most = (0..2).map(|c| last.steal_ns[c].saturating_sub(first.steal_ns[c])).max().unwrap_or(0);
+                json!((most as f64 / span * 1e4).round() / 100.0)
+            }
+            _ => Value::Null,
+        };
+        json!({
+            "t_ns": contract::monotonic_ns(),
+            "phase": "loop",
+            "k": a.newest().map(|s| s.k),
+            "cycles": prepared.session.cycles,
+            "on_time": acc.on_time,
+            "misses": acc.deadline_misses(),
+            "skipped": acc.skipped,
+            "lost": acc.lost,
+            "unexplained": acc.unexplained(),
+            "jitter_p50_ns": acc.jitter.value_at_quantile(0.5),
+            "jitter_p99_ns": acc.jitter.value_at_quantile(0.99),
+            "latency_p50_ns": acc.latency.value_at_quantile(0.5),
+            "latency_p99_ns": acc.latency.value_at_quantile(0.99),
+            "steal_pct": steal_pct,
+        })
     }
 
     /// Misses and skips as they happen (at most once a second), and the progress bar.
@@ -893,6 +1000,7 @@ impl Live {
         // How the run ended, last in the recording.
         let end = json!({
             "interrupted": ending.interrupted,
+            "stopped_by": ending.stopped_by,
             "ended_by": ending.ended_by,
             "processes": processes,
             "obtained": obtained,
@@ -911,10 +1019,16 @@ impl Live {
         for e in events.take() {
             recording.event(&e)?;
             event_log.write(&e)?;
+            if let Some(b) = &prepared.beacon {
+                b.event(&e);
+            }
         }
         event_log.finish()?;
         recording.finish(&end, contract::monotonic_ns())?;
         report::write_files(&options.out, &run_header, &analysed, &report)?;
+        if let Some(b) = &prepared.beacon {
+            b.report(&report);
+        }
         Ok(report)
     }
 }
