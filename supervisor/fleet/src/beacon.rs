@@ -146,6 +146,13 @@ impl Drop for Beacon {
     }
 }
 
+/// Commands announced (`attempt`) and not yet come, and those that came: who and when.
+#[derive(Default)]
+struct Attempts {
+    pending: Vec<(Instant, String, String)>,
+    accepted: Vec<(Instant, String)>,
+}
+
 /// The beacon's thread: the session, the puts, the command queryable and the attempts.
 fn serve(
     config: zenoh::Config,
@@ -161,12 +168,49 @@ fn serve(
             return Err(format!("opening the Zenoh session: {e}"));
         }
     };
-    let queryable = session.declare_queryable(name.key("command/*")).wait().map_err(|e| e.to_string())?;
-    let attempts = session.declare_subscriber(name.key("attempt/*")).wait().map_err(|e| e.to_string())?;
-    let mut pending: Vec<(Instant, String, String)> = Vec::new();
+    // Commands are answered on Zenoh's own thread as they come (no polling delay); the run
+    // takes them from the channel at its next turn.
+    let pending: Arc<std::sync::Mutex<Attempts>> = Arc::default();
+    let (p, commands_q, loop_name) = (pending.clone(), commands.clone(), name.name());
+    let _queryable = session
+        .declare_queryable(name.key("command/*"))
+        .callback(move |query| {
+            let by = user_of(query.key_expr().as_str());
+            let body: Value =
+                query.payload().and_then(|p| serde_json::from_slice(&p.to_bytes()).ok()).unwrap_or_default();
+            let answer = match CommandKind::from_json(&body) {
+                Ok(kind) => {
+                    if let Ok(mut p) = p.lock() {
+                        p.pending.retain(|(_, who, _)| who != &by);
+                        p.accepted.push((Instant::now(), by.clone()));
+                    }
+                    let _ = commands_q.try_send(RemoteCommand::Accepted { kind, by: by.clone() });
+                    json!({"accepted": true, "by": by, "loop": loop_name})
+                }
+                Err(why) => json!({"accepted": false, "why": why, "loop": loop_name}),
+            };
+            let _ = query.reply(query.key_expr().clone(), answer.to_string()).wait();
+        })
+        .wait()
+        .map_err(|e| e.to_string())?;
+    let p = pending.clone();
+    let _attempts = session
+        .declare_subscriber(name.key("attempt/*"))
+        .callback(move |sample| {
+            let by = user_of(sample.key_expr().as_str());
+            let body: Value = serde_json::from_slice(&sample.payload().to_bytes()).unwrap_or_default();
+            if let Ok(mut p) = p.lock() {
+                // The command may have overtaken its own announcement.
+                if !p.accepted.iter().any(|(_, who)| who == &by) {
+                    p.pending.push((Instant::now(), by, body["command"].as_str().unwrap_or("?").to_owned()));
+                }
+            }
+        })
+        .wait()
+        .map_err(|e| e.to_string())?;
     let mut published = 0u64;
     loop {
-        match rx.recv_timeout(Duration::from_millis(20)) {
+        match rx.recv_timeout(Duration::from_millis(100)) {
             Ok(Out::Put(topic, payload)) => {
                 if session.put(name.key(topic), payload).wait().is_ok() {
                     published += 1;
@@ -175,30 +219,15 @@ fn serve(
             Ok(Out::Finish) | Err(RecvTimeoutError::Disconnected) => break,
             Err(RecvTimeoutError::Timeout) => {}
         }
-        while let Ok(Some(sample)) = attempts.try_recv() {
-            let by = user_of(sample.key_expr().as_str());
-            let body: Value = serde_json::from_slice(&sample.payload().to_bytes()).unwrap_or_default();
-            pending.push((Instant::now(), by, body["command"].as_str().unwrap_or("?").to_owned()));
+        // An attempt whose command has not come: the access control refused it.
+        if let Ok(mut p) = pending.lock() {
+            let now = Instant::now();
+            for (_, by, command) in p.pending.iter().filter(|(at, ..)| now.duration_since(*at) > REFUSED_AFTER) {
+                let _ = commands.try_send(RemoteCommand::Refused { command: command.clone(), by: by.clone() });
+            }
+            p.pending.retain(|(at, ..)| now.duration_since(*at) <= REFUSED_AFTER);
+            p.accepted.retain(|(at, _)| now.duration_since(*at) <= REFUSED_AFTER);
         }
-        while let Ok(Some(query)) = queryable.try_recv() {
-            let by = user_of(query.key_expr().as_str());
-            let body: Value =
-                query.payload().and_then(|p| serde_json::from_slice(&p.to_bytes()).ok()).unwrap_or_default();
-            let answer = match CommandKind::from_json(&body) {
-                Ok(kind) => {
-                    pending.retain(|(_, who, _)| who != &by);
-                    let _ = commands.try_send(RemoteCommand::Accepted { kind, by: by.clone() });
-                    json!({"accepted": true, "by": by, "loop": name.name()})
-                }
-                Err(why) => json!({"accepted": false, "why": why, "loop": name.name()}),
-            };
-            let _ = query.reply(query.key_expr().clone(), answer.to_string()).wait();
-        }
-        let now = Instant::now();
-        for (_, by, command) in pending.iter().filter(|(at, ..)| now.duration_since(*at) > REFUSED_AFTER) {
-            let _ = commands.try_send(RemoteCommand::Refused { command: command.clone(), by: by.clone() });
-        }
-        pending.retain(|(at, ..)| now.duration_since(*at) <= REFUSED_AFTER);
     }
     // The last messages (the report) go out before the session closes.
     while let Ok(Out::Put(topic, payload)) = rx.try_recv() {
