@@ -97,6 +97,11 @@ impl Beacon {
         self.put("report", report.to_string());
     }
 
+    /// Messages the queue could not take so far.
+    pub fn dropped(&self) -> u64 {
+        self.dropped.load(Ordering::Relaxed)
+    }
+
     /// Commands and refusals that came since the last look.
     pub fn commands(&self) -> Vec<RemoteCommand> {
         self.commands.try_iter().collect()

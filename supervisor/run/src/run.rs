@@ -1010,6 +1010,9 @@ impl Live {
         });
         let report = report::assemble(&run_header, &end, &analysed)?;
         events.add_episodes(&analysed.acc);
+        if let Some(b) = &prepared.beacon {
+            events.push("INFO", "zenoh", json!({"key": b.name.key("*"), "dropped": b.dropped()}));
+        }
         events.push(
             "INFO",
             "exit",
