@@ -647,8 +647,11 @@ where
                 RemoteVerb::Stop => CommandKind::Stop,
                 RemoteVerb::SetCase { case } => CommandKind::SetCase(case),
             };
-            match tightloop_fleet::command(&zenoh, &to, &user, kind, Duration::from_secs_f64(timeout.clamp(0.1, 600.0)))
-            {
+            if !(timeout.is_finite() && (0.1..=600.0).contains(&timeout)) {
+                eprintln!("error: --timeout {timeout}: a number of seconds from 0.1 to 600");
+                return 2;
+            }
+            match tightloop_fleet::command(&zenoh, &to, &user, kind, Duration::from_secs_f64(timeout)) {
                 Ok(answer) if answer["accepted"] == true => {
                     println!("{answer}");
                     Ok(())

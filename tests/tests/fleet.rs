@@ -30,6 +30,8 @@ impl Link {
         let (veth_a, veth_b) = (format!("va{id}"), format!("vb{id}"));
         let _ = Command::new("ip").args(["netns", "del", &a]).output();
         let _ = Command::new("ip").args(["netns", "del", &b]).output();
+        // Made before the namespaces, so that a step that fails still removes them.
+        let link = Self { a: a.clone(), b: b.clone(), veth_a: veth_a.clone() };
         ip(&["netns", "add", &a]);
         ip(&["netns", "add", &b]);
         ip(&["link", "add", &veth_a, "type", "veth", "peer", "name", &veth_b]);
@@ -41,7 +43,7 @@ impl Link {
             ip(&["-n", ns, "link", "set", dev, "up"]);
             ip(&["-n", ns, "link", "set", "lo", "up"]);
         }
-        Self { a, b, veth_a }
+        link
     }
 
     /// `tightloop args...` inside namespace `ns`.
@@ -76,17 +78,28 @@ fn scenario(dir: &Path, seconds: f64) -> String {
     path.to_str().unwrap().to_owned()
 }
 
-fn run_in(link: &Link, ns: &str, scenario: &str, prefix: &str, out: &Path, zenoh: &[&str]) -> Child {
+/// A child killed if the test ends first (a failed assertion must not leave a loop running
+/// on the cores of the tests after it).
+struct Guarded(Child);
+
+impl Drop for Guarded {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn run_in(link: &Link, ns: &str, scenario: &str, prefix: &str, out: &Path, zenoh: &[&str]) -> Guarded {
     let mut args = vec!["run", "--scenario", scenario, "--quiet", "--prefix", prefix, "--out"];
     args.push(out.to_str().unwrap());
     args.extend_from_slice(zenoh);
-    link.tightloop(ns, &args).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap()
+    Guarded(link.tightloop(ns, &args).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap())
 }
 
 /// The watcher's JSON lines, as they come.
-fn watch_lines(child: &mut Child) -> std::sync::mpsc::Receiver<Value> {
+fn watch_lines(child: &mut Guarded) -> std::sync::mpsc::Receiver<Value> {
     let (tx, rx) = std::sync::mpsc::channel();
-    let stdout = child.stdout.take().unwrap();
+    let stdout = child.0.stdout.take().unwrap();
     std::thread::spawn(move || {
         for line in BufReader::new(stdout).lines().map_while(Result::ok) {
             if let Ok(v) = serde_json::from_str::<Value>(&line) {
@@ -112,34 +125,36 @@ fn a_run_is_watched_from_another_namespace_through_a_cut_of_the_link() {
     let p = prefix("fleet-watch");
     let out = dir.join("run");
     let mut run = run_in(&link, &link.a, &scenario(&dir, 8.0), &p, &out, &["--zenoh-listen", "tcp/10.77.0.1:7447"]);
-    let mut watcher = link
-        .tightloop(&link.b, &["watch", "--zenoh-connect", "tcp/10.77.0.1:7447", "--json", "--seconds", "12"])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut watcher = Guarded(
+        link.tightloop(&link.b, &["watch", "--zenoh-connect", "tcp/10.77.0.1:7447", "--json", "--seconds", "14"])
+            .stdout(Stdio::piped())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
     let lines = watch_lines(&mut watcher);
     // Live first, with a growing cycle count.
     let mine = |v: &Value| v["prefix"] == p.as_str();
     let mut live = Vec::new();
-    while live.len() < 2 {
+    while live.len() < 3 {
         let v = lines.recv_timeout(Duration::from_secs(15)).expect("the watcher saw the run");
         if mine(&v) && v["state"] == "live" && v["k"].as_u64().is_some() {
             live.push(v["k"].as_u64().unwrap());
         }
     }
-    assert!(live[1] > live[0], "{live:?}");
-    // The link down for 2 s: the loop goes stale, the run goes on.
+    // Two ticks may see one status; three see two.
+    assert!(live[2] > live[0], "{live:?}");
+    // The link down: the loop goes stale (within 2.5 s of its last status), the run goes on.
     link.set(false);
     let mut stale = false;
     let cut = std::time::Instant::now();
-    while cut.elapsed() < Duration::from_secs(2) {
+    while cut.elapsed() < Duration::from_secs(4) && (!stale || cut.elapsed() < Duration::from_secs(2)) {
         if let Ok(v) = lines.recv_timeout(Duration::from_millis(200)) {
             stale |= mine(&v) && v["state"] == "stale";
         }
     }
     link.set(true);
-    assert!(stale, "the watcher marked the loop stale within 2 s of the cut");
+    assert!(stale, "the watcher marked the loop stale during the cut");
     // And back: live (or ended) again, further on.
     let mut back = false;
     while let Ok(v) = lines.recv_timeout(Duration::from_secs(10)) {
@@ -149,9 +164,8 @@ fn a_run_is_watched_from_another_namespace_through_a_cut_of_the_link() {
         }
     }
     assert!(back, "the watcher picked the loop up again after the cut");
-    assert!(run.wait().unwrap().code().is_some_and(|c| c == 0 || c == 2));
-    let _ = watcher.kill();
-    let _ = watcher.wait();
+    assert!(run.0.wait().unwrap().code().is_some_and(|c| c == 0 || c == 2));
+    drop(watcher);
     let r = report(&out);
     assert_eq!(r["phase"], "done", "the cut never touched the loop: {r}");
     assert_eq!(r["cycles"], 8000, "{r}");
@@ -168,12 +182,13 @@ fn two_prefixes_appear_in_one_watch() {
     let s = scenario(&dir, 4.0);
     let (p1, p2) = (prefix("fleet-left"), prefix("fleet-right"));
     // The watcher listens; both supervisors connect to it.
-    let mut watcher = link
-        .tightloop(&link.b, &["watch", "--zenoh-listen", "tcp/10.77.0.2:7447", "--json", "--seconds", "8"])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut watcher = Guarded(
+        link.tightloop(&link.b, &["watch", "--zenoh-listen", "tcp/10.77.0.2:7447", "--json", "--seconds", "8"])
+            .stdout(Stdio::piped())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
     let lines = watch_lines(&mut watcher);
     std::thread::sleep(Duration::from_millis(500));
     let zenoh = ["--zenoh-connect", "tcp/10.77.0.2:7447"];
@@ -188,10 +203,9 @@ fn two_prefixes_appear_in_one_watch() {
             break;
         }
     }
-    let _ = left.wait();
-    let _ = right.wait();
-    let _ = watcher.kill();
-    let _ = watcher.wait();
+    let _ = left.0.wait();
+    let _ = right.0.wait();
+    drop(watcher);
     assert!(seen.contains(&p1) && seen.contains(&p2), "{seen:?}");
 }
 
@@ -282,7 +296,7 @@ fn a_stop_without_rights_is_refused_and_logged_and_with_rights_stops_the_run_saf
     std::thread::sleep(Duration::from_secs(3));
     let accepted = send(&operator, "operator");
     assert!(accepted.status.success(), "{}", String::from_utf8_lossy(&accepted.stderr));
-    let status = run.wait().unwrap();
+    let status = run.0.wait().unwrap();
     let r = report(&out);
     assert_eq!(status.code(), Some(2), "{r}");
     assert_eq!(r["stopped_by"], "operator", "{r}");

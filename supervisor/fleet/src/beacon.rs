@@ -18,6 +18,9 @@ use crate::ZenohArgs;
 const QUEUE: usize = 256;
 /// An attempt whose command does not arrive within this long was refused on the way.
 const REFUSED_AFTER: Duration = Duration::from_secs(2);
+/// A refusal is told once per caller in this long: announcements are open to every peer,
+/// and a flood of them must not become a flood of log lines.
+const REFUSALS_EVERY: Duration = Duration::from_secs(10);
 
 enum Out {
     Put(&'static str, String),
@@ -32,6 +35,8 @@ pub enum RemoteCommand {
     /// A caller said it would send a command (`attempt`), and the command never came: Zenoh's
     /// access control refused it. `by` is what the caller claims to be.
     Refused { command: String, by: String },
+    /// The session could not be opened: nothing of this run reaches the fleet.
+    Unreachable(String),
 }
 
 /// The run's publisher and command queryable, off the loop's path.
@@ -114,7 +119,8 @@ impl Beacon {
     }
 
     fn close(&mut self, grace: Duration) -> BeaconReport {
-        let _ = self.tx.send(Out::Finish);
+        // Never blocks: a queue that is full is closed by the sender's drop instead.
+        let _ = self.tx.try_send(Out::Finish);
         let mut report = BeaconReport {
             key: self.name.key("*"),
             dropped: self.dropped.load(Ordering::Relaxed),
@@ -155,7 +161,10 @@ impl Drop for Beacon {
 #[derive(Default)]
 struct Attempts {
     pending: Vec<(Instant, String, String)>,
-    accepted: Vec<(Instant, String)>,
+    /// Commands taken: when, from whom, and their nonce (a retry is not taken twice).
+    accepted: Vec<(Instant, String, u64)>,
+    /// Refusals told, per caller.
+    told: Vec<(Instant, String)>,
 }
 
 /// The beacon's thread: the session, the puts, the command queryable and the attempts.
@@ -168,29 +177,44 @@ fn serve(
     let session = match zenoh::open(config).wait() {
         Ok(session) => session,
         Err(e) => {
-            // Nothing will go out: the queue is emptied until the run ends.
+            // Nothing will go out: the run is told once, and the queue is emptied until it ends.
+            let why = format!("opening the Zenoh session: {e}");
+            let _ = commands.try_send(RemoteCommand::Unreachable(why.clone()));
             while let Ok(Out::Put(..)) = rx.recv() {}
-            return Err(format!("opening the Zenoh session: {e}"));
+            return Err(why);
         }
     };
     // Commands are answered on Zenoh's own thread as they come (no polling delay); the run
     // takes them from the channel at its next turn.
     let pending: Arc<std::sync::Mutex<Attempts>> = Arc::default();
     let (p, commands_q, loop_name) = (pending.clone(), commands.clone(), name.name());
+    let command_root = name.key("command/");
     let _queryable = session
         .declare_queryable(name.key("command/*"))
         .callback(move |query| {
-            let by = user_of(query.key_expr().as_str());
+            // Only a query on one caller's own key is a command: a wild one (`…/*/viewer`,
+            // `tightloop/**`) would pass a deny rule it is not wholly inside.
+            let key = query.key_expr().as_str().to_owned();
+            let Some(by) = key.strip_prefix(&command_root).filter(|u| is_literal_chunk(u)).map(str::to_owned) else {
+                return;
+            };
             let body: Value =
                 query.payload().and_then(|p| serde_json::from_slice(&p.to_bytes()).ok()).unwrap_or_default();
+            let nonce = body["nonce"].as_u64().unwrap_or(0);
             let answer = match CommandKind::from_json(&body) {
                 Ok(kind) => {
+                    let mut seen = false;
                     if let Ok(mut p) = p.lock() {
                         p.pending.retain(|(_, who, _)| who != &by);
-                        p.accepted.push((Instant::now(), by.clone()));
+                        seen = nonce != 0 && p.accepted.iter().any(|(_, who, n)| who == &by && *n == nonce);
+                        p.accepted.push((Instant::now(), by.clone(), nonce));
                     }
-                    let _ = commands_q.try_send(RemoteCommand::Accepted { kind, by: by.clone() });
-                    json!({"accepted": true, "by": by, "loop": loop_name})
+                    // A retry of a command already taken is answered, not taken twice.
+                    if seen || commands_q.try_send(RemoteCommand::Accepted { kind, by: by.clone() }).is_ok() {
+                        json!({"accepted": true, "by": by, "loop": loop_name})
+                    } else {
+                        json!({"accepted": false, "why": "the run's command queue is full", "loop": loop_name})
+                    }
                 }
                 Err(why) => json!({"accepted": false, "why": why, "loop": loop_name}),
             };
@@ -206,7 +230,7 @@ fn serve(
             let body: Value = serde_json::from_slice(&sample.payload().to_bytes()).unwrap_or_default();
             if let Ok(mut p) = p.lock() {
                 // The command may have overtaken its own announcement.
-                if !p.accepted.iter().any(|(_, who)| who == &by) {
+                if !p.accepted.iter().any(|(_, who, _)| who == &by) {
                     p.pending.push((Instant::now(), by, body["command"].as_str().unwrap_or("?").to_owned()));
                 }
             }
@@ -227,11 +251,16 @@ fn serve(
         // An attempt whose command has not come: the access control refused it.
         if let Ok(mut p) = pending.lock() {
             let now = Instant::now();
-            for (_, by, command) in p.pending.iter().filter(|(at, ..)| now.duration_since(*at) > REFUSED_AFTER) {
-                let _ = commands.try_send(RemoteCommand::Refused { command: command.clone(), by: by.clone() });
+            let Attempts { pending, accepted, told } = &mut *p;
+            for (_, by, command) in pending.iter().filter(|(at, ..)| now.duration_since(*at) > REFUSED_AFTER) {
+                if !told.iter().any(|(_, who)| who == by) {
+                    told.push((now, by.clone()));
+                    let _ = commands.try_send(RemoteCommand::Refused { command: command.clone(), by: by.clone() });
+                }
             }
-            p.pending.retain(|(at, ..)| now.duration_since(*at) <= REFUSED_AFTER);
-            p.accepted.retain(|(at, _)| now.duration_since(*at) <= REFUSED_AFTER);
+            pending.retain(|(at, ..)| now.duration_since(*at) <= REFUSED_AFTER);
+            accepted.retain(|(at, ..)| now.duration_since(*at) <= REFUSALS_EVERY);
+            told.retain(|(at, _)| now.duration_since(*at) <= REFUSALS_EVERY);
         }
     }
     // The last messages (the report) go out before the session closes.
@@ -247,4 +276,9 @@ fn serve(
 /// The user a command or attempt key names: its last chunk.
 fn user_of(key: &str) -> String {
     key.rsplit('/').next().unwrap_or("").to_owned()
+}
+
+/// One chunk with no wildcard or special character in it.
+fn is_literal_chunk(chunk: &str) -> bool {
+    !chunk.is_empty() && !chunk.contains(['/', '*', '$', '?', '#'])
 }

@@ -35,13 +35,16 @@ impl Loop {
         format!("{}/{}", self.host, self.prefix)
     }
 
-    /// Parses `host/prefix`.
+    /// Parses `host/prefix` as `tightloop watch` prints it (its chunks already escaped).
     pub fn parse(name: &str) -> Result<Self, String> {
+        let literal = |c: &str| !c.is_empty() && !c.contains(['/', '*', '$', '?', '#']);
         match name.split_once('/') {
-            Some((host, prefix)) if !host.is_empty() && !prefix.is_empty() && !prefix.contains('/') => {
-                Ok(Loop::new(host, prefix))
+            Some((host, prefix)) if literal(host) && literal(prefix) => {
+                Ok(Loop { host: host.to_owned(), prefix: prefix.to_owned() })
             }
-            _ => Err(format!("`{name}`: a loop is named HOST/PREFIX, as `tightloop watch` shows it")),
+            _ => Err(format!(
+                "`{name}`: a loop is named HOST/PREFIX, as `tightloop watch` shows it (no `*`, `$`, `?`, `#`)"
+            )),
         }
     }
 }
@@ -77,9 +80,12 @@ mod tests {
         assert_eq!(l.key("status"), "tightloop/arm-host/left%2Farm%2A/status");
         let key = l.key("command/alice");
         let (back, topic) = Loop::of_key(&key).unwrap();
-        assert_eq!((back, topic), (l, "command/alice"));
+        assert_eq!((back, topic), (l.clone(), "command/alice"));
         assert!(Loop::of_key("other/a/b/status").is_none());
         assert_eq!(Loop::parse("h/p").unwrap().name(), "h/p");
         assert!(Loop::parse("no-slash").unwrap_err().contains("HOST/PREFIX"));
+        assert!(Loop::parse("h/*").is_err() && Loop::parse("h/p/q").is_err());
+        // What watch prints goes back to --to as it is.
+        assert_eq!(Loop::parse(&l.name()).unwrap(), l);
     }
 }

@@ -50,7 +50,8 @@ pub fn watch(args: &ZenohArgs, options: &WatchOptions, stop: &dyn Fn() -> bool) 
         .wait()
         .map_err(|e| anyhow::anyhow!("subscribing to {ROOT}/**: {e}"))?;
     let started = Instant::now();
-    let until = options.seconds.map(|s| started + Duration::from_secs_f64(s.max(0.0)));
+    let until =
+        options.seconds.and_then(|s| Duration::try_from_secs_f64(s.max(0.0)).ok()).and_then(|d| started.checked_add(d));
     let mut loops: BTreeMap<Loop, Seen> = BTreeMap::new();
     let mut next_tick = started + Duration::from_secs(1);
     let mut out = std::io::stdout().lock();
@@ -62,6 +63,11 @@ pub fn watch(args: &ZenohArgs, options: &WatchOptions, stop: &dyn Fn() -> bool) 
         let wait = next_tick.saturating_duration_since(now).min(Duration::from_millis(100));
         if let Ok(Some(sample)) = subscriber.recv_timeout(wait) {
             let Some((name, topic)) = Loop::of_key(sample.key_expr().as_str()) else { continue };
+            // A loop is what publishes a run, a status or a report (commands and their
+            // announcements name one, but are not one).
+            if !matches!(topic, "run" | "status" | "report") {
+                continue;
+            }
             let body: Value = serde_json::from_slice(&sample.payload().to_bytes()).unwrap_or(Value::Null);
             let seen = loops.entry(name).or_insert_with(|| Seen {
                 status: Value::Null,
@@ -98,7 +104,6 @@ pub fn watch(args: &ZenohArgs, options: &WatchOptions, stop: &dyn Fn() -> bool) 
                 "run" => seen.ended = false,
                 _ => {}
             }
-            continue;
         }
         if Instant::now() < next_tick {
             continue;
@@ -216,12 +221,17 @@ pub fn command(args: &ZenohArgs, to: &Loop, user: &str, kind: CommandKind, timeo
     // A session just opened may not have met its peers yet: the command is asked again,
     // every half second, until it is answered or `timeout` has passed.
     let by = Instant::now() + timeout;
-    let _ = session.put(to.key(&format!("attempt/{user}")), kind.to_json().to_string()).wait();
+    // One nonce for every retry: the run takes the command once however often it is asked.
+    let nonce = u64::from(std::process::id()) << 32 | u64::from(monotonic_ns() as u32) | 1;
+    let mut body = kind.to_json();
+    body["nonce"] = json!(nonce);
     let answer = loop {
+        // Announced each round: the first one may go before the session has met its peer.
+        let _ = session.put(to.key(&format!("attempt/{user}")), body.to_string()).wait();
         let asked = Instant::now();
         let replies = session
             .get(to.key(&format!("command/{user}")))
-            .payload(kind.to_json().to_string())
+            .payload(body.to_string())
             .timeout(Duration::from_millis(500))
             .wait()
             .map_err(|e| anyhow::anyhow!("{e}"))?;
@@ -229,7 +239,9 @@ pub fn command(args: &ZenohArgs, to: &Loop, user: &str, kind: CommandKind, timeo
             match reply.into_result() {
                 Ok(sample) => {
                     let mut answer = serde_json::from_slice::<Value>(&sample.payload().to_bytes())?;
-                    answer["round_trip_ns"] = json!(asked.elapsed().as_nanos() as u64);
+                    if let Some(map) = answer.as_object_mut() {
+                        map.insert("round_trip_ns".into(), json!(asked.elapsed().as_nanos() as u64));
+                    }
                     break Some(answer);
                 }
                 Err(e) => anyhow::bail!("{}: {}", to.name(), String::from_utf8_lossy(&e.payload().to_bytes())),

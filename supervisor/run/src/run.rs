@@ -805,6 +805,9 @@ impl Live {
                     );
                     prepared.ports.commands.send_copy(Command { kind: command_kind::SET_CASE, case, from_k })?;
                 }
+                RemoteCommand::Unreachable(why) => {
+                    events.push("WARN", "zenoh", json!({"status": "unreachable", "why": why}));
+                }
                 RemoteCommand::Refused { command, by } => {
                     events.push(
                         "WARN",
