@@ -53,6 +53,13 @@ impl Link {
         cmd
     }
 
+    /// `tightloop watch args...` in namespace `b`, its lines piped.
+    fn watcher(&self, args: &[&str]) -> Guarded {
+        let mut all = vec!["watch"];
+        all.extend_from_slice(args);
+        Guarded(self.tightloop(&self.b, &all).stdout(Stdio::piped()).stderr(Stdio::null()).spawn().unwrap())
+    }
+
     fn set(&self, up: bool) {
         ip(&["-n", &self.a, "link", "set", &self.veth_a, if up { "up" } else { "down" }]);
     }
@@ -125,13 +132,7 @@ fn a_run_is_watched_from_another_namespace_through_a_cut_of_the_link() {
     let p = prefix("fleet-watch");
     let out = dir.join("run");
     let mut run = run_in(&link, &link.a, &scenario(&dir, 8.0), &p, &out, &["--zenoh-listen", "tcp/10.77.0.1:7447"]);
-    let mut watcher = Guarded(
-        link.tightloop(&link.b, &["watch", "--zenoh-connect", "tcp/10.77.0.1:7447", "--json", "--seconds", "14"])
-            .stdout(Stdio::piped())
-            .stderr(Stdio::null())
-            .spawn()
-            .unwrap(),
-    );
+    let mut watcher = link.watcher(&["--zenoh-connect", "tcp/10.77.0.1:7447", "--json", "--seconds", "14"]);
     let lines = watch_lines(&mut watcher);
     // Live first, with a growing cycle count.
     let mine = |v: &Value| v["prefix"] == p.as_str();
@@ -182,13 +183,7 @@ fn two_prefixes_appear_in_one_watch() {
     let s = scenario(&dir, 4.0);
     let (p1, p2) = (prefix("fleet-left"), prefix("fleet-right"));
     // The watcher listens; both supervisors connect to it.
-    let mut watcher = Guarded(
-        link.tightloop(&link.b, &["watch", "--zenoh-listen", "tcp/10.77.0.2:7447", "--json", "--seconds", "8"])
-            .stdout(Stdio::piped())
-            .stderr(Stdio::null())
-            .spawn()
-            .unwrap(),
-    );
+    let mut watcher = link.watcher(&["--zenoh-listen", "tcp/10.77.0.2:7447", "--json", "--seconds", "8"]);
     let lines = watch_lines(&mut watcher);
     std::thread::sleep(Duration::from_millis(500));
     let zenoh = ["--zenoh-connect", "tcp/10.77.0.2:7447"];
