@@ -360,7 +360,7 @@ impl std::fmt::Display for DrillKind {
 }
 
 /// A fault injected on purpose at `at_s` (a drill), to rehearse how the loop meets it.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Drill {
     pub kind: DrillKind,
@@ -387,25 +387,47 @@ impl Drill {
             None => (rest, None),
         };
         let at_s: f64 = at.parse().map_err(|_| bad(format!("`{at}` is not a time in s")))?;
+        Self::parse_parts(kind, arg, at_s).map_err(bad)
+    }
+
+    /// `KIND[:ARG]`, a drill for now: what a remote command asks for. Its `at_s` is the
+    /// run's to set, to the cycle it is injected at; here it is a placeholder of 1 s.
+    pub fn parse_now(text: &str) -> Result<Self, String> {
+        let (kind, arg) = match text.split_once(':') {
+            Some((kind, arg)) => (kind, Some(arg)),
+            None => (text, None),
+        };
+        Self::parse_parts(kind, arg, 1.0).map_err(|why| format!("drill `{text}`: {why}"))
+    }
+
+    fn parse_parts(kind: &str, arg: Option<&str>, at_s: f64) -> Result<Self, String> {
         let (arg, cycles) = match arg {
             None => (None, None),
             Some(a) => {
                 let (value, cycles) = match a.split_once('x') {
-                    Some((v, n)) => {
-                        (v, Some(n.parse::<u32>().map_err(|_| bad(format!("`{n}` is not a cycle count")))?))
-                    }
+                    Some((v, n)) => (v, Some(n.parse::<u32>().map_err(|_| format!("`{n}` is not a cycle count"))?)),
                     None => (a, None),
                 };
-                (Some(value.parse::<f64>().map_err(|_| bad(format!("`{value}` is not a number")))?), cycles)
+                (Some(value.parse::<f64>().map_err(|_| format!("`{value}` is not a number"))?), cycles)
             }
         };
         let Some(kind) = DrillKind::from_name(kind) else {
             let kinds: Vec<&str> = DrillKind::ALL.iter().map(|k| k.name()).collect();
-            return Err(bad(format!("unknown drill `{kind}` (one of {})", kinds.join(", "))));
+            return Err(format!("unknown drill `{kind}` (one of {})", kinds.join(", ")));
         };
         let drill = Drill { kind, at_s, arg, cycles };
-        drill.check().map_err(bad)?;
+        drill.check()?;
         Ok(drill)
+    }
+
+    /// `KIND[:ARG]`, without the time: as a remote command names it.
+    pub fn action(&self) -> String {
+        let label = self.label();
+        let (kind, rest) = label.split_once('@').unwrap_or((&label, ""));
+        match rest.split_once(':') {
+            Some((_, arg)) => format!("{kind}:{arg}"),
+            None => kind.to_owned(),
+        }
     }
 
     fn check(&self) -> Result<(), String> {
@@ -697,6 +719,24 @@ impl Scenario {
 mod tests {
     use super::*;
     use crate::config::from_toml_str;
+
+    #[test]
+    fn a_drill_for_now_reads_as_the_timed_one_does_and_says_what_is_wrong() {
+        let d = Drill::parse_now("delay-controller:800x5").unwrap();
+        assert_eq!((d.kind, d.arg, d.cycles), (DrillKind::DelayController, Some(800.0), Some(5)));
+        assert_eq!(d.action(), "delay-controller:800x5");
+        assert_eq!(Drill::parse_now(&Drill::parse("stop-controller@2:10").unwrap().action()).unwrap().arg, Some(10.0));
+        assert_eq!(Drill::parse_now("kill-plant").unwrap().action(), "kill-plant");
+        for (text, says) in [
+            ("stop-controller", "needs an argument in ms"),
+            ("nan-torque:3", "takes no argument"),
+            ("reboot", "unknown drill `reboot`"),
+            ("stop-controller:99999999", "between 0 and 1e7"),
+        ] {
+            let e = Drill::parse_now(text).unwrap_err();
+            assert!(e.contains(says) && e.contains(text), "{text}: {e}");
+        }
+    }
 
     #[test]
     fn shipped_scenarios_load_and_fit_the_default_robot() {

@@ -150,6 +150,16 @@ enum RemoteVerb {
         #[arg(value_parser = clap::value_parser!(u32).range(1..=3))]
         case: u32,
     },
+    /// Start a drill now, as KIND[:ARG] (e.g. stop-controller:10, delay-controller:800x5);
+    /// the report tracks it as it tracks the scenario's.
+    Drill {
+        #[arg(value_parser = parse_drill_now)]
+        drill: Drill,
+    },
+}
+
+fn parse_drill_now(text: &str) -> Result<Drill, String> {
+    Drill::parse_now(text)
 }
 
 /// The flags of `tightloop run`.
@@ -646,6 +656,7 @@ where
             let kind = match command {
                 RemoteVerb::Stop => CommandKind::Stop,
                 RemoteVerb::SetCase { case } => CommandKind::SetCase(case),
+                RemoteVerb::Drill { drill } => CommandKind::Drill(drill),
             };
             if !(timeout.is_finite() && (0.1..=600.0).contains(&timeout)) {
                 eprintln!("error: --timeout {timeout}: a number of seconds from 0.1 to 600");

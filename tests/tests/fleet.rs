@@ -8,7 +8,7 @@ use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 
 use serde_json::Value;
-use tests::{binary, prefix, privileged, scratch, serial};
+use tests::{binary, prefix, privileged, scratch, serial, tightloop};
 
 /// Two network namespaces, `a` at 10.77.0.1 and `b` at 10.77.0.2, joined by a veth pair;
 /// removed (with the pair) on drop.
@@ -241,7 +241,7 @@ fn acl_configs(dir: &Path) -> (String, String, String) {
 }
 
 #[test]
-fn a_stop_without_rights_is_refused_and_logged_and_with_rights_stops_the_run_safely() {
+fn a_command_without_rights_is_refused_and_logged_and_with_rights_it_drills_and_stops_the_run_safely() {
     if !privileged(&[], "the fleet test (network namespaces)") {
         return;
     }
@@ -262,34 +262,32 @@ fn a_stop_without_rights_is_refused_and_logged_and_with_rights_stops_the_run_saf
     std::thread::sleep(Duration::from_secs(2));
     let host = tightloop_fleet::host_name();
     let to = format!("{host}/{p}");
-    let send = |config: &str, user: &str| {
+    let send = |config: &str, user: &str, command: &[&str]| {
         link.tightloop(
             &link.b,
-            &[
-                "command",
-                "--to",
-                &to,
-                "--as",
-                user,
-                "--zenoh-connect",
-                "tcp/10.77.0.1:7447",
-                "--zenoh-config",
-                config,
-                "stop",
-            ],
+            &["command", "--to", &to, "--as", user, "--zenoh-connect", "tcp/10.77.0.1:7447", "--zenoh-config", config]
+                .iter()
+                .chain(command)
+                .copied()
+                .collect::<Vec<_>>(),
         )
         .output()
         .unwrap()
     };
-    let refused = send(&viewer, "viewer");
+    let refused = send(&viewer, "viewer", &["stop"]);
     assert_eq!(refused.status.code(), Some(2), "{}", String::from_utf8_lossy(&refused.stderr));
     assert!(
         String::from_utf8_lossy(&refused.stderr).contains("refused"),
         "{}",
         String::from_utf8_lossy(&refused.stderr)
     );
+    let drill_refused = send(&viewer, "viewer", &["drill", "nan-torque"]);
+    assert_eq!(drill_refused.status.code(), Some(2), "{}", String::from_utf8_lossy(&drill_refused.stderr));
+    // A drill started from afar is tracked as the scenario's are: a NaN torque, rejected.
+    let drill = send(&operator, "operator", &["drill", "nan-torque"]);
+    assert!(drill.status.success(), "{}", String::from_utf8_lossy(&drill.stderr));
     std::thread::sleep(Duration::from_secs(3));
-    let accepted = send(&operator, "operator");
+    let accepted = send(&operator, "operator", &["stop"]);
     assert!(accepted.status.success(), "{}", String::from_utf8_lossy(&accepted.stderr));
     let status = run.0.wait().unwrap();
     let r = report(&out);
@@ -311,4 +309,27 @@ fn a_stop_without_rights_is_refused_and_logged_and_with_rights_stops_the_run_saf
         "the refusal is logged: {commands:?}"
     );
     assert!(commands.iter().any(|e| e["accepted"] == true && e["by"] == "operator"), "{commands:?}");
+    assert!(
+        commands.iter().any(|e| e["command"] == "drill" && e["accepted"] == true && e["by"] == "operator"),
+        "{commands:?}"
+    );
+    assert!(
+        !commands.iter().any(|e| e["command"] == "drill" && e["by"] == "viewer" && e["accepted"] == true),
+        "{commands:?}"
+    );
+    let drills = r["drills"].as_array().unwrap();
+    assert_eq!(drills.len(), 1, "only the operator's drill: {r}");
+    let d = &drills[0];
+    assert_eq!(
+        (d["kind"].as_str(), d["added"].as_bool(), d["outcome"].as_str()),
+        (Some("nan-torque"), Some(true), Some("rejected")),
+        "{d}"
+    );
+    assert!(d["rejected"].as_u64().unwrap() >= 1, "{d}");
+    // The drill is in the recording: the rebuilt report tracks it the same.
+    let rebuilt = dir.join("rebuilt");
+    let status = tightloop().arg("report").arg(&out).arg("--out").arg(&rebuilt).output().unwrap();
+    assert!(status.status.success(), "{}", String::from_utf8_lossy(&status.stderr));
+    let again: Value = serde_json::from_str(&std::fs::read_to_string(rebuilt.join("report.json")).unwrap()).unwrap();
+    assert_eq!(again["drills"], r["drills"]);
 }

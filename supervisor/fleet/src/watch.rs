@@ -5,6 +5,7 @@ use std::io::Write;
 use std::time::{Duration, Instant};
 
 use serde_json::{json, Value};
+use tightloop::scenario::Drill;
 use zenoh::Wait;
 
 use crate::keys::{Loop, ROOT};
@@ -182,12 +183,14 @@ fn table(rows: &[Value]) -> String {
 }
 
 /// A command a caller may send a run.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub enum CommandKind {
     /// Stop now: the plant stops safely, and the report says who stopped it.
     Stop,
     /// Switch the disturbance case from the next cycle on.
     SetCase(u32),
+    /// Start a drill now (`KIND[:ARG]`): the run sets its time to the cycle it is injected at.
+    Drill(Drill),
 }
 
 impl CommandKind {
@@ -195,6 +198,7 @@ impl CommandKind {
         match self {
             CommandKind::Stop => json!({"command": "stop"}),
             CommandKind::SetCase(case) => json!({"command": "set-case", "case": case}),
+            CommandKind::Drill(d) => json!({"command": "drill", "drill": d.action()}),
         }
     }
 
@@ -205,7 +209,11 @@ impl CommandKind {
                 Some(case @ 1..=3) => Ok(CommandKind::SetCase(case as u32)),
                 _ => Err(format!("set-case needs a case of 1, 2 or 3, not {}", v["case"])),
             },
-            _ => Err(format!("no such command: {v} (stop, set-case)")),
+            Some("drill") => match v["drill"].as_str() {
+                Some(spec) => Drill::parse_now(spec).map(CommandKind::Drill),
+                None => Err(format!("drill needs a drill as KIND[:ARG], not {}", v["drill"])),
+            },
+            _ => Err(format!("no such command: {v} (stop, set-case, drill)")),
         }
     }
 }

@@ -118,6 +118,11 @@ pub struct Analysed {
 }
 
 impl Analysis {
+    /// The drills followed so far: the scenario's and any added while the run goes.
+    pub fn drills(&self) -> &crate::drills::Tracks {
+        &self.drills
+    }
+
     /// The run has the kernel's record of these cores (controller, plant).
     pub fn expect_kernel_record(&mut self, cores: [u32; 2]) {
         self.accountant.expect_kernel_record(cores);

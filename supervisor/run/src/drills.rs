@@ -23,15 +23,34 @@ pub enum Mark {
     Injected,
     /// The supervisor saw the effect itself: the plant gone, or its own stop over.
     Detected,
+    /// Asked for while the run went (a remote command): the drill itself is in the mark, and
+    /// takes the next index after the scenario's and any added before.
+    Added,
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct DrillMark {
     pub index: u32,
     pub mark: Mark,
     /// The cycle: the one a command acts on, or the newest state when a signal was sent.
     pub k: u64,
     pub t_ns: u64,
+    /// The drill, on an `added` mark.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub drill: Option<Drill>,
+}
+
+impl DrillMark {
+    fn new(index: usize, mark: Mark, k: u64, t_ns: u64) -> Self {
+        Self { index: index as u32, mark, k, t_ns, drill: None }
+    }
+}
+
+/// How many cycles ahead a drill asked for while the run goes is due, when the controller
+/// acts on it: time for the command to reach the controller, which reads its commands between
+/// cycles.
+pub fn lead_cycles(rate_hz: u32) -> u64 {
+    u64::from(rate_hz / 10).max(1)
 }
 
 /// The cycle a drill is due at.
@@ -108,7 +127,7 @@ fn start_hog(core: usize, ms: f64) -> Result<u32, String> {
 
 impl Runner {
     pub fn new(scenario: &Scenario) -> Self {
-        let drills: Vec<(u64, Drill)> = scenario.drill.iter().map(|d| (due_k(scenario, d), d.clone())).collect();
+        let drills: Vec<(u64, Drill)> = scenario.drill.iter().map(|d| (due_k(scenario, d), *d)).collect();
         let pending = (0..drills.len()).filter(|&i| command_of(&drills[i].1, 0).is_empty()).collect();
         Self { drills, pending, awaiting_plant_gone: Vec::new(), hogs: Vec::new() }
     }
@@ -121,8 +140,28 @@ impl Runner {
             let c = command_of(d, *k);
             if !c.is_empty() {
                 commands.extend(c);
-                marks.push(DrillMark { index: i as u32, mark: Mark::Injected, k: *k, t_ns: 0 });
+                marks.push(DrillMark::new(i, Mark::Injected, *k, 0));
             }
+        }
+        (commands, marks)
+    }
+
+    /// A drill asked for while the run goes, at `newest`: its `added` mark, and, for one the
+    /// controller acts on, the commands to send and its `injected` mark, [`lead_cycles`]
+    /// ahead. A signal goes out at the next step.
+    pub fn add(&mut self, mut drill: Drill, newest: u64, rate_hz: u32) -> (Vec<Command>, Vec<DrillMark>) {
+        let index = self.drills.len();
+        let probe = command_of(&drill, 0);
+        let k = if probe.is_empty() { newest + 1 } else { newest + lead_cycles(rate_hz) };
+        drill.at_s = k as f64 / f64::from(rate_hz);
+        let at = tightloop::contract::monotonic_ns();
+        let mut marks = vec![DrillMark { drill: Some(drill), ..DrillMark::new(index, Mark::Added, newest, at) }];
+        self.drills.push((k, drill));
+        let commands = command_of(&drill, k);
+        if commands.is_empty() {
+            self.pending.push(index);
+        } else {
+            marks.push(DrillMark::new(index, Mark::Injected, k, 0));
         }
         (commands, marks)
     }
@@ -142,12 +181,12 @@ impl Runner {
             if d.kind == DrillKind::HogControllerCore {
                 let hog = start_hog(pids.controller_core, ms);
                 if hog.is_ok() {
-                    marks.push(DrillMark { index: i as u32, mark: Mark::Injected, k: newest, t_ns: at });
+                    marks.push(DrillMark::new(i, Mark::Injected, newest, at));
                 }
                 self.hogs.push((i, hog));
                 continue;
             }
-            marks.push(DrillMark { index: i as u32, mark: Mark::Injected, k: newest, t_ns: at });
+            marks.push(DrillMark::new(i, Mark::Injected, newest, at));
             match d.kind {
                 DrillKind::KillController => signal(pids.controller, libc::SIGKILL),
                 DrillKind::KillPlant => {
@@ -177,7 +216,7 @@ impl Runner {
                         signal(me, libc::SIGSTOP);
                         let _ = waker.wait();
                         let back = tightloop::contract::monotonic_ns();
-                        marks.push(DrillMark { index: i as u32, mark: Mark::Detected, k: newest, t_ns: back });
+                        marks.push(DrillMark::new(i, Mark::Detected, newest, back));
                     }
                 }
                 _ => {}
@@ -189,10 +228,7 @@ impl Runner {
     /// The plant is gone: the marks of the kill-plant drills that did it.
     pub fn plant_gone(&mut self, newest: u64) -> Vec<DrillMark> {
         let at = tightloop::contract::monotonic_ns();
-        self.awaiting_plant_gone
-            .drain(..)
-            .map(|i| DrillMark { index: i as u32, mark: Mark::Detected, k: newest, t_ns: at })
-            .collect()
+        self.awaiting_plant_gone.drain(..).map(|i| DrillMark::new(i, Mark::Detected, newest, at)).collect()
     }
 }
 
@@ -222,44 +258,61 @@ pub struct Track {
     pub on_time_after_detection: bool,
 }
 
-/// The drills of a run, as the analysis follows them.
+/// The drills of a run, as the analysis follows them: the scenario's, then any added while it
+/// went, in index order.
 #[derive(Debug, Clone, Default)]
 pub struct Tracks {
+    pub drills: Vec<Drill>,
     pub tracks: Vec<Track>,
+    rate_hz: u32,
+}
+
+/// Cycles after its injection in which a miss is the drill's doing.
+fn horizon(d: &Drill, rate_hz: u32) -> Option<u64> {
+    let cycles = |ms: f64| (ms * f64::from(rate_hz) / 1e3).ceil() as u64;
+    match d.kind {
+        // Until the run ends: the plant trips, or the run is cut.
+        DrillKind::KillController => Some(u64::MAX),
+        // The stop, and 25 periods for the SIGCONT and the catch-up.
+        DrillKind::StopController | DrillKind::HogControllerCore => Some(cycles(d.arg.unwrap_or(0.0)) + 25),
+        DrillKind::DelayController => Some(u64::from(d.cycles.unwrap_or(1)) + cycles(d.arg.unwrap_or(0.0) / 1e3) + 5),
+        DrillKind::NanTorque | DrillKind::LimitTorque => Some(5),
+        // The supervisor sees these itself (the plant gone; its own stop over).
+        _ => None,
+    }
 }
 
 impl Tracks {
     pub fn new(scenario: &Scenario) -> Self {
-        let cycles = |ms: f64| (ms * f64::from(scenario.rate_hz) / 1e3).ceil() as u64;
         let tracks = scenario
             .drill
             .iter()
-            .map(|d| {
-                let horizon = match d.kind {
-                    // Until the run ends: the plant trips, or the run is cut.
-                    DrillKind::KillController => Some(u64::MAX),
-                    // The stop, and 25 periods for the SIGCONT and the catch-up.
-                    DrillKind::StopController | DrillKind::HogControllerCore => Some(cycles(d.arg.unwrap_or(0.0)) + 25),
-                    DrillKind::DelayController => {
-                        Some(u64::from(d.cycles.unwrap_or(1)) + cycles(d.arg.unwrap_or(0.0) / 1e3) + 5)
-                    }
-                    DrillKind::NanTorque | DrillKind::LimitTorque => Some(5),
-                    // The supervisor sees these itself (the plant gone; its own stop over).
-                    _ => None,
-                };
-                Track { horizon, ..Track::default() }
-            })
+            .map(|d| Track { horizon: horizon(d, scenario.rate_hz), ..Track::default() })
             .collect();
-        Self { tracks }
+        Self { drills: scenario.drill.clone(), tracks, rate_hz: scenario.rate_hz }
     }
 
     pub fn mark(&mut self, m: &DrillMark) {
+        if let (Mark::Added, Some(d)) = (m.mark, m.drill) {
+            // Indices are given in order; one out of order is not this run's.
+            if m.index as usize == self.drills.len() {
+                self.drills.push(d);
+                self.tracks.push(Track { horizon: horizon(&d, self.rate_hz), ..Track::default() });
+            }
+            return;
+        }
         if let Some(t) = self.tracks.get_mut(m.index as usize) {
             match m.mark {
                 Mark::Injected => t.injected = Some(*m),
                 Mark::Detected => t.detected_by_supervisor = t.detected_by_supervisor.or(Some(*m)),
+                Mark::Added => {}
             }
         }
+    }
+
+    /// A drill's label (`KIND@T[:ARG]`), by index.
+    pub fn label(&self, index: u32) -> Option<String> {
+        self.drills.get(index as usize).map(Drill::label)
     }
 
     /// Cycle k's outcome counts for the latest drill injected at or before k.
@@ -305,8 +358,9 @@ pub fn report(
     t0_ns: Option<u64>,
     period_ns: u64,
 ) -> Value {
-    let drills: Vec<Value> = scenario
-        .drill
+    let scenario_drills = scenario.drill.len();
+    let drills: Vec<Value> = tracks
+        .drills
         .iter()
         .zip(&tracks.tracks)
         .enumerate()
@@ -377,6 +431,8 @@ pub fn report(
                 "horizon_cycles": t.horizon.filter(|&h| h != u64::MAX),
                 "lost_samples": t.lost,
                 "trace_intact": t.injected.is_some() && t.lost_before == 0,
+                // Asked for while the run went (a remote command), not planned in the scenario.
+                "added": i >= scenario_drills,
             })
         })
         .collect();

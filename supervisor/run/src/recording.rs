@@ -86,6 +86,7 @@ fn schema(name: &str) -> Value {
             ("mark", &json!({"type": "string"})),
             ("k", &integer),
             ("t_ns", &integer),
+            ("drill", &json!({"type": "object"})),
         ]),
         _ => json!({"type": "object"}),
     }

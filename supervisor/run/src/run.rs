@@ -388,14 +388,11 @@ impl Recorder {
         Ok(())
     }
 
-    fn drill(
-        &mut self,
-        events: &mut crate::events::Events,
-        scenario: &Scenario,
-        m: crate::drills::DrillMark,
-    ) -> anyhow::Result<()> {
-        drill_event(events, scenario, &m);
-        self.take(Item::Drill(m))
+    fn drill(&mut self, events: &mut crate::events::Events, m: crate::drills::DrillMark) -> anyhow::Result<()> {
+        self.take(Item::Drill(m))?;
+        let spec = self.analysis.drills().label(m.index);
+        events.push("WARN", "drill", json!({"drill": spec, "mark": m.mark, "k": m.k}));
+        Ok(())
     }
 
     /// Everything the subscribers, the sampler and the kernel's record hold, states and
@@ -622,7 +619,7 @@ impl Live {
             prepared.ports.commands.send_copy(c)?;
         }
         for m in drill_marks {
-            recorder.drill(events, scenario, m)?;
+            recorder.drill(events, m)?;
         }
         Ok(Self {
             recorder,
@@ -676,10 +673,10 @@ impl Live {
                 ending.record_failed = Some(format!("{e:#}"));
                 break;
             }
-            self.step_drills(scenario, events)?;
+            self.step_drills(events)?;
             self.show(&mut watch, events);
-            self.fleet(prepared, &mut watch, &mut ending, events)?;
-            if let Some(why) = self.plant_gone(prepared, peers, &mut watch, &ending, events, scenario)? {
+            self.fleet(scenario, prepared, &mut watch, &mut ending, events)?;
+            if let Some(why) = self.plant_gone(prepared, peers, &mut watch, &ending, events)? {
                 ending.plant_exit = why.1;
                 ending.ended_by = Some(why.0);
                 break;
@@ -747,10 +744,10 @@ impl Live {
     }
 
     /// The drills that are due at the newest cycle, and the hogs they started.
-    fn step_drills(&mut self, scenario: &Scenario, events: &mut crate::events::Events) -> anyhow::Result<()> {
+    fn step_drills(&mut self, events: &mut crate::events::Events) -> anyhow::Result<()> {
         let Some(newest) = self.recorder.analysis.newest().map(|n| n.k) else { return Ok(()) };
         for m in self.drills.step(newest, &self.drill_pids) {
-            self.recorder.drill(events, scenario, m)?;
+            self.recorder.drill(events, m)?;
         }
         for (index, hog) in self.drills.hogs.drain(..) {
             let (level, detail) = match hog {
@@ -768,7 +765,8 @@ impl Live {
     /// The fleet: the status once a second, and the remote commands that came. A stop is
     /// sent as Ctrl-C's is (the plant stops safely, FINAL), and the report names its sender.
     fn fleet(
-        &self,
+        &mut self,
+        scenario: &Scenario,
         prepared: &Prepared,
         watch: &mut Watch,
         ending: &mut Ending,
@@ -804,6 +802,32 @@ impl Live {
                         "accepted": true, "from_k": from_k}),
                     );
                     prepared.ports.commands.send_copy(Command { kind: command_kind::SET_CASE, case, from_k })?;
+                }
+                RemoteCommand::Accepted { kind: CommandKind::Drill(drill), by } => {
+                    let newest = self.recorder.analysis.newest().map_or(0, |s| s.k);
+                    let rate_hz = scenario.rate_hz;
+                    let due = newest + crate::drills::lead_cycles(rate_hz);
+                    if ending.interrupted || due >= prepared.session.cycles {
+                        events.push(
+                            "WARN",
+                            "remote_command",
+                            json!({"command": "drill", "drill": drill.action(), "by": by, "accepted": false,
+                            "why": "the run is ending: no cycle is left to inject it at"}),
+                        );
+                        continue;
+                    }
+                    let (commands, marks) = self.drills.add(drill, newest, rate_hz);
+                    events.push(
+                        "WARN",
+                        "remote_command",
+                        json!({"command": "drill", "drill": drill.action(), "by": by, "accepted": true, "at_k": newest}),
+                    );
+                    for c in commands {
+                        prepared.ports.commands.send_copy(c)?;
+                    }
+                    for m in marks {
+                        self.recorder.drill(events, m)?;
+                    }
                 }
                 RemoteCommand::Unreachable(why) => {
                     events.push("WARN", "zenoh", json!({"status": "unreachable", "why": why}));
@@ -893,7 +917,6 @@ impl Live {
         watch: &mut Watch,
         ending: &Ending,
         events: &mut crate::events::Events,
-        scenario: &Scenario,
     ) -> anyhow::Result<Option<(String, Option<i32>)>> {
         let newest = self.recorder.analysis.newest().map(|n| n.k);
         if newest != watch.last_progress.0 {
@@ -902,7 +925,7 @@ impl Live {
             newest.filter(|_| watch.last_progress.1.elapsed() > watch.silence && !ending.interrupted)
         {
             for m in self.drills.plant_gone(k) {
-                self.recorder.drill(events, scenario, m)?;
+                self.recorder.drill(events, m)?;
             }
             let why = format!("plant gone at cycle {k}: no state sample for {} ms", watch.silence.as_millis());
             return Ok(Some((why, None)));
@@ -919,7 +942,7 @@ impl Live {
         };
         self.drain(prepared)?;
         for m in self.drills.plant_gone(self.recorder.analysis.newest().map_or(0, |n| n.k)) {
-            self.recorder.drill(events, scenario, m)?;
+            self.recorder.drill(events, m)?;
         }
         Ok(Some((why, status.code())))
     }
@@ -1037,12 +1060,6 @@ impl Live {
         }
         Ok(report)
     }
-}
-
-/// A drill's injection or detection, in the event log and on the terminal.
-fn drill_event(events: &mut crate::events::Events, scenario: &Scenario, m: &crate::drills::DrillMark) {
-    let spec = scenario.drill.get(m.index as usize).map(|d| d.label());
-    events.push("WARN", "drill", json!({"drill": spec, "mark": m.mark, "k": m.k}));
 }
 
 /// The report of a run that ended before its loop started (interrupted, no plant, a refused
