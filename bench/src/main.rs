@@ -7,7 +7,7 @@ use std::time::Instant;
 use anyhow::Context;
 use bench::report::{BenchReport, Machine, Settings};
 use bench::round_trip::{self, RoundTripSettings, Transport};
-use bench::{compute, convergence, soak, sweep, timing};
+use bench::{compute, convergence, cross_host, soak, sweep, timing};
 use clap::{Args, Parser, Subcommand};
 
 #[derive(Parser)]
@@ -108,6 +108,31 @@ enum Part {
         #[arg(long, default_value = "docs/figures")]
         figures: PathBuf,
     },
+    /// The round trip into another network namespace over a veth pair, by UDP and Zenoh,
+    /// beside iceoryx2 and UDP on one host (root: it makes the namespace).
+    CrossHost {
+        /// The results file.
+        #[arg(long, default_value = "bench/results-cross-host.json")]
+        json: PathBuf,
+        /// Timed round trips per row.
+        #[arg(long, default_value_t = 20_000)]
+        round_trips: u64,
+        /// Round trips before the timed ones.
+        #[arg(long, default_value_t = 2_000)]
+        warmup: u64,
+        /// Core of the measuring side.
+        #[arg(long, default_value_t = 1)]
+        measuring_core: usize,
+        /// Core of the echo.
+        #[arg(long, default_value_t = 0)]
+        echo_core: usize,
+    },
+    /// Internal: the echo side of a Zenoh round trip.
+    #[command(hide = true)]
+    ZenohEcho {
+        #[arg(long)]
+        connect: String,
+    },
     /// Internal: the echo side of a payload-sweep row.
     #[command(hide = true)]
     SweepEcho {
@@ -200,6 +225,8 @@ fn run(part: &Part, c: &Common) -> anyhow::Result<BenchReport> {
         | Part::SweepEcho { .. }
         | Part::Deadline { .. }
         | Part::Soak { .. }
+        | Part::CrossHost { .. }
+        | Part::ZenohEcho { .. }
         | Part::Convergence { .. } => {
             unreachable!("no benchmark report")
         }
@@ -236,6 +263,7 @@ fn run(part: &Part, c: &Common) -> anyhow::Result<BenchReport> {
         bench_exe: std::env::current_exe()?,
         controller_exe: PathBuf::new(),
         prefix: prefix.clone(),
+        link: round_trip::Link::Loopback,
     };
     if round {
         eprintln!("bench: round trips ({} per transport)", c.round_trips);
@@ -277,6 +305,49 @@ fn run(part: &Part, c: &Common) -> anyhow::Result<BenchReport> {
     Ok(report)
 }
 
+/// `bench cross-host`: the rows, on stdout as a table and in `json` with the machine.
+fn cross_host(json: &Path, round_trips: u64, warmup: u64, cores: (usize, usize)) -> anyhow::Result<()> {
+    anyhow::ensure!(round_trips > 0, "--round-trips must be positive");
+    anyhow::ensure!(cores.0 != cores.1, "--measuring-core and --echo-core must differ");
+    for core in [cores.0, cores.1] {
+        anyhow::ensure!(core < tightloop::realtime::online_cores(), "no core {core} on this machine");
+    }
+    tightloop::contract::quiet_logs();
+    tightloop::contract::clean_stale_resources();
+    let work = std::env::temp_dir().join(format!("tl-cross-host-{}", std::process::id()));
+    let settings = RoundTripSettings {
+        round_trips,
+        warmup,
+        cores,
+        work: work.clone(),
+        bench_exe: std::env::current_exe()?,
+        controller_exe: service_binary("tightloop-controller")?,
+        prefix: format!("tl-bench-{}", std::process::id()),
+        link: round_trip::Link::Loopback,
+    };
+    let started = Instant::now();
+    let rows = cross_host::measure(&settings)?;
+    let _ = std::fs::remove_dir_all(&work);
+    let report = serde_json::json!({
+        "command": std::env::args().collect::<Vec<_>>().join(" "),
+        "date_utc": String::from_utf8_lossy(&std::process::Command::new("date").args(["-u", "+%F %T"]).output()?.stdout).trim(),
+        "machine": Machine::read(),
+        "cores": {"measuring": cores.0, "echo": cores.1},
+        "round_trips": round_trips,
+        "warmup": warmup,
+        "seconds": started.elapsed().as_secs_f64(),
+        "rows": rows,
+    });
+    if let Some(dir) = json.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir)?;
+    }
+    std::fs::write(json, serde_json::to_string_pretty(&report)? + "\n")
+        .with_context(|| format!("writing {}", json.display()))?;
+    print!("{}", cross_host::markdown(&rows));
+    eprintln!("bench: wrote {}", json.display());
+    Ok(())
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match &cli.command {
@@ -294,6 +365,10 @@ fn main() -> ExitCode {
                 scenario: scenario.clone(),
             })
         }),
+        Part::ZenohEcho { connect } => cross_host::zenoh_echo(connect),
+        Part::CrossHost { json, round_trips, warmup, measuring_core, echo_core } => {
+            cross_host(json, *round_trips, *warmup, (*measuring_core, *echo_core))
+        }
         Part::Convergence { dir, json, figures } => convergence::run(dir, json, figures).map(|report| {
             println!("{}", serde_json::to_string_pretty(&report["rates"]).unwrap_or_default());
         }),

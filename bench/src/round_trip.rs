@@ -139,13 +139,28 @@ pub struct RoundTripSettings {
     pub bench_exe: PathBuf,
     pub controller_exe: PathBuf,
     pub prefix: String,
+    /// Where the socket rows' echo runs: on this host's loopback, or in another network
+    /// namespace across a veth pair (`bench cross-host`).
+    pub link: Link,
+}
+
+/// The path between the measuring side and a socket row's echo.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Link {
+    Loopback,
+    /// The echo runs in `netns`; this side binds `here`, and the echo answers from the
+    /// namespace's end of the veth pair.
+    Veth {
+        netns: String,
+        here: std::net::IpAddr,
+    },
 }
 
 pub fn histogram() -> Histogram<u64> {
     Histogram::new_with_bounds(1, 10_000_000_000, 3).expect("static histogram bounds are valid")
 }
 
-fn row(transport: Transport, h: Histogram<u64>) -> RoundTripRow {
+pub(crate) fn row(transport: Transport, h: Histogram<u64>) -> RoundTripRow {
     RoundTripRow {
         transport,
         wait: if transport.busy() { "busy-poll" } else { "blocking" },
@@ -217,7 +232,7 @@ pub fn encode_state(s: &StateSample, buf: &mut [u8; STATE_BYTES]) {
     }
 }
 
-fn read_u64(buf: &[u8], at: usize) -> u64 {
+pub(crate) fn read_u64(buf: &[u8], at: usize) -> u64 {
     let mut b = [0u8; 8];
     b.copy_from_slice(&buf[at..at + 8]);
     u64::from_le_bytes(b)
@@ -301,7 +316,7 @@ pub fn pin_current(core: usize) -> anyhow::Result<()> {
 }
 
 /// Runs `once(k)` (one timed round trip) warm-up + N times on the measuring core.
-fn timed(
+pub(crate) fn timed(
     settings: &RoundTripSettings,
     mut once: impl FnMut(u64) -> anyhow::Result<()>,
 ) -> anyhow::Result<Histogram<u64>> {
@@ -318,7 +333,7 @@ fn timed(
 }
 
 /// How long a round trip may take before the measurement gives up on the echo.
-const STALL: Duration = Duration::from_secs(5);
+pub(crate) const STALL: Duration = Duration::from_secs(5);
 
 fn contract_round_trip(
     settings: &RoundTripSettings,
@@ -414,16 +429,32 @@ fn bare_round_trip(settings: &RoundTripSettings) -> anyhow::Result<Histogram<u64
 }
 
 fn spawn_echo(settings: &RoundTripSettings, t: Transport, address: &str) -> anyhow::Result<Echo> {
-    let mut cmd = Command::new(&settings.bench_exe);
+    let mut cmd = echo_command(settings);
     cmd.args(["echo", "--transport", t.name(), "--address", address, "--core", &settings.cores.1.to_string()]);
     Echo::spawn(cmd)
 }
 
+/// This binary, as the echo: in the other namespace when the link is a veth pair.
+pub(crate) fn echo_command(settings: &RoundTripSettings) -> Command {
+    match &settings.link {
+        Link::Loopback => Command::new(&settings.bench_exe),
+        Link::Veth { netns, .. } => {
+            let mut cmd = Command::new("ip");
+            cmd.args(["netns", "exec", netns]).arg(&settings.bench_exe);
+            cmd
+        }
+    }
+}
+
 /// The end of a socket run: a state with k = u64::MAX.
-const STOP_K: u64 = u64::MAX;
+pub(crate) const STOP_K: u64 = u64::MAX;
 
 fn udp_round_trip(settings: &RoundTripSettings, source: &StateSource, t: Transport) -> anyhow::Result<Histogram<u64>> {
-    let socket = UdpSocket::bind("127.0.0.1:0")?;
+    let here = match &settings.link {
+        Link::Loopback => std::net::IpAddr::from([127, 0, 0, 1]),
+        Link::Veth { here, .. } => *here,
+    };
+    let socket = UdpSocket::bind((here, 0))?;
     let echo = spawn_echo(settings, t, &socket.local_addr()?.to_string())?;
     let peer: std::net::SocketAddr = echo.ready.trim().parse().context("the echo's UDP address")?;
     socket.connect(peer)?;
@@ -570,17 +601,24 @@ fn serve_datagrams(
     }
 }
 
+/// The controller an echo runs between a state and its torque: the bench scenario's.
+pub(crate) fn echo_controller() -> anyhow::Result<Controller> {
+    let robot = Robot::default();
+    let scenario = bench_scenario()?;
+    let preset = Preset::load(&scenario.controller.preset, scenario.rate_hz)?;
+    Ok(Controller::new(robot, scenario.clone(), Law::from_preset(scenario.controller.law, &preset)))
+}
+
 /// The echo role (a child process): answers states until told to stop.
 pub fn echo(t: Transport, address: &str, core: usize) -> anyhow::Result<()> {
     pin_current(core)?;
     contract::quiet_logs();
-    let robot = Robot::default();
-    let scenario = bench_scenario()?;
-    let preset = Preset::load(&scenario.controller.preset, scenario.rate_hz)?;
-    let mut controller = Controller::new(robot, scenario.clone(), Law::from_preset(scenario.controller.law, &preset));
+    let mut controller = echo_controller()?;
     match t {
         Transport::UdpLoopback | Transport::UdpLoopbackBlocking => {
-            let socket = UdpSocket::bind("127.0.0.1:0")?;
+            // Any address: the route to the measuring side picks this end's (loopback, or the
+            // namespace's end of a veth pair).
+            let socket = UdpSocket::bind("0.0.0.0:0")?;
             socket.connect(address)?;
             socket.set_nonblocking(t.busy())?;
             println!("{}", socket.local_addr()?);

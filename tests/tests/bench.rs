@@ -100,3 +100,39 @@ fn bad_bench_flags_are_refused_before_anything_runs() {
     }
     assert!(!out.join("bench.json").exists());
 }
+
+#[test]
+fn the_cross_host_rows_cross_a_veth_pair_into_another_namespace_and_leave_nothing_behind() {
+    if !tests::privileged(&[], "the cross-host bench (network namespaces)") {
+        return;
+    }
+    let _one_at_a_time = serial();
+    let out = scratch("bench_cross_host");
+    let json = out.join("cross.json");
+    let result = std::process::Command::new(binary("bench"))
+        .args(["cross-host", "--round-trips", "300", "--warmup", "30", "--json"])
+        .arg(&json)
+        .output()
+        .unwrap();
+    assert!(result.status.success(), "{}", String::from_utf8_lossy(&result.stderr));
+    let report: Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let rows = report["rows"].as_array().unwrap();
+    let seen: Vec<(&str, &str)> =
+        rows.iter().map(|r| (r["path"].as_str().unwrap(), r["transport"].as_str().unwrap())).collect();
+    for want in
+        [("one host", "iceoryx2 (the contract)"), ("one host", "zenoh (tcp)"), ("veth", "udp"), ("veth", "zenoh (tcp)")]
+    {
+        assert!(seen.contains(&want), "{want:?} in {seen:?}");
+    }
+    for r in rows {
+        assert_eq!(r["count"], 300, "{r}");
+        let p = |k: &str| r[k].as_u64().unwrap();
+        assert!(p("p50_ns") > 0 && p("p50_ns") <= p("p99_ns") && p("p99_ns") <= p("max_ns"), "{r}");
+    }
+    assert_eq!(rows[0]["ratio_to_iceoryx2_busy"], 1.0);
+    // The namespace and the veth pair it made are gone.
+    let netns = std::process::Command::new("ip").args(["netns", "list"]).output().unwrap();
+    assert!(!String::from_utf8_lossy(&netns.stdout).contains("tlbench"), "{}", String::from_utf8_lossy(&netns.stdout));
+    let links = std::process::Command::new("ip").args(["-o", "link"]).output().unwrap();
+    assert!(!String::from_utf8_lossy(&links.stdout).contains("tlb"), "{}", String::from_utf8_lossy(&links.stdout));
+}
