@@ -235,9 +235,13 @@ struct RunArgs {
     /// Output folder.
     #[arg(long, default_value = "out/run")]
     out: PathBuf,
-    /// No progress bar.
+    /// No live status block: a plain line every 10 s instead (as without a terminal).
     #[arg(long)]
     quiet: bool,
+    /// Serve the run live on Foxglove's WebSocket protocol (Foxglove: Open connection,
+    /// ws://ADDR:PORT); the address defaults to 127.0.0.1:8765.
+    #[arg(long, value_name = "ADDR:PORT", num_args = 0..=1, default_missing_value = "127.0.0.1:8765")]
+    foxglove: Option<String>,
     #[command(flatten)]
     host: HostSetupArgs,
     #[command(flatten)]
@@ -598,7 +602,12 @@ fn run_supervised(args: RunArgs) -> anyhow::Result<bool> {
         prefix: args.prefix,
         out: args.out,
         fifo_priority: (args.fifo_priority > 0).then_some(args.fifo_priority),
-        progress: !args.quiet && std::io::IsTerminal::is_terminal(&std::io::stderr()),
+        view: if !args.quiet && std::io::IsTerminal::is_terminal(&std::io::stderr()) {
+            tightloop_live::terminal::View::Block
+        } else {
+            tightloop_live::terminal::View::Lines
+        },
+        foxglove: args.foxglove,
         kernel_record: (!args.host.no_kernel_record).then_some(args.host.kernel_reader),
         cpu_dma_latency_us: (!args.host.no_pm_qos).then_some(args.host.cpu_dma_latency),
         zenoh: args.zenoh,

@@ -31,9 +31,13 @@ impl Events {
         if let (Some(map), Value::Object(extra)) = (e.as_object_mut(), fields) {
             map.extend(extra);
         }
-        match level {
-            "ERROR" => tracing::error!("{event}: {e}"),
-            "WARN" => tracing::warn!("{event}: {e}"),
+        // While the status block owns the terminal it shows the warnings' counts; errors are
+        // printed above it. Everything stays in the log.
+        match (level, tightloop_live::terminal::block_drawn()) {
+            ("ERROR", true) => tightloop_live::terminal::say(format!("error: {event}: {e}")),
+            (_, true) => {}
+            ("ERROR", false) => tracing::error!("{event}: {e}"),
+            ("WARN", false) => tracing::warn!("{event}: {e}"),
             _ => tracing::info!("{event}: {e}"),
         }
         self.list.push(e);
@@ -51,17 +55,15 @@ impl Events {
                         map.insert("process".into(), json!(role));
                         map.remove("timestamp");
                         let level = map.get("level").and_then(Value::as_str).unwrap_or("");
-                        if level == "WARN" || level == "ERROR" {
-                            let mut err = std::io::stderr().lock();
-                            let _ = writeln!(err, "{role}: {}", Value::Object(map.clone()));
+                        let block = tightloop_live::terminal::block_drawn();
+                        if level == "ERROR" || (level == "WARN" && !block) {
+                            tightloop_live::terminal::say(format!("{role}: {}", Value::Object(map.clone())));
                         }
                         if tx.send(Value::Object(map)).is_err() {
                             break;
                         }
                     }
-                    _ => {
-                        let _ = writeln!(std::io::stderr().lock(), "{role}: {line}");
-                    }
+                    _ => tightloop_live::terminal::say(format!("{role}: {line}")),
                 }
             }
         });

@@ -92,6 +92,58 @@ fn schema(name: &str) -> Value {
     }
 }
 
+/// The live server's topics: run.mcap's, in its order and with its schemas, then the run's
+/// status each second ([`LIVE_STATUS`]) and the deadline's running counts ([`LIVE_DEADLINE`]).
+pub fn live_topics() -> Vec<tightloop_live::Topic> {
+    let mut topics: Vec<tightloop_live::Topic> = TOPICS
+        .iter()
+        .map(|t| tightloop_live::Topic {
+            topic: (*t).to_owned(),
+            schema_name: format!("tightloop{}", t.replace('/', ".")),
+            schema: serde_json::to_vec(&schema(t)).unwrap_or_default(),
+        })
+        .collect();
+    let integer = json!({"type": "integer"});
+    let number = json!({"type": "number"});
+    let object = |fields: &[&str], ty: &Value| {
+        let map: serde_json::Map<String, Value> = fields.iter().map(|f| ((*f).to_owned(), ty.clone())).collect();
+        serde_json::to_vec(&json!({"type": "object", "properties": map})).unwrap_or_default()
+    };
+    topics.push(tightloop_live::Topic {
+        topic: "/status".into(),
+        schema_name: "tightloop.status".into(),
+        schema: object(
+            &["t", "k", "cycles", "on_time", "misses", "skipped", "lost", "unexplained", "steal_pct"],
+            &number,
+        ),
+    });
+    topics.push(tightloop_live::Topic {
+        topic: "/deadline".into(),
+        schema_name: "tightloop.deadline".into(),
+        schema: object(
+            &[
+                "t",
+                "k",
+                "on_time",
+                "misses",
+                "skipped",
+                "lost",
+                "unexplained",
+                "misses_in_row",
+                "longest_misses_in_a_row",
+                "longest_skipped_in_a_row",
+            ],
+            &integer,
+        ),
+    });
+    topics
+}
+
+/// The live topic of the status each second.
+pub const LIVE_STATUS: usize = TOPICS.len();
+/// The live topic of the deadline's running counts, ten times a second.
+pub const LIVE_DEADLINE: usize = TOPICS.len() + 1;
+
 /// A sample with its time in seconds from the run's origin, for the plots.
 #[derive(Serialize)]
 struct Stamped<'a, T: Serialize> {
@@ -102,6 +154,9 @@ struct Stamped<'a, T: Serialize> {
 
 pub struct Writer {
     w: mcap::Writer<BufWriter<File>>,
+    /// The live server, where the run serves one: every message recorded is offered to it as
+    /// the same JSON bytes.
+    live: Option<std::sync::Arc<tightloop_live::Foxglove>>,
     channels: [u16; TOPICS.len()],
     sequence: [u32; TOPICS.len()],
     origin_ns: u64,
@@ -134,7 +189,8 @@ impl Writer {
                 .add_channel(schema, topic, "json", &BTreeMap::new())
                 .map_err(|e| anyhow::anyhow!("{}: {}", path.display(), with_causes(&e)))?;
         }
-        let mut writer = Self { w, channels, sequence: [0; TOPICS.len()], origin_ns, path: path.to_owned() };
+        let mut writer =
+            Self { w, live: None, channels, sequence: [0; TOPICS.len()], origin_ns, path: path.to_owned() };
         let mut header = header.clone();
         header["recording_version"] = json!(RECORDING_VERSION);
         header["contract_version"] = json!(tightloop::contract::session::CONTRACT_VERSION);
@@ -144,6 +200,12 @@ impl Writer {
         // this leaves a recording that `report` recovers.
         writer.flush()?;
         Ok(writer)
+    }
+
+    /// From here on, every message recorded is also offered to `live`, whose topics are
+    /// [`live_topics`].
+    pub fn serve_live(&mut self, live: std::sync::Arc<tightloop_live::Foxglove>) {
+        self.live = Some(live);
     }
 
     /// Closes the current chunk and hands it to the file: what was recorded so far survives
@@ -161,6 +223,9 @@ impl Writer {
         };
         self.sequence[topic] = self.sequence[topic].wrapping_add(1);
         let bytes = serde_json::to_vec(message)?;
+        if let Some(live) = &self.live {
+            live.log(topic, at_ns, &bytes);
+        }
         self.w
             .write_to_known_channel(&header, &bytes)
             .map_err(|e| anyhow::anyhow!("{}: {}", self.path.display(), with_causes(&e)))

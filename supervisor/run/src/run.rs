@@ -55,7 +55,10 @@ pub struct RunOptions {
     pub prefix: String,
     pub out: PathBuf,
     pub fifo_priority: Option<i32>,
-    pub progress: bool,
+    /// How the terminal shows the run while it goes.
+    pub view: tightloop_live::terminal::View,
+    /// Serve the run live on Foxglove's WebSocket protocol at HOST:PORT; None: not.
+    pub foxglove: Option<String>,
     /// Record the kernel's scheduling, timer and interrupt events of the loop's cores, to
     /// explain each miss, read the way given (needs root; where it cannot be opened the
     /// report says why); None: not.
@@ -121,6 +124,8 @@ struct Prepared {
     plant_wait: Duration,
     /// The run on Zenoh, where asked for.
     beacon: Option<Beacon>,
+    /// The run served live to Foxglove, where asked for.
+    foxglove: Option<std::sync::Arc<tightloop_live::Foxglove>>,
     /// Last, so that the prefix is free only once everything above is closed.
     _lock: PrefixLock,
 }
@@ -149,6 +154,18 @@ impl Prepared {
         // A bad Zenoh flag is one error before anything is launched; the network itself is
         // met on the beacon's own thread.
         let beacon = options.zenoh.enabled().then(|| Beacon::start(&options.zenoh, &options.prefix)).transpose()?;
+        let foxglove = match &options.foxglove {
+            Some(addr) => {
+                let name = format!("tightloop {}", options.prefix);
+                let server = tightloop_live::Foxglove::start(addr, &name, &crate::recording::live_topics())?;
+                tightloop_live::terminal::say(format!(
+                    "foxglove: serving the run live on ws://{} (Foxglove: Open connection)",
+                    server.addr
+                ));
+                Some(std::sync::Arc::new(server))
+            }
+            None => None,
+        };
         Ok(Self {
             preset,
             scenario_path,
@@ -159,6 +176,7 @@ impl Prepared {
             cores: cores(),
             plant_wait,
             beacon,
+            foxglove,
             _lock: lock,
         })
     }
@@ -457,7 +475,12 @@ struct Live {
 /// The observed loop's clocks: how long it may run, how long a plant may be silent, and
 /// when it last moved, warned and flushed.
 struct Watch {
-    progress: Option<indicatif::ProgressBar>,
+    terminal: tightloop_live::terminal::Terminal,
+    /// The case of the newest state, and the switches seen so far: (cycle, from, to).
+    case: Option<u32>,
+    switches: Vec<(u64, u32, u32)>,
+    /// When the live server was last sent the deadline's counts.
+    last_deadline: Instant,
     started: Instant,
     limit: Duration,
     /// A plant that stops publishing is gone: 100 ms of silence on the clock (a plant stalled
@@ -475,7 +498,10 @@ struct Watch {
     last_status: Instant,
 }
 
-/// How often the fleet is told the status.
+/// How often the live server is sent the deadline's running counts.
+const DEADLINE_EVERY: Duration = Duration::from_millis(100);
+
+/// How often the fleet and the live server are told the status.
 const STATUS_EVERY: Duration = Duration::from_secs(1);
 
 /// When a lockstep run tells its pace and how long it has to go.
@@ -484,22 +510,12 @@ const PACE_AFTER: Duration = Duration::from_secs(1);
 impl Watch {
     fn new(options: &RunOptions) -> Self {
         let scenario = &options.scenario;
-        let progress = options.progress.then(|| {
-            let bar = indicatif::ProgressBar::new(scenario.cycles());
-            let template = if options.lockstep {
-                "{bar:40} {pos}/{len} cycles  {per_sec}, about {eta} to go  {msg}"
-            } else {
-                "{bar:40} {pos}/{len} cycles  {msg}"
-            };
-            bar.set_style(
-                indicatif::ProgressStyle::with_template(template)
-                    .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-            );
-            bar
-        });
         let now = Instant::now();
         Self {
-            progress,
+            terminal: tightloop_live::terminal::Terminal::new(options.view),
+            case: None,
+            switches: Vec::new(),
+            last_deadline: now,
             started: now,
             limit: Duration::from_secs_f64(scenario.duration_s * if options.lockstep { 50.0 } else { 2.0 } + 30.0),
             silence: if options.lockstep { Duration::from_secs(3) } else { Duration::from_millis(100) },
@@ -589,7 +605,12 @@ impl Live {
             b.run_header(&header);
         }
         let run_header = report::RunHeader::from_json(&header)?;
-        let recording = Writer::create(&options.out.join(crate::recording::FILE), &header, contract::monotonic_ns())?;
+        let mut recording =
+            Writer::create(&options.out.join(crate::recording::FILE), &header, contract::monotonic_ns())?;
+        if let Some(f) = &prepared.foxglove {
+            recording.serve_live(f.clone());
+            events.push("INFO", "foxglove", json!({"serving": format!("ws://{}", f.addr)}));
+        }
         let mut analysis = Analysis::new(&run_header.scenario, &options.out)?;
         if let Some(cores) = run_header.kernel_cores {
             analysis.expect_kernel_record(cores);
@@ -674,7 +695,7 @@ impl Live {
                 break;
             }
             self.step_drills(events)?;
-            self.show(&mut watch, events);
+            self.show(options, prepared, &mut watch, events);
             self.fleet(scenario, prepared, &mut watch, &mut ending, events)?;
             if let Some(why) = self.plant_gone(prepared, peers, &mut watch, &ending, events)? {
                 ending.plant_exit = why.1;
@@ -689,9 +710,8 @@ impl Live {
             ending.ended_by =
                 Some(format!("no final sample within the time limit of {:.0} s", watch.limit.as_secs_f64()));
         }
-        if let Some(bar) = watch.progress {
-            bar.finish_and_clear();
-        }
+        let glance = self.glance(options, prepared, &watch);
+        watch.terminal.finish(&glance);
         Ok(ending)
     }
 
@@ -772,11 +792,17 @@ impl Live {
         ending: &mut Ending,
         events: &mut crate::events::Events,
     ) -> anyhow::Result<()> {
-        let Some(beacon) = &prepared.beacon else { return Ok(()) };
-        if watch.last_status.elapsed() >= STATUS_EVERY {
+        if watch.last_status.elapsed() >= STATUS_EVERY && (prepared.beacon.is_some() || prepared.foxglove.is_some()) {
             watch.last_status = Instant::now();
-            beacon.status(&self.status(prepared));
+            let status = self.status(prepared);
+            if let Some(b) = &prepared.beacon {
+                b.status(&status);
+            }
+            if let Some(f) = &prepared.foxglove {
+                f.log(crate::recording::LIVE_STATUS, contract::monotonic_ns(), status.to_string().as_bytes());
+            }
         }
+        let Some(beacon) = &prepared.beacon else { return Ok(()) };
         for c in beacon.commands() {
             match c {
                 RemoteCommand::Accepted { kind: CommandKind::Stop, by } => {
@@ -849,14 +875,7 @@ impl Live {
     fn status(&self, prepared: &Prepared) -> Value {
         let a = &self.recorder.analysis;
         let acc = a.accounting();
-        let steal_pct = match (a.seen.host_first, a.seen.host_last) {
-            (Some(first), Some(last)) if last.t_ns > first.t_ns => {
-                let span = (last.t_ns - first.t_ns) as f64;
-                let most = (0..2).map(|c| last.steal_ns[c].saturating_sub(first.steal_ns[c])).max().unwrap_or(0);
-                json!((most as f64 / span * 1e4).round() / 100.0)
-            }
-            _ => Value::Null,
-        };
+        let steal_pct = self.steal_pct();
         json!({
             "t_ns": contract::monotonic_ns(),
             "phase": "loop",
@@ -875,8 +894,9 @@ impl Live {
         })
     }
 
-    /// Misses and skips as they happen (at most once a second), and the progress bar.
-    fn show(&self, watch: &mut Watch, events: &mut crate::events::Events) {
+    /// Misses and skips as they happen (in the log at most once a second), the case switches,
+    /// the terminal's view, and the deadline's running counts for the live server.
+    fn show(&self, options: &RunOptions, prepared: &Prepared, watch: &mut Watch, events: &mut crate::events::Events) {
         let Some(n) = self.recorder.analysis.newest() else { return };
         if n.misses + n.skipped > watch.warned.0 && watch.warned.1.elapsed() >= Duration::from_secs(1) {
             events.push(
@@ -886,6 +906,14 @@ impl Live {
             );
             watch.warned = (n.misses + n.skipped, Instant::now());
         }
+        match watch.case {
+            Some(c) if c != n.case => {
+                watch.switches.push((n.k, c, n.case));
+                events.push("INFO", "case", json!({"k": n.k, "from": c, "to": n.case}));
+            }
+            _ => {}
+        }
+        watch.case = Some(n.case);
         if let Some(cycles) = watch.pace_to_tell.filter(|_| watch.started.elapsed() >= PACE_AFTER) {
             let elapsed = watch.started.elapsed().as_secs_f64();
             let per_s = n.k as f64 / elapsed;
@@ -896,15 +924,82 @@ impl Live {
                 json!({"k": n.k, "cycles": cycles, "cycles_per_s": per_s.round(),
                        "to_go_s": if to_go_s.is_finite() { json!(to_go_s.round()) } else { json!(null) }}),
             );
-            if watch.progress.is_none() {
-                // Without a progress line (no terminal), the one line that says how long.
+            if watch.terminal.view() == tightloop_live::terminal::View::Lines {
+                // Without the block (no terminal), the one line that says how long.
                 eprintln!("lockstep: {per_s:.0} cycles/s, {} of {cycles} cycles, about {to_go_s:.0} s to go", n.k);
             }
             watch.pace_to_tell = None;
         }
-        if let Some(bar) = &watch.progress {
-            bar.set_position(n.k);
-            bar.set_message(format!("misses {}  skipped {}  case {}", n.misses, n.skipped, n.case));
+        if let Some(f) = prepared.foxglove.as_ref().filter(|_| watch.last_deadline.elapsed() >= DEADLINE_EVERY) {
+            watch.last_deadline = Instant::now();
+            let acc = self.recorder.analysis.accounting();
+            let counts = json!({
+                "t": watch.started.elapsed().as_secs_f64(),
+                "k": n.k,
+                "on_time": acc.on_time,
+                "misses": acc.deadline_misses(),
+                "skipped": acc.skipped,
+                "lost": acc.lost,
+                "unexplained": acc.unexplained(),
+                "misses_in_row": n.misses_in_row,
+                "longest_misses_in_a_row": acc.max_misses_in_a_row,
+                "longest_skipped_in_a_row": acc.max_skipped_in_a_row,
+            });
+            f.log(crate::recording::LIVE_DEADLINE, contract::monotonic_ns(), counts.to_string().as_bytes());
+        }
+        if watch.terminal.due() {
+            let glance = self.glance(options, prepared, watch);
+            watch.terminal.show(&glance);
+        }
+    }
+
+    /// The run at a glance, for the terminal.
+    fn glance(&self, options: &RunOptions, prepared: &Prepared, watch: &Watch) -> tightloop_live::terminal::Glance {
+        let a = &self.recorder.analysis;
+        let acc = a.accounting();
+        let n = a.newest();
+        let scenario = &options.scenario;
+        let elapsed_s = watch.started.elapsed().as_secs_f64();
+        tightloop_live::terminal::Glance {
+            title: format!(
+                "{} at {} Hz, prefix {}{}",
+                scenario.controller.law,
+                scenario.rate_hz,
+                options.prefix,
+                if options.lockstep { ", lockstep" } else { "" }
+            ),
+            k: n.map_or(0, |s| s.k),
+            cycles: prepared.session.cycles,
+            elapsed_s,
+            on_time: acc.on_time,
+            misses: acc.deadline_misses(),
+            skipped: acc.skipped,
+            lost: acc.lost,
+            unexplained: acc.unexplained(),
+            longest_misses_in_a_row: acc.max_misses_in_a_row,
+            longest_skipped_in_a_row: acc.max_skipped_in_a_row,
+            latest_episode: acc.episodes.last().map(|e| (e.cause.name().to_owned(), e.first_k, e.cycles)),
+            on_time_now: n.is_none_or(|s| s.misses_in_row == 0),
+            steal_pct: self.steal_pct(),
+            jitter_p99_ns: acc.jitter.value_at_quantile(0.99),
+            latency_p99_ns: acc.latency.value_at_quantile(0.99),
+            case: n.map_or(u32::from(scenario.case), |s| s.case),
+            switches: watch.switches.clone(),
+            live_clients: prepared.foxglove.as_ref().map(|f| f.clients()),
+            cycles_per_s: options.lockstep.then(|| n.map_or(0.0, |s| s.k as f64 / elapsed_s.max(1e-3))),
+        }
+    }
+
+    /// The largest steal of the loop's two cores so far, % of the time.
+    fn steal_pct(&self) -> Option<f64> {
+        let a = &self.recorder.analysis;
+        match (a.seen.host_first, a.seen.host_last) {
+            (Some(first), Some(last)) if last.t_ns > first.t_ns => {
+                let span = (last.t_ns - first.t_ns) as f64;
+                let most = (0..2).map(|c| last.steal_ns[c].saturating_sub(first.steal_ns[c])).max().unwrap_or(0);
+                Some((most as f64 / span * 1e4).round() / 100.0)
+            }
+            _ => None,
         }
     }
 

@@ -1,0 +1,266 @@
+//! The terminal while a run goes: one status block redrawn in place (10 times a second), or,
+//! without a terminal or with `--quiet`, one plain line every [`LINE_EVERY`]. The events still
+//! go to events.jsonl and run.mcap in full; while the block is drawn, warnings reach the
+//! terminal only through it, and errors are printed above it.
+
+use std::io::Write;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+/// The run at a glance: what the block shows.
+#[derive(Debug, Clone, Default)]
+pub struct Glance {
+    /// What runs: law, rate, prefix.
+    pub title: String,
+    pub k: u64,
+    pub cycles: u64,
+    pub elapsed_s: f64,
+    pub on_time: u64,
+    pub misses: u64,
+    pub skipped: u64,
+    pub lost: u64,
+    pub unexplained: u64,
+    pub longest_misses_in_a_row: u64,
+    pub longest_skipped_in_a_row: u64,
+    /// The newest episode of misses or skips: its cause, first cycle and length.
+    pub latest_episode: Option<(String, u64, u64)>,
+    /// Whether the newest accounted cycle was on time.
+    pub on_time_now: bool,
+    /// The largest steal of the loop's cores so far, % of the time.
+    pub steal_pct: Option<f64>,
+    pub jitter_p99_ns: u64,
+    pub latency_p99_ns: u64,
+    pub case: u32,
+    /// The case switches so far: (cycle, from, to).
+    pub switches: Vec<(u64, u32, u32)>,
+    /// Clients of the live Foxglove server, where it serves.
+    pub live_clients: Option<usize>,
+    /// Lockstep runs go as fast as they can: cycles per second.
+    pub cycles_per_s: Option<f64>,
+}
+
+/// How the terminal shows a run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum View {
+    /// A block redrawn in place (stderr is a terminal).
+    Block,
+    /// A plain line at a low rate.
+    Lines,
+}
+
+/// Plain lines go out this often.
+pub const LINE_EVERY: Duration = Duration::from_secs(10);
+/// The block is redrawn this often.
+const BLOCK_EVERY: Duration = Duration::from_millis(100);
+
+static BLOCK_DRAWN: AtomicBool = AtomicBool::new(false);
+static ABOVE: Mutex<Vec<String>> = Mutex::new(Vec::new());
+
+/// Whether a status block owns the terminal now (warnings then go only to the logs).
+pub fn block_drawn() -> bool {
+    BLOCK_DRAWN.load(Ordering::Relaxed)
+}
+
+/// A line for the terminal: printed above the block at its next redraw while one is drawn,
+/// at once otherwise.
+pub fn say(line: String) {
+    if block_drawn() {
+        if let Ok(mut above) = ABOVE.lock() {
+            above.push(line);
+            return;
+        }
+    }
+    let _ = writeln!(std::io::stderr().lock(), "{line}");
+}
+
+pub struct Terminal {
+    view: View,
+    /// Lines of the block on screen now.
+    drawn: usize,
+    last: Option<Instant>,
+}
+
+impl Terminal {
+    pub fn new(view: View) -> Self {
+        BLOCK_DRAWN.store(view == View::Block, Ordering::Relaxed);
+        Self { view, drawn: 0, last: None }
+    }
+
+    pub fn view(&self) -> View {
+        self.view
+    }
+
+    /// Whether the view is due to be drawn again (10 times a second for the block, every
+    /// [`LINE_EVERY`] for lines).
+    pub fn due(&self) -> bool {
+        let every = match self.view {
+            View::Block => BLOCK_EVERY,
+            View::Lines => LINE_EVERY,
+        };
+        self.last.is_none_or(|at| at.elapsed() >= every)
+    }
+
+    /// Shows the run now.
+    pub fn show(&mut self, g: &Glance) {
+        self.last = Some(Instant::now());
+        self.draw(g);
+    }
+
+    fn draw(&mut self, g: &Glance) {
+        let mut err = std::io::stderr().lock();
+        match self.view {
+            View::Lines => {
+                let _ = writeln!(err, "{}", line(g));
+            }
+            View::Block => {
+                let mut out = String::new();
+                // Back to the block's first line, and clear from there down.
+                if self.drawn > 0 {
+                    out += &format!("\x1b[{}F\x1b[J", self.drawn);
+                }
+                for l in ABOVE.lock().map(|mut a| std::mem::take(&mut *a)).unwrap_or_default() {
+                    out += &l;
+                    out.push('\n');
+                }
+                let lines = block(g);
+                for l in &lines {
+                    out += l;
+                    out += "\x1b[K\n";
+                }
+                self.drawn = lines.len();
+                let _ = err.write_all(out.as_bytes());
+                let _ = err.flush();
+            }
+        }
+    }
+
+    /// The last drawing, as the run ended; the block stays on screen, and the terminal is
+    /// the logs' again.
+    pub fn finish(&mut self, g: &Glance) {
+        self.draw(g);
+        self.drawn = 0;
+        BLOCK_DRAWN.store(false, Ordering::Relaxed);
+        for l in ABOVE.lock().map(|mut a| std::mem::take(&mut *a)).unwrap_or_default() {
+            let _ = writeln!(std::io::stderr().lock(), "{l}");
+        }
+    }
+}
+
+impl Drop for Terminal {
+    fn drop(&mut self) {
+        BLOCK_DRAWN.store(false, Ordering::Relaxed);
+    }
+}
+
+fn us(ns: u64) -> String {
+    format!("{:.1} µs", ns as f64 / 1e3)
+}
+
+fn cause(g: &Glance) -> String {
+    match (&g.latest_episode, g.on_time_now) {
+        (None, _) => "none so far".into(),
+        (Some((cause, first_k, cycles)), now) => {
+            let state = if now { "on time since" } else { "now" };
+            format!("{cause} at k {first_k} ({cycles} cycles), {state}")
+        }
+    }
+}
+
+/// The block: a few lines, each a fixed set of fields.
+pub fn block(g: &Glance) -> Vec<String> {
+    let pct = if g.cycles > 0 { g.k as f64 / g.cycles as f64 * 100.0 } else { 0.0 };
+    let width = 30usize;
+    let filled = ((pct / 100.0) * width as f64).round().clamp(0.0, width as f64) as usize;
+    let bar = format!("[{}{}]", "#".repeat(filled), ".".repeat(width - filled));
+    let mut lines = vec![
+        format!("tightloop  {}", g.title),
+        format!(
+            "  cycle {} of {}  {bar} {pct:.0} %  {:.1} s{}  case {}",
+            g.k,
+            g.cycles,
+            g.elapsed_s,
+            g.cycles_per_s.map_or(String::new(), |r| format!(" ({r:.0} cycles/s)")),
+            g.case
+        ),
+        format!(
+            "  on time {}  misses {}  skipped {}  lost {}  unexplained {}",
+            g.on_time, g.misses, g.skipped, g.lost, g.unexplained
+        ),
+        format!(
+            "  longest: {} misses in a row, {} skipped in a row   latest episode: {}",
+            g.longest_misses_in_a_row,
+            g.longest_skipped_in_a_row,
+            cause(g)
+        ),
+        format!(
+            "  steal {}  jitter p99 {}  latency p99 {}{}",
+            g.steal_pct.map_or("-".into(), |s| format!("{s:.2} %")),
+            us(g.jitter_p99_ns),
+            us(g.latency_p99_ns),
+            g.live_clients.map_or(String::new(), |c| format!("  foxglove clients {c}"))
+        ),
+    ];
+    if !g.switches.is_empty() {
+        let shown: Vec<String> =
+            g.switches.iter().rev().take(6).rev().map(|(k, a, b)| format!("{a}→{b} at k {k}")).collect();
+        let more = g.switches.len().saturating_sub(6);
+        lines.push(format!(
+            "  case switches: {}{}",
+            shown.join(", "),
+            if more > 0 { format!(" (+{more} before)") } else { String::new() }
+        ));
+    }
+    lines
+}
+
+/// The plain line.
+pub fn line(g: &Glance) -> String {
+    format!(
+        "run: cycle {} of {} ({:.1} s), case {}: on time {}, misses {}, skipped {}, lost {}, unexplained {}; latest episode: {}; jitter p99 {}",
+        g.k,
+        g.cycles,
+        g.elapsed_s,
+        g.case,
+        g.on_time,
+        g.misses,
+        g.skipped,
+        g.lost,
+        g.unexplained,
+        cause(g),
+        us(g.jitter_p99_ns)
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_block_says_the_counts_the_cause_and_each_switch() {
+        let g = Glance {
+            title: "anftsmc at 1000 Hz".into(),
+            k: 500,
+            cycles: 1000,
+            misses: 7,
+            skipped: 2,
+            latest_episode: Some(("plant_stall".into(), 321, 4)),
+            on_time_now: true,
+            switches: vec![(333, 1, 2), (666, 2, 3)],
+            ..Glance::default()
+        };
+        let text = block(&g).join("\n");
+        for want in [
+            "cycle 500 of 1000",
+            "50 %",
+            "misses 7",
+            "skipped 2",
+            "plant_stall at k 321 (4 cycles), on time since",
+            "1→2 at k 333",
+            "2→3 at k 666",
+        ] {
+            assert!(text.contains(want), "{want} in\n{text}");
+        }
+        assert!(line(&g).contains("misses 7") && !line(&g).contains('\n'));
+    }
+}
