@@ -49,7 +49,7 @@ async def session(url, read_for, stop, count):
     until = time.monotonic() + 20
     while True:
         try:
-            ws = await websockets.connect(url, subprotocols=["foxglove.sdk.v1"], max_size=None)
+            ws = await websockets.connect(url, subprotocols=["foxglove.sdk.v1"], max_size=None, close_timeout=0.2)
             break
         except OSError:
             if time.monotonic() > until or stop.is_set():
@@ -114,6 +114,8 @@ def one(variant, seconds, tmp, r):
         "miss_ratio": report["miss_ratio"], "deadline_misses": report["deadline_misses"],
         "skipped_cycles": report["skipped_cycles"], "cycles": report["cycles"],
         "lost_samples": report["lost_samples"], "latency_p99_ns": report["latency_ns"]["p99"],
+        "by_cause": {c: v["count"] for c, v in report["misses_by_cause"].items() if v["count"]},
+        "by_explanation": {e: n for e, n in report["misses_by_explanation"].items() if n},
         "client": seen or None,
     }
 

@@ -38,7 +38,7 @@ async def watch_states(url: str, seconds: float):
     """Topics advertised, and the k of every state message received in `seconds` after the
     first one."""
     ws = await connect(url, time.monotonic() + 30)
-    topics, state_channel, ks = {}, None, []
+    topics, state_channel, ks, cycles = {}, None, [], []
     async with ws:
         assert ws.subprotocol == "foxglove.sdk.v1", ws.subprotocol
         deadline = time.monotonic() + 30
@@ -50,16 +50,21 @@ async def watch_states(url: str, seconds: float):
                     for c in op["channels"]:
                         topics[c["topic"]] = c
                     state_channel = topics.get("/state")
-        await ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 7, "channelId": state_channel["id"]}]}))
+        subscriptions = [{"id": 7, "channelId": state_channel["id"]}, {"id": 8, "channelId": topics["/cycle"]["id"]}]
+        await ws.send(json.dumps({"op": "subscribe", "subscriptions": subscriptions}))
         first = None
         while first is None or time.monotonic() - first < seconds:
             message = await asyncio.wait_for(ws.recv(), timeout=10)
             if isinstance(message, bytes) and message[0] == 0x01:
                 subscription, _log_time = struct.unpack_from("<IQ", message, 1)
-                assert subscription == 7
-                ks.append(json.loads(message[13:])["k"])
-                first = first or time.monotonic()
-    return topics, ks
+                body = json.loads(message[13:])
+                if subscription == 7:
+                    ks.append(body["k"])
+                    first = first or time.monotonic()
+                else:
+                    assert subscription == 8, subscription
+                    cycles.append(body)
+    return topics, ks, cycles
 
 
 def test_a_live_run_is_served_on_foxglove_protocol_to_a_real_websocket_client(tmp_path):
@@ -71,11 +76,11 @@ def test_a_live_run_is_served_on_foxglove_protocol_to_a_real_websocket_client(tm
         stderr=open(tmp_path / "supervisor.err", "w"),
     )
     try:
-        topics, ks = asyncio.run(watch_states(f"ws://127.0.0.1:{port}", 2.0))
+        topics, ks, cycles = asyncio.run(watch_states(f"ws://127.0.0.1:{port}", 2.0))
     finally:
         assert run.wait(timeout=120) in (0, 2), (tmp_path / "supervisor.err").read_text()
     # The recording's topics, with their schemas, plus the live ones.
-    for topic in ["/state", "/torque", "/telemetry", "/host", "/events", "/status", "/deadline"]:
+    for topic in ["/state", "/torque", "/telemetry", "/host", "/events", "/status", "/deadline", "/cycle"]:
         assert topic in topics, sorted(topics)
     state = topics["/state"]
     assert state["encoding"] == "json" and state["schemaEncoding"] == "jsonschema", state
@@ -83,6 +88,10 @@ def test_a_live_run_is_served_on_foxglove_protocol_to_a_real_websocket_client(tm
     # 2 s of a 1 kHz run: far more than 100 states, in order.
     assert len(ks) >= 100, len(ks)
     assert all(b > a for a, b in zip(ks, ks[1:])), ks[:20]
+    # Each answered cycle's tracking error (small: the loop tracks) and the plant's jitter.
+    assert len(cycles) >= 100, len(cycles)
+    assert all(len(c["e"]) == 2 and all(abs(x) < 0.05 for x in c["e"]) for c in cycles), cycles[:5]
+    assert all(isinstance(c["jitter_ns"], int) for c in cycles), cycles[:5]
     # The client came and went; the run still has its whole record.
     report = json.loads((tmp_path / "run" / "report.json").read_text())
     assert report["cycles"] == 6000, report["cycles"]

@@ -82,6 +82,12 @@ impl Foxglove {
         channel.log_with_meta(json, PartialMetadata { log_time: Some(wall) });
     }
 
+    /// Whether a client subscribes to topic `index` now: what is only made for the live view
+    /// need not be made otherwise.
+    pub fn wanted(&self, index: usize) -> bool {
+        self.channels.get(index).is_some_and(|c| c.has_sinks())
+    }
+
     /// The clients connected now.
     pub fn clients(&self) -> usize {
         self.handle.as_ref().map_or(0, WebSocketServerHandle::client_count)

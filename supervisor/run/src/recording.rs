@@ -93,7 +93,8 @@ fn schema(name: &str) -> Value {
 }
 
 /// The live server's topics: run.mcap's, in its order and with its schemas, then the run's
-/// status each second ([`LIVE_STATUS`]) and the deadline's running counts ([`LIVE_DEADLINE`]).
+/// status each second ([`LIVE_STATUS`]), the deadline's running counts ([`LIVE_DEADLINE`]) and
+/// each cycle's error and jitter ([`LIVE_CYCLE`]).
 pub fn live_topics() -> Vec<tightloop_live::Topic> {
     let mut topics: Vec<tightloop_live::Topic> = TOPICS
         .iter()
@@ -136,6 +137,15 @@ pub fn live_topics() -> Vec<tightloop_live::Topic> {
             &integer,
         ),
     });
+    topics.push(tightloop_live::Topic {
+        topic: "/cycle".into(),
+        schema_name: "tightloop.cycle".into(),
+        schema: serde_json::to_vec(&json!({"type": "object", "properties": {
+            "t": number, "k": integer, "jitter_ns": integer,
+            "e": {"type": "array", "items": {"type": "number"}, "minItems": 2, "maxItems": 2},
+        }}))
+        .unwrap_or_default(),
+    });
     topics
 }
 
@@ -143,6 +153,9 @@ pub fn live_topics() -> Vec<tightloop_live::Topic> {
 pub const LIVE_STATUS: usize = TOPICS.len();
 /// The live topic of the deadline's running counts, ten times a second.
 pub const LIVE_DEADLINE: usize = TOPICS.len() + 1;
+/// The live topic of each answered cycle: the joints' tracking error e = q - q_d (rad) and
+/// the plant's wake-up jitter (start - ideal, ns).
+pub const LIVE_CYCLE: usize = TOPICS.len() + 2;
 
 /// A sample with its time in seconds from the run's origin, for the plots.
 #[derive(Serialize)]
@@ -157,6 +170,8 @@ pub struct Writer {
     /// The live server, where the run serves one: every message recorded is offered to it as
     /// the same JSON bytes.
     live: Option<std::sync::Arc<tightloop_live::Foxglove>>,
+    /// The newest state's cycle, joint angles and wake-up jitter, for the live `/cycle`.
+    live_q: Option<(u64, [f64; 2], i64)>,
     channels: [u16; TOPICS.len()],
     sequence: [u32; TOPICS.len()],
     origin_ns: u64,
@@ -189,8 +204,15 @@ impl Writer {
                 .add_channel(schema, topic, "json", &BTreeMap::new())
                 .map_err(|e| anyhow::anyhow!("{}: {}", path.display(), with_causes(&e)))?;
         }
-        let mut writer =
-            Self { w, live: None, channels, sequence: [0; TOPICS.len()], origin_ns, path: path.to_owned() };
+        let mut writer = Self {
+            w,
+            live: None,
+            live_q: None,
+            channels,
+            sequence: [0; TOPICS.len()],
+            origin_ns,
+            path: path.to_owned(),
+        };
         let mut header = header.clone();
         header["recording_version"] = json!(RECORDING_VERSION);
         header["contract_version"] = json!(tightloop::contract::session::CONTRACT_VERSION);
@@ -237,9 +259,23 @@ impl Writer {
 
     pub fn item(&mut self, item: &Item) -> anyhow::Result<()> {
         match item {
-            Item::State(s) => self.put(STATE, s.published_ns, &Stamped { t: self.t(s.published_ns), sample: s }),
+            Item::State(s) => {
+                if self.live.is_some() {
+                    self.live_q = Some((s.k, s.q, s.start_ns as i64 - s.ideal_ns as i64));
+                }
+                self.put(STATE, s.published_ns, &Stamped { t: self.t(s.published_ns), sample: s })
+            }
             Item::Telemetry(x) => {
                 let t = self.t(x.sent_ns);
+                // Live only: the cycle this answers, its tracking error e = q - q_d and the
+                // plant's wake-up jitter (what a plot cannot take from two topics).
+                if let (Some(live), Some((k, q, jitter_ns))) = (&self.live, self.live_q) {
+                    if k == x.k && live.wanted(LIVE_CYCLE) {
+                        let e =
+                            json!({"t": t, "k": k, "e": [q[0] - x.q_a[0], q[1] - x.q_a[1]], "jitter_ns": jitter_ns});
+                        live.log(LIVE_CYCLE, x.sent_ns, e.to_string().as_bytes());
+                    }
+                }
                 let torque = json!({"t": t, "k": x.k, "tau": [x.tau[0], x.tau[1]], "flags": x.flags});
                 self.put(TORQUE, x.sent_ns, &torque)?;
                 self.put(TELEMETRY, x.sent_ns, &Stamped { t, sample: x })
