@@ -409,6 +409,38 @@ impl Robot {
         Ok(Dynamics { m, c_dq, g, dphi })
     }
 
+    /// The end effector's Jacobian J (Ė = J θ̇) and drift (Ë = J θ̈ + drift) at (θ, θ̇),
+    /// through chain 1: E = B1 + l1 u(θ1) + l2 u(φ1) with φ̇ = S θ̇ and φ̈ = S θ̈ + w.
+    pub fn end_effector_jacobian(&self, theta: Vec2, dtheta: Vec2) -> Result<(Mat2, Vec2), KinematicsError> {
+        if !(dtheta.x.is_finite() && dtheta.y.is_finite()) {
+            return Err(KinematicsError::NotFinite);
+        }
+        let (_, v) = self.forward_vectors(theta)?;
+        let (s, dphi, w) = self.closure(&v, dtheta);
+        let g = &self.params.geometry;
+        let (crank, distal) = (v.crank[0], v.distal[0]);
+        // Column j: l1 u⊥(θ1) δ1j + l2 u⊥(φ1) S1j.
+        let j = Mat2::from_columns(&[
+            g.l1 * perp(crank) + g.l2 * perp(distal) * s[(0, 0)],
+            g.l2 * perp(distal) * s[(0, 1)],
+        ]);
+        let drift = -g.l1 * crank * dtheta[0].powi(2) - g.l2 * distal * dphi[0].powi(2) + g.l2 * perp(distal) * w[0];
+        Ok((j, drift))
+    }
+
+    /// A point mass `mass` kg carried at the end effector, in active-joint space (the virtual
+    /// work of its inertia and weight): M_p = m Jᵀ J, C_p q̇ = m Jᵀ drift, G_p = m g Jᵀ ŷ.
+    pub fn payload_dynamics(&self, theta: Vec2, dtheta: Vec2, mass: f64) -> Result<Dynamics, KinematicsError> {
+        let (j, drift) = self.end_effector_jacobian(theta, dtheta)?;
+        let jt = j.transpose();
+        Ok(Dynamics {
+            m: mass * jt * j,
+            c_dq: mass * (jt * drift),
+            g: mass * self.params.gravity * (jt * Vec2::new(0.0, 1.0)),
+            dphi: Vec2::zeros(),
+        })
+    }
+
     /// Kinetic energy ½ θ̇ᵀ M θ̇ plus potential energy at (θ, θ̇), J.
     pub fn energy(&self, theta: Vec2, dtheta: Vec2) -> Result<f64, KinematicsError> {
         let dynamics = self.dynamics(theta, dtheta)?;
@@ -442,6 +474,43 @@ mod tests {
                 (e, scenario.joint_target(&robot, t).unwrap())
             })
             .collect()
+    }
+
+    #[test]
+    fn the_end_effector_jacobian_and_drift_are_the_kinematics_derivatives() {
+        let robot = Robot::default();
+        let dq = Vec2::new(0.7, -1.1);
+        for (_, target) in default_path(24) {
+            let q = target.q;
+            let (j, drift) = robot.end_effector_jacobian(q, dq).unwrap();
+            let e = |q: Vec2| robot.forward_kinematics(q).unwrap().0;
+            let h = 1e-6;
+            for col in 0..2 {
+                let mut step = Vec2::zeros();
+                step[col] = h;
+                let numeric = (e(q + step) - e(q - step)) / (2.0 * h);
+                assert!((numeric - j.column(col)).amax() < 1e-7, "column {col}: {numeric:?} vs {:?}", j.column(col));
+            }
+            // With θ̈ = 0, Ë is the drift: E(θ + θ̇ t) twice differentiated in t.
+            let t = 1e-4;
+            let numeric = (e(q + dq * t) - 2.0 * e(q) + e(q - dq * t)) / (t * t);
+            assert!((numeric - drift).amax() < 1e-4 * (1.0 + drift.amax()), "{numeric:?} vs {drift:?}");
+        }
+    }
+
+    #[test]
+    fn a_payload_adds_inertia_and_its_weight_and_nothing_without_mass() {
+        let robot = Robot::default();
+        let (_, target) = default_path(8)[3];
+        let (q, dq) = (target.q, Vec2::new(0.3, 0.2));
+        let none = robot.payload_dynamics(q, dq, 0.0).unwrap();
+        assert_eq!((none.m, none.c_dq, none.g), (Mat2::zeros(), Vec2::zeros(), Vec2::zeros()));
+        let p = robot.payload_dynamics(q, dq, 2.0).unwrap();
+        // M_p = m JᵀJ: symmetric, positive semi-definite; G_p is the weight through Jᵀ.
+        assert!((p.m - p.m.transpose()).amax() < 1e-15 && p.m.determinant() >= -1e-12 && p.m[(0, 0)] > 0.0);
+        let (j, _) = robot.end_effector_jacobian(q, dq).unwrap();
+        let weight = 2.0 * robot.params().gravity * (j.transpose() * Vec2::new(0.0, 1.0));
+        assert!((p.g - weight).amax() < 1e-12);
     }
 
     #[test]

@@ -158,6 +158,13 @@ pub struct Uncertainty {
     #[serde(deserialize_with = "crate::config::pair")]
     pub viscous: [f64; 2],
     pub disturbance: Disturbance,
+    /// A point mass carried at the end effector, kg: the controller's model does not have it.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub payload_kg: f64,
+}
+
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
 }
 
 impl Uncertainty {
@@ -186,6 +193,7 @@ impl Uncertainty {
             coulomb: [0.4976, 0.4570],
             viscous: [2.9936, 2.7617],
             disturbance,
+            payload_kg: 0.0,
         })
     }
 
@@ -217,6 +225,12 @@ impl Validate for Uncertainty {
         require_non_negative("uncertainty.coulomb", &self.coulomb)?;
         require_non_negative("uncertainty.viscous", &self.viscous)?;
         require_finite("uncertainty.disturbance.amplitude", &[self.disturbance.amplitude])?;
+        if !(self.payload_kg.is_finite() && (0.0..=MAX_PAYLOAD_KG).contains(&self.payload_kg)) {
+            return Err(ConfigError::field(
+                "uncertainty.payload_kg",
+                format!("must be between 0 and {MAX_PAYLOAD_KG} kg, got {}", self.payload_kg),
+            ));
+        }
         for (n, j) in self.disturbance.joints.iter().enumerate() {
             require_finite(&format!("uncertainty.disturbance.joints[{n}]"), &[j.frequency, j.bias, j.velocity_gain])?;
         }
@@ -258,7 +272,7 @@ pub struct Scenario {
     pub deadline: DeadlineBudget,
     /// Disturbance cases injected during a run, in time order.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
-    pub schedule: Vec<CaseSwitch>,
+    pub schedule: Vec<ScheduleStep>,
     /// Faults injected on purpose during a supervised run (`[[drill]]`, or `--drill`).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub drill: Vec<Drill>,
@@ -504,13 +518,144 @@ impl Default for DeadlineBudget {
     }
 }
 
-/// From `at_s` on, the true robot has the uncertainty of `case`.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+/// From `at_s` on, the true robot changes (`[[schedule]]`): to the uncertainty of `case` where
+/// one is given, then each parameter given replaces its value. A step of a parameter is a
+/// simulation's: a hardware driver follows only the case switches (the session carries those).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct CaseSwitch {
+pub struct ScheduleStep {
     pub at_s: f64,
-    pub case: u8,
+    /// The paper's case (1, 2 or 3): its true robot from here on.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub case: Option<u8>,
+    /// ΔM = mass_scale M (eq. 27).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mass_scale: Option<f64>,
+    /// ΔC = coriolis_scale C (eq. 27).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub coriolis_scale: Option<f64>,
+    /// Coulomb friction per joint, N m (eq. 28).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub coulomb: Option<[f64; 2]>,
+    /// Viscous friction per joint, N m s/rad (eq. 28).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub viscous: Option<[f64; 2]>,
+    /// The disturbance's amplitude (eq. 29).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub disturbance_amplitude: Option<f64>,
+    /// A point mass carried at the end effector, kg (0 puts it down).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub payload_kg: Option<f64>,
 }
+
+impl ScheduleStep {
+    /// Whether it changes more than the case: what only a simulated plant can follow.
+    pub fn steps_parameters(&self) -> bool {
+        self.mass_scale.is_some()
+            || self.coriolis_scale.is_some()
+            || self.coulomb.is_some()
+            || self.viscous.is_some()
+            || self.disturbance_amplitude.is_some()
+            || self.payload_kg.is_some()
+    }
+
+    /// The true robot from this step on, given the one before it: the case's (the file's own
+    /// for the scenario's case), then the parameters given.
+    pub fn apply(&self, scenario: &Scenario, before: Uncertainty) -> Uncertainty {
+        let mut u = self.case.and_then(|c| scenario.uncertainty_for(c)).unwrap_or(before);
+        self.apply_parameters(&mut u);
+        u
+    }
+
+    /// Only the parameters given, on `u`.
+    pub fn apply_parameters(&self, u: &mut Uncertainty) {
+        if let Some(v) = self.mass_scale {
+            u.mass_scale = v;
+        }
+        if let Some(v) = self.coriolis_scale {
+            u.coriolis_scale = v;
+        }
+        if let Some(v) = self.coulomb {
+            u.coulomb = v;
+        }
+        if let Some(v) = self.viscous {
+            u.viscous = v;
+        }
+        if let Some(v) = self.disturbance_amplitude {
+            u.disturbance.amplitude = v;
+        }
+        if let Some(v) = self.payload_kg {
+            u.payload_kg = v;
+        }
+    }
+
+    /// What it changes, in words: `case 3, payload 0.5 kg`.
+    pub fn describe(&self) -> String {
+        let mut parts = Vec::new();
+        if let Some(c) = self.case {
+            parts.push(format!("case {c}"));
+        }
+        let pair = |v: [f64; 2]| format!("[{}, {}]", v[0], v[1]);
+        let fields: [(&str, Option<String>); 6] = [
+            ("mass_scale", self.mass_scale.map(|v| v.to_string())),
+            ("coriolis_scale", self.coriolis_scale.map(|v| v.to_string())),
+            ("coulomb", self.coulomb.map(pair)),
+            ("viscous", self.viscous.map(pair)),
+            ("disturbance_amplitude", self.disturbance_amplitude.map(|v| v.to_string())),
+            ("payload", self.payload_kg.map(|v| format!("{v} kg"))),
+        ];
+        for (name, value) in fields {
+            if let Some(v) = value {
+                parts.push(format!("{name} {v}"));
+            }
+        }
+        parts.join(", ")
+    }
+
+    fn check(&self, n: usize) -> Result<(), ConfigError> {
+        let field = |f: &str| format!("schedule[{n}].{f}");
+        if let Some(c) = self.case {
+            if Uncertainty::paper_case(c).is_none() {
+                return Err(ConfigError::field(field("case"), format!("must be 1, 2 or 3, got {c}")));
+            }
+        }
+        if self.case.is_none() && !self.steps_parameters() {
+            return Err(ConfigError::field(
+                format!("schedule[{n}]"),
+                "changes nothing: give a case or a parameter (mass_scale, coriolis_scale, coulomb, viscous, disturbance_amplitude, payload_kg)",
+            ));
+        }
+        if let Some(v) = self.mass_scale {
+            if !(v.is_finite() && v > -1.0) {
+                return Err(ConfigError::field(field("mass_scale"), format!("must be above -1, got {v}")));
+            }
+        }
+        if let Some(v) = self.coriolis_scale {
+            require_finite(&field("coriolis_scale"), &[v])?;
+        }
+        if let Some(v) = self.coulomb {
+            require_non_negative(&field("coulomb"), &v)?;
+        }
+        if let Some(v) = self.viscous {
+            require_non_negative(&field("viscous"), &v)?;
+        }
+        if let Some(v) = self.disturbance_amplitude {
+            require_finite(&field("disturbance_amplitude"), &[v])?;
+        }
+        if let Some(v) = self.payload_kg {
+            if !(v.is_finite() && (0.0..=MAX_PAYLOAD_KG).contains(&v)) {
+                return Err(ConfigError::field(
+                    field("payload_kg"),
+                    format!("must be between 0 and {MAX_PAYLOAD_KG} kg, got {v}"),
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The largest payload a schedule may put on the end effector, kg.
+pub const MAX_PAYLOAD_KG: f64 = 10.0;
 
 impl Validate for Scenario {
     fn validate(&self) -> Result<(), ConfigError> {
@@ -603,12 +748,7 @@ impl Validate for Scenario {
                     "times must be finite, non-negative and in order",
                 ));
             }
-            if Uncertainty::paper_case(switch.case).is_none() {
-                return Err(ConfigError::field(
-                    format!("schedule[{n}].case"),
-                    format!("must be 1, 2 or 3, got {}", switch.case),
-                ));
-            }
+            switch.check(n)?;
             last = switch.at_s;
         }
         for (n, drill) in self.drill.iter().enumerate() {
@@ -673,9 +813,14 @@ impl Scenario {
         }
     }
 
-    /// The case switches as (first cycle, case).
+    /// The case switches as (first cycle, case): the steps that name a case.
     pub fn switch_cycles(&self) -> impl Iterator<Item = (u64, u8)> + '_ {
-        self.schedule.iter().map(|s| ((s.at_s * f64::from(self.rate_hz)).round() as u64, s.case))
+        self.step_cycles().filter_map(|(k, s)| s.case.map(|c| (k, c)))
+    }
+
+    /// Every step of the schedule with its first cycle.
+    pub fn step_cycles(&self) -> impl Iterator<Item = (u64, &ScheduleStep)> + '_ {
+        self.schedule.iter().map(|s| ((s.at_s * f64::from(self.rate_hz)).round() as u64, s))
     }
 
     /// The exact joint reference q_a, q̇_a, q̈_a at time t.

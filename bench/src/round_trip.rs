@@ -287,6 +287,17 @@ pub fn measure(settings: &RoundTripSettings, transports: &[Transport]) -> anyhow
 pub(crate) struct Echo {
     child: Child,
     pub(crate) ready: String,
+    finished: bool,
+}
+
+impl Drop for Echo {
+    /// A row that failed leaves no echo behind (spinning on a pinned core, or waiting).
+    fn drop(&mut self) {
+        if !self.finished {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
 }
 
 impl Echo {
@@ -299,10 +310,11 @@ impl Echo {
             let status = child.wait()?;
             bail!("the echo exited before it was ready ({status})");
         }
-        Ok(Self { child, ready: line })
+        Ok(Self { child, ready: line, finished: false })
     }
 
     pub(crate) fn finish(mut self, grace: Duration) -> anyhow::Result<()> {
+        self.finished = true;
         match tightloop::process::stop_child(&mut self.child, grace) {
             Some(0) => Ok(()),
             Some(code) => bail!("the echo failed with exit code {code}"),

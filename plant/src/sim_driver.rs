@@ -89,7 +89,16 @@ impl Driver for SimDriver {
 
     fn write(&mut self, tau: [f64; 2]) -> Result<(), DriverError> {
         let tau = Vec2::from(tau);
-        let sim = self.sim()?;
+        let steps = &self.scenario;
+        let sim = self.sim.as_mut().ok_or_else(|| DriverError::Fault("the simulator has no session yet".into()))?;
+        // The schedule's parameter steps at their cycle, after the runtime's case switch of
+        // that cycle (as the lockstep study applies them).
+        let k = sim.cycle();
+        for (_, step) in steps.step_cycles().filter(|(at, s)| *at == k && s.steps_parameters()) {
+            let mut u = sim.true_robot().uncertainty;
+            step.apply_parameters(&mut u);
+            sim.set_uncertainty(u);
+        }
         let uncertainty = sim.total_uncertainty(tau).ok();
         sim.advance(tau).map_err(|e| DriverError::Fault(e.to_string()))?;
         self.last_uncertainty = uncertainty;

@@ -19,12 +19,18 @@ pub struct TrueRobot {
 }
 
 impl TrueRobot {
-    /// q̈ from (M + ΔM) q̈ + (C + ΔC) q̇ + G + f(q̇) + d(t, q̇) = τ, ΔM = μ M, ΔC = ν C (eq. 27).
+    /// q̈ from (M + ΔM) q̈ + (C + ΔC) q̇ + G + f(q̇) + d(t, q̇) = τ, ΔM = μ M, ΔC = ν C (eq. 27),
+    /// plus the payload's own inertia, Coriolis and weight where one is carried.
     pub fn acceleration(&self, t: f64, q: Vec2, dq: Vec2, tau: Vec2) -> Result<Vec2, SimError> {
         let u = &self.uncertainty;
         let model = self.robot.dynamics(q, dq)?;
-        let rhs = tau - (1.0 + u.coriolis_scale) * model.c_dq - model.g - u.friction(dq) - u.disturbance.at(t, dq);
-        let m_true = (1.0 + u.mass_scale) * model.m;
+        let mut rhs = tau - (1.0 + u.coriolis_scale) * model.c_dq - model.g - u.friction(dq) - u.disturbance.at(t, dq);
+        let mut m_true = (1.0 + u.mass_scale) * model.m;
+        if u.payload_kg > 0.0 {
+            let p = self.robot.payload_dynamics(q, dq, u.payload_kg)?;
+            m_true += p.m;
+            rhs -= p.c_dq + p.g;
+        }
         let inverse = m_true.try_inverse().ok_or(SimError::InertiaSingular)?;
         Ok(inverse * rhs)
     }
@@ -34,7 +40,13 @@ impl TrueRobot {
     pub fn total_uncertainty(&self, t: f64, q: Vec2, dq: Vec2, ddq: Vec2) -> Result<Vec2, SimError> {
         let u = &self.uncertainty;
         let model = self.robot.dynamics(q, dq)?;
-        Ok(u.mass_scale * (model.m * ddq) + u.coriolis_scale * model.c_dq + u.friction(dq) + u.disturbance.at(t, dq))
+        let mut f =
+            u.mass_scale * (model.m * ddq) + u.coriolis_scale * model.c_dq + u.friction(dq) + u.disturbance.at(t, dq);
+        if u.payload_kg > 0.0 {
+            let p = self.robot.payload_dynamics(q, dq, u.payload_kg)?;
+            f += p.m * ddq + p.c_dq + p.g;
+        }
+        Ok(f)
     }
 }
 
@@ -71,7 +83,7 @@ impl Simulator {
         &self.true_robot
     }
 
-    /// Switches the disturbance case (the supervisor's injection).
+    /// Changes the true robot (a case switch, or a step of its parameters).
     pub fn set_uncertainty(&mut self, uncertainty: Uncertainty) {
         self.true_robot.uncertainty = uncertainty;
     }
@@ -123,6 +135,7 @@ mod tests {
             coulomb: [0.0; 2],
             viscous: [0.0; 2],
             disturbance: Disturbance { amplitude: 0.0, joints: [term; 2] },
+            payload_kg: 0.0,
         }
     }
 
@@ -153,6 +166,36 @@ mod tests {
         let (worst, moved) = energy_drift(no_uncertainty());
         assert!(moved > 0.1, "the robot must actually move in the test ({moved} rad)");
         assert!(worst < 1e-6, "relative energy drift {worst:e}");
+    }
+
+    #[test]
+    fn energy_with_a_payload_is_conserved_without_input_and_friction() {
+        // The robot's energy plus the payload's, ½ m |Ė|² + m g E_y: this checks the
+        // payload's inertia, Coriolis and weight against each other.
+        let mut uncertainty = no_uncertainty();
+        uncertainty.payload_kg = 2.0;
+        let robot = Robot::default();
+        let scenario = Scenario::shipped("case1").unwrap();
+        let (q0, _) = scenario.initial_state(&robot).unwrap();
+        let dq0 = Vec2::new(0.8, -0.6);
+        let energy = |q: Vec2, dq: Vec2| {
+            let (j, _) = robot.end_effector_jacobian(q, dq).unwrap();
+            let (e, _) = robot.forward_kinematics(q).unwrap();
+            robot.energy(q, dq).unwrap() + 0.5 * 2.0 * (j * dq).norm_squared() + 2.0 * robot.params().gravity * e.y
+        };
+        let mut sim = Simulator::new(TrueRobot { robot: robot.clone(), uncertainty }, q0, dq0, 1e-3, 10);
+        let e0 = energy(q0, dq0);
+        let (mut worst, mut moved) = (0.0f64, 0.0f64);
+        for _ in 0..1000 {
+            sim.advance(Vec2::zeros()).unwrap();
+            let (q, dq) = sim.state();
+            moved = moved.max((q - q0).amax());
+            worst = worst.max(((energy(q, dq) - e0) / e0).abs());
+        }
+        assert!(moved > 0.1, "the robot must move ({moved} rad)");
+        assert!(worst < 1e-6, "relative energy drift {worst:e}");
+        // Without the payload's share the same motion does not conserve the robot's own.
+        assert!((robot.energy(sim.state().0, sim.state().1).unwrap() - robot.energy(q0, dq0).unwrap()).abs() > 1e-4);
     }
 
     #[test]

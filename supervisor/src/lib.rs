@@ -33,6 +33,10 @@ enum Command {
         /// Output folder for study.json, the CSV traces and the figures.
         #[arg(long)]
         out: PathBuf,
+        /// One scenario (a .toml file or a shipped name) instead of the paper's three cases:
+        /// both laws on it, its `[[schedule]]` applied, and each step's windows in study.json.
+        #[arg(long)]
+        scenario: Option<String>,
         /// Gain preset: `tuned` (the tuned preset for the rate), `paper` (Table 1), a shipped
         /// name (`tuned-1khz`, `tuned-10khz`) or a path to a preset .toml file.
         #[arg(long, default_value = "tuned")]
@@ -453,14 +457,19 @@ struct HostSetupArgs {
     no_pm_qos: bool,
 }
 
+/// A scenario file (`.toml`) or a shipped name.
+fn load_scenario(name: &str) -> anyhow::Result<Scenario> {
+    Ok(if name.ends_with(".toml") {
+        tightloop::config::from_toml_file::<Scenario>(std::path::Path::new(name))?
+    } else {
+        Scenario::shipped(name)?
+    })
+}
+
 /// The scenario the flags make of `args.scenario`: overrides applied, then validated.
 fn scenario_of(args: &RunArgs) -> anyhow::Result<Scenario> {
     use tightloop::config::Validate;
-    let mut s = if args.scenario.ends_with(".toml") {
-        tightloop::config::from_toml_file::<Scenario>(std::path::Path::new(&args.scenario))?
-    } else {
-        Scenario::shipped(&args.scenario)?
-    };
+    let mut s = load_scenario(&args.scenario)?;
     if let Some(case) = args.case {
         s.case = case;
         s.uncertainty = None;
@@ -649,15 +658,23 @@ where
     // The terminal shows warnings and errors as they happen; RUST_LOG chooses otherwise.
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
-    let _ =
-        tracing_subscriber::fmt().with_env_filter(filter).with_target(false).with_writer(std::io::stderr).try_init();
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_target(false)
+        .with_writer(tightloop_live::terminal::LogWriter::default)
+        .try_init();
     let result = match cli.command {
-        Command::Study { out, preset, rate, duration, robot, no_plots, robust } => run_study(
-            StudyOptions { preset, rate_hz: rate, duration_s: duration, plots: !no_plots },
-            robust,
-            robot,
-            out,
-        ),
+        Command::Study { out, scenario, preset, rate, duration, robot, no_plots, robust } => {
+            match scenario.as_deref().map(load_scenario).transpose() {
+                Ok(scenario) => run_study(
+                    StudyOptions { scenario, preset, rate_hz: rate, duration_s: duration, plots: !no_plots },
+                    robust,
+                    robot,
+                    out,
+                ),
+                Err(e) => Err(e),
+            }
+        }
         Command::Tune(args) => run_tune(args),
         Command::Model { q, dq, robot } => model(q, dq, robot),
         Command::Watch { json, seconds, zenoh } => watch(&zenoh, json, seconds),

@@ -90,3 +90,101 @@ fn model_reports_a_singular_pose_and_a_bad_robot_file() {
     assert!(!result.status.success());
     assert!(String::from_utf8_lossy(&result.stderr).contains("two comma-separated numbers"));
 }
+
+/// case1, 3 s, with `extra` appended to its TOML.
+fn case1_with(dir: &std::path::Path, name: &str, extra: &str) -> std::path::PathBuf {
+    let text = std::fs::read_to_string(tests::workspace_root().join("config/scenarios/case1.toml")).unwrap();
+    let text = text.replace("duration_s = 10.0", "duration_s = 3.0") + extra;
+    let path = dir.join(name);
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+fn rows(path: &std::path::Path) -> Vec<Vec<String>> {
+    std::fs::read_to_string(path).unwrap().lines().skip(1).map(|l| l.split(',').map(str::to_owned).collect()).collect()
+}
+
+#[test]
+fn a_payload_step_mid_run_lands_at_its_cycle_in_every_mode_and_its_windows_are_in_the_study() {
+    let _one_at_a_time = tests::serial();
+    let dir = scratch("study_payload");
+    let with = case1_with(&dir, "payload.toml", "\n[[schedule]]\nat_s = 1.5\npayload_kg = 2.0\n");
+    let without = case1_with(&dir, "plain.toml", "");
+    let study = |scenario: &std::path::Path, out: &str| {
+        let out = dir.join(out);
+        let result = tightloop()
+            .args(["study", "--no-plots", "--scenario"])
+            .arg(scenario)
+            .arg("--out")
+            .arg(&out)
+            .output()
+            .unwrap();
+        assert!(result.status.success(), "{}", String::from_utf8_lossy(&result.stderr));
+        let json: Value = serde_json::from_str(&std::fs::read_to_string(out.join("study.json")).unwrap()).unwrap();
+        (out, json)
+    };
+    let (stepped, report) = study(&with, "stepped");
+    let (plain, plain_report) = study(&without, "plain");
+    assert!(plain_report["runs"][0].get("steps").is_none(), "no schedule, no windows");
+    for law in ["nftsmc", "anftsmc"] {
+        let run = report["runs"].as_array().unwrap().iter().find(|r| r["law"] == law).unwrap();
+        let step = &run["steps"][0];
+        assert_eq!((step["k"].as_u64(), step["what"].as_str()), (Some(1500), Some("payload 2 kg")), "{step}");
+        // Windows from the settling time (1 s) to the step, and from the step to the end.
+        assert_eq!((step["cycles_before"].as_u64(), step["cycles_after"].as_u64()), (Some(500), Some(1500)), "{step}");
+        for field in ["rmse_before", "rmse_after", "peak_before", "peak_after"] {
+            assert!(step[field].as_array().unwrap().iter().all(|v| v.as_f64().unwrap() > 0.0), "{field}: {step}");
+        }
+        // The controller does not know the payload: the error after the step peaks higher.
+        assert!(step["peak_after"][0].as_f64() > step["peak_before"][0].as_f64(), "{step}");
+        // The step in the trace: every cycle before it is the plain run's, bit for bit, and
+        // the total uncertainty F differs from its cycle on.
+        let (a, b) = (rows(&stepped.join(format!("case1_{law}.csv"))), rows(&plain.join(format!("case1_{law}.csv"))));
+        assert_eq!(a[..1500], b[..1500], "{law}: the runs agree before the step");
+        assert_eq!(a[1500][0], "1500");
+        let f = |r: &Vec<String>| (r[22].parse::<f64>().unwrap(), r[23].parse::<f64>().unwrap());
+        assert!(
+            f(&a[1500]) != f(&b[1500]),
+            "{law}: F at the step's cycle is the payload's: {:?} {:?}",
+            a[1500],
+            b[1500]
+        );
+    }
+    // The supervised run, through the real processes (lockstep): the simulated plant applies the
+    // step at the same cycle, so its trace is the study's, bit for bit.
+    let out = dir.join("supervised");
+    let result = tightloop()
+        .args(["run", "--lockstep", "--quiet", "--scenario"])
+        .arg(&with)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(matches!(result.status.code(), Some(0 | 2)), "{}", String::from_utf8_lossy(&result.stderr));
+    assert_eq!(rows(&out.join("trace.csv")), rows(&stepped.join("case1_anftsmc.csv")));
+}
+
+#[test]
+fn a_schedule_step_that_changes_nothing_or_steps_out_of_range_is_named() {
+    let dir = scratch("study_bad_steps");
+    for (extra, says) in [
+        ("\n[[schedule]]\nat_s = 1.0\n", "schedule[0]: changes nothing"),
+        ("\n[[schedule]]\nat_s = 1.0\npayload_kg = -1.0\n", "schedule[0].payload_kg"),
+        ("\n[[schedule]]\nat_s = 1.0\nmass_scale = -2.0\n", "schedule[0].mass_scale"),
+        ("\n[[schedule]]\nat_s = 1.0\ncase = 3\n[[schedule]]\nat_s = 2.0\ncase = 9\n", "schedule[1].case"),
+        ("\n[[schedule]]\nat_s = 1.0\npayload = 1.0\n", "payload"),
+    ] {
+        let path = case1_with(&dir, "bad.toml", extra);
+        let result = tightloop()
+            .args(["study", "--no-plots", "--scenario"])
+            .arg(&path)
+            .arg("--out")
+            .arg(dir.join("out"))
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&result.stderr);
+        assert_eq!(result.status.code(), Some(1), "{extra}: {stderr}");
+        assert!(stderr.contains(says), "{extra}: {stderr}");
+        assert!(!stderr.contains("panicked"), "{stderr}");
+    }
+}

@@ -23,8 +23,8 @@ pub struct Topic {
     pub schema: Vec<u8>,
 }
 
-/// Messages each client may have queued before the oldest are dropped: two seconds of state,
-/// torque and telemetry at 1 kHz.
+/// Messages each client may have queued before the oldest are dropped: about a second of
+/// every topic at 1 kHz.
 pub const CLIENT_BACKLOG: usize = 6000;
 
 /// The live server of a run: one channel per topic, logged to as the run records.
@@ -42,7 +42,9 @@ impl Foxglove {
     /// Serves `topics` on `addr` (HOST:PORT; port 0 picks a free one), on the SDK's own
     /// threads. One error that names the address when it cannot listen.
     pub fn start(addr: &str, name: &str, topics: &[Topic]) -> anyhow::Result<Self> {
-        let bind: SocketAddr = addr.parse().with_context(|| format!("--foxglove {addr}: not HOST:PORT"))?;
+        let bind: SocketAddr = addr
+            .parse()
+            .with_context(|| format!("--foxglove {addr}: not an IP address and port (127.0.0.1:8765, [::1]:8765)"))?;
         let context = Context::new();
         let mut channels = Vec::with_capacity(topics.len());
         for t in topics {
@@ -56,7 +58,8 @@ impl Foxglove {
         }
         let handle = WebSocketServer::new()
             .name(name)
-            .bind(bind.ip().to_string(), bind.port())
+            // The SDK joins host and port with a colon: an IPv6 host needs its brackets.
+            .bind(if bind.is_ipv6() { format!("[{}]", bind.ip()) } else { bind.ip().to_string() }, bind.port())
             .message_backlog_size(CLIENT_BACKLOG)
             .context(&context)
             .start_blocking()

@@ -114,7 +114,10 @@ impl Terminal {
                 let _ = writeln!(err, "{}", line(g));
             }
             View::Block => {
-                let mut out = String::new();
+                // Auto-wrap off while drawing: a line wider than the terminal is cut at its
+                // edge instead of taking a second row, so the count of rows to go back up is
+                // the count of lines.
+                let mut out = String::from("\x1b[?7l");
                 // Back to the block's first line, and clear from there down.
                 if self.drawn > 0 {
                     out += &format!("\x1b[{}F\x1b[J", self.drawn);
@@ -129,6 +132,7 @@ impl Terminal {
                     out += "\x1b[K\n";
                 }
                 self.drawn = lines.len();
+                out += "\x1b[?7h";
                 let _ = err.write_all(out.as_bytes());
                 let _ = err.flush();
             }
@@ -149,7 +153,39 @@ impl Terminal {
 
 impl Drop for Terminal {
     fn drop(&mut self) {
+        // A run that ended on an error: what was held for the block is printed, not lost.
         BLOCK_DRAWN.store(false, Ordering::Relaxed);
+        for l in ABOVE.lock().map(|mut a| std::mem::take(&mut *a)).unwrap_or_default() {
+            let _ = writeln!(std::io::stderr().lock(), "{l}");
+        }
+    }
+}
+
+/// Where the process's own log lines (`tracing`) go: through [`say`], so that a library's
+/// warning is printed above the block instead of into it.
+#[derive(Default)]
+pub struct LogWriter {
+    buffer: Vec<u8>,
+}
+
+impl Write for LogWriter {
+    fn write(&mut self, bytes: &[u8]) -> std::io::Result<usize> {
+        self.buffer.extend_from_slice(bytes);
+        Ok(bytes.len())
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        Ok(())
+    }
+}
+
+impl Drop for LogWriter {
+    fn drop(&mut self) {
+        let text = String::from_utf8_lossy(&self.buffer);
+        let text = text.trim_end_matches('\n');
+        if !text.is_empty() {
+            say(text.to_owned());
+        }
     }
 }
 

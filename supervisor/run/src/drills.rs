@@ -265,6 +265,8 @@ pub struct Tracks {
     pub drills: Vec<Drill>,
     pub tracks: Vec<Track>,
     rate_hz: u32,
+    /// Cycles lost so far: where a drill added while the run goes starts its count.
+    lost: u64,
 }
 
 /// Cycles after its injection in which a miss is the drill's doing.
@@ -289,7 +291,7 @@ impl Tracks {
             .iter()
             .map(|d| Track { horizon: horizon(d, scenario.rate_hz), ..Track::default() })
             .collect();
-        Self { drills: scenario.drill.clone(), tracks, rate_hz: scenario.rate_hz }
+        Self { drills: scenario.drill.clone(), tracks, rate_hz: scenario.rate_hz, lost: 0 }
     }
 
     pub fn mark(&mut self, m: &DrillMark) {
@@ -297,7 +299,11 @@ impl Tracks {
             // Indices are given in order; one out of order is not this run's.
             if m.index as usize == self.drills.len() {
                 self.drills.push(d);
-                self.tracks.push(Track { horizon: horizon(&d, self.rate_hz), ..Track::default() });
+                self.tracks.push(Track {
+                    horizon: horizon(&d, self.rate_hz),
+                    lost_before: self.lost,
+                    ..Track::default()
+                });
             }
             return;
         }
@@ -317,6 +323,7 @@ impl Tracks {
 
     /// Cycle k's outcome counts for the latest drill injected at or before k.
     pub fn outcome(&mut self, k: u64, o: Outcome) {
+        self.lost += u64::from(o == Outcome::Lost);
         let latest = self
             .tracks
             .iter()
@@ -437,4 +444,57 @@ pub fn report(
         })
         .collect();
     Value::Array(drills)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn scenario() -> Scenario {
+        let mut s = Scenario::shipped("case1").unwrap();
+        s.drill = vec![Drill::parse("nan-torque@1").unwrap(), Drill::parse("stop-controller@2:10").unwrap()];
+        s
+    }
+
+    #[test]
+    fn drills_added_while_the_run_goes_take_the_next_indices_in_the_runner_and_the_tracks_alike() {
+        let s = scenario();
+        let mut runner = Runner::new(&s);
+        let mut tracks = Tracks::new(&s);
+        // Three cycles lost before anything is added: an added drill counts from there.
+        for k in 0..3 {
+            tracks.outcome(k, Outcome::Lost);
+        }
+        let (commands, marks) = runner.add(Drill::parse_now("delay-controller:800x5").unwrap(), 1500, s.rate_hz);
+        // A command the controller acts on, due a tenth of a second of cycles ahead.
+        assert_eq!(commands.len(), 2);
+        assert_eq!(commands[0].from_k, 1500 + lead_cycles(s.rate_hz));
+        assert_eq!(marks.len(), 2);
+        assert_eq!((marks[0].index, marks[0].mark, marks[1].mark), (2, Mark::Added, Mark::Injected));
+        assert_eq!(marks[0].drill.map(|d| d.at_s), Some(1.6));
+        let (commands, more) = runner.add(Drill::parse_now("kill-plant").unwrap(), 1700, s.rate_hz);
+        assert!(commands.is_empty() && more.len() == 1 && more[0].index == 3, "{more:?}");
+        for m in marks.iter().chain(&more) {
+            tracks.mark(m);
+        }
+        assert_eq!(tracks.drills.len(), 4);
+        assert_eq!(tracks.label(2).as_deref(), Some("delay-controller@1.6:800x5"));
+        assert_eq!(tracks.label(3).as_deref(), Some("kill-plant@1.701"));
+        assert_eq!(tracks.tracks[2].lost_before, 3);
+        // A mark out of order is not this run's: ignored.
+        tracks.mark(&DrillMark {
+            drill: Some(Drill::parse_now("nan-torque").unwrap()),
+            ..DrillMark::new(9, Mark::Added, 0, 0)
+        });
+        assert_eq!(tracks.drills.len(), 4);
+        // The kill-plant signal goes out at the next step that reaches its cycle.
+        // A pid above any pid_max: a signal that went out would find nobody (ESRCH).
+        let pids = Pids { controller: i32::MAX as u32, plant: None, controller_core: 0 };
+        assert!(runner.step(1700, &pids).iter().all(|m| m.index != 3));
+        assert!(runner.step(1701, &pids).iter().any(|m| m.index == 3 && m.mark == Mark::Injected));
+        // The report lists them after the scenario's, marked as added.
+        let report = report(&s, &tracks, None, None, Some(0), s.period_ns());
+        let added: Vec<bool> = report.as_array().unwrap().iter().map(|d| d["added"] == true).collect();
+        assert_eq!(added, [false, false, true, true]);
+    }
 }

@@ -1,7 +1,9 @@
 //! The run's event log: the supervisor's own events, the loop processes' (JSON lines they
 //! write to stderr with `tracing`, gathered as they come), and the episodes of misses from the
-//! accounting, written to DIR/events.jsonl as they come (in time order within each batch). Warnings and errors also reach the
-//! terminal as they happen (`RUST_LOG` filters what the processes log).
+//! accounting, written to DIR/events.jsonl as they come (in time order within each batch).
+//! Warnings and errors also reach the terminal as they happen; while the status block owns it,
+//! only errors and the warnings an operator must see do (`RUST_LOG` filters what the
+//! processes log).
 
 use std::io::{BufRead, BufReader, Write};
 use std::sync::mpsc::{channel, Receiver, Sender};
@@ -10,6 +12,10 @@ use serde_json::{json, Value};
 use tightloop::contract::monotonic_ns;
 
 use crate::accounting::Accounting;
+
+/// Warnings an operator must see as they happen although the status block owns the
+/// terminal: commands from afar, drills, an interruption, the fleet unreachable.
+const TOLD_ABOVE_THE_BLOCK: [&str; 5] = ["remote_command", "drill", "interrupted", "zenoh", "hog"];
 
 pub struct Events {
     list: Vec<Value>,
@@ -35,6 +41,10 @@ impl Events {
         // printed above it. Everything stays in the log.
         match (level, tightloop_live::terminal::block_drawn()) {
             ("ERROR", true) => tightloop_live::terminal::say(format!("error: {event}: {e}")),
+            // What someone did to the run, or what it did about it, is said above the block.
+            ("WARN", true) if TOLD_ABOVE_THE_BLOCK.contains(&event) => {
+                tightloop_live::terminal::say(format!("{event}: {e}"))
+            }
             (_, true) => {}
             ("ERROR", false) => tracing::error!("{event}: {e}"),
             ("WARN", false) => tracing::warn!("{event}: {e}"),
@@ -56,7 +66,9 @@ impl Events {
                         map.remove("timestamp");
                         let level = map.get("level").and_then(Value::as_str).unwrap_or("");
                         let block = tightloop_live::terminal::block_drawn();
-                        if level == "ERROR" || (level == "WARN" && !block) {
+                        // The standby's takeover is the plant's warning an operator must see.
+                        let told = map.get("event").and_then(Value::as_str) == Some("takeover");
+                        if level == "ERROR" || (level == "WARN" && (!block || told)) {
                             tightloop_live::terminal::say(format!("{role}: {}", Value::Object(map.clone())));
                         }
                         if tx.send(Value::Object(map)).is_err() {

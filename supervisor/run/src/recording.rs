@@ -19,7 +19,10 @@ use tightloop::contract::{StateSample, Telemetry};
 use tightloop_host::host::HostSample;
 
 /// The recording's own version: what `/run` and `/run_end` hold and how the samples read.
-pub const RECORDING_VERSION: u64 = 2;
+pub const RECORDING_VERSION: u64 = 3;
+/// The oldest version this one reads: 3 added drills asked for while the run goes (an
+/// `added` mark carrying the drill); a version 2 recording has none.
+pub const OLDEST_READABLE_VERSION: u64 = 2;
 pub const FILE: &str = "run.mcap";
 
 /// One sample of the stream the accounting reads.
@@ -253,7 +256,8 @@ impl Writer {
             .map_err(|e| anyhow::anyhow!("{}: {}", self.path.display(), with_causes(&e)))
     }
 
-    fn t(&self, ns: u64) -> f64 {
+    /// Seconds from the recording's origin, as every message's `t`.
+    pub fn t(&self, ns: u64) -> f64 {
         (ns as i128 - self.origin_ns as i128) as f64 / 1e9
     }
 
@@ -270,7 +274,8 @@ impl Writer {
                 // Live only: the cycle this answers, its tracking error e = q - q_d and the
                 // plant's wake-up jitter (what a plot cannot take from two topics).
                 if let (Some(live), Some((k, q, jitter_ns))) = (&self.live, self.live_q) {
-                    if k == x.k && live.wanted(LIVE_CYCLE) {
+                    // The primary's answer: a standby's would send each cycle twice.
+                    if k == x.k && x.sender == tightloop::contract::sender::PRIMARY && live.wanted(LIVE_CYCLE) {
                         let e =
                             json!({"t": t, "k": k, "e": [q[0] - x.q_a[0], q[1] - x.q_a[1]], "jitter_ns": jitter_ns});
                         live.log(LIVE_CYCLE, x.sent_ns, e.to_string().as_bytes());
@@ -668,9 +673,9 @@ fn parse<T: serde::de::DeserializeOwned>(data: &[u8]) -> serde_json::Result<T> {
 
 fn check_version(header: &Value) -> anyhow::Result<()> {
     let version = header["recording_version"].as_u64();
-    if version != Some(RECORDING_VERSION) {
+    if !version.is_some_and(|v| (OLDEST_READABLE_VERSION..=RECORDING_VERSION).contains(&v)) {
         bail!(
-            "a recording of version {} (written by tightloop {}); this tightloop reads version {RECORDING_VERSION}",
+            "a recording of version {} (written by tightloop {}); this tightloop reads versions {OLDEST_READABLE_VERSION} to {RECORDING_VERSION}",
             version.map_or("unknown".into(), |v| v.to_string()),
             header["tightloop_version"].as_str().unwrap_or("?")
         );

@@ -669,7 +669,6 @@ impl Live {
         peers: &mut Peers,
         events: &mut crate::events::Events,
     ) -> anyhow::Result<Ending> {
-        let scenario = &options.scenario;
         let mut watch = Watch::new(options);
         let mut ending = Ending::default();
         while self.recorder.analysis.seen.final_state.is_none() && watch.started.elapsed() < watch.limit {
@@ -696,7 +695,7 @@ impl Live {
             }
             self.step_drills(events)?;
             self.show(options, prepared, &mut watch, events);
-            self.fleet(scenario, prepared, &mut watch, &mut ending, events)?;
+            self.fleet(options, prepared, &mut watch, &mut ending, events)?;
             if let Some(why) = self.plant_gone(prepared, peers, &mut watch, &ending, events)? {
                 ending.plant_exit = why.1;
                 ending.ended_by = Some(why.0);
@@ -786,7 +785,7 @@ impl Live {
     /// sent as Ctrl-C's is (the plant stops safely, FINAL), and the report names its sender.
     fn fleet(
         &mut self,
-        scenario: &Scenario,
+        options: &RunOptions,
         prepared: &Prepared,
         watch: &mut Watch,
         ending: &mut Ending,
@@ -831,14 +830,22 @@ impl Live {
                 }
                 RemoteCommand::Accepted { kind: CommandKind::Drill(drill), by } => {
                     let newest = self.recorder.analysis.newest().map_or(0, |s| s.k);
-                    let rate_hz = scenario.rate_hz;
+                    let rate_hz = options.scenario.rate_hz;
                     let due = newest + crate::drills::lead_cycles(rate_hz);
-                    if ending.interrupted || due >= prepared.session.cycles {
+                    // Queued is not done: a drill the run cannot inject is refused here, and
+                    // the refusal is logged and said above the status block.
+                    let refused = if options.lockstep {
+                        Some("drills need the clock: a lockstep run has none")
+                    } else if ending.interrupted || due >= prepared.session.cycles {
+                        Some("the run is ending: no cycle is left to inject it at")
+                    } else {
+                        None
+                    };
+                    if let Some(why) = refused {
                         events.push(
                             "WARN",
                             "remote_command",
-                            json!({"command": "drill", "drill": drill.action(), "by": by, "accepted": false,
-                            "why": "the run is ending: no cycle is left to inject it at"}),
+                            json!({"command": "drill", "drill": drill.action(), "by": by, "accepted": false, "why": why}),
                         );
                         continue;
                     }
@@ -897,7 +904,14 @@ impl Live {
     /// Misses and skips as they happen (in the log at most once a second), the case switches,
     /// the terminal's view, and the deadline's running counts for the live server.
     fn show(&self, options: &RunOptions, prepared: &Prepared, watch: &mut Watch, events: &mut crate::events::Events) {
-        let Some(n) = self.recorder.analysis.newest() else { return };
+        let Some(n) = self.recorder.analysis.newest() else {
+            // Waiting for the plant's first state: the block says so (cycle 0) from the start.
+            if watch.terminal.due() {
+                let glance = self.glance(options, prepared, watch);
+                watch.terminal.show(&glance);
+            }
+            return;
+        };
         if n.misses + n.skipped > watch.warned.0 && watch.warned.1.elapsed() >= Duration::from_secs(1) {
             events.push(
                 "WARN",
@@ -934,7 +948,7 @@ impl Live {
             watch.last_deadline = Instant::now();
             let acc = self.recorder.analysis.accounting();
             let counts = json!({
-                "t": watch.started.elapsed().as_secs_f64(),
+                "t": self.recorder.recording.t(contract::monotonic_ns()),
                 "k": n.k,
                 "on_time": acc.on_time,
                 "misses": acc.deadline_misses(),

@@ -5,5 +5,6 @@
 pub mod lockstep;
 pub mod parallel;
 pub mod robust;
+pub mod steps;
 pub mod study;
 pub mod tune;

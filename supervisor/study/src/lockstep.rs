@@ -56,13 +56,13 @@ pub fn run_with_model(
     check_memory(total, at_once)?;
     let mut cycles = Vec::with_capacity(total as usize);
     let mut diverged = None;
-    let switches: Vec<(u64, u8)> = scenario.switch_cycles().collect();
+    let steps: Vec<(u64, tightloop::scenario::ScheduleStep)> = scenario.step_cycles().map(|(k, s)| (k, *s)).collect();
     for k in 0..total {
-        // The supervisor's case injection, at the same cycle the plant process applies it.
-        for &(_, case) in switches.iter().filter(|(from_k, _)| *from_k == k) {
-            if let Some(u) = scenario.uncertainty_for(case) {
-                plant.set_uncertainty(u);
-            }
+        // The schedule's steps at the cycle the plant process applies them: the case first
+        // (the supervisor's injection), then the parameters (the simulated plant's own).
+        for (_, step) in steps.iter().filter(|(from_k, _)| *from_k == k) {
+            let u = step.apply(scenario, plant.true_robot().uncertainty);
+            plant.set_uncertainty(u);
         }
         let (q, dq) = plant.state();
         let step = match controller.step(k, q, dq) {

@@ -1,5 +1,6 @@
 //! `tightloop study`: the paper's section 5 on the default robot. Three cases times two
-//! laws in lockstep, the Table 2 indices, one CSV trace per run and the figures.
+//! laws in lockstep, the Table 2 indices, one CSV trace per run and the figures; or one
+//! scenario of the user's with its schedule, and each step's windows.
 
 use std::fmt::Write as _;
 use std::fs;
@@ -20,6 +21,8 @@ use figures::{self as plots, Panel, Series};
 /// What the command line may override in each shipped case.
 #[derive(Debug, Clone)]
 pub struct StudyOptions {
+    /// One scenario of the user's, schedule and all, instead of the paper's three cases.
+    pub scenario: Option<Scenario>,
     pub preset: String,
     pub rate_hz: Option<u32>,
     pub duration_s: Option<f64>,
@@ -36,6 +39,9 @@ pub struct RunSummary {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub diverged_reason: Option<String>,
     pub trace: String,
+    /// The schedule's steps as this run met them: RMSE before and after, peaks, recovery.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub steps: Vec<crate::steps::StepWindow>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -58,11 +64,15 @@ pub struct StudyReport {
     pub comparison: Vec<Comparison>,
 }
 
-/// The three shipped cases with the options applied and checked against the robot.
+/// The three shipped cases, or the user's one scenario, with the options applied and checked
+/// against the robot.
 pub fn scenarios(robot: &Robot, options: &StudyOptions) -> anyhow::Result<Vec<Scenario>> {
     let mut out = Vec::new();
-    for case in 1..=3 {
-        let mut scenario = Scenario::shipped(&format!("case{case}"))?;
+    let given: Vec<Scenario> = match &options.scenario {
+        Some(s) => vec![s.clone()],
+        None => (1..=3).map(|case| Scenario::shipped(&format!("case{case}"))).collect::<Result<_, _>>()?,
+    };
+    for mut scenario in given {
         scenario.controller.preset = options.preset.clone();
         if let Some(rate) = options.rate_hz {
             scenario.rate_hz = rate;
@@ -197,6 +207,7 @@ pub fn study(robot: &Robot, options: &StudyOptions, out: &Path) -> anyhow::Resul
         let trace = format!("case{}_{}.csv", r.scenario.case, r.law);
         write_trace(&out.join(&trace), r)?;
         runs.push(RunSummary {
+            steps: crate::steps::windows(&r.scenario, &r.cycles),
             case: r.scenario.case,
             law: r.law,
             indices: Indices::of(&r.cycles, r.scenario.settle_s, r.scenario.period_s()),

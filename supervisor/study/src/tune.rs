@@ -690,7 +690,8 @@ pub fn study_figures(
     rate_hz: u32,
     duration_s: Option<f64>,
 ) -> anyhow::Result<Vec<ShippedFigure>> {
-    let options = StudyOptions { preset: preset.name.clone(), rate_hz: Some(rate_hz), duration_s, plots: false };
+    let options =
+        StudyOptions { scenario: None, preset: preset.name.clone(), rate_hz: Some(rate_hz), duration_s, plots: false };
     let scenarios = study::scenarios(robot, &options)?;
     let records = study::run_all(robot, &scenarios, preset)?;
     Ok(records
@@ -713,6 +714,7 @@ pub fn tune(robot: &Robot, options: &TuneOptions, out: &Path) -> anyhow::Result<
     options.validate()?;
     let start = Preset::load(&options.start, options.rate_hz)?;
     let study_options = StudyOptions {
+        scenario: None,
         preset: options.start.clone(),
         rate_hz: Some(options.rate_hz),
         duration_s: options.duration_s,
