@@ -290,8 +290,12 @@ struct TuneArgs {
     #[arg(long, value_parser = parse_laws)]
     law: Laws,
     /// The cases the objective averages over.
-    #[arg(long, value_delimiter = ',', default_value = "1,2,3")]
+    #[arg(long, value_delimiter = ',', default_value = "1,2,3", conflicts_with = "scenario")]
     cases: Vec<u8>,
+    /// Tune on one scenario instead (a .toml file or a shipped name), its `[[schedule]]`
+    /// applied: the objective is that scenario's alone.
+    #[arg(long)]
+    scenario: Option<String>,
     /// Control rate of the simulations, Hz (1000 to 10000).
     #[arg(long, default_value_t = 1000)]
     rate: u32,
@@ -409,9 +413,11 @@ fn run_study(options: StudyOptions, robust: bool, robot: Option<PathBuf>, out: P
 
 fn run_tune(args: TuneArgs) -> anyhow::Result<()> {
     let robot = tightloop::process::load_robot(args.robot.as_deref())?;
+    let scenario = args.scenario.as_deref().map(load_scenario).transpose()?;
     let options = tightloop_study::tune::TuneOptions {
         laws: args.law.0,
-        cases: args.cases,
+        cases: scenario.as_ref().map_or(args.cases, |s| vec![s.case]),
+        scenario,
         rate_hz: args.rate,
         budget: args.budget,
         seed: args.seed,

@@ -329,6 +329,8 @@ impl Evaluation {
 pub struct TuneOptions {
     pub laws: Vec<LawKind>,
     pub cases: Vec<u8>,
+    /// One scenario, schedule and all, instead of the shipped cases (`cases` is then its).
+    pub scenario: Option<Scenario>,
     pub rate_hz: u32,
     pub budget: usize,
     pub seed: u64,
@@ -388,9 +390,13 @@ impl TuneOptions {
     /// The command line that reproduces this search.
     pub fn command(&self) -> String {
         let laws = if self.laws.len() == 2 { "both".to_owned() } else { self.laws[0].to_string() };
-        let cases = self.cases.iter().map(u8::to_string).collect::<Vec<_>>().join(",");
+        // A scenario of the user's is kept beside the record as scenario.toml.
+        let objective = match &self.scenario {
+            Some(_) => "--scenario scenario.toml".to_owned(),
+            None => format!("--cases {}", self.cases.iter().map(u8::to_string).collect::<Vec<_>>().join(",")),
+        };
         let mut cmd = format!(
-            "tightloop tune --law {laws} --cases {cases} --rate {} --budget {} --seed {} --particles {} --start {}",
+            "tightloop tune --law {laws} {objective} --rate {} --budget {} --seed {} --particles {} --start {}",
             self.rate_hz, self.budget, self.seed, self.particles, self.start
         );
         if let Some(d) = self.duration_s {
@@ -714,7 +720,7 @@ pub fn tune(robot: &Robot, options: &TuneOptions, out: &Path) -> anyhow::Result<
     options.validate()?;
     let start = Preset::load(&options.start, options.rate_hz)?;
     let study_options = StudyOptions {
-        scenario: None,
+        scenario: options.scenario.clone(),
         preset: options.start.clone(),
         rate_hz: Some(options.rate_hz),
         duration_s: options.duration_s,
@@ -731,6 +737,10 @@ pub fn tune(robot: &Robot, options: &TuneOptions, out: &Path) -> anyhow::Result<
         })
         .collect();
     fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    if let Some(s) = &options.scenario {
+        let path = out.join("scenario.toml");
+        fs::write(&path, toml::to_string(s)?).with_context(|| format!("writing {}", path.display()))?;
+    }
 
     let runs_per_law = options.swarm().0 as u64 * (options.swarm().1 + 1) * scenarios.len() as u64;
     let bar = if options.progress {
