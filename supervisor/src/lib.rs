@@ -166,6 +166,13 @@ fn parse_drill_now(text: &str) -> Result<Drill, String> {
     Drill::parse_now(text)
 }
 
+/// What `tightloop tune` minimises.
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum ObjectiveKind {
+    Penalised,
+    Rmse,
+}
+
 /// The flags of `tightloop run`.
 #[derive(clap::Args)]
 struct RunArgs {
@@ -296,6 +303,20 @@ struct TuneArgs {
     /// applied: the objective is that scenario's alone.
     #[arg(long)]
     scenario: Option<String>,
+    /// The search box: `span` (a factor --span either way of the start) or `adaptive` (one
+    /// that keeps ANFTSMC's adaptation on and caps the fixed switching gain; docs/tuning.md).
+    #[arg(long = "box", value_enum, default_value = "span")]
+    search_box: tightloop_study::tune::SearchBox,
+    /// The objective: `penalised` (RMSE plus the clamp and chattering penalties) or `rmse`
+    /// (the settled RMSE alone, with --max-clamped and --max-chattering as constraints).
+    #[arg(long, value_enum, default_value = "penalised")]
+    objective: ObjectiveKind,
+    /// With `--objective rmse`: the largest fraction of cycles the torque clamp may bind.
+    #[arg(long, default_value_t = 0.01)]
+    max_clamped: f64,
+    /// With `--objective rmse`: the largest chattering index, N m/s.
+    #[arg(long, default_value_t = 1e4)]
+    max_chattering: f64,
     /// Control rate of the simulations, Hz (1000 to 10000).
     #[arg(long, default_value_t = 1000)]
     rate: u32,
@@ -429,6 +450,11 @@ fn run_tune(args: TuneArgs) -> anyhow::Result<()> {
         span: args.span,
         cpu_budget_s: args.cpu_budget,
         weights: tightloop_study::tune::Weights { clamp: args.clamp_weight, chattering: args.chattering_weight },
+        constraints: (args.objective == ObjectiveKind::Rmse).then_some(tightloop_study::tune::Constraints {
+            max_clamped: args.max_clamped,
+            max_chattering: args.max_chattering,
+        }),
+        search_box: args.search_box,
         progress: !args.quiet && std::io::IsTerminal::is_terminal(&std::io::stderr()),
     };
     let out = args.out;

@@ -93,6 +93,39 @@ fn gain_names(law: LawKind) -> &'static [&'static str] {
     }
 }
 
+/// The box the search may move in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum SearchBox {
+    /// Every log-scaled gain a factor `span` either way of the start (what the shipped presets
+    /// were found in). It contains the adaptation's off-switches: λ1 or λ2 at 1, δ above every
+    /// error, c near 0.
+    #[default]
+    Span,
+    /// One that keeps eq. 14-17's adaptation on: λ1 < 1 < λ2, the δ floors below this robot's
+    /// errors, c bounded away from 0, and the fixed switching gain capped at
+    /// [`SWITCHING_CAP`] (K̂d for ANFTSMC; m0 and ξ for NFTSMC), so that what more a condition
+    /// needs must come from m̂0 (eq. 17), which NFTSMC does not have.
+    Adaptive,
+}
+
+/// The cap on the fixed switching gain in the adaptive box, N m.
+pub const SWITCHING_CAP: f64 = 20.0;
+
+/// The adaptive box's bounds, where they replace the span's.
+fn adaptive_scale(name: &str) -> Option<Scale> {
+    Some(match name {
+        "lambda1" => Scale::Linear(0.3, 0.95),
+        "lambda2" => Scale::Linear(1.05, 2.0),
+        // This robot's settled errors are about 1e-5 to 1e-4 rad and 1e-4 to 1e-3 rad/s.
+        "delta1" => Scale::LogBounded(1e-7, 1e-5),
+        "delta2" => Scale::LogBounded(1e-6, 1e-4),
+        "c" => Scale::LogBounded(1e-1, 1e5),
+        "kd" | "m0" | "xi" => Scale::LogBounded(1e-3, SWITCHING_CAP),
+        _ => return None,
+    })
+}
+
 fn scale_of(name: &str) -> Scale {
     match name {
         // Remark 2: a large gain for small errors (λ1 < 1), for large error rates (λ2 > 1).
@@ -169,11 +202,19 @@ pub struct SearchSpace {
 impl SearchSpace {
     /// The box around `start`; log-scaled gains may move a factor `span` either way.
     pub fn around(law: LawKind, start: &Preset, span: f64) -> Self {
+        Self::boxed(law, start, span, SearchBox::Span)
+    }
+
+    /// The box `search_box` around `start`.
+    pub fn boxed(law: LawKind, start: &Preset, span: f64, search_box: SearchBox) -> Self {
         let dimensions = gain_names(law)
             .iter()
             .zip(gains_of(law, start))
             .map(|(&name, value)| {
-                let scale = scale_of(name);
+                let scale = match search_box {
+                    SearchBox::Adaptive => adaptive_scale(name).unwrap_or_else(|| scale_of(name)),
+                    SearchBox::Span => scale_of(name),
+                };
                 let (lower, upper) = match scale {
                     Scale::Log => {
                         let centre = value.max(1e-9).ln();
@@ -298,13 +339,51 @@ impl CaseScore {
     }
 }
 
-/// J over the cases; REJECTED if any case diverged.
-pub fn objective(cases: &[CaseScore], w: &Weights) -> f64 {
-    let per_case: Vec<f64> = cases.iter().map(|c| c.objective(w)).collect();
+/// The objective's other form: the settled RMSE alone, with clamping and chattering as
+/// constraints instead of penalties.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Constraints {
+    /// The largest fraction of cycles the torque clamp may bind.
+    pub max_clamped: f64,
+    /// The largest chattering index, N m/s.
+    pub max_chattering: f64,
+}
+
+/// A candidate that breaks a constraint scores this much above its RMSE, rad: worse than any
+/// candidate that keeps them, better than a diverged one, and still ordered by its RMSE.
+pub const CONSTRAINT_BROKEN: f64 = 1.0;
+
+impl CaseScore {
+    /// This case's share of the constrained objective.
+    pub fn constrained(&self, c: &Constraints) -> f64 {
+        let rmse = 0.5 * (self.rmse_settled[0] + self.rmse_settled[1]);
+        if self.diverged.is_some() || !rmse.is_finite() {
+            return REJECTED;
+        }
+        let broken = self.clamped_fraction > c.max_clamped || self.chattering > c.max_chattering;
+        rmse + if broken { CONSTRAINT_BROKEN } else { 0.0 }
+    }
+}
+
+/// J over the cases: penalised (`constraints` None) or the RMSE under constraints; REJECTED
+/// if any case diverged.
+pub fn objective_of(cases: &[CaseScore], w: &Weights, constraints: Option<&Constraints>) -> f64 {
+    match constraints {
+        None => objective(cases, w),
+        Some(c) => mean_unless_rejected(cases.iter().map(|s| s.constrained(c)).collect()),
+    }
+}
+
+fn mean_unless_rejected(per_case: Vec<f64>) -> f64 {
     if per_case.is_empty() || per_case.contains(&REJECTED) {
         return REJECTED;
     }
     per_case.iter().sum::<f64>() / per_case.len() as f64
+}
+
+/// J over the cases; REJECTED if any case diverged.
+pub fn objective(cases: &[CaseScore], w: &Weights) -> f64 {
+    mean_unless_rejected(cases.iter().map(|c| c.objective(w)).collect())
 }
 
 /// One evaluated candidate.
@@ -347,6 +426,9 @@ pub struct TuneOptions {
     /// shared machine get the same compute whatever else ran beside them.
     pub cpu_budget_s: Option<f64>,
     pub weights: Weights,
+    /// The RMSE alone under these constraints, instead of the penalised objective.
+    pub constraints: Option<Constraints>,
+    pub search_box: SearchBox,
     pub progress: bool,
 }
 
@@ -364,6 +446,18 @@ impl TuneOptions {
         }
         if let Some(n) = self.substeps {
             anyhow::ensure!((1..=1000).contains(&n), "--substeps must be between 1 and 1000, got {n}");
+        }
+        if let Some(c) = self.constraints {
+            anyhow::ensure!(
+                (0.0..=1.0).contains(&c.max_clamped),
+                "--max-clamped must be a fraction from 0 to 1, got {}",
+                c.max_clamped
+            );
+            anyhow::ensure!(
+                c.max_chattering.is_finite() && c.max_chattering > 0.0,
+                "--max-chattering must be a positive number of N m/s, got {}",
+                c.max_chattering
+            );
         }
         for &c in &self.cases {
             anyhow::ensure!((1..=3).contains(&c), "--cases: case {c} does not exist; the cases are 1, 2, 3");
@@ -408,6 +502,13 @@ impl TuneOptions {
         if self.span != LOG_SPAN {
             let _ = write!(cmd, " --span {}", self.span);
         }
+        if self.search_box != SearchBox::Span {
+            let _ = write!(cmd, " --box adaptive");
+        }
+        if let Some(c) = self.constraints {
+            let _ =
+                write!(cmd, " --objective rmse --max-clamped {} --max-chattering {}", c.max_clamped, c.max_chattering);
+        }
         let w = self.weights;
         if w != Weights::default() {
             let _ = write!(cmd, " --clamp-weight {} --chattering-weight {}", w.clamp, w.chattering);
@@ -423,6 +524,7 @@ struct Candidates<'a> {
     space: &'a SearchSpace,
     base: &'a Preset,
     weights: Weights,
+    constraints: Option<Constraints>,
     log: &'a Mutex<Vec<Evaluation>>,
     generation: AtomicUsize,
     bar: &'a ProgressBar,
@@ -478,7 +580,7 @@ impl Candidates<'_> {
         for (p, g) in gains.into_iter().enumerate() {
             let n = self.scenarios.len();
             let cases = scores[p * n..(p + 1) * n].to_vec();
-            let objective = objective(&cases, &self.weights);
+            let objective = objective_of(&cases, &self.weights, self.constraints.as_ref());
             costs.push(objective);
             let index = log.len();
             log.push(Evaluation { index, generation, gains: g, cases, objective });
@@ -544,7 +646,7 @@ pub fn search(
 ) -> anyhow::Result<LawSearch> {
     let started = Instant::now();
     let cpu_at_start = process_cpu_s();
-    let space = SearchSpace::around(law, start, options.span);
+    let space = SearchSpace::boxed(law, start, options.span, options.search_box);
     let (lower, upper) = space.bounds();
     let (particles, generations) = options.swarm();
     let log = Mutex::new(Vec::new());
@@ -554,6 +656,7 @@ pub fn search(
         space: &space,
         base: start,
         weights: options.weights,
+        constraints: options.constraints,
         log: &log,
         generation: AtomicUsize::new(0),
         bar,
@@ -683,6 +786,9 @@ pub struct TuneReport {
     pub seed: u64,
     pub start_preset: String,
     pub weights: Weights,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub constraints: Option<Constraints>,
+    pub search_box: SearchBox,
     pub searches: Vec<LawSearch>,
     /// The study with the tuned preset (all three cases, both laws, at the tuning rate).
     pub study: Vec<ShippedFigure>,
@@ -806,6 +912,8 @@ pub fn tune(robot: &Robot, options: &TuneOptions, out: &Path) -> anyhow::Result<
         seed: options.seed,
         start_preset: start.name.clone(),
         weights: options.weights,
+        constraints: options.constraints,
+        search_box: options.search_box,
         searches,
         study,
         preset_file,
@@ -861,6 +969,52 @@ pub fn summary(report: &TuneReport) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_adaptive_box_keeps_the_adaptation_on_and_caps_the_fixed_switching_gain() {
+        let paper = Preset::load("paper", 1000).unwrap();
+        let space = SearchSpace::boxed(LawKind::Anftsmc, &paper, LOG_SPAN, SearchBox::Adaptive);
+        let (lower, upper) = space.bounds();
+        let at = |name: &str| space.dimensions.iter().position(|d| d.name == name).unwrap();
+        // Every corner of the box decodes to λ1 < 1 < λ2, δ floors below the errors, c away
+        // from 0 and K̂d at most the cap.
+        for corner in [&lower, &upper] {
+            let g = space.decode(corner);
+            assert!(g[at("lambda1")] < 1.0 && g[at("lambda2")] > 1.0, "{g:?}");
+            assert!(g[at("delta1")] <= 1e-5 + 1e-18 && g[at("delta2")] <= 1e-4 + 1e-18, "{g:?}");
+            assert!(g[at("c")] >= 0.1 - 1e-12, "{g:?}");
+            assert!(g[at("kd")] <= SWITCHING_CAP * (1.0 + 1e-12), "{g:?}");
+        }
+        // The span box has them all open: its corners reach λ1 = 1 and tiny c.
+        let span = SearchSpace::around(LawKind::Anftsmc, &paper, LOG_SPAN);
+        let g = span.decode(&span.bounds().1);
+        assert_eq!(g[at("lambda1")], 1.0);
+        // NFTSMC's fixed gains get the same cap.
+        let n = SearchSpace::boxed(LawKind::Nftsmc, &paper, LOG_SPAN, SearchBox::Adaptive);
+        let top = n.decode(&n.bounds().1);
+        assert!(top[0] <= SWITCHING_CAP * (1.0 + 1e-12) && top[1] <= SWITCHING_CAP * (1.0 + 1e-12), "{top:?}");
+    }
+
+    #[test]
+    fn the_constrained_objective_is_the_rmse_unless_a_constraint_breaks() {
+        let score = |rmse: f64, clamped: f64, chattering: f64| CaseScore {
+            case: 1,
+            rmse_settled: [rmse, rmse],
+            clamped_fraction: clamped,
+            chattering,
+            diverged: None,
+        };
+        let c = Constraints { max_clamped: 0.01, max_chattering: 1e4 };
+        let w = Weights::default();
+        assert_eq!(objective_of(&[score(1e-4, 0.0, 10.0)], &w, Some(&c)), 1e-4);
+        // Penalties do not enter it; a broken constraint ranks below every kept one.
+        assert_eq!(objective_of(&[score(1e-4, 0.005, 9e3)], &w, Some(&c)), 1e-4);
+        let broken = objective_of(&[score(1e-5, 0.02, 10.0)], &w, Some(&c));
+        assert!(broken > 1e-4 && broken < REJECTED, "{broken}");
+        assert!(objective_of(&[score(1e-5, 0.0, 2e4)], &w, Some(&c)) > 1e-4);
+        // The penalised form is unchanged.
+        assert_eq!(objective_of(&[score(1e-4, 0.0, 0.0)], &w, None), objective(&[score(1e-4, 0.0, 0.0)], &w));
+    }
 
     #[test]
     fn coordinates_round_trip_the_start_gains_for_both_laws() {

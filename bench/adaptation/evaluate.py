@@ -1,0 +1,174 @@
+#!/usr/bin/env python3
+"""Issue 24's judgement of the searches of bench/adaptation/run.sh, on conditions they were
+not tuned on. For every seed's tuned NFTSMC, tuned ANFTSMC, and that ANFTSMC with eq. 17's
+adaptation frozen (adaptive_bound_max = 1e-300: m̂0 cannot grow), the lockstep study
+(`tightloop study --scenario`) of each condition, 60 s at 1 kHz:
+  case1            the tuning condition itself (not held out)
+  case3            the paper's case 3
+  dist_x2, dist_x5 case 1 with the disturbance's amplitude doubled, five times
+  switch_1_3       case 1, switched to case 3 at 20 s
+  payload          case 1, 1 kg put on the end effector at 20 s
+Per condition: the settled RMSE (mean of both joints) per law and seed, the median and the
+spread, and two exact Wilcoxon signed-rank tests over the seeds: ANFTSMC against NFTSMC, and
+ANFTSMC against its frozen self. Writes the JSON, and with matplotlib the figure of m̂0(t) and
+its share of the switching term for the best ANFTSMC on switch_1_3.
+
+    python3 bench/adaptation/evaluate.py [CAMPAIGN_DIR] [OUT_JSON] [FIGURE]
+"""
+
+import csv
+import itertools
+import json
+import os
+import re
+import statistics
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+campaign = Path(sys.argv[1] if len(sys.argv) > 1 else "out/adaptation")
+out_json = Path(sys.argv[2] if len(sys.argv) > 2 else ROOT / "bench" / "results-adaptation.json")
+figure = Path(sys.argv[3] if len(sys.argv) > 3 else ROOT / "docs" / "figures" / "adaptation-m0.png")
+exe = str(campaign / "tightloop")
+HORIZON_S = 60.0
+
+CASE1 = (ROOT / "config" / "scenarios" / "case1.toml").read_text()
+CASE3 = (ROOT / "config" / "scenarios" / "case3.toml").read_text()
+
+
+def scenario(base, extra=""):
+    text = base.replace("duration_s = 10.0", f"duration_s = {HORIZON_S}")
+    assert f"duration_s = {HORIZON_S}" in text
+    return text + extra
+
+
+CONDITIONS = {
+    "case1": scenario(CASE1),
+    "case3": scenario(CASE3),
+    "dist_x2": scenario(CASE1, "\n[[schedule]]\nat_s = 0.0\ndisturbance_amplitude = 0.2\n"),
+    "dist_x5": scenario(CASE1, "\n[[schedule]]\nat_s = 0.0\ndisturbance_amplitude = 0.5\n"),
+    "switch_1_3": scenario(CASE1, "\n[[schedule]]\nat_s = 20.0\ncase = 3\n"),
+    "payload": scenario(CASE1, "\n[[schedule]]\nat_s = 20.0\npayload_kg = 1.0\n"),
+}
+
+
+def frozen(preset_text):
+    """The same preset with m̂0 unable to grow (eq. 17 frozen at 0)."""
+    text = re.sub(r"(?m)^adaptive_bound_max = .*\n", "", preset_text)
+    return text.replace("[anftsmc]\n", "[anftsmc]\nadaptive_bound_max = 1e-300\n", 1)
+
+
+def study(tmp, name, scenario_text, preset_text, law):
+    d = Path(tmp) / name
+    d.mkdir()
+    (d / "scenario.toml").write_text(scenario_text)
+    (d / "preset.toml").write_text(preset_text)
+    subprocess.run([exe, "study", "--no-plots", "--scenario", str(d / "scenario.toml"), "--preset",
+                    str(d / "preset.toml"), "--out", str(d / "out")], check=True, capture_output=True)
+    report = json.loads((d / "out" / "study.json").read_text())
+    run = next(r for r in report["runs"] if r["law"] == law)
+    return run, d / "out" / run["trace"]
+
+
+def wilcoxon_exact(a, b):
+    """Two-sided exact Wilcoxon signed-rank p of a - b (zeros dropped, ties averaged)."""
+    d = [x - y for x, y in zip(a, b) if x != y]
+    n = len(d)
+    if n == 0:
+        return 1.0
+    order = sorted(range(n), key=lambda i: abs(d[i]))
+    ranks = [0.0] * n
+    i = 0
+    while i < n:
+        j = i
+        while j + 1 < n and abs(d[order[j + 1]]) == abs(d[order[i]]):
+            j += 1
+        for k in range(i, j + 1):
+            ranks[order[k]] = (i + j) / 2 + 1
+        i = j + 1
+    w = sum(r for r, x in zip(ranks, d) if x > 0)
+    total = sum(ranks)
+    centre = total / 2
+    extreme = sum(1 for signs in itertools.product((0, 1), repeat=n)
+                  if abs(sum(r for r, s in zip(ranks, signs) if s) - centre) >= abs(w - centre) - 1e-12)
+    return extreme / 2 ** n
+
+
+def summary(values):
+    return {"median": statistics.median(values), "min": min(values), "max": max(values), "values": values}
+
+
+def main():
+    seeds = sorted({int(m.group(1)) for p in campaign.iterdir() if (m := re.match(r"anftsmc-seed(\d+)$", p.name))
+                    and (campaign / f"nftsmc-seed{m.group(1)}" / "tune.json").exists()})
+    assert seeds, f"no finished pairs of searches in {campaign}"
+    presets = {(law, s): (campaign / f"{law}-seed{s}" / "preset.toml").read_text()
+               for law in ("nftsmc", "anftsmc") for s in seeds}
+    rows, traces = {}, {}
+    with tempfile.TemporaryDirectory(prefix="tl-adaptation-") as tmp:
+        for cond, text in CONDITIONS.items():
+            rows[cond] = {"nftsmc": [], "anftsmc": [], "anftsmc_frozen": []}
+            for s in seeds:
+                for variant, law, preset in [("nftsmc", "nftsmc", presets[("nftsmc", s)]),
+                                             ("anftsmc", "anftsmc", presets[("anftsmc", s)]),
+                                             ("anftsmc_frozen", "anftsmc", frozen(presets[("anftsmc", s)]))]:
+                    run, trace = study(tmp, f"{cond}-{variant}-{s}", text, preset, law)
+                    rmse = 0.5 * (run["rmse_settled"][0] + run["rmse_settled"][1])
+                    rows[cond][variant].append(float("inf") if run["diverged"] else rmse)
+                    if cond == "switch_1_3" and variant == "anftsmc":
+                        traces[s] = (rmse, [dict(r) for r in csv.DictReader(open(trace))])
+            print(cond, {v: f"{statistics.median(x):.3e}" for v, x in rows[cond].items()}, flush=True)
+    result = {
+        "what": "issue 24: both laws tuned on case 1 only in the adaptive box (bench/adaptation/run.sh), judged on "
+                "held-out conditions, 60 s at 1 kHz in lockstep; settled RMSE, mean of both joints, rad",
+        "seeds": seeds,
+        "searches": {f"{law}-seed{s}": json.loads((campaign / f"{law}-seed{s}" / "tune.json").read_text())["searches"][0]["stopped_by"]
+                     for law in ("nftsmc", "anftsmc") for s in seeds},
+        "conditions": {
+            cond: {
+                **{v: summary(x) for v, x in r.items()},
+                "anftsmc_lower_in": sum(a < n for a, n in zip(r["anftsmc"], r["nftsmc"])),
+                "p_anftsmc_vs_nftsmc": wilcoxon_exact(r["anftsmc"], r["nftsmc"]),
+                "p_anftsmc_vs_frozen": wilcoxon_exact(r["anftsmc"], r["anftsmc_frozen"]),
+                "frozen_over_adaptive_median": statistics.median(f / a for f, a in zip(r["anftsmc_frozen"], r["anftsmc"])),
+            }
+            for cond, r in rows.items()
+        },
+    }
+    out_json.write_text(json.dumps(result, indent=1) + "\n")
+    print(f"wrote {out_json}")
+    # m̂0(t) of the best ANFTSMC on the switch, and its share of the switching gain.
+    best = min(traces, key=lambda s: traces[s][0])
+    cycles = traces[best][1][::20]
+    t = [float(c["t"]) for c in cycles]
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print("no matplotlib: no figure")
+        return
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    for j in (1, 2):
+        m0 = [float(c[f"m0hat{j}"]) for c in cycles]
+        kd = [float(c[f"kdhat{j}"]) for c in cycles]
+        top.plot(t, m0, label=f"m̂0 joint {j}")
+        bottom.plot(t, [m / (m + k) if m + k > 0 else 0 for m, k in zip(m0, kd)], label=f"joint {j}")
+    top.axvline(20, color="grey", linestyle="--", label="case 1 → 3")
+    bottom.axvline(20, color="grey", linestyle="--")
+    top.set_ylabel("m̂0 (N m), eq. 17")
+    bottom.set_ylabel("m̂0 / (m̂0 + K̂d)")
+    bottom.set_xlabel("t (s)")
+    top.set_title(f"ANFTSMC tuned on case 1 (seed {best}), held-out switch to case 3 at 20 s")
+    top.legend()
+    bottom.legend()
+    fig.tight_layout()
+    figure.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(figure, dpi=100)
+    print(f"wrote {figure}")
+
+
+if __name__ == "__main__":
+    main()
