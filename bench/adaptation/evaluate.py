@@ -21,6 +21,7 @@ import itertools
 import json
 import os
 import re
+import shutil
 import statistics
 import subprocess
 import sys
@@ -65,11 +66,18 @@ def study(tmp, name, scenario_text, preset_text, law):
     d.mkdir()
     (d / "scenario.toml").write_text(scenario_text)
     (d / "preset.toml").write_text(preset_text)
-    subprocess.run([exe, "study", "--no-plots", "--scenario", str(d / "scenario.toml"), "--preset",
-                    str(d / "preset.toml"), "--out", str(d / "out")], check=True, capture_output=True)
+    done = subprocess.run([exe, "study", "--no-plots", "--scenario", str(d / "scenario.toml"), "--preset",
+                           str(d / "preset.toml"), "--out", str(d / "out")], capture_output=True, text=True)
+    if done.returncode != 0:
+        sys.exit(f"{name}: tightloop study failed: {done.stderr.strip()}")
     report = json.loads((d / "out" / "study.json").read_text())
     run = next(r for r in report["runs"] if r["law"] == law)
-    return run, d / "out" / run["trace"]
+    # Every 20th cycle of the law's trace is kept (for the figure); the folder goes: 60 s
+    # traces are 15 MB each.
+    with open(d / "out" / run["trace"]) as f:
+        trace = [row for i, row in enumerate(csv.DictReader(f)) if i % 20 == 0]
+    shutil.rmtree(d)
+    return run, trace
 
 
 def wilcoxon_exact(a, b):
@@ -118,7 +126,7 @@ def main():
                     rmse = 0.5 * (run["rmse_settled"][0] + run["rmse_settled"][1])
                     rows[cond][variant].append(float("inf") if run["diverged"] else rmse)
                     if cond == "switch_1_3" and variant == "anftsmc":
-                        traces[s] = (rmse, [dict(r) for r in csv.DictReader(open(trace))])
+                        traces[s] = (rmse, trace)
             print(cond, {v: f"{statistics.median(x):.3e}" for v, x in rows[cond].items()}, flush=True)
     result = {
         "what": "issue 24: both laws tuned on case 1 only in the adaptive box (bench/adaptation/run.sh), judged on "
@@ -141,7 +149,7 @@ def main():
     print(f"wrote {out_json}")
     # m̂0(t) of the best ANFTSMC on the switch, and its share of the switching gain.
     best = min(traces, key=lambda s: traces[s][0])
-    cycles = traces[best][1][::20]
+    cycles = traces[best][1]
     t = [float(c["t"]) for c in cycles]
     try:
         import matplotlib
