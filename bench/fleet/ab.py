@@ -25,6 +25,8 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT / "bench"))
+import abrun  # noqa: E402  (bench/abrun.py: the rounds and the results file)
 TIGHTLOOP = str(ROOT / "target" / "release" / "tightloop")
 A, B = "tlbench-a", "tlbench-b"
 
@@ -111,26 +113,14 @@ def main():
     if os.getuid() != 0:
         sys.exit("network namespaces need root")
     variants = ["off", "unwatched", "watched"]
-    rows = []
     link_up()
     try:
         with tempfile.TemporaryDirectory(prefix="tl-fleet-ab-") as tmp:
-            for r in range(a.rounds):
-                for variant in variants[r % 3:] + variants[: r % 3]:
-                    row = one(variant, a.seconds, tmp, r)
-                    rows.append(row)
-                    print(json.dumps(row), flush=True)
+            rows = abrun.interleaved(variants, a.rounds, lambda variant, r: one(variant, a.seconds, tmp, r))
     finally:
         link_down()
-    result = {
-        "what": "the fleet's cost and latencies: 1 kHz supervised runs, Zenoh off / on unwatched / on watched "
-                "across a veth pair between two network namespaces",
-        "command": "python3 bench/fleet/ab.py " + " ".join(sys.argv[1:]),
-        "machine": {"host": platform.node(), "kernel": platform.release(), "cpus": os.cpu_count()},
-        "rows": rows,
-    }
-    a.out.write_text(json.dumps(result, indent=1) + "\n")
-    print(f"wrote {a.out}")
+    abrun.write_results(a.out, "the fleet's cost and latencies: 1 kHz supervised runs, Zenoh off / on unwatched / on watched "
+                "across a veth pair between two network namespaces", "python3 bench/fleet/ab.py", rows)
 
 
 if __name__ == "__main__":

@@ -20,7 +20,6 @@ import argparse
 import asyncio
 import json
 import os
-import platform
 import socket
 import subprocess
 import sys
@@ -32,6 +31,8 @@ from pathlib import Path
 import websockets
 
 ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT / "bench"))
+import abrun  # noqa: E402  (bench/abrun.py: the rounds and the results file)
 TIGHTLOOP = str(ROOT / "target" / "release" / "tightloop")
 VARIANTS = ["off", "served", "client", "slow", "churn"]
 
@@ -126,23 +127,10 @@ def main():
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / f"results-live-{time.strftime('%Y-%m-%d')}.json")
     a = ap.parse_args()
-    rows = []
     with tempfile.TemporaryDirectory(prefix="tl-live-ab-") as tmp:
-        for r in range(a.rounds):
-            turn = r % len(VARIANTS)
-            for variant in VARIANTS[turn:] + VARIANTS[:turn]:
-                row = one(variant, a.seconds, tmp, r)
-                rows.append(row)
-                print(json.dumps(row), flush=True)
-    result = {
-        "what": "the live Foxglove server's cost to the loop: 1 kHz supervised runs, off / served without a client / "
-                "a client reading all / a client reading nothing / clients coming and going",
-        "command": "bench/live/ab.py " + " ".join(sys.argv[1:]),
-        "machine": {"host": platform.node(), "kernel": platform.release(), "cpus": os.cpu_count()},
-        "rows": rows,
-    }
-    a.out.write_text(json.dumps(result, indent=1) + "\n")
-    print(f"wrote {a.out}")
+        rows = abrun.interleaved(VARIANTS, a.rounds, lambda variant, r: one(variant, a.seconds, tmp, r))
+    abrun.write_results(a.out, "the live Foxglove server's cost to the loop: 1 kHz supervised runs, off / served without a client / "
+                "a client reading all / a client reading nothing / clients coming and going", "bench/live/ab.py", rows)
 
 
 if __name__ == "__main__":

@@ -17,7 +17,7 @@ use tightloop::Vec2;
 use zenoh::qos::{CongestionControl, Priority};
 use zenoh::Wait;
 
-use crate::round_trip::{self, Link, RoundTripRow, RoundTripSettings, StateSource, Transport};
+use crate::round_trip::{self, Link, Percentiles, RoundTripRow, RoundTripSettings, StateSource, Transport};
 
 /// The veth pair's two ends: this side, and the echo's namespace.
 const HERE: [u8; 4] = [10, 79, 0, 1];
@@ -31,30 +31,15 @@ pub struct CrossRow {
     pub transport: &'static str,
     /// How both sides wait, and whether they are pinned.
     pub wait: &'static str,
-    pub count: u64,
-    pub p50_ns: u64,
-    pub p90_ns: u64,
-    pub p99_ns: u64,
-    pub p999_ns: u64,
-    pub max_ns: u64,
+    #[serde(flatten)]
+    pub latency: Percentiles,
     /// p50 over iceoryx2-busy's p50 in the same run.
     pub ratio_to_iceoryx2_busy: f64,
 }
 
 impl CrossRow {
     fn new(path: &'static str, transport: &'static str, wait: &'static str, h: &Histogram<u64>) -> Self {
-        Self {
-            path,
-            transport,
-            wait,
-            count: h.len(),
-            p50_ns: h.value_at_quantile(0.5),
-            p90_ns: h.value_at_quantile(0.9),
-            p99_ns: h.value_at_quantile(0.99),
-            p999_ns: h.value_at_quantile(0.999),
-            max_ns: h.max(),
-            ratio_to_iceoryx2_busy: f64::NAN,
-        }
+        Self { path, transport, wait, latency: Percentiles::of(h), ratio_to_iceoryx2_busy: f64::NAN }
     }
 
     fn from_round_trip(path: &'static str, transport: &'static str, r: &RoundTripRow) -> anyhow::Result<Self> {
@@ -134,9 +119,9 @@ pub fn measure(settings: &RoundTripSettings) -> anyhow::Result<Vec<CrossRow>> {
     tightloop::realtime::unpin_current_thread().map_err(|e| anyhow::anyhow!(e))?;
     let h = zenoh_round_trip(&across, &source, IpAddr::from(HERE))?;
     rows.push(CrossRow::new("veth", "zenoh (tcp)", "blocking, not pinned", &h));
-    let busy = rows.first().map(|r| r.p50_ns as f64).unwrap_or(f64::NAN);
+    let busy = rows.first().map(|r| r.latency.p50_ns as f64).unwrap_or(f64::NAN);
     for r in &mut rows {
-        r.ratio_to_iceoryx2_busy = r.p50_ns as f64 / busy;
+        r.ratio_to_iceoryx2_busy = r.latency.p50_ns as f64 / busy;
     }
     drop(veth);
     Ok(rows)
@@ -271,10 +256,10 @@ pub fn markdown(rows: &[CrossRow]) -> String {
             r.path,
             r.transport,
             r.wait,
-            us(r.p50_ns),
-            us(r.p99_ns),
-            us(r.p999_ns),
-            us(r.max_ns),
+            us(r.latency.p50_ns),
+            us(r.latency.p99_ns),
+            us(r.latency.p999_ns),
+            us(r.latency.max_ns),
             r.ratio_to_iceoryx2_busy
         );
     }

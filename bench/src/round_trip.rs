@@ -160,17 +160,42 @@ pub fn histogram() -> Histogram<u64> {
     Histogram::new_with_bounds(1, 10_000_000_000, 3).expect("static histogram bounds are valid")
 }
 
+/// A histogram's count and the percentiles every table shows.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct Percentiles {
+    pub count: u64,
+    pub p50_ns: u64,
+    pub p90_ns: u64,
+    pub p99_ns: u64,
+    pub p999_ns: u64,
+    pub max_ns: u64,
+}
+
+impl Percentiles {
+    pub fn of(h: &Histogram<u64>) -> Self {
+        Self {
+            count: h.len(),
+            p50_ns: h.value_at_quantile(0.5),
+            p90_ns: h.value_at_quantile(0.9),
+            p99_ns: h.value_at_quantile(0.99),
+            p999_ns: h.value_at_quantile(0.999),
+            max_ns: h.max(),
+        }
+    }
+}
+
 pub(crate) fn row(transport: Transport, h: Histogram<u64>) -> RoundTripRow {
+    let Percentiles { count, p50_ns, p90_ns, p99_ns, p999_ns, max_ns } = Percentiles::of(&h);
     RoundTripRow {
         transport,
         wait: if transport.busy() { "busy-poll" } else { "blocking" },
         controller_step_in_echo: transport.computes(),
-        count: h.len(),
-        p50_ns: h.value_at_quantile(0.5),
-        p90_ns: h.value_at_quantile(0.9),
-        p99_ns: h.value_at_quantile(0.99),
-        p999_ns: h.value_at_quantile(0.999),
-        max_ns: h.max(),
+        count,
+        p50_ns,
+        p90_ns,
+        p99_ns,
+        p999_ns,
+        max_ns,
         ratio_to_iceoryx2_busy: f64::NAN,
         histogram: Some(h),
     }

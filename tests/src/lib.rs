@@ -51,6 +51,24 @@ pub fn scratch(test: &str) -> PathBuf {
     dir
 }
 
+/// The shipped case 1, `duration_s` long, with `extra` TOML appended (a `[[schedule]]`, say),
+/// written to `dir/name`.
+pub fn case1_scenario(dir: &Path, name: &str, duration_s: f64, extra: &str) -> PathBuf {
+    let text = std::fs::read_to_string(workspace_root().join("config/scenarios/case1.toml")).expect("case1.toml ships");
+    assert!(text.contains("duration_s = 10.0"), "case1.toml's duration moved");
+    let path = dir.join(name);
+    std::fs::write(&path, text.replace("duration_s = 10.0", &format!("duration_s = {duration_s:?}")) + extra)
+        .expect("the scratch folder is writable");
+    path
+}
+
+/// Runs `cmd` to its end and checks that it succeeded: the failure says its stderr.
+pub fn succeeds(cmd: &mut Command) -> std::process::Output {
+    let output = cmd.output().expect("the command starts");
+    assert!(output.status.success(), "{:?}: {}", cmd, String::from_utf8_lossy(&output.stderr));
+    output
+}
+
 pub fn tightloop() -> Command {
     Command::new(binary("tightloop"))
 }

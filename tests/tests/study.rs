@@ -91,13 +91,8 @@ fn model_reports_a_singular_pose_and_a_bad_robot_file() {
     assert!(String::from_utf8_lossy(&result.stderr).contains("two comma-separated numbers"));
 }
 
-/// case1, 3 s, with `extra` appended to its TOML.
 fn case1_with(dir: &std::path::Path, name: &str, extra: &str) -> std::path::PathBuf {
-    let text = std::fs::read_to_string(tests::workspace_root().join("config/scenarios/case1.toml")).unwrap();
-    let text = text.replace("duration_s = 10.0", "duration_s = 3.0") + extra;
-    let path = dir.join(name);
-    std::fs::write(&path, text).unwrap();
-    path
+    tests::case1_scenario(dir, name, 3.0, extra)
 }
 
 fn rows(path: &std::path::Path) -> Vec<Vec<String>> {
@@ -112,14 +107,7 @@ fn a_payload_step_mid_run_lands_at_its_cycle_in_every_mode_and_its_windows_are_i
     let without = case1_with(&dir, "plain.toml", "");
     let study = |scenario: &std::path::Path, out: &str| {
         let out = dir.join(out);
-        let result = tightloop()
-            .args(["study", "--no-plots", "--scenario"])
-            .arg(scenario)
-            .arg("--out")
-            .arg(&out)
-            .output()
-            .unwrap();
-        assert!(result.status.success(), "{}", String::from_utf8_lossy(&result.stderr));
+        tests::succeeds(tightloop().args(["study", "--no-plots", "--scenario"]).arg(scenario).arg("--out").arg(&out));
         let json: Value = serde_json::from_str(&std::fs::read_to_string(out.join("study.json")).unwrap()).unwrap();
         (out, json)
     };

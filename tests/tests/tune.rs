@@ -137,24 +137,12 @@ fn the_robust_check_reports_every_condition_for_both_laws() {
 #[test]
 fn the_tuner_searches_on_a_scenario_of_the_users_with_its_schedule_applied() {
     let dir = scratch("tune_scenario");
-    let case1 = std::fs::read_to_string(tests::workspace_root().join("config/scenarios/case1.toml")).unwrap();
-    let write = |name: &str, extra: &str| {
-        let path = dir.join(name);
-        std::fs::write(&path, case1.replace("duration_s = 10.0", "duration_s = 2.0") + extra).unwrap();
-        path
-    };
-    let stepped = write("stepped.toml", "\n[[schedule]]\nat_s = 1.2\npayload_kg = 5.0\n");
-    let plain = write("plain.toml", "");
+    let stepped = tests::case1_scenario(&dir, "stepped.toml", 2.0, "\n[[schedule]]\nat_s = 1.2\npayload_kg = 5.0\n");
+    let plain = tests::case1_scenario(&dir, "plain.toml", 2.0, "");
     let start_objective = |scenario: &std::path::Path, out: &str| {
         let out = dir.join(out);
-        let result = tightloop()
-            .args(["tune", "--law", "anftsmc", "--budget", "8", "--particles", "4", "--quiet", "--scenario"])
-            .arg(scenario)
-            .arg("--out")
-            .arg(&out)
-            .output()
-            .unwrap();
-        assert!(result.status.success(), "{}", String::from_utf8_lossy(&result.stderr));
+        let tune = ["tune", "--law", "anftsmc", "--budget", "8", "--particles", "4", "--quiet", "--scenario"];
+        tests::succeeds(tightloop().args(tune).arg(scenario).arg("--out").arg(&out));
         let report: Value = serde_json::from_str(&std::fs::read_to_string(out.join("tune.json")).unwrap()).unwrap();
         // The record names the scenario it kept beside it.
         assert!(report.to_string().contains("--scenario scenario.toml"), "{report}");
