@@ -141,8 +141,11 @@ def test_the_terminal_shows_one_block_redrawn_in_place_in_a_pseudo_terminal(tmp_
     redraws = re.findall(r"\x1b\[(\d+)F\x1b\[J", text)
     assert len(redraws) >= 10, text[-2000:]
     assert all(int(n) >= 5 for n in redraws), redraws
-    # No scrolling log: the drill's warnings and the per-second misses stay in the logs.
-    assert "WARN" not in text and '"event":"misses"' not in text, text[-3000:]
+    # No scrolling log: the per-second misses stay in the logs. The drill, which an operator
+    # must see as it happens, is said above the block: the only warnings on the terminal.
+    assert '"event":"misses"' not in text, text[-3000:]
+    warned = [line for line in text.splitlines() if "WARN" in line]
+    assert warned and all('"event":"drill"' in line for line in warned), warned
     # The last drawing, with the run's counts (the block is left on screen).
     last = text[text.rfind("tightloop  "):]
     assert "cycle 3000 of 3000" in last, last
