@@ -9,8 +9,10 @@ adaptation frozen (adaptive_bound_max = 1e-300: m̂0 cannot grow), the lockstep 
   switch_1_3       case 1, switched to case 3 at 20 s
   payload          case 1, 1 kg put on the end effector at 20 s
 Per condition: the settled RMSE (mean of both joints) per law and seed, the median and the
-spread, and two exact Wilcoxon signed-rank tests over the seeds: ANFTSMC against NFTSMC, and
-ANFTSMC against its frozen self. Writes the JSON, and with matplotlib the figure of m̂0(t) and
+spread; for the mid-run changes also the RMSE after the step (the study's step window). Two
+exact tests: ANFTSMC against NFTSMC with Mann-Whitney's U (the two laws' searches are
+independent samples: a seed number pairs nothing), and ANFTSMC against its frozen self with
+Wilcoxon's signed rank (the same gains, paired). Writes the JSON, and with matplotlib the figure of m̂0(t) and
 its share of the switching term for the best ANFTSMC on switch_1_3.
 
     python3 bench/adaptation/evaluate.py [CAMPAIGN_DIR] [OUT_JSON] [FIGURE]
@@ -58,6 +60,7 @@ CONDITIONS = {
 def frozen(preset_text):
     """The same preset with m̂0 unable to grow (eq. 17 frozen at 0)."""
     text = re.sub(r"(?m)^adaptive_bound_max = .*\n", "", preset_text)
+    assert "[anftsmc]\n" in text, "a preset without an [anftsmc] table"
     return text.replace("[anftsmc]\n", "[anftsmc]\nadaptive_bound_max = 1e-300\n", 1)
 
 
@@ -104,8 +107,53 @@ def wilcoxon_exact(a, b):
     return extreme / 2 ** n
 
 
+def mann_whitney_exact(a, b):
+    """Two-sided exact Mann-Whitney p for samples a and b (ties counted as halves), by
+    enumerating every split of the pooled values; U counts the pairs where a is below b."""
+    pooled = a + b
+    u_of = lambda xs, ys: sum(1.0 if x < y else 0.5 if x == y else 0.0 for x in xs for y in ys)
+    u = u_of(a, b)
+    centre = len(a) * len(b) / 2
+    splits = list(itertools.combinations(range(len(pooled)), len(a)))
+    extreme = 0
+    for chosen in splits:
+        picked = set(chosen)
+        xs = [pooled[i] for i in chosen]
+        ys = [pooled[i] for i in range(len(pooled)) if i not in picked]
+        extreme += abs(u_of(xs, ys) - centre) >= abs(u - centre) - 1e-12
+    return u, extreme / len(splits)
+
+
 def summary(values):
-    return {"median": statistics.median(values), "min": min(values), "max": max(values), "values": values}
+    """Median and range; a diverged run (None) counts as worse than any."""
+    finite = [v for v in values if v is not None]
+    ranked = [v if v is not None else float("inf") for v in values]
+    return {"median": statistics.median(ranked) if ranked else None, "min": min(finite, default=None),
+            "max": max(ranked) if finite == ranked else None, "diverged": len(values) - len(finite), "values": values}
+
+
+def ranked(values):
+    return [v if v is not None else float("inf") for v in values]
+
+
+def judged(r, after):
+    """One condition's table row."""
+    a, n, f = ranked(r["anftsmc"]), ranked(r["nftsmc"]), ranked(r["anftsmc_frozen"])
+    u, p = mann_whitney_exact(a, n)
+    out = {
+        **{v: summary(x) for v, x in r.items()},
+        "mann_whitney_u_anftsmc_below_nftsmc": u,
+        "p_anftsmc_vs_nftsmc": p,
+        "p_anftsmc_vs_frozen": wilcoxon_exact(a, f),
+        "frozen_no_worse_in": sum(x <= y for x, y in zip(f, a)),
+        "frozen_over_adaptive_median_of_ratios": statistics.median(x / y for x, y in zip(f, a)),
+    }
+    if any(after.values()):
+        out["after_step"] = {v: summary(x) for v, x in after.items()}
+        ua, pa = mann_whitney_exact(after["anftsmc"], after["nftsmc"])
+        out["after_step"]["p_anftsmc_vs_nftsmc"] = pa
+        out["after_step"]["p_anftsmc_vs_frozen"] = wilcoxon_exact(after["anftsmc"], after["anftsmc_frozen"])
+    return out
 
 
 def main():
@@ -114,36 +162,31 @@ def main():
     assert seeds, f"no finished pairs of searches in {campaign}"
     presets = {(law, s): (campaign / f"{law}-seed{s}" / "preset.toml").read_text()
                for law in ("nftsmc", "anftsmc") for s in seeds}
-    rows, traces = {}, {}
+    rows, after_step, traces = {}, {}, {}
     with tempfile.TemporaryDirectory(prefix="tl-adaptation-") as tmp:
         for cond, text in CONDITIONS.items():
             rows[cond] = {"nftsmc": [], "anftsmc": [], "anftsmc_frozen": []}
+            after_step[cond] = {"nftsmc": [], "anftsmc": [], "anftsmc_frozen": []}
             for s in seeds:
                 for variant, law, preset in [("nftsmc", "nftsmc", presets[("nftsmc", s)]),
                                              ("anftsmc", "anftsmc", presets[("anftsmc", s)]),
                                              ("anftsmc_frozen", "anftsmc", frozen(presets[("anftsmc", s)]))]:
                     run, trace = study(tmp, f"{cond}-{variant}-{s}", text, preset, law)
                     rmse = 0.5 * (run["rmse_settled"][0] + run["rmse_settled"][1])
-                    rows[cond][variant].append(float("inf") if run["diverged"] else rmse)
+                    rows[cond][variant].append(None if run["diverged"] else rmse)
+                    step = (run.get("steps") or [{}])[0]
+                    if step.get("rmse_after") and step.get("at_s", 0) > 0 and not run["diverged"]:
+                        after_step[cond][variant].append(0.5 * (step["rmse_after"][0] + step["rmse_after"][1]))
                     if cond == "switch_1_3" and variant == "anftsmc":
                         traces[s] = (rmse, trace)
-            print(cond, {v: f"{statistics.median(x):.3e}" for v, x in rows[cond].items()}, flush=True)
+            print(cond, {v: summary(x)["median"] for v, x in rows[cond].items()}, flush=True)
     result = {
         "what": "issue 24: both laws tuned on case 1 only in the adaptive box (bench/adaptation/run.sh), judged on "
                 "held-out conditions, 60 s at 1 kHz in lockstep; settled RMSE, mean of both joints, rad",
         "seeds": seeds,
         "searches": {f"{law}-seed{s}": json.loads((campaign / f"{law}-seed{s}" / "tune.json").read_text())["searches"][0]["stopped_by"]
                      for law in ("nftsmc", "anftsmc") for s in seeds},
-        "conditions": {
-            cond: {
-                **{v: summary(x) for v, x in r.items()},
-                "anftsmc_lower_in": sum(a < n for a, n in zip(r["anftsmc"], r["nftsmc"])),
-                "p_anftsmc_vs_nftsmc": wilcoxon_exact(r["anftsmc"], r["nftsmc"]),
-                "p_anftsmc_vs_frozen": wilcoxon_exact(r["anftsmc"], r["anftsmc_frozen"]),
-                "frozen_over_adaptive_median": statistics.median(f / a for f, a in zip(r["anftsmc_frozen"], r["anftsmc"])),
-            }
-            for cond, r in rows.items()
-        },
+        "conditions": {cond: judged(r, after_step[cond]) for cond, r in rows.items()},
     }
     out_json.write_text(json.dumps(result, indent=1) + "\n")
     print(f"wrote {out_json}")
@@ -166,7 +209,7 @@ def main():
         bottom.plot(t, [m / (m + k) if m + k > 0 else 0 for m, k in zip(m0, kd)], label=f"joint {j}")
     top.axvline(20, color="grey", linestyle="--", label="case 1 → 3")
     bottom.axvline(20, color="grey", linestyle="--")
-    top.set_ylabel("m̂0 (N m), eq. 17")
+    top.set_ylabel("m̂0 (rad/s²), eq. 17")
     bottom.set_ylabel("m̂0 / (m̂0 + K̂d)")
     bottom.set_xlabel("t (s)")
     top.set_title(f"ANFTSMC tuned on case 1 (seed {best}), held-out switch to case 3 at 20 s")

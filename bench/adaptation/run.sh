@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Issue 24's searches: both laws tuned on case 1 only, in the box that keeps ANFTSMC's
 # adaptation on (--box adaptive: λ1 < 1 < λ2, δ floors below the errors, c away from 0, the
-# fixed switching gain capped at 20 N m for both laws), on the settled RMSE alone with
+# fixed switching gain capped at 20 rad/s² for both laws), on the settled RMSE alone with
 # clamping and chattering as constraints, the same CPU budget per law, over seeds. Runs at
 # nice 19 in the background; never run a timing measurement beside it. Every finished search
 # is kept in OUT/<law>-seed<seed>/ (tune.json, preset.toml, evaluations).

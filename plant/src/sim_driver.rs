@@ -118,8 +118,26 @@ impl Simulation for SimDriver {
 
     fn set_case(&mut self, case: u32) -> bool {
         match u8::try_from(case).ok().and_then(|c| self.scenario.uncertainty_for(c)) {
-            Some(u) => match self.sim.as_mut() {
+            Some(mut u) => match self.sim.as_mut() {
                 Some(sim) => {
+                    // A switch that comes late (after skipped cycles, or from a remote command)
+                    // keeps the parameter steps made since the schedule's last case step: only
+                    // a scheduled case step resets them, as in the lockstep study.
+                    let k = sim.cycle();
+                    let last_case_k = self
+                        .scenario
+                        .step_cycles()
+                        .filter(|(at, s)| s.case.is_some() && *at <= k)
+                        .map(|(at, _)| at)
+                        .max()
+                        .unwrap_or(0);
+                    for (_, step) in self
+                        .scenario
+                        .step_cycles()
+                        .filter(|(at, s)| s.steps_parameters() && *at >= last_case_k && *at < k)
+                    {
+                        step.apply_parameters(&mut u);
+                    }
                     sim.set_uncertainty(u);
                     self.case = case;
                     true

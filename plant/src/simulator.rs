@@ -36,7 +36,8 @@ impl TrueRobot {
     }
 
     /// F = ΔM q̈ + ΔC q̇ + f + d at a state and its acceleration (eq. 2), the total
-    /// uncertainty that the paper's Figs. 6, 10 and 14 show.
+    /// uncertainty that the paper's Figs. 6, 10 and 14 show; a payload's inertia, Coriolis and
+    /// weight are part of it (the controller's model does not have them).
     pub fn total_uncertainty(&self, t: f64, q: Vec2, dq: Vec2, ddq: Vec2) -> Result<Vec2, SimError> {
         let u = &self.uncertainty;
         let model = self.robot.dynamics(q, dq)?;

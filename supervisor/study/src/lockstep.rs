@@ -58,10 +58,20 @@ pub fn run_with_model(
     let mut diverged = None;
     let steps: Vec<(u64, tightloop::scenario::ScheduleStep)> = scenario.step_cycles().map(|(k, s)| (k, *s)).collect();
     for k in 0..total {
-        // The schedule's steps at the cycle the plant process applies them: the case first
-        // (the supervisor's injection), then the parameters (the simulated plant's own).
-        for (_, step) in steps.iter().filter(|(from_k, _)| *from_k == k) {
-            let u = step.apply(scenario, plant.true_robot().uncertainty);
+        // The schedule's steps at the cycle the plant process applies them, in its order:
+        // every case switch of the cycle first (the supervisor's injection, which the plant
+        // runtime applies before its read), then every parameter step (the simulated plant's
+        // own, in its write).
+        let due: Vec<&tightloop::scenario::ScheduleStep> =
+            steps.iter().filter(|(from_k, _)| *from_k == k).map(|(_, s)| s).collect();
+        if !due.is_empty() {
+            let mut u = plant.true_robot().uncertainty;
+            for c in due.iter().filter_map(|s| s.case) {
+                u = scenario.uncertainty_for(c).unwrap_or(u);
+            }
+            for s in &due {
+                s.apply_parameters(&mut u);
+            }
             plant.set_uncertainty(u);
         }
         let (q, dq) = plant.state();

@@ -15,17 +15,21 @@ pub struct StepWindow {
     pub k: u64,
     pub at_s: f64,
     pub what: String,
-    /// RMSE per joint in the window before the step and in the window after it, rad.
-    pub rmse_before: [f64; 2],
-    pub rmse_after: [f64; 2],
+    /// RMSE per joint in the window before the step and in the window after it, rad; None
+    /// for an empty window (a step before the settling time, or two steps on one cycle).
+    pub rmse_before: Option<[f64; 2]>,
+    pub rmse_after: Option<[f64; 2]>,
     /// The largest |e| per joint before and after, rad.
-    pub peak_before: [f64; 2],
-    pub peak_after: [f64; 2],
+    pub peak_before: Option<[f64; 2]>,
+    pub peak_after: Option<[f64; 2]>,
     /// Seconds from the step until the error is back: the end of the first block of
     /// [`RECOVERY_BLOCK_S`], after the worst block following the step, whose RMS is within
     /// [`RECOVERED_WITHIN`] of the before-window's RMSE on both joints. 0 when no block after
-    /// the step is worse than that; None when the error is not back by the window's end.
+    /// the step is worse than that; None when the error is not back by the window's end, or
+    /// when either window is empty.
     pub recovery_s: Option<f64>,
+    /// The run stopped (diverged) before the after-window's planned end.
+    pub truncated: bool,
     /// Cycles in each window.
     pub cycles_before: u64,
     pub cycles_after: u64,
@@ -73,28 +77,35 @@ pub fn windows(scenario: &Scenario, cycles: &[CycleRecord]) -> Vec<StepWindow> {
         &cycles[a..b.max(a)]
     };
     let mut out = Vec::new();
+    let last = cycles.last().map_or(0, |c| c.k + 1);
+    let planned_end = scenario.cycles();
+    let block = (RECOVERY_BLOCK_S * f64::from(scenario.rate_hz)).round() as usize;
     for (i, (k, what)) in steps.iter().enumerate() {
-        let last = cycles.last().map_or(0, |c| c.k + 1);
         if *k >= last {
             break;
         }
-        let from = if i == 0 { settle_k.min(*k) } else { steps[i - 1].0 };
-        let to = steps.get(i + 1).map_or(last, |s| s.0).min(last);
+        // Neither window reaches into the start-up before the settling time.
+        let from = if i == 0 { settle_k } else { steps[i - 1].0.max(settle_k) }.min(*k);
+        let planned_to = steps.get(i + 1).map_or(planned_end, |s| s.0);
+        let to = planned_to.min(last);
         let (before, after) = (slice(from, *k), slice(*k, to));
-        let (rmse_before, peak_before) = rms_and_peak(before);
-        let (rmse_after, peak_after) = rms_and_peak(after);
-        let block = (RECOVERY_BLOCK_S * f64::from(scenario.rate_hz)).round() as usize;
-        let recovery_s = recovery_cycles(after, rmse_before, block).map(|n| n as f64 * period);
+        let measured = |w: &[CycleRecord]| (!w.is_empty()).then(|| rms_and_peak(w));
+        let (b, a) = (measured(before), measured(after));
+        let recovery_s = match (b, a) {
+            (Some((rmse_before, _)), Some(_)) => recovery_cycles(after, rmse_before, block).map(|n| n as f64 * period),
+            _ => None,
+        };
         out.push(StepWindow {
             index: i,
             k: *k,
             at_s: *k as f64 * period,
             what: what.clone(),
-            rmse_before,
-            rmse_after,
-            peak_before,
-            peak_after,
-            recovery_s: if before.is_empty() { None } else { recovery_s },
+            rmse_before: b.map(|x| x.0),
+            rmse_after: a.map(|x| x.0),
+            peak_before: b.map(|x| x.1),
+            peak_after: a.map(|x| x.1),
+            recovery_s,
+            truncated: to < planned_to,
             cycles_before: before.len() as u64,
             cycles_after: after.len() as u64,
         });

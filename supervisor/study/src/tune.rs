@@ -104,12 +104,14 @@ pub enum SearchBox {
     Span,
     /// One that keeps eq. 14-17's adaptation on: λ1 < 1 < λ2, the δ floors below this robot's
     /// errors, c bounded away from 0, and the fixed switching gain capped at
-    /// [`SWITCHING_CAP`] (K̂d for ANFTSMC; m0 and ξ for NFTSMC), so that what more a condition
-    /// needs must come from m̂0 (eq. 17), which NFTSMC does not have.
+    /// [`SWITCHING_CAP`]: k̂d for ANFTSMC (K̂d = k̂d max(|ė|, δ2)^(λ2-1) is below k̂d wherever
+    /// |ė| < 1), and m0 + ξ for NFTSMC (each at half), so that what more a condition needs
+    /// must come from m̂0 (eq. 17), which NFTSMC does not have.
     Adaptive,
 }
 
-/// The cap on the fixed switching gain in the adaptive box, N m.
+/// The cap on the fixed switching gain in the adaptive box, rad/s² (the gain multiplies
+/// sat(s) inside the law's acceleration, which M turns into torque).
 pub const SWITCHING_CAP: f64 = 20.0;
 
 /// The adaptive box's bounds, where they replace the span's.
@@ -117,11 +119,13 @@ fn adaptive_scale(name: &str) -> Option<Scale> {
     Some(match name {
         "lambda1" => Scale::Linear(0.3, 0.95),
         "lambda2" => Scale::Linear(1.05, 2.0),
-        // This robot's settled errors are about 1e-5 to 1e-4 rad and 1e-4 to 1e-3 rad/s.
-        "delta1" => Scale::LogBounded(1e-7, 1e-5),
-        "delta2" => Scale::LogBounded(1e-6, 1e-4),
+        // This robot's settled errors go down to about 5e-6 rad and 5e-5 rad/s: the floors
+        // stay below them, so that eqs. 15 and 16 keep their power laws.
+        "delta1" => Scale::LogBounded(1e-8, 1e-6),
+        "delta2" => Scale::LogBounded(1e-7, 1e-5),
         "c" => Scale::LogBounded(1e-1, 1e5),
-        "kd" | "m0" | "xi" => Scale::LogBounded(1e-3, SWITCHING_CAP),
+        "kd" => Scale::LogBounded(1e-3, SWITCHING_CAP),
+        "m0" | "xi" => Scale::LogBounded(1e-3, SWITCHING_CAP / 2.0),
         _ => return None,
     })
 }
@@ -981,7 +985,7 @@ mod tests {
         for corner in [&lower, &upper] {
             let g = space.decode(corner);
             assert!(g[at("lambda1")] < 1.0 && g[at("lambda2")] > 1.0, "{g:?}");
-            assert!(g[at("delta1")] <= 1e-5 + 1e-18 && g[at("delta2")] <= 1e-4 + 1e-18, "{g:?}");
+            assert!(g[at("delta1")] <= 1e-6 + 1e-18 && g[at("delta2")] <= 1e-5 + 1e-18, "{g:?}");
             assert!(g[at("c")] >= 0.1 - 1e-12, "{g:?}");
             assert!(g[at("kd")] <= SWITCHING_CAP * (1.0 + 1e-12), "{g:?}");
         }
@@ -992,7 +996,7 @@ mod tests {
         // NFTSMC's fixed gains get the same cap.
         let n = SearchSpace::boxed(LawKind::Nftsmc, &paper, LOG_SPAN, SearchBox::Adaptive);
         let top = n.decode(&n.bounds().1);
-        assert!(top[0] <= SWITCHING_CAP * (1.0 + 1e-12) && top[1] <= SWITCHING_CAP * (1.0 + 1e-12), "{top:?}");
+        assert!(top[0] + top[1] <= SWITCHING_CAP * (1.0 + 1e-12), "m0 + ξ: {top:?}");
     }
 
     #[test]
