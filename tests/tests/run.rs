@@ -186,8 +186,17 @@ fn a_stopped_controller_makes_the_plant_trip() {
     assert_eq!(report["trips"], 1, "{report}");
     assert_eq!(report["verdict"], "fail");
     let trip_after = report["budget"]["trip_after_misses"].as_u64().unwrap();
-    let periods = report["trip"]["periods_after_last_good_torque"].as_u64().unwrap();
-    assert!(periods <= trip_after + 1, "tripped {periods} periods after the last good torque");
+    let trip = &report["trip"];
+    let periods = trip["periods_after_last_good_torque"].as_u64().unwrap();
+    // The rule counts the controller's misses; cycles the plant itself skipped (the host held
+    // it a period or more) or the record lost lie between too, and the report names them.
+    let between = |what: &str| trip["between"][what].as_u64().unwrap();
+    let (missed, skipped, lost) = (between("missed"), between("skipped"), between("lost"));
+    assert!(missed >= 1 && missed <= trip_after + 1, "the trip rule counts the misses: {trip}");
+    assert!(
+        periods <= trip_after + 1 + skipped + lost,
+        "tripped {periods} periods after the last good torque, not explained by {skipped} skipped and {lost} lost: {trip}"
+    );
     assert!(report["last_k"].as_u64().unwrap() < 5000, "the run stopped early: {report}");
 }
 

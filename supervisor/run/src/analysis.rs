@@ -80,6 +80,10 @@ pub struct Seen {
     pub tripped_at: Option<u64>,
     /// The last cycle before the trip whose torque was applied on time.
     pub last_on_time_before_trip: Option<u64>,
+    /// The cycles after that one and before the trip, by what became of them: the trip
+    /// rule counts only the controller's misses, so cycles the plant skipped (its own wake-up
+    /// came a period late or more) or the record lost make a trip come later in k.
+    pub since_on_time_before_trip: SinceOnTime,
     pub first_clocked: Option<StateSample>,
     pub last_clocked: Option<StateSample>,
     /// Samples whose k lies outside the run (a plant that runs longer than the run).
@@ -87,6 +91,17 @@ pub struct Seen {
     pub host_first: Option<HostSample>,
     pub host_last: Option<HostSample>,
     pub host_samples: usize,
+}
+
+/// What became of the cycles since the last on-time one.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
+pub struct SinceOnTime {
+    /// Late, unanswered or rejected: the misses the trip rule counts.
+    pub missed: u64,
+    /// The plant never ran them.
+    pub skipped: u64,
+    /// No record of them reached the supervisor.
+    pub lost: u64,
 }
 
 pub struct Analysis {
@@ -235,8 +250,17 @@ impl Analysis {
         .with_context(|| format!("writing {}", self.outcomes_path.display()))?;
         self.timeline.outcome(r.k, r.outcome);
         self.drills.outcome(r.k, r.outcome);
-        if r.outcome == Outcome::OnTime && self.seen.tripped_at.is_none_or(|trip| r.k < trip) {
-            self.seen.last_on_time_before_trip = Some(r.k);
+        if self.seen.tripped_at.is_none_or(|trip| r.k < trip) {
+            let since = &mut self.seen.since_on_time_before_trip;
+            match r.outcome {
+                Outcome::OnTime => {
+                    self.seen.last_on_time_before_trip = Some(r.k);
+                    *since = SinceOnTime::default();
+                }
+                Outcome::Skipped => since.skipped += 1,
+                Outcome::Lost => since.lost += 1,
+                Outcome::Late { .. } | Outcome::Unanswered | Outcome::Rejected => since.missed += 1,
+            }
         }
         let e = match (r.state, r.telemetry) {
             (Some(s), Some(t)) => Some([s.q[0] - t.q_a[0], s.q[1] - t.q_a[1]]),

@@ -525,7 +525,10 @@ pub fn assemble(run: &RunHeader, end: &Value, a: &crate::analysis::Analysed) -> 
         tightloop_host::host::HostReport::of(seen.host_first, seen.host_last, seen.host_samples, cores, switches);
     let trip = facts.tripped_at.map(|k| {
         let last_good = seen.last_on_time_before_trip.unwrap_or(0);
-        json!({"at_k": k, "periods_after_last_good_torque": k - last_good.min(k)})
+        // The trip rule counts the controller's misses in a row; `since` says what else lies
+        // between, so that a trip later than the rule is explained, not hidden.
+        json!({"at_k": k, "periods_after_last_good_torque": k - last_good.min(k),
+               "between": seen.since_on_time_before_trip})
     });
     let per_case: serde_json::Map<String, Value> = a
         .per_case
