@@ -44,6 +44,20 @@ impl AnftsmcGains {
         }
         self.surface.validate("anftsmc.surface")
     }
+
+    /// Which floors of eqs. 15 and 16 bind at (e, ė): where |e_i| < δ1, K̂p_i is the constant
+    /// k̂p δ1^(λ1-1) and no longer grows as e_i shrinks; likewise δ2 for K̂d_i. A floor that
+    /// binds most of the time turns that gain into a fixed one.
+    pub fn floors_bind(&self, e: Vec2, de: Vec2) -> FloorsBind {
+        FloorsBind { kp: [0, 1].map(|i| e[i].abs() < self.delta1), kd: [0, 1].map(|i| de[i].abs() < self.delta2) }
+    }
+}
+
+/// Per joint, whether the floor δ1 (eq. 15, `kp`) and δ2 (eq. 16, `kd`) binds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct FloorsBind {
+    pub kp: [bool; 2],
+    pub kd: [bool; 2],
 }
 
 /// The law with its state: the adaptive bound m̂0, one per joint, m̂0(0) = 0.

@@ -75,6 +75,22 @@ fn anftsmc_matches_the_hand_computation() {
     assert!((m0 - Vec2::new(1.35e-5, 0.0)).amax() < 1e-15, "m0 = {m0:?}");
 }
 
+#[test]
+fn the_floors_said_to_bind_are_those_that_hold_the_gains_constant() {
+    // Paper's δ1 = 3e-4, δ2 = 3e-3. Joint 1 is below both floors, joint 2 above both.
+    let gains = paper().anftsmc;
+    let (e, de) = (Vec2::new(1e-4, -0.02), Vec2::new(-1e-3, 0.4));
+    let bind = gains.floors_bind(e, de);
+    assert_eq!((bind.kp, bind.kd), ([true, false], [true, false]));
+    let (_, t) = Anftsmc::new(gains).step(e, de, &target(), &model(), 1e-3);
+    // Where a floor binds the gain is the floor's constant; moving e or ė under it changes nothing.
+    assert_eq!(t.kp_hat[0], gains.kp * gains.delta1.powf(gains.lambda1 - 1.0));
+    assert_eq!(t.kd_hat[0], gains.kd * gains.delta2.powf(gains.lambda2 - 1.0));
+    let (_, moved) = Anftsmc::new(gains).step(e * 0.5, de * 0.5, &target(), &model(), 1e-3);
+    assert_eq!((moved.kp_hat[0], moved.kd_hat[0]), (t.kp_hat[0], t.kd_hat[0]));
+    assert_ne!((moved.kp_hat[1], moved.kd_hat[1]), (t.kp_hat[1], t.kd_hat[1]), "above its floor a gain follows e");
+}
+
 fn states() -> Vec<(Vec2, Vec2)> {
     let values = [0.0, 1e-12, -1e-6, 3e-4, -0.01, 0.5, -3.0, 1e3];
     let mut out = Vec::new();

@@ -35,7 +35,8 @@ fn study_writes_the_table_json_traces_and_figures() {
             for column in ["t", "q1", "qa2", "e1", "de2", "tau1", "s2", "m0hat1", "F2"] {
                 assert!(header.split(',').any(|c| c == column), "{column} in {header}");
             }
-            assert_eq!(lines.count(), 1500);
+            assert_eq!(lines.clone().count(), 1500);
+            floors_binding_agrees_with_the_trace(&study, run, header, lines);
         }
         for fig in ["torque", "position_error", "velocity_error", "uncertainty"] {
             let png = std::fs::read(out.join(format!("case{case}_{fig}.png"))).unwrap();
@@ -43,6 +44,41 @@ fn study_writes_the_table_json_traces_and_figures() {
         }
     }
     assert_eq!(study["comparison"].as_array().unwrap().len(), 3);
+}
+
+/// ANFTSMC's `floors_binding` counted again from the trace's e and ė, with the preset's δ.
+fn floors_binding_agrees_with_the_trace<'a>(
+    study: &Value,
+    run: &Value,
+    header: &str,
+    lines: impl Iterator<Item = &'a str>,
+) {
+    if run["law"] == "nftsmc" {
+        assert!(run.get("floors_binding").is_none(), "NFTSMC has no floors: {run}");
+        return;
+    }
+    let preset = controller::Preset::load(study["preset"].as_str().unwrap(), 1000).unwrap();
+    let (d1, d2, settle) = (preset.anftsmc.delta1, preset.anftsmc.delta2, study["settle_s"].as_f64().unwrap());
+    let col = |name: &str| header.split(',').position(|c| c == name).unwrap();
+    let (t, e, de) = (col("t"), [col("e1"), col("e2")], [col("de1"), col("de2")]);
+    let (mut n, mut kp, mut kd) = (0u64, [0u64; 2], [0u64; 2]);
+    for line in lines {
+        let v: Vec<f64> = line.split(',').map(|x| x.parse().unwrap_or(f64::NAN)).collect();
+        if v[t] < settle {
+            continue;
+        }
+        n += 1;
+        for j in 0..2 {
+            kp[j] += u64::from(v[e[j]].abs() < d1);
+            kd[j] += u64::from(v[de[j]].abs() < d2);
+        }
+    }
+    let got = &run["floors_binding"];
+    assert_eq!(got["settled_cycles"], n, "{got}");
+    for j in 0..2 {
+        assert_eq!(got["delta1"][j].as_f64().unwrap(), kp[j] as f64 / n as f64, "δ1, joint {}: {got}", j + 1);
+        assert_eq!(got["delta2"][j].as_f64().unwrap(), kd[j] as f64 / n as f64, "δ2, joint {}: {got}", j + 1);
+    }
 }
 
 #[test]

@@ -2,6 +2,7 @@
 //! process, no clock), the tuner's particle swarm over it, and the robustness check on
 //! conditions the preset was not tuned on.
 
+pub mod floors;
 pub mod lockstep;
 pub mod parallel;
 pub mod robust;

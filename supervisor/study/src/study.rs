@@ -42,6 +42,9 @@ pub struct RunSummary {
     /// The schedule's steps as this run met them: RMSE before and after, peaks, recovery.
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub steps: Vec<crate::steps::StepWindow>,
+    /// ANFTSMC only: how often the floors δ1 and δ2 bound in the settled window.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub floors_binding: Option<crate::floors::FloorsBinding>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -214,6 +217,8 @@ pub fn study(robot: &Robot, options: &StudyOptions, out: &Path) -> anyhow::Resul
             diverged: r.diverged.is_some(),
             diverged_reason: r.diverged.clone(),
             trace,
+            floors_binding: (r.law == LawKind::Anftsmc)
+                .then(|| crate::floors::FloorsBinding::of(&preset.anftsmc, &r.cycles, r.scenario.settle_s)),
         });
     }
     let mut comparison = Vec::new();
