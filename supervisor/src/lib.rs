@@ -166,6 +166,13 @@ fn parse_drill_now(text: &str) -> Result<Drill, String> {
     Drill::parse_now(text)
 }
 
+/// `tightloop tune --box`: which search box (the adaptive one takes `--switching-cap`).
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum BoxKind {
+    Span,
+    Adaptive,
+}
+
 /// What `tightloop tune` minimises.
 #[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 enum ObjectiveKind {
@@ -306,7 +313,11 @@ struct TuneArgs {
     /// The search box: `span` (a factor --span either way of the start) or `adaptive` (one
     /// that keeps ANFTSMC's adaptation on and caps the fixed switching gain; docs/tuning.md).
     #[arg(long = "box", value_enum, default_value = "span")]
-    search_box: tightloop_study::tune::SearchBox,
+    search_box: BoxKind,
+    /// With `--box adaptive`: the cap on the fixed switching gain, rad/s² (k̂d for ANFTSMC,
+    /// m0 + ξ for NFTSMC).
+    #[arg(long, value_name = "RAD_S2")]
+    switching_cap: Option<f64>,
     /// The objective: `penalised` (RMSE plus the clamp and chattering penalties) or `rmse`
     /// (the settled RMSE alone, with --max-clamped and --max-chattering as constraints).
     #[arg(long, value_enum, default_value = "penalised")]
@@ -454,7 +465,13 @@ fn run_tune(args: TuneArgs) -> anyhow::Result<()> {
             max_clamped: args.max_clamped,
             max_chattering: args.max_chattering,
         }),
-        search_box: args.search_box,
+        search_box: match (args.search_box, args.switching_cap) {
+            (BoxKind::Span, None) => tightloop_study::tune::SearchBox::Span,
+            (BoxKind::Span, Some(_)) => anyhow::bail!("--switching-cap bounds the adaptive box: add --box adaptive"),
+            (BoxKind::Adaptive, cap) => tightloop_study::tune::SearchBox::Adaptive {
+                switching_cap: cap.unwrap_or(tightloop_study::tune::SWITCHING_CAP),
+            },
+        },
         progress: !args.quiet && std::io::IsTerminal::is_terminal(&std::io::stderr()),
     };
     let out = args.out;

@@ -65,6 +65,8 @@ fn the_tuner_refuses_bad_flags_before_simulating() {
         (&["--law", "pid"][..], "pid"),
         (&["--law", "nftsmc", "--rate", "20000"][..], "rate_hz"),
         (&["--law", "nftsmc", "--start", "fast"][..], "unknown preset `fast`"),
+        (&["--law", "anftsmc", "--switching-cap", "5"][..], "add --box adaptive"),
+        (&["--law", "anftsmc", "--box", "adaptive", "--switching-cap", "0"][..], "--switching-cap must be"),
     ] {
         let result = tightloop().arg("tune").args(flags).arg("--out").arg(&out).output().unwrap();
         assert!(!result.status.success(), "{flags:?}");

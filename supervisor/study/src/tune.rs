@@ -94,7 +94,7 @@ fn gain_names(law: LawKind) -> &'static [&'static str] {
 }
 
 /// The box the search may move in.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum SearchBox {
     /// Every log-scaled gain a factor `span` either way of the start (what the shipped presets
@@ -103,19 +103,29 @@ pub enum SearchBox {
     #[default]
     Span,
     /// One that keeps eq. 14-17's adaptation on: λ1 < 1 < λ2, the δ floors below this robot's
-    /// errors, c bounded away from 0, and the fixed switching gain capped at
-    /// [`SWITCHING_CAP`]: k̂d for ANFTSMC (K̂d = k̂d max(|ė|, δ2)^(λ2-1) is below k̂d wherever
-    /// |ė| < 1), and m0 + ξ for NFTSMC (each at half), so that what more a condition needs
-    /// must come from m̂0 (eq. 17), which NFTSMC does not have.
-    Adaptive,
+    /// errors, c bounded away from 0, and the fixed switching gain capped at `switching_cap`
+    /// rad/s²: k̂d for ANFTSMC (K̂d = k̂d max(|ė|, δ2)^(λ2-1) is below k̂d wherever |ė| < 1),
+    /// and m0 + ξ for NFTSMC (each at half), so that what more a condition needs must come
+    /// from m̂0 (eq. 17), which NFTSMC does not have.
+    Adaptive { switching_cap: f64 },
 }
 
-/// The cap on the fixed switching gain in the adaptive box, rad/s² (the gain multiplies
-/// sat(s) inside the law's acceleration, which M turns into torque).
+/// The default cap on the fixed switching gain in the adaptive box, rad/s² (the gain
+/// multiplies sat(s) inside the law's acceleration, which M turns into torque).
 pub const SWITCHING_CAP: f64 = 20.0;
 
+/// The caps `--switching-cap` accepts: above the gains' lower bound of 1e-3 (twice, for
+/// m0 and ξ), and at most 10^4.
+pub const SWITCHING_CAP_RANGE: (f64, f64) = (0.01, 1e4);
+
+impl SearchBox {
+    pub fn adaptive() -> Self {
+        Self::Adaptive { switching_cap: SWITCHING_CAP }
+    }
+}
+
 /// The adaptive box's bounds, where they replace the span's.
-fn adaptive_scale(name: &str) -> Option<Scale> {
+fn adaptive_scale(name: &str, switching_cap: f64) -> Option<Scale> {
     Some(match name {
         "lambda1" => Scale::Linear(0.3, 0.95),
         "lambda2" => Scale::Linear(1.05, 2.0),
@@ -124,8 +134,8 @@ fn adaptive_scale(name: &str) -> Option<Scale> {
         "delta1" => Scale::LogBounded(1e-8, 1e-6),
         "delta2" => Scale::LogBounded(1e-7, 1e-5),
         "c" => Scale::LogBounded(1e-1, 1e5),
-        "kd" => Scale::LogBounded(1e-3, SWITCHING_CAP),
-        "m0" | "xi" => Scale::LogBounded(1e-3, SWITCHING_CAP / 2.0),
+        "kd" => Scale::LogBounded(1e-3, switching_cap),
+        "m0" | "xi" => Scale::LogBounded(1e-3, switching_cap / 2.0),
         _ => return None,
     })
 }
@@ -216,7 +226,9 @@ impl SearchSpace {
             .zip(gains_of(law, start))
             .map(|(&name, value)| {
                 let scale = match search_box {
-                    SearchBox::Adaptive => adaptive_scale(name).unwrap_or_else(|| scale_of(name)),
+                    SearchBox::Adaptive { switching_cap } => {
+                        adaptive_scale(name, switching_cap).unwrap_or_else(|| scale_of(name))
+                    }
                     SearchBox::Span => scale_of(name),
                 };
                 let (lower, upper) = match scale {
@@ -463,6 +475,13 @@ impl TuneOptions {
                 c.max_chattering
             );
         }
+        if let SearchBox::Adaptive { switching_cap } = self.search_box {
+            let (lo, hi) = SWITCHING_CAP_RANGE;
+            anyhow::ensure!(
+                (lo..=hi).contains(&switching_cap),
+                "--switching-cap must be from {lo} to {hi} rad/s², got {switching_cap}"
+            );
+        }
         for &c in &self.cases {
             anyhow::ensure!((1..=3).contains(&c), "--cases: case {c} does not exist; the cases are 1, 2, 3");
         }
@@ -506,8 +525,14 @@ impl TuneOptions {
         if self.span != LOG_SPAN {
             let _ = write!(cmd, " --span {}", self.span);
         }
-        if self.search_box != SearchBox::Span {
-            let _ = write!(cmd, " --box adaptive");
+        match self.search_box {
+            SearchBox::Span => {}
+            SearchBox::Adaptive { switching_cap } if switching_cap == SWITCHING_CAP => {
+                let _ = write!(cmd, " --box adaptive");
+            }
+            SearchBox::Adaptive { switching_cap } => {
+                let _ = write!(cmd, " --box adaptive --switching-cap {switching_cap}");
+            }
         }
         if let Some(c) = self.constraints {
             let _ =
@@ -977,7 +1002,7 @@ mod tests {
     #[test]
     fn the_adaptive_box_keeps_the_adaptation_on_and_caps_the_fixed_switching_gain() {
         let paper = Preset::load("paper", 1000).unwrap();
-        let space = SearchSpace::boxed(LawKind::Anftsmc, &paper, LOG_SPAN, SearchBox::Adaptive);
+        let space = SearchSpace::boxed(LawKind::Anftsmc, &paper, LOG_SPAN, SearchBox::adaptive());
         let (lower, upper) = space.bounds();
         let at = |name: &str| space.dimensions.iter().position(|d| d.name == name).unwrap();
         // Every corner of the box decodes to λ1 < 1 < λ2, δ floors below the errors, c away
@@ -994,9 +1019,17 @@ mod tests {
         let g = span.decode(&span.bounds().1);
         assert_eq!(g[at("lambda1")], 1.0);
         // NFTSMC's fixed gains get the same cap.
-        let n = SearchSpace::boxed(LawKind::Nftsmc, &paper, LOG_SPAN, SearchBox::Adaptive);
+        let n = SearchSpace::boxed(LawKind::Nftsmc, &paper, LOG_SPAN, SearchBox::adaptive());
         let top = n.decode(&n.bounds().1);
         assert!(top[0] + top[1] <= SWITCHING_CAP * (1.0 + 1e-12), "m0 + ξ: {top:?}");
+        // Another cap moves both laws' tops with it.
+        let capped = |law| {
+            let space = SearchSpace::boxed(law, &paper, LOG_SPAN, SearchBox::Adaptive { switching_cap: 80.0 });
+            space.decode(&space.bounds().1)
+        };
+        assert!((capped(LawKind::Anftsmc)[at("kd")] - 80.0).abs() < 1e-9);
+        let top = capped(LawKind::Nftsmc);
+        assert!((top[0] + top[1] - 80.0).abs() < 1e-9, "m0 + ξ: {top:?}");
     }
 
     #[test]
