@@ -12,10 +12,15 @@ Per condition: the settled RMSE (mean of both joints) per law and seed, the medi
 spread; for the mid-run changes also the RMSE after the step (the study's step window). Two
 exact tests: ANFTSMC against NFTSMC with Mann-Whitney's U (the two laws' searches are
 independent samples: a seed number pairs nothing), and ANFTSMC against its frozen self with
-Wilcoxon's signed rank (the same gains, paired). Writes the JSON, and with matplotlib the figure of m̂0(t) and
-its share of the switching term for the best ANFTSMC on switch_1_3.
+Wilcoxon's signed rank (the same gains, paired). Also, per ANFTSMC run, how often the floors
+δ1 and δ2 of eqs. 15-16 bound in the settled window (study.json's floors_binding). Writes the
+JSON, and with matplotlib the figure of m̂0(t) and its share of the switching term for the best
+ANFTSMC on switch_1_3.
 
     python3 bench/adaptation/evaluate.py [CAMPAIGN_DIR] [OUT_JSON] [FIGURE]
+
+Environment: HORIZON (seconds per run, default 60), CONDITIONS (a comma list of the names
+above, default all).
 """
 
 import csv
@@ -35,7 +40,7 @@ campaign = Path(sys.argv[1] if len(sys.argv) > 1 else "out/adaptation")
 out_json = Path(sys.argv[2] if len(sys.argv) > 2 else ROOT / "bench" / "results-adaptation.json")
 figure = Path(sys.argv[3] if len(sys.argv) > 3 else ROOT / "docs" / "figures" / "adaptation-m0.png")
 exe = str(campaign / "tightloop")
-HORIZON_S = 60.0
+HORIZON_S = float(os.environ.get("HORIZON", "60"))
 
 CASE1 = (ROOT / "config" / "scenarios" / "case1.toml").read_text()
 CASE3 = (ROOT / "config" / "scenarios" / "case3.toml").read_text()
@@ -55,6 +60,11 @@ CONDITIONS = {
     "switch_1_3": scenario(CASE1, "\n[[schedule]]\nat_s = 20.0\ncase = 3\n"),
     "payload": scenario(CASE1, "\n[[schedule]]\nat_s = 20.0\npayload_kg = 1.0\n"),
 }
+if os.environ.get("CONDITIONS"):
+    wanted = os.environ["CONDITIONS"].split(",")
+    unknown = [c for c in wanted if c not in CONDITIONS]
+    assert not unknown, f"CONDITIONS: unknown {unknown}; the conditions are {list(CONDITIONS)}"
+    CONDITIONS = {c: CONDITIONS[c] for c in wanted}
 
 
 def frozen(preset_text):
@@ -136,7 +146,7 @@ def ranked(values):
     return [v if v is not None else float("inf") for v in values]
 
 
-def judged(r, after):
+def judged(r, after, floors):
     """One condition's table row."""
     a, n, f = ranked(r["anftsmc"]), ranked(r["nftsmc"]), ranked(r["anftsmc_frozen"])
     u, p = mann_whitney_exact(a, n)
@@ -147,6 +157,8 @@ def judged(r, after):
         "p_anftsmc_vs_frozen": wilcoxon_exact(a, f),
         "frozen_no_worse_in": sum(x <= y for x, y in zip(f, a)),
         "frozen_over_adaptive_median_of_ratios": statistics.median(x / y for x, y in zip(f, a)),
+        # The share of settled cycles each floor bound, mean of both joints, per seed.
+        "floors_binding": {v: {d: summary(x[d]) for d in ("delta1", "delta2")} for v, x in floors.items()},
     }
     if any(after.values()):
         out["after_step"] = {v: summary(x) for v, x in after.items()}
@@ -162,11 +174,12 @@ def main():
     assert seeds, f"no finished pairs of searches in {campaign}"
     presets = {(law, s): (campaign / f"{law}-seed{s}" / "preset.toml").read_text()
                for law in ("nftsmc", "anftsmc") for s in seeds}
-    rows, after_step, traces = {}, {}, {}
+    rows, after_step, floors, traces = {}, {}, {}, {}
     with tempfile.TemporaryDirectory(prefix="tl-adaptation-") as tmp:
         for cond, text in CONDITIONS.items():
             rows[cond] = {"nftsmc": [], "anftsmc": [], "anftsmc_frozen": []}
             after_step[cond] = {"nftsmc": [], "anftsmc": [], "anftsmc_frozen": []}
+            floors[cond] = {v: {"delta1": [], "delta2": []} for v in ("anftsmc", "anftsmc_frozen")}
             for s in seeds:
                 for variant, law, preset in [("nftsmc", "nftsmc", presets[("nftsmc", s)]),
                                              ("anftsmc", "anftsmc", presets[("anftsmc", s)]),
@@ -177,20 +190,27 @@ def main():
                     step = (run.get("steps") or [{}])[0]
                     if step.get("rmse_after") and step.get("at_s", 0) > 0 and not run["diverged"]:
                         after_step[cond][variant].append(0.5 * (step["rmse_after"][0] + step["rmse_after"][1]))
+                    if variant in floors[cond] and not run["diverged"]:
+                        for d in ("delta1", "delta2"):
+                            floors[cond][variant][d].append(statistics.mean(run["floors_binding"][d]))
                     if cond == "switch_1_3" and variant == "anftsmc":
                         traces[s] = (rmse, trace)
             print(cond, {v: summary(x)["median"] for v, x in rows[cond].items()}, flush=True)
     result = {
         "what": "issue 24: both laws tuned on case 1 only in the adaptive box (bench/adaptation/run.sh), judged on "
-                "held-out conditions, 60 s at 1 kHz in lockstep; settled RMSE, mean of both joints, rad",
+                f"held-out conditions, {HORIZON_S:g} s at 1 kHz in lockstep; settled RMSE, mean of both joints, rad",
+        "horizon_s": HORIZON_S,
+        "search_box": json.loads((campaign / f"anftsmc-seed{seeds[0]}" / "tune.json").read_text())["search_box"],
         "seeds": seeds,
         "searches": {f"{law}-seed{s}": json.loads((campaign / f"{law}-seed{s}" / "tune.json").read_text())["searches"][0]["stopped_by"]
                      for law in ("nftsmc", "anftsmc") for s in seeds},
-        "conditions": {cond: judged(r, after_step[cond]) for cond, r in rows.items()},
+        "conditions": {cond: judged(r, after_step[cond], floors[cond]) for cond, r in rows.items()},
     }
     out_json.write_text(json.dumps(result, indent=1) + "\n")
     print(f"wrote {out_json}")
     # m̂0(t) of the best ANFTSMC on the switch, and its share of the switching gain.
+    if not traces:
+        return
     best = min(traces, key=lambda s: traces[s][0])
     cycles = traces[best][1]
     t = [float(c["t"]) for c in cycles]

@@ -8,13 +8,15 @@
 #
 #   bench/adaptation/run.sh [OUT]      # default out/adaptation
 #
-# Settings (environment): SEEDS ("1 2 ... 10"), CPU (30 CPU seconds per search), DURATION (10).
+# Settings (environment): SEEDS ("1 2 ... 10"), CPU (30 CPU seconds per search), DURATION (10),
+# CAP (the fixed switching gain's cap, rad/s², default the box's 20).
 set -euo pipefail
 out=${1:-out/adaptation}
 bin=${BIN:-target/release/tightloop}
 seeds=${SEEDS:-1 2 3 4 5 6 7 8 9 10}
 cpu=${CPU:-30}
 duration=${DURATION:-10}
+cap=${CAP:-20}
 # A copy of the binary, so that a rebuild during the campaign does not change it.
 mkdir -p "$out"
 cp "$bin" "$out/tightloop"
@@ -23,7 +25,7 @@ for seed in $seeds; do
     dir="$out/$law-seed$seed"
     [ -f "$dir/tune.json" ] && continue
     nice -n 19 "$out/tightloop" tune --law "$law" --cases 1 --seed "$seed" --start paper \
-      --box adaptive --objective rmse --duration "$duration" --budget 1000000 --cpu-budget "$cpu" \
+      --box adaptive --switching-cap "$cap" --objective rmse --duration "$duration" --budget 1000000 --cpu-budget "$cpu" \
       --quiet --out "$dir.partial" > "$dir.log" 2>&1
     rm -rf "$dir"
     mv "$dir.partial" "$dir"

@@ -67,10 +67,23 @@ async def watch_states(url: str, seconds: float):
     return topics, ks, cycles
 
 
+def patient_default(tmp_path: Path, *replacements) -> Path:
+    """The default scenario with a trip rule the host's stalls cannot meet (these tests are of
+    the live view, not of the trip), and `replacements` (old, new) applied."""
+    text = (ROOT / "config" / "scenarios" / "default.toml").read_text()
+    for old, new in [("trip_after_misses = 20", "trip_after_misses = 1000"), *replacements]:
+        assert old in text, old
+        text = text.replace(old, new)
+    path = tmp_path / "scenario.toml"
+    path.write_text(text)
+    return path
+
+
 def test_a_live_run_is_served_on_foxglove_protocol_to_a_real_websocket_client(tmp_path):
     port = free_port()
+    scenario = patient_default(tmp_path)
     run = subprocess.Popen(
-        [str(Path(sys.executable).parent / "tightloop"), "run", "--duration", "6", "--quiet",
+        [str(Path(sys.executable).parent / "tightloop"), "run", "--scenario", str(scenario), "--duration", "6", "--quiet",
          "--prefix", f"tl-py-{os.getpid()}-live", "--foxglove", f"127.0.0.1:{port}", "--out", str(tmp_path / "run")],
         stdout=open(tmp_path / "supervisor.out", "w"),
         stderr=open(tmp_path / "supervisor.err", "w"),
@@ -107,12 +120,7 @@ def test_the_terminal_shows_one_block_redrawn_in_place_in_a_pseudo_terminal(tmp_
 
     # 3 s with the case switched at 1.5 s, a trip rule the host's stalls cannot meet, and a
     # 10 ms stop of the controller at 1 s: misses that the block must count.
-    text = (ROOT / "config" / "scenarios" / "default.toml").read_text()
-    for old, new in [("duration_s = 10.0", "duration_s = 3.0"), ("trip_after_misses = 20", "trip_after_misses = 1000"),
-                     ("at_s = 5.0", "at_s = 1.5")]:
-        assert old in text
-        text = text.replace(old, new)
-    (tmp_path / "scenario.toml").write_text(text)
+    patient_default(tmp_path, ("duration_s = 10.0", "duration_s = 3.0"), ("at_s = 5.0", "at_s = 1.5"))
     master, slave = pty.openpty()
     run = subprocess.Popen(
         [str(Path(sys.executable).parent / "tightloop"), "run", "--scenario", str(tmp_path / "scenario.toml"),

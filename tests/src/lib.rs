@@ -62,6 +62,26 @@ pub fn case1_scenario(dir: &Path, name: &str, duration_s: f64, extra: &str) -> P
     path
 }
 
+/// The shipped default scenario with the trip rule at `trip_after` misses in a row, written to
+/// `dir`. A real-time test of anything but the trip sets it above the host's stalls (gaps of up
+/// to about 25 ms on a shared machine, each a run of misses), which would otherwise trip a sound
+/// loop and end the run early; the misses are still counted and reported.
+pub fn default_scenario_tripping_after(dir: &Path, trip_after: u32) -> PathBuf {
+    let text =
+        std::fs::read_to_string(workspace_root().join("config/scenarios/default.toml")).expect("default.toml ships");
+    assert!(text.contains("trip_after_misses = 20"), "default.toml's trip rule moved");
+    std::fs::create_dir_all(dir).expect("the scratch folder is writable");
+    let path = dir.join(format!("default-trip{trip_after}.toml"));
+    std::fs::write(&path, text.replace("trip_after_misses = 20", &format!("trip_after_misses = {trip_after}")))
+        .expect("the scratch folder is writable");
+    path
+}
+
+/// [`default_scenario_tripping_after`] with a trip rule no host stall reaches: 1000 misses.
+pub fn patient_default_scenario(dir: &Path) -> PathBuf {
+    default_scenario_tripping_after(dir, 1000)
+}
+
 /// Runs `cmd` to its end and checks that it succeeded: the failure says its stderr.
 pub fn succeeds(cmd: &mut Command) -> std::process::Output {
     let output = cmd.output().expect("the command starts");

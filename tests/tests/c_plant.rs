@@ -61,7 +61,9 @@ fn the_c_plant_runs_a_supervised_loop() {
     let plant = build_c_plant();
     let out = scratch("c_plant_run");
     let p = prefix("c-plant");
-    let report = run_beside(&plant, &p, &out, &["--duration", "1"]);
+    // A host stall must not trip it: the test is of the C plant's loop.
+    let scenario = tests::patient_default_scenario(&scratch("c_plant_cfg"));
+    let report = run_beside(&plant, &p, &out, &["--duration", "1", "--scenario", scenario.to_str().unwrap()]);
     assert_eq!((report["cycles"].as_u64(), report["last_k"].as_u64()), (Some(1000), Some(1000)), "{report}");
     assert_eq!(report["lost_cycles"], 0);
     let rmse = report["per_case"]["0"]["rmse_settled"][0].as_f64().unwrap();
@@ -94,11 +96,7 @@ fn the_c_plant_takes_a_hot_standby_over_from_a_killed_primary() {
     let p = prefix("c-plant-standby");
     // A trip rule far above the takeover's 3, so that a host stall cannot trip the run: the
     // kill at 1 s of 3 s trips it without a standby (2000 cycles of silence).
-    let scenario = scratch("c_plant_standby_cfg").join("s.toml");
-    let text = std::fs::read_to_string(workspace_root().join("config/scenarios/default.toml")).unwrap();
-    let raised = text.replace("trip_after_misses = 20", "trip_after_misses = 1000");
-    assert_ne!(raised, text, "the default scenario's trip rule moved: raise it here again");
-    std::fs::write(&scenario, raised).unwrap();
+    let scenario = tests::patient_default_scenario(&scratch("c_plant_standby_cfg"));
     let flags = ["--duration", "3", "--takeover-after", "3", "--drill", "kill-controller@1", "--scenario"];
     let report = run_beside(&plant, &p, &out, &[&flags[..], &[scenario.to_str().unwrap()]].concat());
     assert_eq!(report["trips"], 0, "{report}");

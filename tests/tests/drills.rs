@@ -10,10 +10,7 @@ fn run_with(drills: &[&str], duration: &str, name: &str, trip_after: u32) -> Val
 
 fn run_with_flags(drills: &[&str], flags: &[&str], duration: &str, name: &str, trip_after: u32) -> Value {
     let out = scratch(name);
-    let scenario = scratch(&format!("{name}_cfg")).join("s.toml");
-    let text = std::fs::read_to_string(tests::workspace_root().join("config/scenarios/default.toml")).unwrap();
-    std::fs::write(&scenario, text.replace("trip_after_misses = 20", &format!("trip_after_misses = {trip_after}")))
-        .unwrap();
+    let scenario = tests::default_scenario_tripping_after(&scratch(&format!("{name}_cfg")), trip_after);
     let mut cmd = tightloop();
     cmd.args(["run", "--duration", duration, "--quiet", "--prefix", &prefix(name), "--scenario"]).arg(&scenario);
     cmd.arg("--out").arg(&out).args(flags);
@@ -92,20 +89,23 @@ fn faults_the_loop_survives_are_detected_and_recovered_from() {
     // the controller answers again after 10 ms.
     let stop = drill(&r, "stop-controller");
     check(stop, "recovered", 20.0);
-    assert!(stop["misses"].as_u64().unwrap() >= 5, "{stop}");
+    // Missed, or skipped where the host stalled the plant over the same cycles.
+    let missed_or_skipped = |d: &Value| d["misses"].as_u64().unwrap() + d["skipped"].as_u64().unwrap();
+    assert!(missed_or_skipped(stop) >= 5, "{stop}");
     // A NaN and an over-limit torque: rejected at the deadline of the cycle they answer.
     for kind in ["nan-torque", "limit-torque"] {
         let d = drill(&r, kind);
         check(d, "rejected", 5.0);
-        // At its cycle, or the next answered one if the controller passed over that state.
+        // At its cycle, or the next answered one if the controller passed over that state, or
+        // the plant skipped cycles.
         let (at, detected) = (d["at_k"].as_u64().unwrap(), d["detected_k"].as_u64().unwrap());
-        assert!(detected <= at + 2, "{d}");
+        assert!(detected <= at + 2 + d["skipped"].as_u64().unwrap(), "{d}");
         assert!(d["rejected"].as_u64().unwrap() >= 1, "{d}");
     }
     // 3 ms of delay on two cycles at 1 kHz: both answers late.
     let delay = drill(&r, "delay-controller");
     check(delay, "recovered", 5.0);
-    assert!(delay["misses"].as_u64().unwrap() >= 2, "{delay}");
+    assert!(missed_or_skipped(delay) >= 2, "{delay}");
     // The supervisor stopped for 50 ms: it reads the buffered samples on, none lost.
     let sup = drill(&r, "stop-supervisor");
     check(sup, "recovered", 1000.0);
@@ -117,13 +117,15 @@ fn faults_the_loop_survives_are_detected_and_recovered_from() {
 #[test]
 fn a_killed_controller_trips_the_plant_and_a_killed_plant_ends_the_run() {
     let _guard = serial();
-    let r = run_with(&["kill-controller@1"], "3", "drills_kill_controller", 20);
+    // A trip rule of 100, above the host's own stalls of the controller (up to about 25 ms),
+    // which would trip the run before the drill; far below the kill's 2000 cycles of silence.
+    let r = run_with(&["kill-controller@1"], "3", "drills_kill_controller", 100);
     let d = drill(&r, "kill-controller");
     check(d, "tripped", 10.0);
     assert_eq!(r["trips"], 1, "{r}");
-    assert!(d["misses"].as_u64().unwrap() >= 20, "trips after 20 misses in a row: {d}");
+    assert!(d["misses"].as_u64().unwrap() >= 100, "trips after 100 misses in a row: {d}");
 
-    let r = run_with(&["kill-plant@1"], "3", "drills_kill_plant", 20);
+    let r = run_with(&["kill-plant@1"], "3", "drills_kill_plant", 100);
     let d = drill(&r, "kill-plant");
     // Seen by the supervisor (the child exited, or 100 ms of silence).
     check(d, "tripped", 250.0);

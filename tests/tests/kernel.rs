@@ -12,9 +12,7 @@ fn read(path: &std::path::Path) -> Value {
 fn run(name: &str, flags: &[&str]) -> (std::path::PathBuf, Value) {
     let out = scratch(name);
     // Trips after 100 misses in a row, so that a 30 ms hog at 1 kHz does not end the run.
-    let scenario = scratch(&format!("{name}_cfg")).join("s.toml");
-    let text = std::fs::read_to_string(tests::workspace_root().join("config/scenarios/default.toml")).unwrap();
-    std::fs::write(&scenario, text.replace("trip_after_misses = 20", "trip_after_misses = 100")).unwrap();
+    let scenario = tests::default_scenario_tripping_after(&scratch(&format!("{name}_cfg")), 100);
     let output = tightloop()
         .args(["run", "--duration", "2", "--quiet", "--prefix", &prefix(name), "--scenario"])
         .arg(&scenario)

@@ -15,9 +15,12 @@ fn a_real_run_replays_bit_for_bit_and_an_altered_torque_is_found() {
     let out = scratch("replay");
     // A 3 ms delay at 0.5 s: the controller then finds several states waiting, integrates
     // the older ones without answering them, and answers the newest.
+    let scenario = tests::patient_default_scenario(&scratch("replay_cfg"));
     let status = tightloop()
         .args(["run", "--duration", "1", "--quiet", "--prefix", &prefix("replay"), "--out"])
         .arg(&out)
+        .arg("--scenario")
+        .arg(&scenario)
         .args(["--drill", "delay-controller@0.5:3000"])
         .status()
         .unwrap();

@@ -33,9 +33,12 @@ fn the_report_rebuilt_from_a_real_runs_recording_equals_the_original() {
     let out = scratch("report_run");
     // A real-time run: on this host it has misses and skips now and then, which the
     // rebuilt report must account for in the same way.
+    let scenario = tests::patient_default_scenario(&scratch("report_run_cfg"));
     let run = tightloop()
         .args(["run", "--duration", "1.5", "--quiet", "--prefix", &prefix("report"), "--out"])
         .arg(&out)
+        .arg("--scenario")
+        .arg(&scenario)
         .output()
         .unwrap();
     assert!(matches!(run.status.code(), Some(0 | 2)), "{}", String::from_utf8_lossy(&run.stderr));
@@ -154,9 +157,13 @@ fn bad_folders_and_recordings_get_one_clear_error() {
 fn a_killed_supervisors_recording_is_recovered_up_to_its_last_second() {
     let _guard = serial();
     let out = scratch("report_killed");
+    // A trip before the kill would end the run cleanly: a host stall must not trip it.
+    let scenario = tests::patient_default_scenario(&scratch("report_killed_cfg"));
     let mut sup = tightloop()
         .args(["run", "--duration", "10", "--quiet", "--prefix", &prefix("report-killed"), "--out"])
         .arg(&out)
+        .arg("--scenario")
+        .arg(&scenario)
         .stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::null())
         .spawn()
@@ -204,9 +211,12 @@ fn a_disk_that_fills_during_a_run_stops_it_safely_and_names_the_file() {
         .unwrap();
     assert!(mounted.success(), "mount a 16 MB tmpfs");
     let out = disk.join("run");
+    let scenario = tests::patient_default_scenario(&scratch("report_full_disk_cfg"));
     let run = tightloop()
         .args(["run", "--duration", "10", "--quiet", "--prefix", &prefix("report-full"), "--out"])
         .arg(&out)
+        .arg("--scenario")
+        .arg(&scenario)
         .stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::piped())
         .spawn()

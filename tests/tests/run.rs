@@ -15,8 +15,11 @@ fn run(args: &[&str], out: &std::path::Path) -> (Output, Value) {
 
 /// Starts a real-time run of the default scenario in the background and returns it with the
 /// process ids it wrote, `settle` after its children were launched.
+/// The default scenario, tripping only after 1000 misses: the tests that use this are not of
+/// the trip, and a host stall must not end their run.
 fn start_realtime_run(out: &std::path::Path, prefix: &str, duration: &str, settle: Duration) -> (Child, Value) {
-    start_realtime_run_of("default", out, prefix, duration, settle)
+    let scenario = tests::patient_default_scenario(&out.with_extension("cfg"));
+    start_realtime_run_of(scenario.to_str().unwrap(), out, prefix, duration, settle)
 }
 
 /// As [`start_realtime_run`], with another scenario (a name or a file).
@@ -145,7 +148,20 @@ fn a_case_switch_is_injected_at_its_cycle() {
 fn a_realtime_run_completes_and_without_misses_matches_lockstep() {
     let _guard = serial();
     let out = scratch("realtime");
-    let (output, report) = run(&["--duration", "1", "--rate", "1000", "--prefix", &prefix("realtime")], &out);
+    let scenario = tests::patient_default_scenario(&scratch("realtime_cfg"));
+    let (output, report) = run(
+        &[
+            "--scenario",
+            scenario.to_str().unwrap(),
+            "--duration",
+            "1",
+            "--rate",
+            "1000",
+            "--prefix",
+            &prefix("realtime"),
+        ],
+        &out,
+    );
     assert_complete(&report);
     assert_eq!(report["lost_samples"], 0, "{report}");
     assert_eq!(report["trips"], 0, "{report}");
@@ -174,7 +190,8 @@ fn a_stopped_controller_makes_the_plant_trip() {
     let _guard = serial();
     let out = scratch("trip");
     // Stop the controller mid-run.
-    let (child, pids) = start_realtime_run(&out, &prefix("trip"), "6", Duration::from_millis(1000));
+    // The shipped trip rule, 20 misses in a row.
+    let (child, pids) = start_realtime_run_of("default", &out, &prefix("trip"), "6", Duration::from_millis(1000));
     let controller = pids["controller"].as_i64().unwrap() as i32;
     // SAFETY: signalling a child process of the run we started.
     assert_eq!(unsafe { libc::kill(controller, libc::SIGSTOP) }, 0);
@@ -303,12 +320,9 @@ fn a_stalled_plant_and_a_stalled_controller_are_each_attributed_to_their_cause()
     let out = scratch("stalls");
     // The host may itself stall a process for 20 ms (a trip at 1 kHz); the test is of the
     // attribution, so this run trips only after 1000 misses in a row.
-    let dir = scratch("stalls_cfg");
-    let text = std::fs::read_to_string(tests::workspace_root().join("config/scenarios/default.toml")).unwrap();
-    let scenario = dir.join("s.toml");
-    std::fs::write(&scenario, text.replace("trip_after_misses = 20", "trip_after_misses = 1000")).unwrap();
-    let (child, pids) =
-        start_realtime_run_of(scenario.to_str().unwrap(), &out, &prefix("stalls"), "4", Duration::from_millis(1200));
+    let (child, pids) = start_realtime_run(&out, &prefix("stalls"), "4", Duration::from_millis(1200));
+    // Returns when the stop began and how long it lasted, in ms, as measured here: this
+    // thread's own sleep can overrun by a host stall, and the episode then is that long.
     let stop_for = |pid: i32, ms: u64| {
         let at = tightloop::contract::monotonic_ns();
         // SAFETY: signalling a child process of the run we started.
@@ -316,11 +330,11 @@ fn a_stalled_plant_and_a_stalled_controller_are_each_attributed_to_their_cause()
         std::thread::sleep(Duration::from_millis(ms));
         // SAFETY: as above.
         assert_eq!(unsafe { libc::kill(pid, libc::SIGCONT) }, 0);
-        at
+        (at, (tightloop::contract::monotonic_ns() - at) as f64 / 1e6)
     };
-    let plant_at = stop_for(pids["plant"].as_i64().unwrap() as i32, 30);
+    let (plant_at, plant_ms) = stop_for(pids["plant"].as_i64().unwrap() as i32, 30);
     std::thread::sleep(Duration::from_millis(800));
-    let controller_at = stop_for(pids["controller"].as_i64().unwrap() as i32, 10);
+    let (controller_at, controller_ms) = stop_for(pids["controller"].as_i64().unwrap() as i32, 10);
     let output = child.wait_with_output().unwrap();
     let report: Value = serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
     assert_eq!(output.status.code(), Some(2), "the skipped cycles fail the budget: {report}");
@@ -331,7 +345,10 @@ fn a_stalled_plant_and_a_stalled_controller_are_each_attributed_to_their_cause()
     let stall = episode_near(&report, "plant_stall", plant_at, -5_000_000..10_000_000)
         .unwrap_or_else(|| panic!("no plant_stall episode at the SIGSTOP: {}", report["episodes"]));
     let length_ms = stall["cycles"].as_f64().unwrap();
-    assert!((25.0..=45.0).contains(&length_ms), "plant stall of {length_ms} ms: {stall}");
+    assert!(
+        (plant_ms - 5.0..=plant_ms + 15.0).contains(&length_ms),
+        "plant stall of {length_ms} ms, stopped for {plant_ms:.1} ms: {stall}"
+    );
     assert_eq!(stall["skipped"], true, "{stall}");
     assert!(report["jitter_ns"]["max"].as_u64().unwrap() >= 25_000_000, "uncapped jitter: {}", report["jitter_ns"]);
     assert!(report["skipped_cycles"].as_u64().unwrap() >= 25, "{report}");
@@ -342,7 +359,10 @@ fn a_stalled_plant_and_a_stalled_controller_are_each_attributed_to_their_cause()
     let silent = episode_near(&report, "controller_silent", controller_at, -5_000_000..10_000_000)
         .unwrap_or_else(|| panic!("no controller_silent episode at the SIGSTOP: {}", report["episodes"]));
     let length_ms = silent["cycles"].as_f64().unwrap();
-    assert!((7.0..=25.0).contains(&length_ms), "controller silent for {length_ms} ms: {silent}");
+    assert!(
+        (controller_ms - 3.0..=controller_ms + 15.0).contains(&length_ms),
+        "controller silent for {length_ms} ms, stopped for {controller_ms:.1} ms: {silent}"
+    );
     assert!(report["unanswered"].as_u64().unwrap() >= 7, "{report}");
     assert!(reasons.contains("controller_silent"), "{reasons}");
     // Both appear in the per-cause table.

@@ -9,8 +9,12 @@ use tests::{prefix, scratch, serial, tightloop};
 fn a_predictive_controller_answers_every_cycle_and_sleeps_between_them() {
     let _serial = serial();
     let out = scratch("wait_predictive");
+    // A host stall must not trip the run: the test is of the wait.
+    let scenario = tests::patient_default_scenario(&scratch("wait_predictive_cfg"));
     let output = tightloop()
         .args(["run", "--duration", "2", "--quiet", "--wait", "predictive", "--prefix", &prefix("wait_predictive")])
+        .arg("--scenario")
+        .arg(&scenario)
         .arg("--out")
         .arg(&out)
         .output()

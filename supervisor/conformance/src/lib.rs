@@ -32,8 +32,15 @@ pub struct Conformance {
     pub passed: bool,
 }
 
-/// Trip rule of the harness's sessions.
-const TRIP_AFTER: u32 = 5;
+/// Trip rule of the harness's sessions: above the host's stalls of the harness itself (gaps
+/// of up to about 25 ms on a shared machine), which would otherwise trip a good plant.
+const TRIP_AFTER: u32 = 50;
+/// The cycles answered with NaN (and inf, over the limit at the next two), and those withheld
+/// once. Each kind three times, 40 cycles apart, so that one host stall of the harness or the
+/// plant (a late answer cannot be rejected, only held; a skipped cycle shows no hold) cannot
+/// take all three.
+const REJECT_AT: [u64; 3] = [300, 340, 380];
+const WITHHOLD_AT: [u64; 3] = [440, 480, 520];
 /// How long a candidate may take to come up (subscribe to commands).
 const COME_UP: Duration = Duration::from_secs(20);
 
@@ -244,14 +251,12 @@ pub fn run(plant_cmd: &str, out: &Path) -> anyhow::Result<Conformance> {
     let mut controller = Controller::new(robot.clone(), scenario.clone(), law());
     let limit = robot.torque_limit();
     let over = [limit[0] * 1.5, 0.0];
-    // 300..=302: invalid torques; 400: one withheld; from 600: withheld until the trip.
-    // Each kind three times (a harness answer that is itself late cannot be rejected, only held;
-    // a host stall can skip the cycle that would show a hold).
+    // REJECT_AT: invalid torques; WITHHOLD_AT: one withheld; from 600: withheld until the trip.
     let script = move |k: u64| match k {
-        300 | 310 | 320 => Answer::Torque([f64::NAN, 0.0]),
-        301 | 311 | 321 => Answer::Torque([f64::INFINITY, 0.0]),
-        302 | 312 | 322 => Answer::Torque(over),
-        400 | 410 | 420 => Answer::Withhold,
+        k if REJECT_AT.contains(&k) => Answer::Torque([f64::NAN, 0.0]),
+        k if REJECT_AT.iter().any(|&r| k == r + 1) => Answer::Torque([f64::INFINITY, 0.0]),
+        k if REJECT_AT.iter().any(|&r| k == r + 2) => Answer::Torque(over),
+        k if WITHHOLD_AT.contains(&k) => Answer::Withhold,
         k if k >= 600 => Answer::Withhold,
         _ => Answer::Law,
     };
@@ -447,7 +452,10 @@ fn main_run_checks(checks: &mut Checks, ex: &Exchange, period_ns: u64, limit: [f
     let mut compared = 0;
     for (&k, tau) in &ex.sent {
         if let Some(next) = by_k.get(&(k + 1)) {
-            if next.flags & state_flags::MISSED == 0 && next.skipped_before == 0 && !(300..=322).contains(&k) {
+            if next.flags & state_flags::MISSED == 0
+                && next.skipped_before == 0
+                && !REJECT_AT.iter().any(|&r| (r..=r + 2).contains(&k))
+            {
                 compared += 1;
                 if next.tau_applied != *tau {
                     wrong.push(k);
@@ -474,9 +482,9 @@ fn main_run_checks(checks: &mut Checks, ex: &Exchange, period_ns: u64, limit: [f
         }
         _ => false,
     };
-    let kinds: Vec<(&str, usize)> = [("NaN", 300u64), ("inf", 301), ("over the limit", 302)]
+    let kinds: Vec<(&str, usize)> = [("NaN", 0u64), ("inf", 1), ("over the limit", 2)]
         .iter()
-        .map(|&(name, k0)| (name, [k0, k0 + 10, k0 + 20].iter().filter(|&&k| rejected(k)).count()))
+        .map(|&(name, offset)| (name, REJECT_AT.iter().filter(|&&k| rejected(k + offset)).count()))
         .collect();
     checks.add(
         "rejects_invalid",
@@ -489,9 +497,9 @@ fn main_run_checks(checks: &mut Checks, ex: &Exchange, period_ns: u64, limit: [f
             ),
         },
     );
-    // Single withheld torques at 400, 410, 420: each state after one that the plant ran holds
+    // Single withheld torques at WITHHOLD_AT: each state after one that the plant ran holds
     // what the state before had, and at least one such pair was seen.
-    let pairs: Vec<(u64, bool)> = [400u64, 410, 420]
+    let pairs: Vec<(u64, bool)> = WITHHOLD_AT
         .iter()
         .filter_map(|&k| match (by_k.get(&k), by_k.get(&(k + 1))) {
             (Some(a), Some(b)) => Some((k, b.flags & state_flags::MISSED != 0 && b.tau_applied == a.tau_applied)),
@@ -511,15 +519,17 @@ fn main_run_checks(checks: &mut Checks, ex: &Exchange, period_ns: u64, limit: [f
                 by_k.get(&(k + 1)).map(|x| (x.flags, x.tau_applied))
             )
         } else {
-            "the plant ran none of the states after the withheld cycles 400, 410, 420".to_owned()
+            format!("the plant ran none of the states after the withheld cycles {WITHHOLD_AT:?}")
         },
     );
     // Withheld from 600: the trip comes after exactly TRIP_AFTER misses in a row, at zero torque.
-    let trip = s.iter().find(|x| x.flags & state_flags::TRIPPED != 0);
-    let (passed, detail) = match trip {
-        Some(t) => {
+    // The state before it is the previous one published: cycles the plant skipped between are
+    // not misses (the harness could not answer them) and publish no state.
+    let trip = s.iter().position(|x| x.flags & state_flags::TRIPPED != 0);
+    let (passed, detail) = match trip.map(|i| (&s[i], i.checked_sub(1).map(|p| &s[p]))) {
+        Some((t, before)) => {
             let exact = t.misses_in_row == TRIP_AFTER
-                && by_k.get(&(t.k - 1)).is_some_and(|p| p.misses_in_row == TRIP_AFTER - 1)
+                && before.is_some_and(|p| p.misses_in_row == TRIP_AFTER - 1)
                 && t.flags & state_flags::FINAL != 0
                 && t.tau_applied == [0.0, 0.0];
             (
