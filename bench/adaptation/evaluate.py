@@ -146,7 +146,13 @@ def ranked(values):
     return [v if v is not None else float("inf") for v in values]
 
 
-def judged(r, after, floors):
+# The tuning's constraints (run.sh: --max-clamped 0.01 --max-chattering 10000), checked on the
+# held-out conditions too: a low RMSE bought by a torque pinned at its limit is not a win.
+MAX_CLAMPED = 0.01
+MAX_CHATTERING = 1e4
+
+
+def judged(r, after, floors, effort):
     """One condition's table row."""
     a, n, f = ranked(r["anftsmc"]), ranked(r["nftsmc"]), ranked(r["anftsmc_frozen"])
     u, p = mann_whitney_exact(a, n)
@@ -159,6 +165,25 @@ def judged(r, after, floors):
         "frozen_over_adaptive_median_of_ratios": statistics.median(x / y for x, y in zip(f, a)),
         # The share of settled cycles each floor bound, mean of both joints, per seed.
         "floors_binding": {v: {d: summary(x[d]) for d in ("delta1", "delta2")} for v, x in floors.items()},
+        # The share of cycles the torque clamp bound, the chattering index (N m/s), and the
+        # seeds whose run broke a tuning constraint, per variant.
+        "effort": {v: {"clamped_fraction": summary(x["clamped"]), "chattering": summary(x["chattering"]),
+                       "constraints_broken_in": sum(c > MAX_CLAMPED or ch > MAX_CHATTERING
+                                                    for c, ch in zip(x["clamped"], x["chattering"]))}
+                   for v, x in effort.items()},
+    }
+    # The same test on the constrained score, as the tuner's objective has it: a run that broke
+    # a constraint ranks below every run that kept them.
+    def constrained(variant):
+        e = effort[variant]
+        return [v if c <= MAX_CLAMPED and ch <= MAX_CHATTERING else float("inf")
+                for v, c, ch in zip(ranked(r[variant]), e["clamped"], e["chattering"])]
+    ca, cn, cf = constrained("anftsmc"), constrained("nftsmc"), constrained("anftsmc_frozen")
+    cu, cp = mann_whitney_exact(ca, cn)
+    out["constrained"] = {
+        "mann_whitney_u_anftsmc_below_nftsmc": cu, "p_anftsmc_vs_nftsmc": cp,
+        "p_anftsmc_vs_frozen": wilcoxon_exact(ca, cf),
+        **{v: statistics.median(x) for v, x in (("nftsmc", cn), ("anftsmc", ca), ("anftsmc_frozen", cf))},
     }
     if any(after.values()):
         out["after_step"] = {v: summary(x) for v, x in after.items()}
@@ -174,12 +199,13 @@ def main():
     assert seeds, f"no finished pairs of searches in {campaign}"
     presets = {(law, s): (campaign / f"{law}-seed{s}" / "preset.toml").read_text()
                for law in ("nftsmc", "anftsmc") for s in seeds}
-    rows, after_step, floors, traces = {}, {}, {}, {}
+    rows, after_step, floors, effort, traces = {}, {}, {}, {}, {}
     with tempfile.TemporaryDirectory(prefix="tl-adaptation-") as tmp:
         for cond, text in CONDITIONS.items():
             rows[cond] = {"nftsmc": [], "anftsmc": [], "anftsmc_frozen": []}
             after_step[cond] = {"nftsmc": [], "anftsmc": [], "anftsmc_frozen": []}
             floors[cond] = {v: {"delta1": [], "delta2": []} for v in ("anftsmc", "anftsmc_frozen")}
+            effort[cond] = {v: {"clamped": [], "chattering": []} for v in rows[cond]}
             for s in seeds:
                 for variant, law, preset in [("nftsmc", "nftsmc", presets[("nftsmc", s)]),
                                              ("anftsmc", "anftsmc", presets[("anftsmc", s)]),
@@ -190,6 +216,11 @@ def main():
                     step = (run.get("steps") or [{}])[0]
                     if step.get("rmse_after") and step.get("at_s", 0) > 0 and not run["diverged"]:
                         after_step[cond][variant].append(0.5 * (step["rmse_after"][0] + step["rmse_after"][1]))
+                    effort[cond][variant]["clamped"].append(run["clamped_cycles"] / max(1, run["cycles"]))
+                    # The mean of both joints, as the tuner scores it.
+                    chattering = run["chattering"]
+                    effort[cond][variant]["chattering"].append(0.5 * (chattering[0] + chattering[1]) if chattering
+                                                               else float("inf"))
                     if variant in floors[cond] and not run["diverged"]:
                         for d in ("delta1", "delta2"):
                             floors[cond][variant][d].append(statistics.mean(run["floors_binding"][d]))
@@ -204,7 +235,8 @@ def main():
         "seeds": seeds,
         "searches": {f"{law}-seed{s}": json.loads((campaign / f"{law}-seed{s}" / "tune.json").read_text())["searches"][0]["stopped_by"]
                      for law in ("nftsmc", "anftsmc") for s in seeds},
-        "conditions": {cond: judged(r, after_step[cond], floors[cond]) for cond, r in rows.items()},
+        "constraints": {"max_clamped_fraction": MAX_CLAMPED, "max_chattering": MAX_CHATTERING},
+        "conditions": {cond: judged(r, after_step[cond], floors[cond], effort[cond]) for cond, r in rows.items()},
     }
     out_json.write_text(json.dumps(result, indent=1) + "\n")
     print(f"wrote {out_json}")

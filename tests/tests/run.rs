@@ -14,9 +14,9 @@ fn run(args: &[&str], out: &std::path::Path) -> (Output, Value) {
 }
 
 /// Starts a real-time run of the default scenario in the background and returns it with the
-/// process ids it wrote, `settle` after its children were launched.
-/// The default scenario, tripping only after 1000 misses: the tests that use this are not of
-/// the trip, and a host stall must not end their run.
+/// process ids it wrote, `settle` after its children were launched. The run trips only after
+/// 1000 misses in a row: the tests that use this are not of the trip, and a host stall must
+/// not end their run.
 fn start_realtime_run(out: &std::path::Path, prefix: &str, duration: &str, settle: Duration) -> (Child, Value) {
     let scenario = tests::patient_default_scenario(&out.with_extension("cfg"));
     start_realtime_run_of(scenario.to_str().unwrap(), out, prefix, duration, settle)
