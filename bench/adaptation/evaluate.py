@@ -18,6 +18,7 @@ JSON, and with matplotlib the figure of m̂0(t) and its share of the switching t
 ANFTSMC on switch_1_3.
 
     python3 bench/adaptation/evaluate.py [CAMPAIGN_DIR] [OUT_JSON] [FIGURE]
+    python3 bench/adaptation/evaluate.py --rejudge RESULTS_JSON   # the tests again, no runs
 
 Environment: HORIZON (seconds per run, default 60), CONDITIONS (a comma list of the names
 above, default all).
@@ -142,14 +143,20 @@ def summary(values):
             "max": max(ranked) if finite == ranked else None, "diverged": len(values) - len(finite), "values": values}
 
 
+INF = float("inf")
+
+
 def ranked(values):
-    return [v if v is not None else float("inf") for v in values]
+    return [v if v is not None else INF for v in values]
 
 
 # The tuning's constraints (run.sh: --max-clamped 0.01 --max-chattering 10000), checked on the
 # held-out conditions too: a low RMSE bought by a torque pinned at its limit is not a win.
 MAX_CLAMPED = 0.01
 MAX_CHATTERING = 1e4
+# What a broken constraint adds to a run's score, rad: the tuner's CONSTRAINT_BROKEN, so that a
+# broken run ranks below every kept one and broken runs stay ordered by their RMSE.
+CONSTRAINT_BROKEN = 1.0
 
 
 def judged(r, after, floors, effort):
@@ -161,8 +168,9 @@ def judged(r, after, floors, effort):
         "mann_whitney_u_anftsmc_below_nftsmc": u,
         "p_anftsmc_vs_nftsmc": p,
         "p_anftsmc_vs_frozen": wilcoxon_exact(a, f),
-        "frozen_no_worse_in": sum(x <= y for x, y in zip(f, a)),
-        "frozen_over_adaptive_median_of_ratios": statistics.median(x / y for x, y in zip(f, a)),
+        # Seeds where both diverged say nothing of the ratio, and are left out of both.
+        "frozen_no_worse_in": sum(x <= y for x, y in zip(f, a) if (x, y) != (INF, INF)),
+        "frozen_over_adaptive_median_of_ratios": statistics.median(x / y for x, y in zip(f, a) if (x, y) != (INF, INF)),
         # The share of settled cycles each floor bound, mean of both joints, per seed.
         "floors_binding": {v: {d: summary(x[d]) for d in ("delta1", "delta2")} for v, x in floors.items()},
         # The share of cycles the torque clamp bound, the chattering index (N m/s), and the
@@ -173,10 +181,10 @@ def judged(r, after, floors, effort):
                    for v, x in effort.items()},
     }
     # The same test on the constrained score, as the tuner's objective has it: a run that broke
-    # a constraint ranks below every run that kept them.
+    # a constraint scores its RMSE + CONSTRAINT_BROKEN (a diverged one stays last).
     def constrained(variant):
         e = effort[variant]
-        return [v if c <= MAX_CLAMPED and ch <= MAX_CHATTERING else float("inf")
+        return [v if c <= MAX_CLAMPED and ch <= MAX_CHATTERING else v + CONSTRAINT_BROKEN
                 for v, c, ch in zip(ranked(r[variant]), e["clamped"], e["chattering"])]
     ca, cn, cf = constrained("anftsmc"), constrained("nftsmc"), constrained("anftsmc_frozen")
     cu, cp = mann_whitney_exact(ca, cn)
@@ -185,12 +193,36 @@ def judged(r, after, floors, effort):
         "p_anftsmc_vs_frozen": wilcoxon_exact(ca, cf),
         **{v: statistics.median(x) for v, x in (("nftsmc", cn), ("anftsmc", ca), ("anftsmc_frozen", cf))},
     }
+    # Per seed, None where the run diverged: the pairs stay the seeds'.
     if any(after.values()):
         out["after_step"] = {v: summary(x) for v, x in after.items()}
-        ua, pa = mann_whitney_exact(after["anftsmc"], after["nftsmc"])
-        out["after_step"]["p_anftsmc_vs_nftsmc"] = pa
-        out["after_step"]["p_anftsmc_vs_frozen"] = wilcoxon_exact(after["anftsmc"], after["anftsmc_frozen"])
+        aa, an, af = ranked(after["anftsmc"]), ranked(after["nftsmc"]), ranked(after["anftsmc_frozen"])
+        out["after_step"]["p_anftsmc_vs_nftsmc"] = mann_whitney_exact(aa, an)[1]
+        out["after_step"]["p_anftsmc_vs_frozen"] = wilcoxon_exact(aa, af)
     return out
+
+
+def rejudge(path):
+    """The tests again from a results file's per-seed values, without simulating (files written
+    before the after-step values kept one entry per seed are realigned on the diverged runs)."""
+    result = json.loads(path.read_text())
+    for cond, v in result["conditions"].items():
+        variants = ("nftsmc", "anftsmc", "anftsmc_frozen")
+        r = {x: v[x]["values"] for x in variants}
+        after = {x: [] for x in variants}
+        if "after_step" in v:
+            for x in variants:
+                kept = iter(v["after_step"][x]["values"])
+                stored = v["after_step"][x]["values"]
+                after[x] = stored if len(stored) == len(r[x]) else [None if y is None else next(kept) for y in r[x]]
+        floors = {x: {d: v["floors_binding"][x][d]["values"] for d in ("delta1", "delta2")}
+                  for x in v["floors_binding"]}
+        effort = {x: {"clamped": v["effort"][x]["clamped_fraction"]["values"],
+                      "chattering": v["effort"][x]["chattering"]["values"]} for x in variants}
+        result["conditions"][cond] = judged(r, after, floors, effort)
+    result["constraints"]["broken_adds_rad"] = CONSTRAINT_BROKEN
+    path.write_text(json.dumps(result, indent=1) + "\n")
+    print(f"rejudged {path}")
 
 
 def main():
@@ -214,8 +246,10 @@ def main():
                     rmse = 0.5 * (run["rmse_settled"][0] + run["rmse_settled"][1])
                     rows[cond][variant].append(None if run["diverged"] else rmse)
                     step = (run.get("steps") or [{}])[0]
-                    if step.get("rmse_after") and step.get("at_s", 0) > 0 and not run["diverged"]:
-                        after_step[cond][variant].append(0.5 * (step["rmse_after"][0] + step["rmse_after"][1]))
+                    if step.get("at_s", 0) > 0:
+                        after_step[cond][variant].append(
+                            None if run["diverged"] or not step.get("rmse_after")
+                            else 0.5 * (step["rmse_after"][0] + step["rmse_after"][1]))
                     effort[cond][variant]["clamped"].append(run["clamped_cycles"] / max(1, run["cycles"]))
                     # The mean of both joints, as the tuner scores it.
                     chattering = run["chattering"]
@@ -235,7 +269,8 @@ def main():
         "seeds": seeds,
         "searches": {f"{law}-seed{s}": json.loads((campaign / f"{law}-seed{s}" / "tune.json").read_text())["searches"][0]["stopped_by"]
                      for law in ("nftsmc", "anftsmc") for s in seeds},
-        "constraints": {"max_clamped_fraction": MAX_CLAMPED, "max_chattering": MAX_CHATTERING},
+        "constraints": {"max_clamped_fraction": MAX_CLAMPED, "max_chattering": MAX_CHATTERING,
+                        "broken_adds_rad": CONSTRAINT_BROKEN},
         "conditions": {cond: judged(r, after_step[cond], floors[cond], effort[cond]) for cond, r in rows.items()},
     }
     out_json.write_text(json.dumps(result, indent=1) + "\n")
@@ -274,4 +309,7 @@ def main():
 
 
 if __name__ == "__main__":
-    main()
+    if len(sys.argv) == 3 and sys.argv[1] == "--rejudge":
+        rejudge(Path(sys.argv[2]))
+    else:
+        main()

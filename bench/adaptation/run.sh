@@ -17,9 +17,10 @@ seeds=${SEEDS:-1 2 3 4 5 6 7 8 9 10}
 cpu=${CPU:-30}
 duration=${DURATION:-10}
 cap=${CAP:-20}
-# A copy of the binary, so that a rebuild during the campaign does not change it.
+# A copy of the binary, so that a rebuild during the campaign does not change it (a resumed
+# campaign keeps the copy it started with).
 mkdir -p "$out"
-cp "$bin" "$out/tightloop"
+[ -x "$out/tightloop" ] || cp "$bin" "$out/tightloop"
 for seed in $seeds; do
   for law in nftsmc anftsmc; do
     dir="$out/$law-seed$seed"

@@ -16,7 +16,7 @@ Beside each robot, F's peak-to-peak per case (both joints summed, NFTSMC, after 
 second) against the paper's printed ranges (section 5). Each variant runs the study with
 `--preset paper` (Table 1), 10 s, whole-run RMSE as in Table 2.
 
-    python3 bench/adaptation/table2.py [OUT_JSON]        # about a minute
+    python3 bench/adaptation/table2.py [OUT_JSON]        # about 15 s
 """
 
 import csv

@@ -209,7 +209,8 @@ fn a_stopped_controller_makes_the_plant_trip() {
     // it a period or more) or the record lost lie between too, and the report names them.
     let between = |what: &str| trip["between"][what].as_u64().unwrap();
     let (missed, skipped, lost) = (between("missed"), between("skipped"), between("lost"));
-    assert!(missed >= 1 && missed <= trip_after + 1, "the trip rule counts the misses: {trip}");
+    // The misses the rule counted, less at most one at either end of the span.
+    assert!(missed + lost + 1 >= trip_after && missed <= trip_after + 1, "the trip rule counts the misses: {trip}");
     assert!(
         periods <= trip_after + 1 + skipped + lost,
         "tripped {periods} periods after the last good torque, not explained by {skipped} skipped and {lost} lost: {trip}"
