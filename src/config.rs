@@ -51,7 +51,9 @@ pub fn from_toml_str<T: DeserializeOwned + Validate>(text: &str, origin: &str) -
 /// Reads, parses and validates a TOML file.
 pub fn from_toml_file<T: DeserializeOwned + Validate>(path: &Path) -> Result<T, ConfigError> {
     let origin = path.display().to_string();
-    let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io { path: origin.clone(), source })?;
+    // A configuration file of more than 16 MiB is not one a user wrote.
+    let text = crate::contract::files::read_regular_text(path, 16 << 20)
+        .map_err(|source| ConfigError::Io { path: origin.clone(), source })?;
     from_toml_str(&text, &origin)
 }
 
@@ -99,4 +101,13 @@ where
     let values = <Vec<T> as serde::Deserialize>::deserialize(d)?;
     let n = values.len();
     values.try_into().map_err(|_| serde::de::Error::invalid_length(n, &"exactly 2 values, one per joint"))
+}
+
+/// As [`pair`], for a pair that may be left out (`#[serde(default, deserialize_with)]`).
+pub fn optional_pair<'de, D, T>(d: D) -> Result<Option<[T; 2]>, D::Error>
+where
+    D: serde::Deserializer<'de>,
+    T: serde::Deserialize<'de>,
+{
+    pair(d).map(Some)
 }

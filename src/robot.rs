@@ -26,19 +26,33 @@ pub const DEFAULT_ROBOT_TOML: &str = include_str!("../config/robots/five-bar.tom
 
 #[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
 pub enum KinematicsError {
-    #[error("the point ({x:.5}, {y:.5}) m is out of reach of chain {chain}")]
+    #[error("the point ({}, {}) m is out of reach of chain {chain}", Metres(*x), Metres(*y))]
     Unreachable { chain: u8, x: f64, y: f64 },
     #[error("chain {chain} is stretched or folded: sin(phi - theta) = {sine:.3e}")]
     ChainSingular { chain: u8, sine: f64 },
     #[error("the distal links are aligned: sin(phi1 - phi2) = {sine:.3e}")]
     PassiveSingular { sine: f64 },
-    #[error("the elbows are {distance:.5} m apart, more than the two distal links reach")]
+    #[error("the elbows are {} m apart, more than the two distal links reach", Metres(*distance))]
     LoopOpen { distance: f64 },
     #[error("the state is not finite")]
     NotFinite,
     /// The robot's numbers overflow the model here (a parameter of 1e308, say).
     #[error("the model's M, C q̇ or G is not finite at this state (a robot parameter out of range?)")]
     ModelNotFinite,
+}
+
+/// A length for a message: to 0.01 mm where that is short, else in exponent form (a radius
+/// of 1e308 is not printed as 309 digits).
+struct Metres(f64);
+
+impl std::fmt::Display for Metres {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        if self.0.abs() < 1e6 {
+            write!(f, "{:.5}", self.0)
+        } else {
+            write!(f, "{:.3e}", self.0)
+        }
+    }
 }
 
 /// Geometry of the two chains. A1 = (+l0, 0), A2 = (-l0, 0).

@@ -535,10 +535,10 @@ pub struct ScheduleStep {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub coriolis_scale: Option<f64>,
     /// Coulomb friction per joint, N m (eq. 28).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(default, skip_serializing_if = "Option::is_none", deserialize_with = "crate::config::optional_pair")]
     pub coulomb: Option<[f64; 2]>,
     /// Viscous friction per joint, N m s/rad (eq. 28).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(default, skip_serializing_if = "Option::is_none", deserialize_with = "crate::config::optional_pair")]
     pub viscous: Option<[f64; 2]>,
     /// The disturbance's amplitude (eq. 29).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -654,6 +654,9 @@ impl ScheduleStep {
     }
 }
 
+/// Steps a schedule may hold: each is applied at its cycle, and a run of hours needs few.
+pub const MAX_SCHEDULE_STEPS: usize = 1024;
+
 /// The largest payload a schedule may put on the end effector, kg.
 pub const MAX_PAYLOAD_KG: f64 = 10.0;
 
@@ -740,6 +743,22 @@ impl Validate for Scenario {
             ));
         }
         require_positive("deadline.latency_bound_fraction", &[d.latency_bound_fraction])?;
+        if self.schedule.len() > MAX_SCHEDULE_STEPS {
+            return Err(ConfigError::field(
+                "schedule",
+                format!("{} steps, at most {MAX_SCHEDULE_STEPS}", self.schedule.len()),
+            ));
+        }
+        let cases = self.schedule.iter().filter(|s| s.case.is_some()).count();
+        if cases > crate::contract::session::MAX_SCHEDULE {
+            return Err(ConfigError::field(
+                "schedule",
+                format!(
+                    "{cases} steps with a case, at most {} (what a session carries to the plant)",
+                    crate::contract::session::MAX_SCHEDULE
+                ),
+            ));
+        }
         let mut last = 0.0;
         for (n, switch) in self.schedule.iter().enumerate() {
             if !(switch.at_s.is_finite() && switch.at_s >= last) {

@@ -6,6 +6,7 @@
 //! when it opens the service, instead of misreading bytes. Times are CLOCK_MONOTONIC
 //! nanoseconds. docs/contract.md spells the fields out for drivers written in C or C++.
 
+pub mod files;
 pub mod lock;
 pub mod log;
 pub mod pacing;
@@ -13,6 +14,7 @@ pub mod ports;
 pub mod realtime;
 pub mod session;
 pub mod signals;
+pub mod text;
 
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::{event, publish_subscribe};

@@ -65,11 +65,15 @@ impl RoleArg {
         }
     }
 
-    fn name(self) -> &'static str {
+    fn lock(self) -> contract::lock::LockRole {
         match self {
-            Self::Primary => "controller",
-            Self::Standby => "standby",
+            Self::Primary => contract::lock::LockRole::Controller,
+            Self::Standby => contract::lock::LockRole::Standby,
         }
+    }
+
+    fn name(self) -> &'static str {
+        self.lock().name()
     }
 }
 
@@ -129,6 +133,9 @@ fn run(args: &Args, report: &tightloop::realtime::RealtimeReport) -> Result<Outc
 
     let sender = args.role.sender();
     let prefix = &args.process.instance.prefix;
+    // One controller per role and prefix, before any port: a second primary would answer
+    // every state twice.
+    let _lock = contract::lock::PrefixLock::take(prefix, args.role.lock())?;
     // 64 periods of states: a controller stalled for less than that integrates every one. A
     // listener only where this process blocks on it; the plant notifies only where one is
     // (--notify-always also keeps the listener a spinning controller used to create).

@@ -245,7 +245,8 @@ fn run_guarded<P: Device>(guard: &mut SafeStop<P>, config: &RunConfig) -> Result
     // controller then notifies nobody.
     let blocks = matches!(config.mode, Mode::Realtime(Pacing::Sleep | Pacing::Hybrid) | Mode::Lockstep(Wait::Event));
     // One plant per prefix, before any port: a second one would take the first one's torques.
-    let _lock = PrefixLock::take(&config.prefix, "plant").map_err(|e| RunError::PrefixInUse(e.to_string()))?;
+    let _lock = PrefixLock::take(&config.prefix, tightloop_contract::lock::LockRole::Plant)
+        .map_err(|e| RunError::PrefixInUse(e.to_string()))?;
     let ports = PlantPorts::open_subscribing(&config.prefix, blocks, config.session_late())
         .map_err(|e| RunError::Ipc(e.to_string()))?;
     let PlantPorts {

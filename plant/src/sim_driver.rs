@@ -16,6 +16,9 @@ pub struct SimDriver {
     sim: Option<Simulator>,
     case: u32,
     last_uncertainty: Option<Vec2>,
+    /// The schedule's steps with their first cycle, in time order, and the next one due.
+    steps: Vec<(u64, tightloop::scenario::ScheduleStep)>,
+    next_step: usize,
 }
 
 impl SimDriver {
@@ -25,13 +28,24 @@ impl SimDriver {
     pub fn new(robot: Robot, scenario_file: Option<&Path>) -> Result<Self, Box<dyn std::error::Error>> {
         let (scenario, scenario_hash) = match scenario_file {
             Some(path) => {
-                let text = std::fs::read(path).map_err(|e| format!("cannot read {}: {e}", path.display()))?;
-                let scenario: Scenario = tightloop::config::from_toml_file(path)?;
-                (scenario, Some(tightloop_contract::session::fnv1a(&text)))
+                let text = tightloop_contract::files::read_regular_text(path, 16 << 20)
+                    .map_err(|e| format!("cannot read {}: {e}", path.display()))?;
+                let scenario: Scenario = tightloop::config::from_toml_str(&text, &path.display().to_string())?;
+                (scenario, Some(tightloop_contract::session::fnv1a(text.as_bytes())))
             }
             None => (Scenario::shipped("default")?, None),
         };
-        Ok(Self { robot, case: u32::from(scenario.case), scenario, scenario_hash, sim: None, last_uncertainty: None })
+        let steps = scenario.step_cycles().map(|(k, s)| (k, *s)).collect();
+        Ok(Self {
+            robot,
+            case: u32::from(scenario.case),
+            scenario,
+            scenario_hash,
+            sim: None,
+            last_uncertainty: None,
+            steps,
+            next_step: 0,
+        })
     }
 
     fn sim(&mut self) -> Result<&mut Simulator, DriverError> {
@@ -79,6 +93,7 @@ impl Driver for SimDriver {
             self.scenario.substeps,
         ));
         self.case = session.initial_case;
+        self.next_step = 0;
         Ok(())
     }
 
@@ -89,15 +104,19 @@ impl Driver for SimDriver {
 
     fn write(&mut self, tau: [f64; 2]) -> Result<(), DriverError> {
         let tau = Vec2::from(tau);
-        let steps = &self.scenario;
         let sim = self.sim.as_mut().ok_or_else(|| DriverError::Fault("the simulator has no session yet".into()))?;
         // The schedule's parameter steps at their cycle, after the runtime's case switch of
         // that cycle (as the lockstep study applies them).
+        // The steps are in time order: a cursor walks them, so a cycle costs the same
+        // whatever the schedule holds.
         let k = sim.cycle();
-        for (_, step) in steps.step_cycles().filter(|(at, s)| *at == k && s.steps_parameters()) {
-            let mut u = sim.true_robot().uncertainty;
-            step.apply_parameters(&mut u);
-            sim.set_uncertainty(u);
+        while let Some(&(at, step)) = self.steps.get(self.next_step).filter(|(at, _)| *at <= k) {
+            self.next_step += 1;
+            if at == k && step.steps_parameters() {
+                let mut u = sim.true_robot().uncertainty;
+                step.apply_parameters(&mut u);
+                sim.set_uncertainty(u);
+            }
         }
         let uncertainty = sim.total_uncertainty(tau).ok();
         sim.advance(tau).map_err(|e| DriverError::Fault(e.to_string()))?;

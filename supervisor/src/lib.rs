@@ -13,6 +13,7 @@ use clap::{Parser, Subcommand};
 use serde_json::json;
 use tightloop::contract::pacing::{Pacing, Wait};
 use tightloop::contract::signals;
+use tightloop::contract::text::{printable, printable_lines};
 use tightloop::scenario::Drill;
 use tightloop::{LawKind, Scenario, Vec2};
 use tightloop_fleet::{CommandKind, Loop, ZenohArgs};
@@ -619,16 +620,20 @@ fn wait_of(args: &RunArgs, s: &Scenario) -> anyhow::Result<Wait> {
 fn dry_run(s: &Scenario, robot: &tightloop::Robot) -> anyhow::Result<()> {
     s.check_workspace(robot)?;
     controller::Preset::load(&s.controller.preset, s.rate_hz)?;
+    // The session carries the case switches within the run; steps after its end never apply.
+    let after_end = s.step_cycles().filter(|&(k, _)| k > s.cycles()).count();
     println!(
-        "ok: {} at {} Hz for {} s ({} cycles), case {}, law {}, preset {}, {} case switches, {} drills{}",
-        s.name,
+        "ok: {} at {} Hz for {} s ({} cycles), case {}, law {}, preset {}, {} case switches, {} parameter steps{}, {} drills{}",
+        printable(&s.name),
         s.rate_hz,
         s.duration_s,
         s.cycles(),
         s.case,
         s.controller.law,
-        s.controller.preset,
-        s.schedule.len(),
+        printable(&s.controller.preset),
+        s.switch_cycles().count(),
+        s.schedule.iter().filter(|st| st.steps_parameters()).count(),
+        if after_end > 0 { format!(" ({after_end} steps after the run's end, which never apply)") } else { String::new() },
         s.drill.len(),
         s.standby.map(|st| format!(", standby after {} misses", st.takeover_after_misses)).unwrap_or_default()
     );
@@ -675,7 +680,7 @@ fn run_supervised(args: RunArgs) -> anyhow::Result<bool> {
         eprintln!("warning: {w}");
     }
     let report = tightloop_run::run::run(&options)?;
-    print!("{}", tightloop_run::run::summary(&report));
+    print!("{}", printable_lines(&tightloop_run::run::summary(&report)));
     println!(
         "wrote {}/report.json, trace.csv, outcomes.csv, *.hgrm, jitter.png, timeline.png, tracking.png",
         out.display()
@@ -701,7 +706,8 @@ where
         }
     };
     match cli.command {
-        Command::Run(_) => signals::catch(),
+        // A rebuild stops on Ctrl-C between two samples and removes its scratch folder.
+        Command::Run(_) | Command::Report { .. } => signals::catch(),
         _ => signals::unblock(),
     }
     // The terminal shows warnings and errors as they happen; RUST_LOG chooses otherwise.
@@ -747,7 +753,7 @@ where
                     return 2;
                 }
                 Err(e) => {
-                    eprintln!("error: {e:#}");
+                    eprintln!("error: {}", printable_lines(&format!("{e:#}")));
                     return 2;
                 }
             }
@@ -755,7 +761,7 @@ where
         Command::Doctor { seconds, json, out } => doctor(seconds, json, out),
         Command::Report { dir, out } => match tightloop_run::rebuild::rebuild(&dir, out.as_deref()) {
             Ok(report) => {
-                print!("{}", tightloop_run::run::summary(&report));
+                print!("{}", printable_lines(&tightloop_run::run::summary(&report)));
                 println!("rebuilt from {}/{}", dir.display(), tightloop_run::recording::FILE);
                 Ok(())
             }
@@ -802,7 +808,8 @@ where
     match result {
         Ok(()) => 0,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            // An error may quote a file or a peer: its words are shown, not sent to the terminal.
+            eprintln!("error: {}", printable_lines(&format!("{e:#}")));
             1
         }
     }

@@ -119,3 +119,43 @@ pub fn decode_kernel_page(data: &[u8]) -> Vec<tightloop_kernel::RawEvent> {
     tightloop_kernel::decode_page(data, 3, &formats, &mut out);
     out
 }
+
+/// Bytes as the stamps and counters of a recording's states, each 12 bytes: k's step from
+/// the previous state (a u64, read as a jump of any size) and `skipped_before` (a u32),
+/// behind a valid header of 10^6 s at 10 kHz (10^10 cycles). Whatever they claim, the report
+/// holds no more rows than the states and the run's allowance of cycles without a sample
+/// ([`tightloop_run::analysis::UNBACKED_FLOOR`]), and the claims it refused are named.
+pub fn crafted_recording(data: &[u8]) {
+    use tightloop::contract::StateSample;
+    use tightloop_run::recording::{Item, Writer};
+    let dir = run_folder();
+    let text = include_str!("../../config/scenarios/default.toml")
+        .replace("duration_s = 10.0", "duration_s = 1e6")
+        .replace("rate_hz = 1000", "rate_hz = 10000");
+    let header = serde_json::json!({"scenario_toml": text, "mode": "realtime"});
+    let mut w = Writer::create(&dir.join("run.mcap"), &header, 0).expect("a recording");
+    let mut k = 0u64;
+    let mut states = 0u64;
+    for field in data.chunks_exact(12) {
+        let step = u64::from_le_bytes(field[..8].try_into().expect("8 bytes"));
+        let skipped_before = u32::from_le_bytes(field[8..].try_into().expect("4 bytes"));
+        k = k.wrapping_add(step);
+        w.item(&Item::State(StateSample { k, skipped_before, ideal_ns: 0, ..Default::default() })).expect("a state");
+        states += 1;
+    }
+    w.finish(&serde_json::json!({}), 1).expect("the end");
+    let result = tightloop_run::rebuild::report_of(&dir, &dir.join("scratch"));
+    let rows = std::fs::read_to_string(dir.join("scratch/outcomes.csv")).map_or(0, |t| t.lines().count() as u64);
+    let _ = std::fs::remove_dir_all(&dir);
+    let bound = tightloop_run::analysis::UNBACKED_FLOOR + 2 * states + 1;
+    assert!(rows <= bound, "{rows} rows of outcomes from {states} states (bound {bound})");
+    match result {
+        Ok(report) => {
+            if report["out_of_range_samples"].as_u64().unwrap_or(0) > 0 {
+                let reasons = report["verdict_reasons"].to_string();
+                assert!(reasons.contains("(its `k`") || reasons.contains("beyond the run"), "{reasons}");
+            }
+        }
+        Err(e) => one_error(&format!("{e:#}")),
+    }
+}

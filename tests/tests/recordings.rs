@@ -96,3 +96,24 @@ proptest! {
         }
     }
 }
+
+/// A state's crafted k step and `skipped_before`: small, near the buffers' allowance, or huge.
+fn crafted_state() -> impl Strategy<Value = (u64, u32)> {
+    let step = prop_oneof![0..4u64, 16_000..17_000u64, 1_000_000..2_000_000u64, any::<u64>()];
+    let skipped = prop_oneof![Just(0u32), 0..20_000u32, any::<u32>()];
+    (step, skipped)
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 24, failure_persistence: None, ..ProptestConfig::default() })]
+
+    /// Stamps and counters crafted in a valid recording of 10^10 planned cycles: the report
+    /// stays within what the states can account for, and names the field it refused.
+    #[test]
+    fn a_recording_with_crafted_stamps_gives_a_bounded_report(states in proptest::collection::vec(crafted_state(), 1..40)) {
+        let bytes: Vec<u8> = states.iter().flat_map(|(step, skipped)| {
+            step.to_le_bytes().into_iter().chain(skipped.to_le_bytes())
+        }).collect();
+        tests::fuzz::crafted_recording(&bytes);
+    }
+}

@@ -250,3 +250,55 @@ fn a_disk_that_fills_during_a_run_stops_it_safely_and_names_the_file() {
     assert_eq!(r["recording"]["truncated"], true, "{}", r["recording"]);
     assert!(r["recording"]["truncated_after_k"].as_u64().is_some_and(|k| k > 0), "{}", r["recording"]);
 }
+
+/// A recording whose header is a valid scenario of 10^6 s at 10 kHz (10^10 cycles), with
+/// states of its own making.
+fn crafted_recording(dir: &Path, states: &[tightloop::contract::StateSample]) {
+    use tightloop_run::recording::{Item, Writer};
+    std::fs::create_dir_all(dir).unwrap();
+    let text = std::fs::read_to_string(tests::workspace_root().join("config/scenarios/default.toml")).unwrap();
+    let text = text.replace("duration_s = 10.0", "duration_s = 1e6").replace("rate_hz = 1000", "rate_hz = 10000");
+    let header = serde_json::json!({"scenario_toml": text, "mode": "realtime"});
+    let mut w = Writer::create(&dir.join("run.mcap"), &header, 0).unwrap();
+    for s in states {
+        w.item(&Item::State(*s)).unwrap();
+    }
+    w.finish(&serde_json::json!({}), 1).unwrap();
+}
+
+#[test]
+fn a_crafted_recording_that_claims_ten_billion_cycles_is_bounded_and_named() {
+    use tightloop::contract::StateSample;
+    let state = |k: u64, skipped_before: u32| StateSample { k, skipped_before, ..Default::default() };
+    for (name, states, field) in [
+        ("k", vec![state(10_000_000_000, 0)], "(its `k`)"),
+        ("skipped", vec![state(0, 0), state(u64::from(u32::MAX), u32::MAX)], "`skipped_before`"),
+    ] {
+        let dir = scratch(&format!("report_crafted_{name}"));
+        crafted_recording(&dir, &states);
+        assert!(std::fs::metadata(dir.join("run.mcap")).unwrap().len() < 8192);
+        let out = scratch(&format!("report_crafted_{name}_out"));
+        // Built (if need be) before the clock starts.
+        tests::binary("tightloop");
+        let started = std::time::Instant::now();
+        let rebuilt = report(&dir, &out);
+        let took = started.elapsed();
+        let stdout = String::from_utf8_lossy(&rebuilt.stdout);
+        assert!(took < std::time::Duration::from_secs(5), "{name}: {took:?}");
+        assert!(rebuilt.status.success(), "{name}: {}", String::from_utf8_lossy(&rebuilt.stderr));
+        let report = read_json(&out.join("report.json"));
+        assert_eq!(report["verdict"], "fail");
+        let reasons = report["verdict_reasons"].to_string();
+        assert!(reasons.contains(field), "{name}: {reasons}");
+        assert!(stdout.contains(field), "{name}: the summary does not name the field: {stdout}");
+        // Bounded by what the recording holds: no more than a state's own rows.
+        let outcomes = std::fs::metadata(out.join("outcomes.csv")).unwrap().len();
+        assert!(outcomes < 1 << 20, "{name}: outcomes.csv of {outcomes} bytes");
+        let left: Vec<_> = std::fs::read_dir(&out)
+            .unwrap()
+            .flatten()
+            .filter(|e| e.file_name().to_string_lossy().starts_with(".report-"))
+            .collect();
+        assert!(left.is_empty(), "{name}: scratch left behind");
+    }
+}

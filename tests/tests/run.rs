@@ -485,6 +485,19 @@ fn a_second_run_or_plant_on_a_live_prefix_is_refused_at_once() {
     assert_eq!(second_plant.status.code(), Some(1), "{err}");
     assert!(err.contains("is in use") && err.contains(&plant), "{err}");
 
+    // A second primary controller: refused before it opens a port, naming the first one.
+    let controller = pids["controller"].as_u64().unwrap().to_string();
+    let started = std::time::Instant::now();
+    let second_controller = Command::new(tests::binary("tightloop-controller"))
+        .args(["--prefix", &p, "--role", "primary", "--scenario"])
+        .arg(out.join("scenario.toml"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&second_controller.stderr);
+    assert_eq!(second_controller.status.code(), Some(1), "{err}");
+    assert!(err.contains("its controller is pid") && err.contains(&controller), "{err}");
+    assert!(started.elapsed() < Duration::from_secs(2), "refused after {:?}", started.elapsed());
+
     // The first run went on undisturbed: every sample its own.
     let output = first.wait_with_output().unwrap();
     assert!(matches!(output.status.code(), Some(0 | 2)), "{}", String::from_utf8_lossy(&output.stderr));
@@ -599,4 +612,57 @@ fn a_lockstep_run_says_its_pace_and_how_long_it_has_to_go() {
     assert!((to_go - (50_000 - k) as f64 / per_s).abs() <= 1.0, "{:?}", pace[0]);
     // Without a terminal, one plain line says it too.
     assert!(stderr.contains("lockstep:") && stderr.contains("s to go"), "{stderr}");
+}
+
+#[test]
+fn files_another_user_plants_neither_block_nor_refuse_a_run() {
+    let _guard = serial();
+    if !tests::privileged(&["setpriv"], "planting files as another user") {
+        return;
+    }
+    let p = prefix("planted");
+    let hex: String = p.bytes().map(|b| format!("{b:02x}")).collect();
+    let as_nobody = |script: &str| {
+        Command::new("setpriv")
+            .args(["--reuid", "65534", "--regid", "65534", "--clear-groups", "sh", "-c", script])
+            .output()
+            .unwrap()
+    };
+    // Where the locks once were, in the world-writable /tmp: a FIFO, a file of escape
+    // sequences, a 256 MB sparse file, and the folder root's locks would fall back to.
+    let planted: Vec<String> = ["supervisor", "plant", "controller", "standby"]
+        .iter()
+        .map(|r| format!("/tmp/tightloop-{hex}.{r}.lock"))
+        .collect();
+    let script = format!(
+        "mkfifo {0}; printf '\\033]0;owned\\007\\033[2J' > {1}; truncate -s 256M {2}; mkfifo {3}; mkdir -p /tmp/tightloop-0",
+        planted[0], planted[1], planted[2], planted[3]
+    );
+    let made = as_nobody(&script);
+    assert!(made.status.success(), "{}", String::from_utf8_lossy(&made.stderr));
+    // Root's own lock folder takes no file of another user's.
+    let lock_dir = tightloop::contract::lock::lock_dir().unwrap();
+    let into = as_nobody(&format!("mkfifo {}/tightloop-{hex}.supervisor.lock", lock_dir.display()));
+    assert!(!into.status.success(), "another user planted a FIFO in {}", lock_dir.display());
+
+    let out = scratch("planted");
+    tests::binary("tightloop");
+    let started = std::time::Instant::now();
+    let (output, report) = run(&["--lockstep", "--duration", "0.5", "--prefix", &p], &out);
+    assert!(output.status.success(), "{report}");
+    assert_eq!(report["cycles"], 500);
+    assert!(started.elapsed() < Duration::from_secs(30), "{:?}", started.elapsed());
+    // The locks are gone once the run is.
+    for role in ["supervisor", "plant", "controller"] {
+        let path = lock_dir.join(format!("tightloop-{hex}.{role}.lock"));
+        assert!(!path.exists(), "{} left behind", path.display());
+    }
+    for path in &planted {
+        let _ = std::fs::remove_file(path);
+    }
+    // Only a folder nobody made: one root made for itself stays.
+    let fallback = std::path::Path::new("/tmp/tightloop-0");
+    if std::fs::metadata(fallback).is_ok_and(|m| std::os::unix::fs::MetadataExt::uid(&m) == 65534) {
+        let _ = std::fs::remove_dir(fallback);
+    }
 }

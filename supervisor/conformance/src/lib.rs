@@ -139,6 +139,26 @@ fn drive(h: &Harness, controller: &mut Controller, script: &dyn Fn(u64) -> Answe
     }
 }
 
+/// The process groups of the candidates now running: an interrupt kills them all before the
+/// harness exits, so that Ctrl-C leaves no candidate behind.
+static RUNNING: std::sync::Mutex<Vec<i32>> = std::sync::Mutex::new(Vec::new());
+
+/// From now on SIGINT and SIGTERM end the harness at once, and every candidate with it.
+fn stop_candidates_on_interrupt() {
+    contract::signals::catch();
+    std::thread::spawn(|| loop {
+        if contract::signals::requested() {
+            for group in RUNNING.lock().map(|g| g.clone()).unwrap_or_default() {
+                // SAFETY: signalling a process group this harness created.
+                unsafe { libc::kill(-group, libc::SIGKILL) };
+            }
+            eprintln!("interrupted: the candidate was stopped; no conformance table");
+            std::process::exit(130);
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    });
+}
+
 /// The candidate process, through the shell, in its own process group.
 struct Candidate {
     child: Child,
@@ -153,6 +173,9 @@ impl Candidate {
         p.args(["-c", &line]).stdin(Stdio::null()).stdout(Stdio::null()).stderr(err);
         std::os::unix::process::CommandExt::process_group(&mut p, 0);
         let child = p.spawn().with_context(|| format!("starting `{line}`"))?;
+        if let Ok(mut running) = RUNNING.lock() {
+            running.push(child.id() as i32);
+        }
         Ok(Self { child, stderr: stderr.to_owned() })
     }
 
@@ -194,6 +217,10 @@ impl Drop for Candidate {
         if self.exited().is_none() {
             self.kill9();
         }
+        let group = self.child.id() as i32;
+        if let Ok(mut running) = RUNNING.lock() {
+            running.retain(|&g| g != group);
+        }
     }
 }
 
@@ -216,6 +243,7 @@ fn session(robot: &Robot, scenario: &Scenario, cycles: u64) -> anyhow::Result<Se
 
 pub fn run(plant_cmd: &str, out: &Path) -> anyhow::Result<Conformance> {
     fs::create_dir_all(out).with_context(|| format!("--out: cannot create {}", out.display()))?;
+    stop_candidates_on_interrupt();
     contract::quiet_logs();
     contract::clean_stale_resources();
     let robot = Robot::default();

@@ -2,7 +2,6 @@
 //! through it offline must give the recorded torques bit for bit (as copper-rs replays its
 //! logs). The first cycle where they differ, if any, is where to look.
 
-use std::fs;
 use std::io::{BufRead, BufReader};
 use std::path::Path;
 
@@ -35,12 +34,17 @@ pub struct Replay {
 /// cycle to `on_cycle` until it returns false. A file of another version, or one cut short, is
 /// refused with one error.
 pub fn read_trace(path: &Path, mut on_cycle: impl FnMut(Recorded) -> bool) -> anyhow::Result<()> {
-    let file = fs::File::open(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let file =
+        tightloop::contract::files::open_regular(path).with_context(|| format!("cannot read {}", path.display()))?;
     let mut reader = BufReader::new(file);
     let mut line = String::new();
     let mut read = |line: &mut String| -> anyhow::Result<bool> {
         line.clear();
-        let n = reader.read_line(line).with_context(|| format!("cannot read {}", path.display()))?;
+        // A line of the trace is a few hundred bytes: one without an end within 64 KiB is
+        // not the trace's, and is not read into memory whole.
+        let n = std::io::Read::take(&mut reader, 1 << 16)
+            .read_line(line)
+            .with_context(|| format!("cannot read {}", path.display()))?;
         if n > 0 && !line.ends_with('\n') {
             bail!("{}: truncated (the last line has no end)", path.display());
         }
@@ -86,7 +90,7 @@ pub fn replay(dir: &Path) -> anyhow::Result<Replay> {
         bail!("{}: no such run folder", dir.display());
     }
     let scenario: Scenario = tightloop::config::from_toml_file(&dir.join("scenario.toml"))?;
-    let report: serde_json::Value = fs::read_to_string(dir.join("report.json"))
+    let report: serde_json::Value = tightloop::contract::files::read_regular_text(&dir.join("report.json"), 64 << 20)
         .ok()
         .and_then(|t| serde_json::from_str(&t).ok())
         .unwrap_or_default();

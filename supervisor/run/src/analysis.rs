@@ -21,6 +21,12 @@ use tightloop_record::CycleRecord;
 
 /// How far past the newest state a sample's k may be (twice the subscribers' buffer).
 const MAX_JUMP: u64 = 2 * tightloop::contract::MAX_BUFFER as u64;
+/// Cycles the run may account without a sample of their own (skipped or lost) beyond one per
+/// state it holds: a state's k and `skipped_before` say how many cycles came before it, and
+/// every one of them becomes a row of outcomes.csv. A real run skips or loses a small share
+/// of its cycles; a crafted or broken stream that claims more than it holds is refused, so
+/// that a 3 KB recording cannot make gigabytes of output.
+pub const UNBACKED_FLOOR: u64 = 1 << 20;
 /// Points kept for the tracking figure: every cycle up to this many, then every 2nd, 4th, ...
 const TRACKING_POINTS: usize = 16_384;
 /// Bins of the timeline figure, at most (and never narrower than 10 ms).
@@ -86,11 +92,56 @@ pub struct Seen {
     pub since_on_time_before_trip: SinceOnTime,
     pub first_clocked: Option<StateSample>,
     pub last_clocked: Option<StateSample>,
-    /// Samples whose k lies outside the run (a plant that runs longer than the run).
+    /// Samples whose k lies outside the run (a plant that runs longer than the run), or
+    /// that claim more cycles before them than the run can account for.
     pub out_of_range: u64,
+    /// The first state refused, and why.
+    pub first_refused: Option<Refused>,
+    /// States accounted, and the cycles before them that no sample of their own backs.
+    pub states_accepted: u64,
+    pub unbacked: u64,
     pub host_first: Option<HostSample>,
     pub host_last: Option<HostSample>,
     pub host_samples: usize,
+}
+
+/// A state out of sequence: which of its fields said what the run cannot account for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Refused {
+    pub k: u64,
+    pub field: StateField,
+    /// Cycles it claimed came before it without a sample.
+    pub claimed: u64,
+    /// The most the run could still account for without samples.
+    pub allowed: u64,
+}
+
+/// The fields of a state that say where it lies in the run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StateField {
+    /// Beyond the run's planned cycles.
+    KBeyondRun,
+    /// Further ahead of the newest state than its skips and the buffers explain.
+    KAhead,
+    /// More cycles skipped or lost before it than the run holds states.
+    SkippedBefore,
+}
+
+impl Refused {
+    /// One sentence for the verdict's reasons, naming the field.
+    pub fn describe(&self, planned: u64) -> String {
+        match self.field {
+            StateField::KBeyondRun => format!("state k = {} (its `k`) lies beyond the run's {planned} cycles", self.k),
+            StateField::KAhead => format!(
+                "state k = {} (its `k`) lies {} cycles ahead of where the run stood, more than its `skipped_before` and the buffers explain ({})",
+                self.k, self.claimed, self.allowed
+            ),
+            StateField::SkippedBefore => format!(
+                "state k = {} says {} cycles before it have no sample (its `k` and `skipped_before`), more than the run's states can account for ({})",
+                self.k, self.claimed, self.allowed
+            ),
+        }
+    }
 }
 
 /// What became of the cycles since the last on-time one.
@@ -176,12 +227,9 @@ impl Analysis {
         // full buffer; further than that, its k is garbage that would have every cycle up to
         // it accounted as lost. Telemetry answers a state the supervisor has (nearly) seen.
         let newest = self.seen.newest.map(|n| n.k);
-        let state_too_far = |s: &StateSample| {
-            newest.is_some_and(|n| s.k > n.saturating_add(u64::from(s.skipped_before)).saturating_add(MAX_JUMP))
-        };
         let telemetry_too_far = |k: u64| k > newest.unwrap_or(0).saturating_add(MAX_JUMP);
         match *item {
-            Item::State(s) if s.k > planned || state_too_far(&s) => self.seen.out_of_range += 1,
+            Item::State(s) if self.refuse(&s, planned) => self.seen.out_of_range += 1,
             Item::Telemetry(t) if t.k > planned || telemetry_too_far(t.k) => self.seen.out_of_range += 1,
             Item::State(s) => {
                 let seen = &mut self.seen;
@@ -236,6 +284,31 @@ impl Analysis {
             self.take(&r)?;
         }
         Ok(())
+    }
+
+    /// Whether state `s` is out of sequence (and why, the first time): beyond the run, far
+    /// ahead of the newest state, or claiming more cycles without samples before it than the
+    /// run can account for. A state taken counts its claim against that budget.
+    fn refuse(&mut self, s: &StateSample, planned: u64) -> bool {
+        // The first state is measured from k = 0, where every plant starts.
+        let next = self.seen.newest.map_or(0, |n| n.k.saturating_add(1));
+        let claimed = s.k.saturating_sub(next);
+        let ahead = next.saturating_add(u64::from(s.skipped_before)).saturating_add(MAX_JUMP);
+        let allowed = (UNBACKED_FLOOR + self.seen.states_accepted).saturating_sub(self.seen.unbacked);
+        let field = if s.k > planned {
+            StateField::KBeyondRun
+        } else if s.k > ahead {
+            StateField::KAhead
+        } else if claimed > allowed {
+            StateField::SkippedBefore
+        } else {
+            self.seen.states_accepted += 1;
+            self.seen.unbacked += claimed;
+            return false;
+        };
+        let allowed = if field == StateField::KAhead { ahead.saturating_sub(next) } else { allowed };
+        self.seen.first_refused.get_or_insert(Refused { k: s.k, field, claimed, allowed });
+        true
     }
 
     fn take(&mut self, r: &Resolved) -> anyhow::Result<()> {

@@ -54,11 +54,15 @@ impl Events {
     }
 
     /// Gathers a child's stderr on a thread: JSON event lines into the log (warnings and
-    /// errors shown at once), anything else passed through to the terminal.
-    pub fn gather(&self, role: &'static str, stderr: std::process::ChildStderr) {
+    /// errors shown at once), anything else passed through to the terminal. The last lines
+    /// are kept in the returned tail, for a report of why the child ended.
+    pub fn gather(&self, role: &'static str, stderr: std::process::ChildStderr) -> StderrTail {
         let tx = self.tx.clone();
+        let tail = StderrTail::default();
+        let kept = tail.clone();
         std::thread::spawn(move || {
             for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+                kept.keep(&line);
                 match serde_json::from_str::<Value>(&line) {
                     Ok(Value::Object(mut map)) => {
                         map.insert("t_ns".into(), json!(monotonic_ns()));
@@ -79,6 +83,7 @@ impl Events {
                 }
             }
         });
+        tail
     }
 
     /// The first and last cycle of every episode of misses or skips the accounting kept, as
@@ -109,6 +114,40 @@ impl Events {
         self.list.extend(self.rx.try_iter());
         self.list.sort_by_key(|e| e["t_ns"].as_u64().unwrap_or(0));
         std::mem::take(&mut self.list)
+    }
+}
+
+/// The last lines a child wrote to stderr (its error, where it failed), each cut to a
+/// bounded length: what a report quotes of a child that ended early.
+#[derive(Clone, Default)]
+pub struct StderrTail(std::sync::Arc<std::sync::Mutex<std::collections::VecDeque<String>>>);
+
+impl StderrTail {
+    const LINES: usize = 4;
+    const CHARS: usize = 300;
+
+    fn keep(&self, line: &str) {
+        // A JSON event line says its words in `error` or `message`.
+        let words = match serde_json::from_str::<Value>(line) {
+            Ok(v) => ["error", "message", "fields"]
+                .iter()
+                .find_map(|f| v[f].as_str().map(str::to_owned))
+                .unwrap_or_else(|| v.to_string()),
+            Err(_) => line.to_owned(),
+        };
+        let words: String = words.chars().take(Self::CHARS).collect();
+        if let Ok(mut lines) = self.0.lock() {
+            if lines.len() == Self::LINES {
+                lines.pop_front();
+            }
+            lines.push_back(words);
+        }
+    }
+
+    /// The lines kept, joined, or None if the child said nothing.
+    pub fn text(&self) -> Option<String> {
+        let lines = self.0.lock().ok()?;
+        (!lines.is_empty()).then(|| lines.iter().cloned().collect::<Vec<_>>().join(" | "))
     }
 }
 

@@ -43,6 +43,9 @@ pub struct Launched {
     pub lines: std::sync::mpsc::Receiver<String>,
     /// Its first line: what it obtained (pinning, SCHED_FIFO, mlockall).
     pub report: Value,
+    /// The last lines of its stderr.
+    pub stderr: crate::events::StderrTail,
+    role: &'static str,
 }
 
 impl Launched {
@@ -56,23 +59,37 @@ impl Launched {
         events: &crate::events::Events,
     ) -> anyhow::Result<Self> {
         let mut child = spawn(bin, args)?;
-        if let Some(stderr) = child.stderr.take() {
-            events.gather(role, stderr);
-        }
+        let stderr = child.stderr.take().map(|e| events.gather(role, e)).unwrap_or_default();
         let lines = read_lines(&mut child);
         let first = match lines.recv_timeout(timeout) {
             Ok(line) if !line.is_empty() => line,
             Err(std::sync::mpsc::RecvTimeoutError::Disconnected) | Ok(_) => {
-                // Its output closed: it exited (its error is on the terminal, as `role: ...`).
-                let code = stop_child(&mut child, Duration::from_millis(500));
-                bail!("{bin} exited before it was ready (exit code {code:?}); its error is above");
+                // Its output closed: it exited. Its stderr closes with it; give the reader
+                // a moment to keep the last lines.
+                let status = wait_status(&mut child, Duration::from_millis(500));
+                std::thread::sleep(Duration::from_millis(50));
+                bail!("{bin} exited before it was ready ({}){}", status, said(&stderr));
             }
             Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {
                 stop_child(&mut child, Duration::ZERO);
-                bail!("{bin} did not start within {} s", timeout.as_secs());
+                bail!("{bin} did not start within {} s{}", timeout.as_secs(), said(&stderr));
             }
         };
-        Ok(Self { child, lines, report: parse(&first) })
+        Ok(Self { child, lines, report: parse(&first), stderr, role })
+    }
+
+    /// If it has exited: which role, how (exit code or signal) and its last words, in one
+    /// sentence for a report.
+    pub fn exited(&mut self) -> Option<String> {
+        let status = self.child.try_wait().ok()??;
+        // Its stderr closes with it: a moment for the reader to keep the last lines.
+        std::thread::sleep(Duration::from_millis(50));
+        Some(format!("the {} exited ({}){}", self.role, describe(status), said(&self.stderr)))
+    }
+
+    /// How it ended, once it has (exit code or signal), for the report.
+    pub fn ended(&mut self) -> Option<String> {
+        self.child.try_wait().ok().flatten().map(describe)
     }
 
     pub fn pid(&self) -> u32 {
@@ -95,6 +112,36 @@ impl Launched {
         }
         (code, last.map_or(Value::Null, |l| parse(&l)))
     }
+}
+
+/// How a child ended, in words: its exit code, or the signal that killed it.
+pub fn describe(status: std::process::ExitStatus) -> String {
+    use std::os::unix::process::ExitStatusExt;
+    match (status.code(), status.signal()) {
+        (Some(code), _) => format!("exit code {code}"),
+        (None, Some(signal)) => format!("killed by signal {signal}"),
+        _ => "ended".to_owned(),
+    }
+}
+
+/// Waits up to `grace` for a child that closed its output, then stops it: how it ended.
+fn wait_status(child: &mut Child, grace: Duration) -> String {
+    let until = std::time::Instant::now() + grace;
+    while std::time::Instant::now() < until {
+        if let Ok(Some(status)) = child.try_wait() {
+            return describe(status);
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    match stop_child(child, Duration::ZERO) {
+        Some(code) => format!("exit code {code}"),
+        None => "it closed its output and was stopped".to_owned(),
+    }
+}
+
+/// "; it said: ..." with a child's last stderr lines, or nothing.
+fn said(tail: &crate::events::StderrTail) -> String {
+    tail.text().map_or(String::new(), |t| format!("; it said: {t}"))
 }
 
 /// Reads a child's stdout lines on a thread.

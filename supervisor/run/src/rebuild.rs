@@ -3,7 +3,9 @@
 //! files are made in a scratch folder and moved into place only when the whole recording
 //! has been read: a recording of another version gets one error and leaves the folder as it
 //! was. A recording cut off (the supervisor killed, the disk full) is recovered: the report
-//! covers every cycle it holds and says `recording.truncated`.
+//! covers every cycle it holds and says `recording.truncated`. What the recording claims is
+//! bounded by what it holds (the analysis refuses states that claim more cycles before them
+//! than the run can account for), and an interrupt removes the scratch folder.
 
 use std::fs;
 use std::path::{Path, PathBuf};
@@ -81,6 +83,8 @@ fn analyse(dir: &Path, scratch: &Path) -> anyhow::Result<(RunHeader, crate::anal
             Ok(())
         },
         |item| match state.borrow_mut().as_mut() {
+            // Ctrl-C ends the rebuild here, and `rebuild` removes what it made.
+            _ if tightloop::contract::signals::requested() => anyhow::bail!("interrupted: nothing was written"),
             Some((_, analysis)) => analysis.push(&item),
             None => anyhow::bail!("{}: samples before the recording's /run header", dir.display()),
         },

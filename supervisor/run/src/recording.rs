@@ -358,12 +358,14 @@ pub fn read_all(
         bail!("{}: no such run folder", dir.display());
     }
     let path = dir.join(FILE);
-    let mut file = File::open(&path).with_context(|| {
-        format!(
+    let mut file = match tightloop::contract::files::open_regular(&path) {
+        Ok(file) => file,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => bail!(
             "{}: no {FILE} in this folder (not a run folder, or a run of a tightloop before recordings)",
             dir.display()
-        )
-    })?;
+        ),
+        Err(e) => bail!("{}: {e}", path.display()),
+    };
     let mut r = Reading {
         path: &path,
         on_header,

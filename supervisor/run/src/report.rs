@@ -497,8 +497,10 @@ pub fn assemble(run: &RunHeader, end: &Value, a: &crate::analysis::Analysed) -> 
         }
     }
     if seen.out_of_range > 0 {
+        let first =
+            seen.first_refused.map_or(String::new(), |r| format!("; the first: {}", r.describe(scenario.cycles())));
         reasons.push(format!(
-            "contract violation: {} samples with k out of sequence (beyond the run's {} cycles, or far ahead of the newest state)",
+            "contract violation: {} samples with k out of sequence (beyond the run's {} cycles, or far ahead of the newest state){first}",
             seen.out_of_range,
             scenario.cycles()
         ));
@@ -550,7 +552,9 @@ pub fn assemble(run: &RunHeader, end: &Value, a: &crate::analysis::Analysed) -> 
         "robot_file": h["robot_file"],
         // The loop ran to its end (done), or was interrupted, or its recording stops while it
         // ran (loop).
-        "phase": if truncated || interrupted { "loop" } else { "done" },
+        // A run whose loop never gave a state (its peers ended it at cycle 0) did not get
+        // past the loop either.
+        "phase": if truncated || interrupted || seen.newest.is_none() { "loop" } else { "done" },
         "session": h["session"],
         "prefix": h["prefix"],
         "planned_cycles": scenario.cycles(),

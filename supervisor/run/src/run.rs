@@ -134,7 +134,7 @@ impl Prepared {
     fn new(options: &RunOptions) -> anyhow::Result<Self> {
         // One run per prefix, before anything is written or opened: a second supervisor
         // would record the first one's samples as its own.
-        let lock = PrefixLock::take(&options.prefix, "supervisor")?;
+        let lock = PrefixLock::take(&options.prefix, tightloop::contract::lock::LockRole::Supervisor)?;
         let scenario = &options.scenario;
         let preset = controller::Preset::load(&scenario.controller.preset, scenario.rate_hz)?;
         scenario.check_workspace(&options.robot)?;
@@ -303,6 +303,10 @@ impl Peers {
             if !prepared.wait(Duration::from_millis(2)) {
                 return self.end_early(options, prepared, &waiting, format!("interrupted while {waiting}"), true);
             }
+            // A peer that died is named at once, not after the wait.
+            if let Some(why) = self.exited() {
+                return self.end_early(options, prepared, &waiting, format!("{why}, while {waiting}"), false);
+            }
             if Instant::now() > ready_by {
                 let reason =
                     format!("no plant subscribed to {prefix}/command within {} s", prepared.plant_wait.as_secs());
@@ -327,6 +331,10 @@ impl Peers {
             if !prepared.wait(Duration::from_millis(2)) {
                 let reason = "interrupted while waiting for the plant's answer to the session".to_owned();
                 return self.end_early(options, prepared, "session", reason, true);
+            }
+            if let Some(why) = self.exited() {
+                let reason = format!("{why}, while waiting for the plant's answer to the session");
+                return self.end_early(options, prepared, "session", reason, false);
             }
             if Instant::now() > ready_by + Duration::from_secs(5) {
                 let reason = "the plant did not answer the session (a plant of an older contract?)".to_owned();
@@ -356,6 +364,17 @@ impl Peers {
         Ok(Handshake::Accepted(Box::new(reply)))
     }
 
+    /// The first launched peer found to have exited, said in one sentence.
+    fn exited(&mut self) -> Option<String> {
+        if let Some(why) = self.controller.exited() {
+            return Some(why);
+        }
+        if let Some(why) = self.standby.as_mut().and_then(Launched::exited) {
+            return Some(why);
+        }
+        self.plant.as_mut().and_then(Launched::exited)
+    }
+
     /// Stops and releases the peers of a run that ends before its loop, and writes its report.
     fn end_early(
         &mut self,
@@ -373,7 +392,8 @@ impl Peers {
             s.finish(Duration::from_secs(2));
         }
         let plant_exit = self.plant.as_mut().map(|p| p.finish(Duration::from_secs(2)).0);
-        let processes = json!({"controller_exit": controller_exit, "plant_exit": plant_exit});
+        let processes = json!({"controller_exit": controller_exit, "plant_exit": plant_exit,
+            "controller_ended": self.controller.ended(), "plant_ended": self.plant.as_mut().and_then(Launched::ended)});
         early_report(options, &prepared.preset.name, phase, reason, interrupted, processes).map(Handshake::Ended)
     }
 }
@@ -1121,6 +1141,10 @@ impl Live {
             "plant_outcome": plant_outcome,
             "controller_exit": controller_exit,
             "plant_exit": plant_exit,
+            // How each ended in words: a killed process has no exit code.
+            "controller_ended": peers.controller.ended(),
+            "plant_ended": peers.plant.as_mut().and_then(Launched::ended),
+            "standby_ended": peers.standby.as_mut().and_then(Launched::ended),
             "standby": peers.standby.as_ref().map_or(Value::Null, |s| s.report.clone()),
             "standby_outcome": standby_outcome,
             "standby_exit": standby_exit,

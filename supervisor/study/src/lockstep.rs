@@ -57,13 +57,20 @@ pub fn run_with_model(
     let mut cycles = Vec::with_capacity(total as usize);
     let mut diverged = None;
     let steps: Vec<(u64, tightloop::scenario::ScheduleStep)> = scenario.step_cycles().map(|(k, s)| (k, *s)).collect();
+    let mut next_step = 0;
     for k in 0..total {
         // The schedule's steps at the cycle the plant process applies them, in its order:
         // every case switch of the cycle first (the supervisor's injection, which the plant
         // runtime applies before its read), then every parameter step (the simulated plant's
         // own, in its write).
-        let due: Vec<&tightloop::scenario::ScheduleStep> =
-            steps.iter().filter(|(from_k, _)| *from_k == k).map(|(_, s)| s).collect();
+        // The steps are in time order: those due are the next ones (a cursor, so that a
+        // cycle costs the same whatever the schedule holds).
+        while steps.get(next_step).is_some_and(|(from_k, _)| *from_k < k) {
+            next_step += 1;
+        }
+        let due_to = next_step + steps[next_step..].iter().take_while(|(from_k, _)| *from_k == k).count();
+        let due: Vec<&tightloop::scenario::ScheduleStep> = steps[next_step..due_to].iter().map(|(_, s)| s).collect();
+        next_step = due_to;
         if !due.is_empty() {
             let mut u = plant.true_robot().uncertainty;
             for c in due.iter().filter_map(|s| s.case) {
