@@ -666,3 +666,41 @@ fn files_another_user_plants_neither_block_nor_refuse_a_run() {
         let _ = std::fs::remove_dir(fallback);
     }
 }
+
+#[test]
+fn a_controller_that_dies_before_the_session_is_named_at_once() {
+    let _guard = serial();
+    let p = prefix("dies-early");
+    let out = scratch("dies_early");
+    // An external plant that never comes: the supervisor would wait 120 s for it.
+    let mut run = tightloop()
+        .args(["run", "--plant", "external", "--quiet", "--prefix", &p, "--out"])
+        .arg(&out)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let pids_path = out.join("pids.json");
+    let by = std::time::Instant::now() + Duration::from_secs(30);
+    while !pids_path.exists() && std::time::Instant::now() < by {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    std::thread::sleep(Duration::from_millis(100));
+    let pids: Value = serde_json::from_str(&std::fs::read_to_string(&pids_path).unwrap()).unwrap();
+    // SAFETY: signalling the controller this test's run launched.
+    assert_eq!(unsafe { libc::kill(pids["controller"].as_i64().unwrap() as i32, libc::SIGKILL) }, 0);
+    let killed = std::time::Instant::now();
+    let status = loop {
+        if let Some(status) = run.try_wait().unwrap() {
+            break status;
+        }
+        assert!(killed.elapsed() < Duration::from_secs(10), "the run still waits for its plant");
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let report: Value = serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    assert_eq!(status.code(), Some(2), "{report}");
+    let reasons = report["verdict_reasons"].to_string();
+    assert!(reasons.contains("the controller exited (killed by signal 9)"), "{reasons}");
+    assert!(report["phase"].as_str().unwrap().starts_with("waiting for a plant"), "{report}");
+    assert_eq!(report["processes"]["controller_ended"], "killed by signal 9", "{report}");
+}
