@@ -749,12 +749,14 @@ impl Validate for Scenario {
                 format!("{} steps, at most {MAX_SCHEDULE_STEPS}", self.schedule.len()),
             ));
         }
-        let cases = self.schedule.iter().filter(|s| s.case.is_some()).count();
+        // Steps after the run's end (a scenario shortened with --duration) never reach the
+        // session; the rest must fit in it.
+        let cases = self.switch_cycles().filter(|&(k, _)| k <= self.cycles()).count();
         if cases > crate::contract::session::MAX_SCHEDULE {
             return Err(ConfigError::field(
                 "schedule",
                 format!(
-                    "{cases} steps with a case, at most {} (what a session carries to the plant)",
+                    "{cases} steps with a case within the run, at most {} (what a session carries to the plant)",
                     crate::contract::session::MAX_SCHEDULE
                 ),
             ));

@@ -24,6 +24,22 @@ fn kind_of(meta: &std::fs::Metadata) -> &'static str {
     }
 }
 
+/// That `path` (after its links) is a regular file of at most `limit` bytes, without opening
+/// it: for a file another program will open (Zenoh's key files, say).
+pub fn check_regular(path: &Path, limit: u64) -> io::Result<std::fs::Metadata> {
+    let meta = std::fs::metadata(path)?;
+    if !meta.file_type().is_file() {
+        return Err(io::Error::new(
+            io::ErrorKind::InvalidInput,
+            format!("it is {}, not a regular file", kind_of(&meta)),
+        ));
+    }
+    if meta.len() > limit {
+        return Err(io::Error::new(io::ErrorKind::InvalidData, format!("it holds more than {limit} bytes")));
+    }
+    Ok(meta)
+}
+
 /// Opens `path` for reading, without blocking on a FIFO, and refuses anything but a regular
 /// file (links are followed to what they name).
 pub fn open_regular(path: &Path) -> io::Result<File> {

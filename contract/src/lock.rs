@@ -68,22 +68,28 @@ pub enum LockError {
 /// The most of a lock file that is read: a pid and a newline.
 const HOLDER_BYTES: usize = 24;
 
-/// This user's lock folder: /run/tightloop for root (/run is root's alone), else
-/// `$XDG_RUNTIME_DIR/tightloop` (a 0700 folder the system made for the user), else
-/// `/tmp/tightloop-<uid>`. Made 0700 if it is missing; refused unless it is a real folder
-/// (not a link) of this user's, which no one else can write into.
+/// This user's lock folder, chosen by the uid alone (two processes of one user find the same
+/// folder whatever their environment): /run/tightloop for root (/run is root's alone), else
+/// `/run/user/<uid>/tightloop` where the system made that 0700 folder for the user, else
+/// `/tmp/tightloop-<uid>`, and if another user took that name first, the user's
+/// `~/.local/state/tightloop`. Made 0700 if it is missing; refused unless it is a real folder
+/// (not a link) of this user's that no one else can write into.
 pub fn lock_dir() -> Result<PathBuf, LockError> {
     // SAFETY: geteuid has no preconditions.
     let uid = unsafe { libc::geteuid() };
-    let candidates: Vec<PathBuf> = if uid == 0 {
-        vec![PathBuf::from("/run/tightloop"), PathBuf::from("/tmp/tightloop-0")]
+    let mut candidates = Vec::new();
+    if uid == 0 {
+        candidates.push(PathBuf::from("/run/tightloop"));
     } else {
-        let runtime = std::env::var_os("XDG_RUNTIME_DIR")
-            .map(PathBuf::from)
-            .filter(|p| p.is_absolute() && owned_private_dir(p, uid).is_ok())
-            .map(|p| p.join("tightloop"));
-        runtime.into_iter().chain([PathBuf::from(format!("/tmp/tightloop-{uid}"))]).collect()
-    };
+        let runtime = PathBuf::from(format!("/run/user/{uid}"));
+        if owned_private_dir(&runtime, uid).is_ok() {
+            candidates.push(runtime.join("tightloop"));
+        }
+    }
+    candidates.push(PathBuf::from(format!("/tmp/tightloop-{uid}")));
+    if let Some(home) = std::env::var_os("HOME").map(PathBuf::from).filter(|h| h.is_absolute()) {
+        candidates.push(home.join(".local/state/tightloop"));
+    }
     let mut last = None;
     for dir in candidates {
         match make_private_dir(&dir, uid) {
@@ -96,7 +102,7 @@ pub fn lock_dir() -> Result<PathBuf, LockError> {
 
 fn make_private_dir(dir: &Path, uid: u32) -> Result<(), LockError> {
     let folder = |why: String| LockError::Folder { path: dir.display().to_string(), why };
-    match std::fs::DirBuilder::new().mode(0o700).create(dir) {
+    match std::fs::DirBuilder::new().mode(0o700).recursive(true).create(dir) {
         Ok(()) => {}
         Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {}
         Err(e) => return Err(folder(format!("cannot be made ({e})"))),
@@ -205,9 +211,15 @@ impl PrefixLock {
 
 impl Drop for PrefixLock {
     fn drop(&mut self) {
-        // Removed while still locked: whoever opens the path next makes a new file.
-        let _ = std::fs::remove_file(&self.path);
-        let _ = self.file.flush();
+        // Removed while still locked (whoever opens the path next makes a new file), and only
+        // if the path is still this lock's file, not a successor's.
+        let ours = self.file.metadata().ok();
+        let there = std::fs::symlink_metadata(&self.path).ok();
+        if let (Some(a), Some(b)) = (ours, there) {
+            if a.ino() == b.ino() && a.dev() == b.dev() {
+                let _ = std::fs::remove_file(&self.path);
+            }
+        }
     }
 }
 

@@ -1,42 +1,74 @@
-//! Words that came from a file or a peer, made safe for a terminal: control characters (the
-//! escape that starts a terminal's sequences, C1 controls, DEL) are shown as `\x1b`, `\u{9b}`,
-//! so that a scenario's name or a peer's key cannot retitle, clear or rewrite the screen.
+//! Words that came from a file or a peer, made fit for a terminal: a scenario's name, a
+//! peer's key or a library's error can never retitle, clear or rewrite the screen through
+//! them.
 
 use std::borrow::Cow;
+use std::fmt::Write as _;
 
-/// `s` with every control character escaped (printable Unicode kept as it is); at most
-/// `max_chars` characters of it, the rest said as "… (N more)".
-pub fn printable_within(s: &str, max_chars: usize) -> Cow<'_, str> {
-    let count = s.chars().count();
-    if count <= max_chars && !s.chars().any(char::is_control) {
+/// `s` as it may reach a terminal: every control character (C0, DEL and the C1 controls
+/// U+0080 to U+009F, ESC among them), the bidirectional overrides and isolates, and the line
+/// and paragraph separators are written as visible escapes (`\x1b`, `\n`, `\u{9b}`,
+/// `\u{202e}`); printable Unicode is kept as it is. Borrowed when nothing needs escaping.
+///
+/// A peer's text never moves the cursor, clears the screen, sets a window title, turns text
+/// around or starts a new line through it.
+pub fn printable(s: &str) -> Cow<'_, str> {
+    if !s.chars().any(needs_escape) {
         return Cow::Borrowed(s);
     }
-    let mut out = String::with_capacity(s.len().min(max_chars * 4));
-    for c in s.chars().take(max_chars) {
-        match c {
-            c if (c as u32) < 0x80 && c.is_control() => out.push_str(&format!("\\x{:02x}", c as u32)),
-            c if c.is_control() => out.push_str(&format!("\\u{{{:x}}}", c as u32)),
-            c => out.push(c),
-        }
-    }
-    if count > max_chars {
-        out.push_str(&format!("… ({} more)", count - max_chars));
+    let mut out = String::with_capacity(s.len() + 8);
+    for c in s.chars() {
+        push_escaped(&mut out, c);
     }
     Cow::Owned(out)
 }
 
-/// As [`printable_within`], up to 200 characters: a name, a key, a reason.
-pub fn printable(s: &str) -> Cow<'_, str> {
-    printable_within(s, 200)
+/// [`printable`], cut to at most `max` characters of the original (an ellipsis says it was
+/// cut): what the watcher keeps and prints of a peer's field.
+pub fn bounded(s: &str, max: usize) -> String {
+    let mut out = String::with_capacity(s.len().min(max * 2) + 4);
+    for (i, c) in s.chars().enumerate() {
+        if i == max {
+            out.push('…');
+            break;
+        }
+        push_escaped(&mut out, c);
+    }
+    out
 }
 
-/// A text of several lines (a summary, a report) with each line made printable and the
-/// line ends kept.
+fn needs_escape(c: char) -> bool {
+    c.is_control()
+        || matches!(c, '\u{061c}' | '\u{200e}' | '\u{200f}' | '\u{2028}' | '\u{2029}')
+        || ('\u{202a}'..='\u{202e}').contains(&c)
+        || ('\u{2066}'..='\u{2069}').contains(&c)
+}
+
+fn push_escaped(out: &mut String, c: char) {
+    if !needs_escape(c) {
+        out.push(c);
+        return;
+    }
+    match c {
+        '\n' => out.push_str("\\n"),
+        '\r' => out.push_str("\\r"),
+        '\t' => out.push_str("\\t"),
+        c if (c as u32) < 0x80 => {
+            let _ = write!(out, "\\x{:02x}", c as u32);
+        }
+        c => {
+            let _ = write!(out, "\\u{{{:x}}}", c as u32);
+        }
+    }
+}
+
+/// A text of several lines (a summary, an error with its causes) with each line made
+/// [`printable`] and the line ends kept.
 pub fn printable_lines(s: &str) -> String {
     let mut out = String::with_capacity(s.len());
     for line in s.split_inclusive('\n') {
         let (body, end) = line.strip_suffix('\n').map_or((line, ""), |b| (b, "\n"));
-        out.push_str(&printable_within(body, 100_000));
+        out.push_str(&printable(body));
         out.push_str(end);
     }
     out
@@ -47,14 +79,21 @@ mod tests {
     use super::*;
 
     #[test]
-    fn control_characters_are_shown_not_sent_and_long_words_are_cut() {
-        assert_eq!(printable("arm 1 — ok"), "arm 1 — ok");
-        let hostile = "\x1b]0;owned\x07\x1b[2Jname\u{9b}31m\x7f";
+    fn control_characters_are_shown_escaped_and_printable_text_is_kept() {
+        // An OSC window title, a screen clear, a C1 CSI, DEL and a bidi override.
+        let hostile = "h\x1b]0;owned\x07\x1b[2J\u{9b}31m\x7fé→\u{202e}x\ny";
         let shown = printable(hostile);
-        assert!(!shown.chars().any(char::is_control), "{shown}");
-        assert_eq!(shown, "\\x1b]0;owned\\x07\\x1b[2Jname\\u{9b}31m\\x7f");
-        let long = "x".repeat(1000);
-        assert_eq!(printable(&long), format!("{}… (800 more)", "x".repeat(200)));
+        assert_eq!(shown, "h\\x1b]0;owned\\x07\\x1b[2J\\u{9b}31m\\x7fé→\\u{202e}x\\ny");
+        assert!(!shown.chars().any(needs_escape), "{shown}");
+        assert!(matches!(printable("plain/ascii and ünïcödé"), Cow::Borrowed(_)));
         assert_eq!(printable_lines("a\x1b\nb\n"), "a\\x1b\nb\n");
+    }
+
+    #[test]
+    fn bounded_cuts_at_characters_and_says_so() {
+        assert_eq!(bounded("abcdef", 3), "abc…");
+        assert_eq!(bounded("abc", 3), "abc");
+        assert_eq!(bounded("\x1b\x1b\x1b\x1b", 2), "\\x1b\\x1b…");
+        assert_eq!(bounded("ééééé", 4), "éééé…");
     }
 }

@@ -261,6 +261,10 @@ struct RunArgs {
     /// ws://ADDR:PORT); the address defaults to 127.0.0.1:8765.
     #[arg(long, value_name = "ADDR:PORT", num_args = 0..=1, default_missing_value = "127.0.0.1:8765")]
     foxglove: Option<String>,
+    /// The most Foxglove clients served at once; one more is refused (HTTP 503).
+    #[arg(long, value_name = "N", default_value_t = tightloop_live::DEFAULT_MAX_CLIENTS as u16,
+        value_parser = clap::value_parser!(u16).range(1..=tightloop_live::MAX_CLIENTS_LIMIT as i64))]
+    foxglove_max_clients: u16,
     #[command(flatten)]
     host: HostSetupArgs,
     #[command(flatten)]
@@ -647,6 +651,10 @@ fn run_supervised(args: RunArgs) -> anyhow::Result<bool> {
     let wait = wait_of(&args, &s)?;
     check_disk(&s, &args)?;
     let robot = tightloop::process::load_robot(args.robot.as_deref())?;
+    // A bad or busy --foxglove address is one error before anything is taken or written.
+    if let Some(addr) = &args.foxglove {
+        tightloop_live::check_address(addr)?;
+    }
     if args.dry_run {
         dry_run(&s, &robot)?;
         return Ok(true);
@@ -671,6 +679,7 @@ fn run_supervised(args: RunArgs) -> anyhow::Result<bool> {
             tightloop_live::terminal::View::Lines
         },
         foxglove: args.foxglove,
+        foxglove_max_clients: usize::from(args.foxglove_max_clients),
         kernel_record: (!args.host.no_kernel_record).then_some(args.host.kernel_reader),
         cpu_dma_latency_us: (!args.host.no_pm_qos).then_some(args.host.cpu_dma_latency),
         zenoh: args.zenoh,
@@ -713,11 +722,19 @@ where
     // The terminal shows warnings and errors as they happen; RUST_LOG chooses otherwise.
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_target(false)
-        .with_writer(tightloop_live::terminal::LogWriter::default)
-        .try_init();
+    // Zenoh says a failed login only in its own log: a second layer counts those lines.
+    {
+        use tracing_subscriber::{layer::SubscriberExt as _, util::SubscriberInitExt as _, Layer as _};
+        let _ = tracing_subscriber::registry()
+            .with(
+                tracing_subscriber::fmt::layer()
+                    .with_target(false)
+                    .with_writer(tightloop_live::terminal::LogWriter::default)
+                    .with_filter(filter),
+            )
+            .with(tightloop_fleet::LoginFailureLayer.with_filter(tightloop_fleet::LoginFailureLayer::filter()))
+            .try_init();
+    }
     let result = match cli.command {
         Command::Study { out, scenario, preset, rate, duration, robot, no_plots, robust } => {
             match scenario.as_deref().map(load_scenario).transpose() {

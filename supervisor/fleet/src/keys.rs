@@ -43,7 +43,8 @@ impl Loop {
                 Ok(Loop { host: host.to_owned(), prefix: prefix.to_owned() })
             }
             _ => Err(format!(
-                "`{name}`: a loop is named HOST/PREFIX, as `tightloop watch` shows it (no `*`, `$`, `?`, `#`)"
+                "`{}`: a loop is named HOST/PREFIX, as `tightloop watch` shows it (no `*`, `$`, `?`, `#`)",
+                crate::printable(name)
             )),
         }
     }
@@ -87,5 +88,10 @@ mod tests {
         assert!(Loop::parse("h/*").is_err() && Loop::parse("h/p/q").is_err());
         // What watch prints goes back to --to as it is.
         assert_eq!(Loop::parse(&l.name()).unwrap(), l);
+        // A name given back in an error is escaped.
+        assert!(!Loop::parse("x\x1b[2J").unwrap_err().contains('\x1b'));
+        // Our own chunks are printable ASCII: the watcher's escaping leaves them as they are.
+        let odd = Loop::new("h\x1b]0;t\x07", "p\u{9b}");
+        assert_eq!(crate::printable(&odd.name()), odd.name());
     }
 }

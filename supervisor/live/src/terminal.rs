@@ -4,7 +4,7 @@
 //! terminal only through it, and errors are printed above it.
 
 use std::io::Write;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
@@ -56,6 +56,9 @@ const BLOCK_EVERY: Duration = Duration::from_millis(100);
 
 static BLOCK_DRAWN: AtomicBool = AtomicBool::new(false);
 static ABOVE: Mutex<Vec<String>> = Mutex::new(Vec::new());
+/// Lines held for the block's next redraw, at most; more are counted and said as a number.
+const ABOVE_MAX: usize = 256;
+static ABOVE_DROPPED: AtomicU64 = AtomicU64::new(0);
 
 /// Whether a status block owns the terminal now (warnings then go only to the logs).
 pub fn block_drawn() -> bool {
@@ -67,7 +70,11 @@ pub fn block_drawn() -> bool {
 pub fn say(line: String) {
     if block_drawn() {
         if let Ok(mut above) = ABOVE.lock() {
-            above.push(line);
+            if above.len() < ABOVE_MAX {
+                above.push(line);
+            } else {
+                ABOVE_DROPPED.fetch_add(1, Ordering::Relaxed);
+            }
             return;
         }
     }
@@ -122,7 +129,8 @@ impl Terminal {
                 if self.drawn > 0 {
                     out += &format!("\x1b[{}F\x1b[J", self.drawn);
                 }
-                for l in ABOVE.lock().map(|mut a| std::mem::take(&mut *a)).unwrap_or_default() {
+                flush_log_counts();
+                for l in take_above() {
                     out += &l;
                     out.push('\n');
                 }
@@ -145,7 +153,8 @@ impl Terminal {
         self.draw(g);
         self.drawn = 0;
         BLOCK_DRAWN.store(false, Ordering::Relaxed);
-        for l in ABOVE.lock().map(|mut a| std::mem::take(&mut *a)).unwrap_or_default() {
+        flush_log_counts();
+        for l in take_above() {
             let _ = writeln!(std::io::stderr().lock(), "{l}");
         }
     }
@@ -155,14 +164,28 @@ impl Drop for Terminal {
     fn drop(&mut self) {
         // A run that ended on an error: what was held for the block is printed, not lost.
         BLOCK_DRAWN.store(false, Ordering::Relaxed);
-        for l in ABOVE.lock().map(|mut a| std::mem::take(&mut *a)).unwrap_or_default() {
+        flush_log_counts();
+        for l in take_above() {
             let _ = writeln!(std::io::stderr().lock(), "{l}");
         }
     }
 }
 
+/// The lines held for the block, and one that says how many did not fit.
+fn take_above() -> Vec<String> {
+    let mut lines = ABOVE.lock().map(|mut a| std::mem::take(&mut *a)).unwrap_or_default();
+    let dropped = ABOVE_DROPPED.swap(0, Ordering::Relaxed);
+    if dropped > 0 {
+        lines.push(format!("({dropped} more lines since the last redraw not shown; events.jsonl has the events)"));
+    }
+    lines
+}
+
 /// Where the process's own log lines (`tracing`) go: through [`say`], so that a library's
-/// warning is printed above the block instead of into it.
+/// warning is printed above the block instead of into it, and at most one line of a kind per
+/// [`LOG_EVERY`]: a library that logs each fault of each peer (the Foxglove SDK's
+/// `Dropping client …: handshake failed`, Zenoh's) cannot flood the terminal. The lines of a
+/// kind held back are said as a count once the second is over.
 #[derive(Default)]
 pub struct LogWriter {
     buffer: Vec<u8>,
@@ -184,8 +207,166 @@ impl Drop for LogWriter {
         let text = String::from_utf8_lossy(&self.buffer);
         let text = text.trim_end_matches('\n');
         if !text.is_empty() {
-            say(text.to_owned());
+            log_line(text.to_owned());
         }
+    }
+}
+
+/// A kind of log line is said at most this often.
+pub const LOG_EVERY: Duration = Duration::from_secs(1);
+/// Kinds of log line followed at once, at most (the least recent makes room).
+const KINDS_MAX: usize = 64;
+
+/// One kind of log line: the line with its numbers, addresses and times taken out.
+struct Kind {
+    key: String,
+    /// When a line of it was last said.
+    said: Instant,
+    /// The last line held back, and how many since the last said.
+    sample: String,
+    held: u64,
+}
+
+static KINDS: Mutex<Vec<Kind>> = Mutex::new(Vec::new());
+static FLUSHER: AtomicBool = AtomicBool::new(false);
+
+/// A log line's kind: ANSI colours out, and every word with a digit in it (a time, an
+/// address, a port, an id) one `#`.
+fn kind_of(line: &str) -> String {
+    let plain = strip_ansi(line);
+    let mut key = String::with_capacity(plain.len().min(200));
+    let mut word = String::new();
+    let end_word = |word: &mut String, key: &mut String| {
+        if word.bytes().any(|b| b.is_ascii_digit()) {
+            key.push('#');
+        } else {
+            key.push_str(word);
+        }
+        word.clear();
+    };
+    for c in plain.chars() {
+        if c.is_alphanumeric() {
+            word.push(c);
+        } else {
+            end_word(&mut word, &mut key);
+            key.push(c);
+        }
+        if key.len() > 200 {
+            break;
+        }
+    }
+    end_word(&mut word, &mut key);
+    key
+}
+
+/// `s` without its CSI sequences (colours).
+fn strip_ansi(s: &str) -> String {
+    let mut out = String::with_capacity(s.len());
+    let mut chars = s.chars().peekable();
+    while let Some(c) = chars.next() {
+        if c == '\x1b' && chars.peek() == Some(&'[') {
+            chars.next();
+            for c in chars.by_ref() {
+                if ('@'..='~').contains(&c) {
+                    break;
+                }
+            }
+        } else {
+            out.push(c);
+        }
+    }
+    out
+}
+
+/// A log line: said now if no line of its kind was in the last [`LOG_EVERY`], else counted.
+fn log_line(text: String) {
+    let now = Instant::now();
+    let mut out = Vec::new();
+    let mut held = false;
+    if let Ok(mut kinds) = KINDS.lock() {
+        counts_due(&mut kinds, now, &mut out);
+        let key = kind_of(&text);
+        match kinds.iter_mut().find(|k| k.key == key) {
+            Some(k) if now.duration_since(k.said) < LOG_EVERY => {
+                k.held += 1;
+                k.sample = text;
+                held = true;
+            }
+            Some(k) => {
+                k.said = now;
+                out.push(text);
+            }
+            None => {
+                if kinds.len() >= KINDS_MAX {
+                    let oldest = kinds.iter().enumerate().min_by_key(|(_, k)| k.said).map(|(i, _)| i).unwrap_or(0);
+                    let k = kinds.swap_remove(oldest);
+                    if k.held > 0 {
+                        out.push(held_line(&k, now));
+                    }
+                }
+                kinds.push(Kind { key, said: now, sample: String::new(), held: 0 });
+                out.push(text);
+            }
+        }
+    } else {
+        out.push(text);
+    }
+    for l in out {
+        say(l);
+    }
+    if held && !FLUSHER.swap(true, Ordering::AcqRel) {
+        // The counts are said once their second is over, even if no other line comes.
+        let spawned = std::thread::Builder::new().name("tightloop-log".into()).spawn(|| loop {
+            std::thread::sleep(LOG_EVERY / 4);
+            flush_log_counts();
+            if !any_held() {
+                FLUSHER.store(false, Ordering::Release);
+                // A line held between the look and the store, with no flusher for it: go on.
+                if !any_held() || FLUSHER.swap(true, Ordering::AcqRel) {
+                    return;
+                }
+            }
+        });
+        if spawned.is_err() {
+            FLUSHER.store(false, Ordering::Release);
+        }
+    }
+}
+
+fn any_held() -> bool {
+    KINDS.lock().is_ok_and(|k| k.iter().any(|k| k.held > 0))
+}
+
+fn held_line(k: &Kind, now: Instant) -> String {
+    format!(
+        "({} more log lines like this in the last {:.1} s; the last: {})",
+        k.held,
+        now.duration_since(k.said).as_secs_f64(),
+        strip_ansi(&k.sample)
+    )
+}
+
+/// The counts of the kinds whose second is over, as lines to say.
+fn counts_due(kinds: &mut [Kind], now: Instant, out: &mut Vec<String>) {
+    for k in kinds.iter_mut() {
+        if k.held > 0 && now.duration_since(k.said) >= LOG_EVERY {
+            out.push(held_line(k, now));
+            k.held = 0;
+            k.sample.clear();
+            k.said = now;
+        }
+    }
+}
+
+/// Says the counts of the log lines held back whose second is over (the block's redraw and
+/// a thread of the logger's own call it).
+pub fn flush_log_counts() {
+    let mut out = Vec::new();
+    if let Ok(mut kinds) = KINDS.lock() {
+        counts_due(&mut kinds, Instant::now(), &mut out);
+    }
+    for l in out {
+        say(l);
     }
 }
 
@@ -298,5 +479,42 @@ mod tests {
             assert!(text.contains(want), "{want} in\n{text}");
         }
         assert!(line(&g).contains("misses 7") && !line(&g).contains('\n'));
+    }
+
+    #[test]
+    fn log_lines_of_one_kind_are_one_a_second_and_the_rest_a_count() {
+        let a = "2026-12-18T10:00:00.123456Z \x1b[31mERROR\x1b[0m Dropping client 127.0.0.1:51234: handshake failed";
+        let b = "2026-12-18T10:00:00.523456Z \x1b[31mERROR\x1b[0m Dropping client 10.1.2.3:4000: handshake failed";
+        assert_eq!(kind_of(a), kind_of(b));
+        assert_ne!(kind_of(a), kind_of("2026-12-18T10:00:00Z WARN Invalid message from 127.0.0.1:1: x"));
+        assert_eq!(strip_ansi("\x1b[2mt\x1b[0m \x1b[31mERROR\x1b[0m x"), "t ERROR x");
+        let t0 = Instant::now();
+        let mut kinds = vec![Kind { key: kind_of(a), said: t0, sample: String::new(), held: 0 }];
+        let mut out = Vec::new();
+        // 5000 more of the kind within its second are held, then said as one count.
+        kinds[0].held = 5000;
+        kinds[0].sample = b.to_owned();
+        counts_due(&mut kinds, t0 + Duration::from_millis(500), &mut out);
+        assert!(out.is_empty());
+        counts_due(&mut kinds, t0 + LOG_EVERY, &mut out);
+        assert_eq!(out.len(), 1);
+        assert!(
+            out[0].starts_with("(5000 more log lines like this in the last 1.0 s") && out[0].contains("10.1.2.3:4000")
+        );
+        assert!(!out[0].contains('\x1b'), "{}", out[0]);
+        assert_eq!(kinds[0].held, 0);
+    }
+
+    #[test]
+    fn a_flood_of_one_log_line_reaches_the_terminal_once_a_second() {
+        // Through the real path: the first of a new kind is said, the rest of its second held.
+        let marker = "flood-test-marker";
+        let line = |i: u32| format!("ERROR {marker} client 127.0.0.1:{i}: handshake failed");
+        for i in 0..5000 {
+            log_line(line(i));
+        }
+        let kinds = KINDS.lock().unwrap();
+        let k = kinds.iter().find(|k| k.key.contains(marker)).expect("followed");
+        assert!(k.held >= 4990, "{} held of 5000", k.held);
     }
 }

@@ -114,6 +114,7 @@ pub struct Refused {
     pub claimed: u64,
     /// The most the run could still account for without samples.
     pub allowed: u64,
+    pub skipped_before: u32,
 }
 
 /// The fields of a state that say where it lies in the run.
@@ -123,8 +124,9 @@ pub enum StateField {
     KBeyondRun,
     /// Further ahead of the newest state than its skips and the buffers explain.
     KAhead,
-    /// More cycles skipped or lost before it than the run holds states.
-    SkippedBefore,
+    /// More cycles without a sample before it (its k's jump, its `skipped_before`) than the
+    /// run can account for.
+    Unbacked,
 }
 
 impl Refused {
@@ -136,9 +138,9 @@ impl Refused {
                 "state k = {} (its `k`) lies {} cycles ahead of where the run stood, more than its `skipped_before` and the buffers explain ({})",
                 self.k, self.claimed, self.allowed
             ),
-            StateField::SkippedBefore => format!(
-                "state k = {} says {} cycles before it have no sample (its `k` and `skipped_before`), more than the run's states can account for ({})",
-                self.k, self.claimed, self.allowed
+            StateField::Unbacked => format!(
+                "state k = {} says {} cycles before it have no sample (its `k`, with `skipped_before` = {}), more than the run's states can account for ({})",
+                self.k, self.claimed, self.skipped_before, self.allowed
             ),
         }
     }
@@ -300,14 +302,20 @@ impl Analysis {
         } else if s.k > ahead {
             StateField::KAhead
         } else if claimed > allowed {
-            StateField::SkippedBefore
+            StateField::Unbacked
         } else {
             self.seen.states_accepted += 1;
             self.seen.unbacked += claimed;
             return false;
         };
         let allowed = if field == StateField::KAhead { ahead.saturating_sub(next) } else { allowed };
-        self.seen.first_refused.get_or_insert(Refused { k: s.k, field, claimed, allowed });
+        self.seen.first_refused.get_or_insert(Refused {
+            k: s.k,
+            field,
+            claimed,
+            allowed,
+            skipped_before: s.skipped_before,
+        });
         true
     }
 

@@ -59,6 +59,8 @@ pub struct RunOptions {
     pub view: tightloop_live::terminal::View,
     /// Serve the run live on Foxglove's WebSocket protocol at HOST:PORT; None: not.
     pub foxglove: Option<String>,
+    /// The most Foxglove clients served at once.
+    pub foxglove_max_clients: usize,
     /// Record the kernel's scheduling, timer and interrupt events of the loop's cores, to
     /// explain each miss, read the way given (needs root; where it cannot be opened the
     /// report says why); None: not.
@@ -157,7 +159,12 @@ impl Prepared {
         let foxglove = match &options.foxglove {
             Some(addr) => {
                 let name = format!("tightloop {}", options.prefix);
-                let server = tightloop_live::Foxglove::start(addr, &name, &crate::recording::live_topics())?;
+                let server = tightloop_live::Foxglove::start_limited(
+                    addr,
+                    &name,
+                    &crate::recording::live_topics(),
+                    options.foxglove_max_clients,
+                )?;
                 tightloop_live::terminal::say(format!(
                     "foxglove: serving the run live on ws://{} (Foxglove: Open connection)",
                     server.addr
@@ -822,7 +829,30 @@ impl Live {
             }
         }
         let Some(beacon) = &prepared.beacon else { return Ok(()) };
-        for c in beacon.commands() {
+        for told in beacon.told() {
+            let c = match told {
+                tightloop_fleet::Told::Command(c) => c,
+                tightloop_fleet::Told::Refused { command, by, refused, untracked } => {
+                    events.push(
+                        "WARN",
+                        "remote_command",
+                        json!({"command": command, "by_claimed": by, "accepted": false,
+                            "why": "announced and never arrived: refused by the access control",
+                            "refusals": refused, "untracked": untracked}),
+                    );
+                    continue;
+                }
+                tightloop_fleet::Told::LoginsFailed { since, total } => {
+                    events.push("WARN", "zenoh", json!({"logins_failed": since, "logins_failed_total": total}));
+                    continue;
+                }
+                // A run open to anyone who reaches its port says so once, first: on the
+                // terminal (a `zenoh` warning is said above the status block) and in events.
+                tightloop_fleet::Told::Open { warning } => {
+                    events.push("WARN", "zenoh", json!({"access_control": false, "warning": warning}));
+                    continue;
+                }
+            };
             match c {
                 RemoteCommand::Accepted { kind: CommandKind::Stop, by } => {
                     events.push(
