@@ -202,3 +202,34 @@ fn a_pair_with_more_or_fewer_than_two_numbers_is_refused() {
     let err = from_toml_str::<Scenario>(&three, "case1.toml").map(drop).unwrap_err().to_string();
     assert!(err.contains("joints") && err.contains("exactly 2"), "{err}");
 }
+
+#[test]
+fn a_busy_foxglove_port_and_a_hostile_scenario_name_are_refused_or_escaped_before_anything_is_made() {
+    let busy = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let addr = busy.local_addr().unwrap().to_string();
+    let out = tests::scratch("busy_foxglove");
+    let run_dir = out.join("run");
+    for dry in [true, false] {
+        let mut cmd = tightloop();
+        cmd.args(["run", "--quiet", "--prefix", &tests::prefix("busy-foxglove"), "--foxglove", &addr, "--out"]).arg(&run_dir);
+        if dry {
+            cmd.arg("--dry-run");
+        }
+        let output = cmd.output().unwrap();
+        let err = String::from_utf8_lossy(&output.stderr);
+        assert_eq!(output.status.code(), Some(1), "dry {dry}: {err}");
+        assert!(err.contains(&addr), "dry {dry}: the error does not name {addr}: {err}");
+        assert!(!run_dir.exists(), "dry {dry}: the refused run made its folder");
+    }
+    // A scenario whose name retitles and clears the terminal: shown escaped by --dry-run.
+    let text = shipped("config/scenarios/default.toml");
+    let line = text.lines().find(|l| l.starts_with("name")).expect("the default scenario has a name").to_owned();
+    let hostile = text.replace(&line, "name = \"arm\\u001b]0;owned\\u0007\\u001b[2J\"");
+    let path = out.join("hostile.toml");
+    std::fs::write(&path, hostile).unwrap();
+    let output = tightloop().args(["run", "--dry-run", "--scenario"]).arg(&path).output().unwrap();
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    assert!(stdout.contains("arm\\x1b]0;owned\\x07\\x1b[2J") && !stdout.contains('\x1b'), "{stdout}");
+    drop(busy);
+}
