@@ -211,7 +211,8 @@ fn a_busy_foxglove_port_and_a_hostile_scenario_name_are_refused_or_escaped_befor
     let run_dir = out.join("run");
     for dry in [true, false] {
         let mut cmd = tightloop();
-        cmd.args(["run", "--quiet", "--prefix", &tests::prefix("busy-foxglove"), "--foxglove", &addr, "--out"]).arg(&run_dir);
+        cmd.args(["run", "--quiet", "--prefix", &tests::prefix("busy-foxglove"), "--foxglove", &addr, "--out"])
+            .arg(&run_dir);
         if dry {
             cmd.arg("--dry-run");
         }
