@@ -80,3 +80,8 @@ fn the_recording_that_hung_the_reader_now_ends_in_a_report_or_an_error() {
         path.display()
     );
 }
+
+#[test]
+fn every_crafted_recording_in_the_corpus_gives_a_bounded_report() {
+    replay("crafted_recording", 3, tests::fuzz::crafted_recording);
+}
