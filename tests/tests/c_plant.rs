@@ -94,10 +94,12 @@ fn the_c_plant_takes_a_hot_standby_over_from_a_killed_primary() {
     let plant = build_c_plant();
     let out = scratch("c_plant_standby");
     let p = prefix("c-plant-standby");
-    // A trip rule far above the takeover's 3, so that a host stall cannot trip the run: the
-    // kill at 1 s of 3 s trips it without a standby (2000 cycles of silence).
+    // The takeover after 40 misses in a row (40 ms), above the host's stalls (gaps of up to
+    // about 25 ms, which both controllers miss together), so that only the kill makes it; a
+    // trip rule far above that, and the kill at 1 s of 3 s would trip the run without a
+    // standby (2000 cycles of silence).
     let scenario = tests::patient_default_scenario(&scratch("c_plant_standby_cfg"));
-    let flags = ["--duration", "3", "--takeover-after", "3", "--drill", "kill-controller@1", "--scenario"];
+    let flags = ["--duration", "3", "--takeover-after", "40", "--drill", "kill-controller@1", "--scenario"];
     let report = run_beside(&plant, &p, &out, &[&flags[..], &[scenario.to_str().unwrap()]].concat());
     assert_eq!(report["trips"], 0, "{report}");
     let standby = &report["standby"];

@@ -138,9 +138,11 @@ fn a_hot_standby_takes_over_from_a_killed_primary_without_a_trip() {
     let _guard = serial();
     // The trip rule is 1000 misses in a row here, so that a 20 ms stall of the host cannot
     // trip the run; a kill at 2 s of a 5 s run without a standby still trips it (3000
-    // cycles of silence), which the takeover must prevent.
-    let m = 3u64;
-    let r = run_with_flags(&["kill-controller@2"], &["--takeover-after", "3"], "5", "standby_takeover", 1000);
+    // cycles of silence), which the takeover must prevent. The takeover rule, 40 misses in a
+    // row, is above the host's stalls too (both controllers miss those together): only the
+    // kill makes it, and the drill's outcome says so.
+    let m = 40u64;
+    let r = run_with_flags(&["kill-controller@2"], &["--takeover-after", "40"], "5", "standby_takeover", 1000);
     let s = &r["standby"];
     assert_eq!(r["trips"], 0, "{r}");
     assert_eq!(r["lost_samples"], 0, "{r}");
@@ -150,7 +152,7 @@ fn a_hot_standby_takes_over_from_a_killed_primary_without_a_trip() {
     check(d, "took_over", 10.0);
     // The takeover comes after exactly M of the primary's misses in a row, after the kill.
     let (at, takeover) = (d["at_k"].as_u64().unwrap(), s["takeover_k"].as_u64().unwrap());
-    assert!(takeover > at && takeover <= at + 60, "{s} {d}");
+    assert!(takeover > at && takeover <= at + m + 60, "{s} {d}");
     // M misses, plus any the standby missed too (a host stall of the core they share).
     let before = s["misses_before_takeover"].as_u64().unwrap();
     let both_silent = s["standby_silent_before_takeover"].as_u64().unwrap();

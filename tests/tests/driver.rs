@@ -83,6 +83,13 @@ fn a_udp_hardware_driver_runs_a_supervised_loop() {
             "20",
             "--device",
             address.trim(),
+            // The device simulator is an unpinned process of this host: a stall of the host
+            // (gaps of up to about 25 ms) silences it for as long, and 20 lost answers in a
+            // row (the driver's default, 16 ms) would fault a sound loop. The test is of the
+            // loop over UDP; each lost answer still costs its 800 µs wait, which the report shows
+            // as late or skipped cycles.
+            "--max-lost-in-a-row",
+            "1000",
         ])
         .stdout(Stdio::null())
         .spawn()

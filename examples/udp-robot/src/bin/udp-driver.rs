@@ -136,6 +136,12 @@ impl Driver for UdpRobot {
                 self.lost_in_a_row += 1;
                 Ok(())
             }
+            // The fault names the rule it broke, so that a report tells a dead robot from one
+            // late answer.
+            Err(DriverError::Timeout(e)) => Err(DriverError::Timeout(format!(
+                "{e}, after {} lost in a row (--max-lost-in-a-row {})",
+                self.lost_in_a_row, self.max_lost_in_a_row
+            ))),
             Err(e) => Err(e),
         }
     }
