@@ -151,6 +151,80 @@ typedef struct tl_driver {
   void (*safe_stop)(void *user);
 } tl_driver;
 
+/**
+ * What a law is told once, before the first cycle.
+ */
+typedef struct tl_law_setup {
+  /**
+   * Control rate, Hz.
+   */
+  double rate_hz;
+  /**
+   * Control period, s.
+   */
+  double period_s;
+  /**
+   * Cycles in the run.
+   */
+  uint64_t cycles;
+  /**
+   * The actuators' torque limit per joint, N m: the runtime clamps the law's torque to it.
+   */
+  double torque_limit[2];
+} tl_law_setup;
+
+/**
+ * One cycle's input, computed by the runtime before the law is called.
+ */
+typedef struct tl_law_input {
+  /**
+   * The cycle, and its time k × period (s), and the period (s).
+   */
+  uint64_t k;
+  double t;
+  double dt;
+  /**
+   * The measured active joint angles (rad) and rates (rad/s); always finite.
+   */
+  double q[2];
+  double dq[2];
+  /**
+   * The reference q_d, q̇_d, q̈_d at t.
+   */
+  double q_d[2];
+  double dq_d[2];
+  double ddq_d[2];
+  /**
+   * The nominal model at (q, q̇): the inertia matrix M(q), row by row (m[0] m[1] / m[2]
+   * m[3]), the Coriolis and centrifugal torques C(q, q̇) q̇, and gravity G(q).
+   */
+  double m[4];
+  double c_dq[2];
+  double g[2];
+} tl_law_input;
+
+/**
+ * A control law, as callbacks. `user` is passed back to each; `name` (NUL-terminated,
+ * required) is how the report names the law; `torque` is required, `configure` may be NULL.
+ *
+ * Callbacks return 0 for success and anything else for failure; before failing, a callback
+ * may call `tl_law_error` with a text, which then names the fault in the run's report.
+ */
+typedef struct tl_law {
+  void *user;
+  const char *name;
+  /**
+   * Takes the run, or refuses it: nonzero, with a NUL-terminated reason written into
+   * `reason` (room for `TL_REASON_LEN` bytes). NULL: every run is taken.
+   */
+  int (*configure)(void *user, const struct tl_law_setup *setup, char *reason);
+  /**
+   * Writes the two torques (N m, before the clamp) for one cycle into `tau`. A failure, or
+   * a torque that is not finite, is a controller fault of this cycle: the plant holds.
+   */
+  int (*torque)(void *user, const struct tl_law_input *input, double *tau);
+} tl_law;
+
 #ifdef __cplusplus
 extern "C" {
 #endif // __cplusplus
@@ -176,6 +250,24 @@ uint64_t tl_monotonic_ns(void);
  * no supervisor, a required callback missing), 2 for bad arguments (0 after `--help`).
  */
 int tl_run_plant(const struct tl_driver *driver, int argc, const char *const *argv);
+
+/**
+ * Names why the law callback about to return failure failed (a NUL-terminated text; NULL
+ * is ignored). Call it from inside a callback.
+ */
+void tl_law_error(const char *text);
+
+/**
+ * Runs a control law over `law`'s callbacks, with the command line of every tightloop
+ * controller (`argv[0]` is the program; `--scenario`, `--prefix`, `--core`, `--wait`,
+ * `--role`, ...; `--help` lists them), which the supervisor appends to `--controller-cmd`.
+ * It sets the process up (pinning, SCHED_FIFO, mlockall, PM QoS), computes the reference and
+ * the nominal model, clamps, speaks the whole contract, prints the outcome line, and returns
+ * the process's exit status: 0 when the run ended (the law's faults are the report's), 1 for
+ * an error (a refused run, a required callback or the name missing), 2 for bad arguments
+ * (0 after `--help`).
+ */
+int tl_run_controller(const struct tl_law *law, int argc, const char *const *argv);
 
 #ifdef __cplusplus
 }  // extern "C"

@@ -2,10 +2,12 @@
 //! the joints, write the torques, stop safely) and calls [`tl_run_plant`], which runs the
 //! same plant runtime as every Rust driver: the session, pacing by absolute deadlines, hold
 //! and trip, skipped cycles, commands, a hot standby's takeover, FINAL, RELEASE and a safe
-//! stop on every way out. The C side has no clock, sleep or protocol code of its own.
+//! stop on every way out. The C side has no clock, sleep or protocol code of its own. A
+//! control law in C likewise supplies its torque as a callback to `tl_run_controller`
+//! ([`law`]), on the runtime the paper's laws run on.
 //!
 //! `include/tightloop.h` is generated from this file by cbindgen (a test fails when it is
-//! stale). `examples/c-plant/plant.c` is a whole plant over it.
+//! stale). `examples/c-plant/plant.c` is a whole plant over it, `examples/c-law/law.c` a law.
 
 #![allow(non_camel_case_types)]
 // Every pointer argument is checked for null; the C caller owns the memory behind it.
@@ -18,6 +20,8 @@ use std::panic::{catch_unwind, AssertUnwindSafe};
 use clap::Parser;
 use tightloop_contract::session::Session;
 use tightloop_driver::{Driver, DriverArgs, DriverError, JointState};
+
+pub mod law;
 
 /// The version of the contract this library speaks (`tl_session.contract_version`).
 pub const TL_CONTRACT_VERSION: u32 = 3;
@@ -173,17 +177,7 @@ pub extern "C" fn tl_run_plant(driver: *const tl_driver, argc: c_int, argv: *con
         eprintln!("tl_run_plant: read, write and safe_stop are required callbacks");
         return 1;
     };
-    let mut args = Vec::new();
-    let argc = if argv.is_null() { 0 } else { usize::try_from(argc).unwrap_or(0) };
-    for i in 0..argc {
-        // SAFETY: argv holds argc pointers, as main's does; each NULL or NUL-terminated.
-        let arg = unsafe { *argv.add(i) };
-        if !arg.is_null() {
-            // SAFETY: checked for NULL.
-            args.push(unsafe { CStr::from_ptr(arg) }.to_string_lossy().into_owned());
-        }
-    }
-    let args = match DriverArgs::try_parse_from(&args) {
+    let args = match DriverArgs::try_parse_from(c_args(argc, argv)) {
         Ok(args) => args,
         Err(e) => {
             let _ = e.print();
@@ -208,6 +202,21 @@ pub extern "C" fn tl_run_plant(driver: *const tl_driver, argc: c_int, argv: *con
             1
         }
     }
+}
+
+/// A C `main`'s arguments as strings.
+fn c_args(argc: c_int, argv: *const *const c_char) -> Vec<String> {
+    let mut args = Vec::new();
+    let argc = if argv.is_null() { 0 } else { usize::try_from(argc).unwrap_or(0) };
+    for i in 0..argc {
+        // SAFETY: argv holds argc pointers, as main's does; each NULL or NUL-terminated.
+        let arg = unsafe { *argv.add(i) };
+        if !arg.is_null() {
+            // SAFETY: checked for NULL.
+            args.push(unsafe { CStr::from_ptr(arg) }.to_string_lossy().into_owned());
+        }
+    }
+    args
 }
 
 #[cfg(test)]

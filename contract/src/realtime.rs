@@ -207,6 +207,15 @@ impl CountingAllocator {
     pub fn count() -> u64 {
         ALLOCATIONS.load(Ordering::Relaxed)
     }
+
+    /// Whether this process's global allocator is this one (a binary installs it with
+    /// `#[global_allocator]`): where it is not, [`CountingAllocator::count`] stays 0, and a
+    /// count of 0 would claim what was never counted.
+    pub fn counting() -> bool {
+        let before = Self::count();
+        drop(std::hint::black_box(Box::new(0u64)));
+        Self::count() > before
+    }
 }
 
 // SAFETY: defers to the system allocator; the counter has no effect on the memory handed out.

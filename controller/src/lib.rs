@@ -1,15 +1,23 @@
 //! The controller: the two sliding-mode laws of the paper as pure functions over nalgebra
-//! fixed-size types, and [`Controller`], which turns one state sample into one torque
-//! sample (reference, nominal model, law, clamp). No IPC in any of it: [`process`] is the
-//! process around it, which the binary and the Python package run.
+//! fixed-size types, the law API a law of the user's own implements ([`law::ControlLaw`]),
+//! and [`Controller`], which turns one state sample into one torque sample (reference,
+//! nominal model, law, clamp). No IPC in any of it: [`process`] is the runtime around it,
+//! which the shipped binary, a user's law binary and the Python package run ([`run`]).
 
 pub mod anftsmc;
+pub mod law;
 pub mod nftsmc;
 pub mod preset;
 pub mod process;
 pub mod surface;
 
 use tightloop::{Dynamics, JointTarget, KinematicsError, LawKind, ReferenceDerivatives, Robot, Scenario, Vec2};
+
+use law::{ControlLaw, LawInput};
+pub use process::{run, ControllerArgs, Role};
+/// Install it in a law's binary (`#[global_allocator]`) for the report's count of the steady
+/// loop's allocations.
+pub use tightloop::realtime::CountingAllocator;
 
 pub use anftsmc::{Anftsmc, AnftsmcGains};
 pub use nftsmc::NftsmcGains;
@@ -59,7 +67,7 @@ impl Law {
     }
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ControlError {
     #[error("the state sample is not finite")]
     StateNotFinite,
@@ -69,6 +77,12 @@ pub enum ControlError {
     Model(KinematicsError),
     #[error("the law produced a non-finite torque")]
     TorqueNotFinite,
+    /// The law's own error, in its words.
+    #[error("the law: {0}")]
+    Law(String),
+    /// The law panicked (or, through a foreign runtime, raised): its message.
+    #[error("the law panicked: {0}")]
+    LawPanicked(String),
 }
 
 /// One controller cycle's result.
@@ -85,25 +99,27 @@ pub struct ControlStep {
     pub telemetry: LawTelemetry,
 }
 
-/// Reference, nominal model and law: one state sample in, one torque sample out.
+/// Reference, nominal model and law: one state sample in, one torque sample out. The law is
+/// one of the paper's ([`Law`]) or any [`ControlLaw`].
 #[derive(Debug, Clone)]
-pub struct Controller {
+pub struct Controller<L = Law> {
     robot: Robot,
     scenario: Scenario,
-    law: Law,
+    law: L,
     period: f64,
     torque_limit: Vec2,
     /// The reference of one cycle computed ahead ([`Controller::prepare`]).
     prepared: Option<(u64, Result<JointTarget, ControlError>)>,
 }
 
-impl Controller {
+impl<L: ControlLaw> Controller<L> {
     /// The actuators' torque limit the answers are clamped to, N m.
     pub fn torque_limit(&self) -> Vec2 {
         self.robot.torque_limit()
     }
 
-    pub fn new(robot: Robot, scenario: Scenario, law: Law) -> Self {
+    /// The law is used as it is: [`law::ControlLaw::configure`] is the runtime's to call.
+    pub fn new(robot: Robot, scenario: Scenario, law: L) -> Self {
         let period = scenario.period_s();
         let torque_limit = robot.torque_limit();
         Self { robot, scenario, law, period, torque_limit, prepared: None }
@@ -119,8 +135,20 @@ impl Controller {
         }
     }
 
-    pub fn law(&self) -> &Law {
+    pub fn law(&self) -> &L {
         &self.law
+    }
+
+    /// Tells the law the run: its refusal, in its words.
+    pub fn configure_law(&mut self) -> Result<(), String> {
+        let setup = law::LawSetup {
+            rate_hz: f64::from(self.scenario.rate_hz),
+            period_s: self.period,
+            cycles: self.scenario.cycles(),
+            torque_limit: self.torque_limit,
+            robot: &self.robot,
+        };
+        self.law.configure(&setup)
     }
 
     /// The reference the law tracks at cycle k: exact, or by backward differences of q_a
@@ -156,13 +184,29 @@ impl Controller {
             _ => self.target(k)?,
         };
         let model = self.robot.dynamics(q, dq).map_err(ControlError::Model)?;
-        let e = q - target.q;
-        let de = dq - target.dq;
-        let (tau_unclamped, telemetry) = self.law.step(e, de, &target, &model, self.period);
+        let input = LawInput { k, t: k as f64 * self.period, dt: self.period, q, dq, target, model };
+        let law = &mut self.law;
+        // A law's panic is this cycle's fault, not the process's end: the runtime reports it
+        // in the law's words and the plant holds, as for any fault. (No cost without a panic.)
+        let output = match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| law.torque(&input))) {
+            Ok(Ok(output)) => output,
+            Ok(Err(words)) => return Err(ControlError::Law(words)),
+            Err(panic) => return Err(ControlError::LawPanicked(panic_words(panic.as_ref()))),
+        };
+        let (tau_unclamped, telemetry) = (output.tau, output.telemetry);
         if !tau_unclamped.iter().all(|x| x.is_finite()) {
             return Err(ControlError::TorqueNotFinite);
         }
         let tau = Vec2::from_fn(|i, _| tau_unclamped[i].clamp(-self.torque_limit[i], self.torque_limit[i]));
         Ok(ControlStep { tau, tau_unclamped, clamped: tau != tau_unclamped, target, telemetry })
+    }
+}
+
+/// A panic's message, where it has one.
+fn panic_words(panic: &(dyn std::any::Any + Send)) -> String {
+    match (panic.downcast_ref::<&str>(), panic.downcast_ref::<String>()) {
+        (Some(s), _) => (*s).to_owned(),
+        (_, Some(s)) => s.clone(),
+        _ => "(no message)".to_owned(),
     }
 }

@@ -1,13 +1,36 @@
-//! The controller process around the laws: waits for each state sample, computes the law,
-//! publishes the torque and its telemetry. The steady loop allocates nothing (the process's
-//! global allocator counts: the binary's, or the Python package's). The IPC goes through the
-//! contract crate's ports; the laws above this module know none of it.
+//! The controller runtime around a law: waits for each state sample, computes the law,
+//! publishes the torque and its telemetry; the session's rate, the wait, the roles (primary,
+//! hot standby), drills, the clamp and the faults. The steady loop allocates nothing (the
+//! process's global allocator counts: the binary's, or the Python package's). The IPC goes
+//! through the contract crate's ports; the laws know none of it.
+//!
+//! A law of the user's own runs on it as the paper's do: a binary whose `main` is
+//!
+//! ```no_run
+//! # use controller::law::{ControlLaw, LawInput, LawOutput};
+//! # struct MyLaw;
+//! # impl ControlLaw for MyLaw {
+//! #     fn name(&self) -> &str { "mine" }
+//! #     fn torque(&mut self, x: &LawInput) -> Result<LawOutput, String> { Ok(LawOutput::torque(x.model.g)) }
+//! # }
+//! use clap::Parser;
+//! #[derive(Parser)]
+//! struct Args {
+//!     #[command(flatten)]
+//!     controller: controller::ControllerArgs,
+//! }
+//! fn main() -> std::process::ExitCode {
+//!     let args = Args::parse();
+//!     controller::run(MyLaw, &args.controller).into()
+//! }
+//! ```
 
 use std::ffi::OsString;
 use std::time::{Duration, Instant};
 
 use clap::{Parser, ValueEnum};
 
+use crate::law::ControlLaw;
 use crate::{Controller, Law, Preset};
 use tightloop::contract::pacing::Wait;
 use tightloop::contract::ports::ControllerPorts;
@@ -16,7 +39,7 @@ use tightloop::contract::{
 };
 use tightloop::process::{report_line, ProcessArgs};
 use tightloop::realtime::CountingAllocator;
-use tightloop::Vec2;
+use tightloop::{Robot, Scenario, Vec2};
 
 /// States the subscriber holds: a stall shorter than this many periods loses none.
 const STATE_BUFFER: usize = 64;
@@ -30,34 +53,44 @@ const PREDICT_SPIN_AFTER_DUE_NS: u64 = 200_000;
 /// The step of that sleep.
 const PREDICT_POLL_NS: u64 = 20_000;
 
-#[derive(Parser)]
-#[command(name = "tightloop-controller", about = "The NFTSMC/ANFTSMC controller as a tightloop process")]
-struct Args {
+/// The command line of every controller, the shipped one's and a law's of the user's own: what
+/// the supervisor passes to a controller it launches (`--controller-cmd` appends it to the
+/// command), and what one started on its own is given by hand.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ControllerArgs {
     #[command(flatten)]
-    process: ProcessArgs,
+    pub process: ProcessArgs,
     #[arg(long, value_enum, default_value = "event")]
-    wait: Wait,
+    pub wait: Wait,
     /// Exit when no state sample came for this long, s.
     #[arg(long, default_value_t = 30.0)]
-    idle_timeout: f64,
+    pub idle_timeout: f64,
     /// Who this controller is: `primary`, or the hot `standby` that shadows it on the same
     /// states (its torques are applied only after the plant takes it over). Drills act on
     /// the primary only.
     #[arg(long, value_enum, default_value = "primary")]
-    role: RoleArg,
+    pub role: Role,
     /// Benchmark only: notify torque-ready every cycle, even with no listener (the old
     /// behaviour, for the round trip's before-and-after).
     #[arg(long, hide = true)]
-    notify_always: bool,
+    pub notify_always: bool,
 }
 
-#[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
-enum RoleArg {
+#[derive(Parser)]
+#[command(name = "tightloop-controller", about = "The NFTSMC/ANFTSMC controller as a tightloop process")]
+struct ShippedArgs {
+    #[command(flatten)]
+    controller: ControllerArgs,
+}
+
+/// A controller's role in the run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Role {
     Primary,
     Standby,
 }
 
-impl RoleArg {
+impl Role {
     fn sender(self) -> u32 {
         match self {
             Self::Primary => contract::sender::PRIMARY,
@@ -77,6 +110,14 @@ impl RoleArg {
     }
 }
 
+/// The first line a controller prints: what it obtained, and the law as it declared itself.
+#[derive(serde::Serialize)]
+struct Ready<'a> {
+    #[serde(flatten)]
+    obtained: &'a tightloop::realtime::RealtimeReport,
+    law: &'a str,
+}
+
 #[derive(serde::Serialize, Default)]
 struct Outcome {
     answered: u64,
@@ -85,26 +126,50 @@ struct Outcome {
     faults: u64,
     /// CPU time the process used, ns (/proc/self/schedstat, read at the end).
     cpu_ns: u64,
-    /// Allocations after the 100th answered cycle (counting allocator), all of them.
-    steady_allocations: u64,
+    /// Allocations after the 100th answered cycle (counting allocator), all of them; None
+    /// where the process's allocator does not count (a law's binary that did not install it).
+    steady_allocations: Option<u64>,
     /// Of those, the ones made inside iceoryx2's publish and notify calls.
     steady_allocations_in_iceoryx2_send: u64,
     ended_by: String,
+    /// The first fault: its cycle and the words of the law or the runtime.
+    fault: Option<String>,
 }
 
-/// The process, over its command line (`args[0]` is the program's name): its exit status.
+/// The shipped controller (`tightloop-controller`), over its command line (`args[0]` is the
+/// program's name): the scenario's law with its preset. Its exit status.
 pub fn main<I, T>(args: I) -> u8
 where
     I: IntoIterator<Item = T>,
     T: Into<OsString> + Clone,
 {
-    let args: Args = match tightloop::process::parse_command_line(args) {
+    let args: ShippedArgs = match tightloop::process::parse_command_line(args) {
         Ok(args) => args,
         Err(code) => return code,
     };
+    run_with(&args.controller, |scenario| {
+        let preset = Preset::load(&scenario.controller.preset, scenario.rate_hz)?;
+        tracing::info!(event = "law", law = %scenario.controller.law, preset = %preset.name);
+        Ok(Law::from_preset(scenario.controller.law, &preset))
+    })
+}
+
+/// Runs `law` as a controller process: the set-up (pinning, SCHED_FIFO, mlockall, PM QoS),
+/// the law told the run (it may refuse), then the loop until the run ends, and one JSON line
+/// of outcome. The exit status: 0 when the run ended (faults of the law are the report's,
+/// not the process's), 1 when it could not run.
+pub fn run<L: ControlLaw>(law: L, args: &ControllerArgs) -> u8 {
+    run_with(args, |_| Ok(law))
+}
+
+/// As [`run`], with the law made from the run's scenario.
+pub fn run_with<L: ControlLaw>(
+    args: &ControllerArgs,
+    law: impl FnOnce(&Scenario) -> Result<L, Box<dyn std::error::Error>>,
+) -> u8 {
     let report = args.process.instance.set_up(args.role.name(), true);
     tightloop::contract::log::init();
-    match run(&args, &report) {
+    match serve(args, &report, law) {
         Ok(mut outcome) => {
             outcome.cpu_ns = own_cpu_ns();
             tracing::info!(event = "exit", answered = outcome.answered, faults = outcome.faults, ended_by = %outcome.ended_by);
@@ -112,9 +177,22 @@ where
             0
         }
         Err(e) => {
-            tracing::error!(event = "exit", error = %e, "tightloop-controller: {e}");
+            let e = tightloop::contract::text::bounded(&e.to_string(), 4096);
+            tracing::error!(event = "exit", error = %e, "controller: {e}");
             1
         }
+    }
+}
+
+impl Outcome {
+    /// Counts a fault; the first is kept in words, and logged (its words are allocated once).
+    fn fault(&mut self, k: u64, e: &crate::ControlError) {
+        if self.faults == 0 {
+            let words = tightloop::contract::text::bounded(&tightloop::contract::text::printable(&e.to_string()), 1024);
+            tracing::error!(event = "fault", k, error = %words, "the law could not compute a torque");
+            self.fault = Some(format!("cycle {k}: {words}"));
+        }
+        self.faults += 1;
     }
 }
 
@@ -126,10 +204,17 @@ fn own_cpu_ns() -> u64 {
         .unwrap_or(0)
 }
 
-fn run(args: &Args, report: &tightloop::realtime::RealtimeReport) -> Result<Outcome, Box<dyn std::error::Error>> {
-    let (scenario, robot) = args.process.load()?;
-    let preset = Preset::load(&scenario.controller.preset, scenario.rate_hz)?;
-    let mut controller = Controller::new(robot, scenario.clone(), Law::from_preset(scenario.controller.law, &preset));
+fn serve<L: ControlLaw>(
+    args: &ControllerArgs,
+    report: &tightloop::realtime::RealtimeReport,
+    law: impl FnOnce(&Scenario) -> Result<L, Box<dyn std::error::Error>>,
+) -> Result<Outcome, Box<dyn std::error::Error>> {
+    let (scenario, robot): (Scenario, Robot) = args.process.load()?;
+    let mut controller = Controller::new(robot, scenario.clone(), law(&scenario)?);
+    // Before any port and the ready line: a law that refuses the run ends the process with
+    // its words, which the supervisor quotes.
+    let name = tightloop::contract::text::bounded(&tightloop::contract::text::printable(controller.law().name()), 64);
+    controller.configure_law().map_err(|why| format!("the law `{name}` refused the run: {why}"))?;
 
     let sender = args.role.sender();
     let prefix = &args.process.instance.prefix;
@@ -151,9 +236,9 @@ fn run(args: &Args, report: &tightloop::realtime::RealtimeReport) -> Result<Outc
         ..
     } = &ports;
     // Ready: the supervisor reads this line, then starts the plant's clock.
-    report_line(report);
+    report_line(&Ready { obtained: report, law: &name });
     tracing::info!(event = "start", role = args.role.name(), prefix = %prefix, core = ?report.core, pinning = %report.pinning,
-        sched_fifo = %report.sched_fifo, mlockall = %report.mlockall, law = %scenario.controller.law, preset = %preset.name);
+        sched_fifo = %report.sched_fifo, mlockall = %report.mlockall, law = %name);
 
     let idle = Duration::from_secs_f64(args.idle_timeout);
     let limit = controller.torque_limit();
@@ -161,6 +246,7 @@ fn run(args: &Args, report: &tightloop::realtime::RealtimeReport) -> Result<Outc
     let mut outcome = Outcome::default();
     let mut last_seen = Instant::now();
     let mut steady_base = None;
+    let counting = CountingAllocator::counting();
     let period_ns = scenario.period_ns();
     // When the next state is due (predictive wait): the last answered state's ideal start
     // plus a period; None before the plant's clock started.
@@ -181,8 +267,8 @@ fn run(args: &Args, report: &tightloop::realtime::RealtimeReport) -> Result<Outc
                 if let Some(older) = newest.replace(*sample) {
                     if older.flags & (state_flags::FINAL | state_flags::TRIPPED) == 0 {
                         // A state the law cannot compute is a fault, answered or not.
-                        if controller.step(older.k, Vec2::from(older.q), Vec2::from(older.dq)).is_err() {
-                            outcome.faults += 1;
+                        if let Err(e) = controller.step(older.k, Vec2::from(older.q), Vec2::from(older.dq)) {
+                            outcome.fault(older.k, &e);
                         }
                         outcome.passed_over += 1;
                     }
@@ -255,7 +341,8 @@ fn run(args: &Args, report: &tightloop::realtime::RealtimeReport) -> Result<Outc
         last_seen = Instant::now();
         if state.flags & (state_flags::FINAL | state_flags::TRIPPED) != 0 {
             // Counted before anything of the shut-down allocates.
-            outcome.steady_allocations = steady_base.map_or(0, |base| CountingAllocator::count() - base);
+            outcome.steady_allocations =
+                counting.then(|| steady_base.map_or(0, |base| CountingAllocator::count() - base));
             outcome.ended_by =
                 if state.flags & state_flags::TRIPPED != 0 { "plant tripped" } else { "final state" }.into();
             // Keep the telemetry readable until the supervisor has it.
@@ -268,10 +355,7 @@ fn run(args: &Args, report: &tightloop::realtime::RealtimeReport) -> Result<Outc
         let (tau, flags, telemetry) = match result {
             Ok(step) => (step.tau, if step.clamped { torque_flags::CLAMPED } else { 0 }, Some(step)),
             Err(e) => {
-                if outcome.faults == 0 {
-                    tracing::error!(event = "fault", k = state.k, error = %e, "the law could not compute a torque");
-                }
-                outcome.faults += 1;
+                outcome.fault(state.k, &e);
                 (Vec2::zeros(), torque_flags::FAULT, None)
             }
         };

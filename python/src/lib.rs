@@ -90,14 +90,7 @@ impl PyDriver {
         if value.is_instance(self.refused.bind(py)).unwrap_or(false) {
             return DriverError::Refused(value.str().map(|s| s.to_string()).unwrap_or_default());
         }
-        // The whole traceback, as Python prints it: it names the line that failed.
-        let traceback = py
-            .import("traceback")
-            .and_then(|tb| tb.call_method1("format_exception", (e.get_type(py), value, e.traceback(py))))
-            .and_then(|lines| lines.extract::<Vec<String>>())
-            .map(|lines| lines.concat())
-            .unwrap_or_else(|_| e.to_string());
-        let text = format!("{method}() raised: {}", traceback.trim_end());
+        let text = format!("{method}() raised: {}", traceback_text(py, &e));
         eprintln!("{text}");
         if e.is_instance_of::<pyo3::exceptions::PyTimeoutError>(py) {
             DriverError::Timeout(text)
@@ -250,6 +243,104 @@ fn run_driver(
         }
         Err(e) => Ok((exit.code(), None, Some(e.to_string()))),
     }
+}
+
+/// A Python law object (`tightloop.Law`) as a [`controller::law::ControlLaw`].
+struct PyLaw {
+    law: Py<PyAny>,
+    name: String,
+    /// `tightloop.Refused`: a refusal of the run, in its words.
+    refused: Py<PyAny>,
+}
+
+/// An exception's traceback as Python prints it: it names the line that failed.
+fn traceback_text(py: Python<'_>, e: &PyErr) -> String {
+    py.import("traceback")
+        .and_then(|tb| tb.call_method1("format_exception", (e.get_type(py), e.value(py), e.traceback(py))))
+        .and_then(|lines| lines.extract::<Vec<String>>())
+        .map(|lines| lines.concat().trim_end().to_owned())
+        .unwrap_or_else(|_| e.to_string())
+}
+
+impl controller::law::ControlLaw for PyLaw {
+    fn name(&self) -> &str {
+        &self.name
+    }
+
+    fn configure(&mut self, setup: &controller::law::LawSetup) -> Result<(), String> {
+        Python::attach(|py| {
+            let d = PyDict::new(py);
+            let fill = || -> PyResult<()> {
+                d.set_item("rate_hz", setup.rate_hz)?;
+                d.set_item("period_s", setup.period_s)?;
+                d.set_item("cycles", setup.cycles)?;
+                d.set_item("torque_limit", <[f64; 2]>::from(setup.torque_limit))?;
+                Ok(())
+            };
+            fill().and_then(|()| self.law.bind(py).call_method1("configure", (d,))).map(|_| ()).map_err(|e| {
+                if e.value(py).is_instance(self.refused.bind(py)).unwrap_or(false) {
+                    e.value(py).str().map(|s| s.to_string()).unwrap_or_default()
+                } else {
+                    format!("configure() raised: {}", traceback_text(py, &e))
+                }
+            })
+        })
+    }
+
+    fn torque(&mut self, x: &controller::law::LawInput) -> Result<controller::law::LawOutput, String> {
+        let m = x.model.m;
+        let pair = |v: tightloop::Vec2| (v[0], v[1]);
+        Python::attach(|py| {
+            let args = (
+                x.k,
+                x.t,
+                x.dt,
+                pair(x.q),
+                pair(x.dq),
+                (pair(x.target.q), pair(x.target.dq), pair(x.target.ddq)),
+                ((m[(0, 0)], m[(0, 1)]), (m[(1, 0)], m[(1, 1)])),
+                pair(x.model.c_dq),
+                pair(x.model.g),
+            );
+            let value = self
+                .law
+                .bind(py)
+                .call_method1("_tightloop_torque", args)
+                .map_err(|e| format!("torque() raised: {}", traceback_text(py, &e)))?;
+            let (a, b): (f64, f64) = value
+                .extract()
+                .map_err(|_| format!("torque() returned {}: expected two torques (N m)", short_repr(&value)))?;
+            Ok(controller::law::LawOutput::torque(tightloop::Vec2::new(a, b)))
+        })
+    }
+}
+
+/// Runs `law` (a `tightloop.Law`) as a controller under the contract, with the command line
+/// of every tightloop controller in `argv` (`argv[0]` the program's name). The exit status (0
+/// the run ended, 1 it could not run, 2 bad arguments).
+#[pyfunction]
+fn run_law(py: Python<'_>, law: Py<PyAny>, name: String, argv: Vec<String>, refused: Py<PyAny>) -> PyResult<u8> {
+    #[derive(Parser)]
+    struct Args {
+        #[command(flatten)]
+        controller: controller::ControllerArgs,
+    }
+    let args = match Args::try_parse_from(&argv) {
+        Ok(args) => args,
+        Err(e) => {
+            let text = e.render().to_string();
+            return match e.exit_code() {
+                0 => {
+                    print!("{text}");
+                    Ok(0)
+                }
+                _ => Err(PyValueError::new_err(text)),
+            };
+        }
+    };
+    let law = PyLaw { law, name, refused };
+    let _saved = SavedSignals::save();
+    Ok(py.detach(|| controller::run(law, &args.controller)))
 }
 
 /// One column of a batch.
@@ -676,6 +767,7 @@ fn _native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Stream>()?;
     m.add_function(wrap_pyfunction!(main, m)?)?;
     m.add_function(wrap_pyfunction!(run_driver, m)?)?;
+    m.add_function(wrap_pyfunction!(run_law, m)?)?;
     m.add_function(wrap_pyfunction!(analyse, m)?)?;
     m.add_class::<Table>()?;
     m.add("CONTRACT_VERSION", tightloop::contract::session::CONTRACT_VERSION)?;

@@ -4,6 +4,9 @@
   :func:`run_driver`. The Rust plant runtime speaks the whole contract (session, pacing, hold,
   trip, skips, FINAL, RELEASE, standby, the safe stop on every way out) and calls your
   methods; the interpreter is entered only for them.
+- Write a control law: subclass :class:`Law` (``torque``, and ``configure`` if it may refuse
+  a run) and hand it to :func:`run_controller`; ``tightloop run --controller-cmd`` launches
+  it where the shipped controller goes. The Rust controller runtime does the rest.
 - Read a run: :func:`open_run` gives its recording as numpy structured arrays (or pandas
   DataFrames), streamed, and its report rebuilt by the same accounting as ``report.json``.
 - The ``tightloop`` command comes with the package: the same program and flags.
@@ -28,11 +31,14 @@ if TYPE_CHECKING:  # numpy is imported where arrays are made: a launched plant n
 __all__ = [
     "CONTRACT_VERSION",
     "Driver",
+    "Law",
+    "LawInput",
     "Outcome",
     "Pacing",
     "Refused",
     "Run",
     "open_run",
+    "run_controller",
     "run_driver",
 ]
 
@@ -93,6 +99,79 @@ class Driver:
     def safe_stop(self) -> None:
         """Zero torque, or a brake. Must not fail."""
         raise NotImplementedError("a Driver implements safe_stop()")
+
+
+@dataclasses.dataclass(frozen=True)
+class LawInput:
+    """One cycle's input to :meth:`Law.torque`, computed by the runtime: numpy arrays of
+    float64, two per vector (one per active joint) and 2 x 2 for ``M``."""
+
+    #: The cycle, its time k x period (s), and the period (s).
+    k: int
+    t: float
+    dt: float
+    #: Measured joint angles (rad) and rates (rad/s); always finite.
+    q: "np.ndarray"
+    dq: "np.ndarray"
+    #: The reference q_d, q'_d, q''_d at t.
+    q_d: "np.ndarray"
+    dq_d: "np.ndarray"
+    ddq_d: "np.ndarray"
+    #: The nominal model at (q, q'): M(q), C(q, q') q', G(q).
+    M: "np.ndarray"
+    c_dq: "np.ndarray"
+    g: "np.ndarray"
+
+
+class Law:
+    """A control law of your own. Implement :meth:`torque`; :meth:`configure` is optional.
+
+    The runtime calls ``configure(setup)`` once, then ``torque(x)`` for every state in cycle
+    order (also those it passes over, so that a law whose state depends on its inputs alone
+    is deterministic, as the hot standby needs). An exception in ``torque``, or a torque that
+    is not finite, is a controller fault of that cycle: no torque is sent, the plant holds,
+    and the report quotes the traceback. ``name`` is how the report names the law.
+    """
+
+    name: str = "python-law"
+
+    def configure(self, setup: dict) -> None:
+        """Take the run (a dict: ``rate_hz``, ``period_s``, ``cycles``, ``torque_limit``), or
+        raise :class:`Refused` with the reason."""
+
+    def torque(self, x: LawInput):
+        """The two torques (N m, before the clamp) for cycle ``x.k``: an array or a pair."""
+        raise NotImplementedError("a Law implements torque(x)")
+
+    def _tightloop_torque(self, k, t, dt, q, dq, target, m, c_dq, g):
+        # The runtime's call: tuples in, numpy arrays to the law, a pair of floats out.
+        import numpy as np
+
+        q_d, dq_d, ddq_d = target
+        x = LawInput(
+            k, t, dt, np.array(q), np.array(dq), np.array(q_d), np.array(dq_d), np.array(ddq_d),
+            np.array(m), np.array(c_dq), np.array(g),
+        )
+        tau = np.asarray(self.torque(x), dtype=np.float64).reshape(-1)
+        if tau.shape != (2,):
+            raise ValueError(f"torque() returned {tau.shape[0]} values: expected two torques (N m)")
+        return (float(tau[0]), float(tau[1]))
+
+
+def run_controller(law: Law, *, args: Optional[Sequence[str]] = None) -> int:
+    """Runs ``law`` as a tightloop controller until the run ends, and returns the process's
+    exit status (0 the run ended, its faults are the report's; 1 it could not run).
+
+    ``args`` is a controller's command line (``sys.argv[1:]``: what ``tightloop run
+    --controller-cmd`` appends: ``--scenario``, ``--prefix``, ``--core``, ``--wait``,
+    ``--role``, ...). Bad arguments raise ``ValueError`` naming them. The process is set up
+    for real time as the shipped controller is (pinned, SCHED_FIFO, memory locked, PM QoS);
+    run no other Python thread in it.
+    """
+    if not isinstance(law, Law):
+        raise TypeError(f"run_controller takes a tightloop.Law, not {type(law).__name__}")
+    name = law.name if isinstance(law.name, str) and law.name else type(law).__name__
+    return _native.run_law(law, name, [name, *(args or [])], Refused)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -202,6 +202,12 @@ struct RunArgs {
     /// Gain preset name or file.
     #[arg(long)]
     preset: Option<String>,
+    /// A control law of your own where the shipped controller would go: CMD is its program
+    /// and own arguments, run by /bin/sh, to which the supervisor appends the controller's
+    /// arguments (--scenario, --prefix, --core, ...; docs/law.md). It is pinned, FIFO and
+    /// PM QoS as the shipped one; --standby launches a second one.
+    #[arg(long, value_name = "CMD", conflicts_with_all = ["law", "preset"], value_parser = parse_controller_cmd)]
+    controller_cmd: Option<String>,
     /// How the controller waits for a state sample (and lockstep for a torque):
     /// `predictive` sleeps until shortly before the next state is due, then spins. By
     /// default predictive on the clock (docs/deadline.md, "The controller's wait") and
@@ -283,6 +289,17 @@ fn watch(zenoh: &ZenohArgs, json: bool, seconds: Option<f64>) -> anyhow::Result<
     let options = tightloop_fleet::WatchOptions { json, seconds };
     tightloop_fleet::watch(zenoh, &options, &signals::requested)?;
     Ok(())
+}
+
+/// A command line of the user's: not empty, one line, no NUL (the shell could not take it).
+fn parse_controller_cmd(text: &str) -> Result<String, String> {
+    if text.trim().is_empty() {
+        return Err("the command is empty: give the law's program, e.g. `./target/release/pd-law`".to_owned());
+    }
+    if text.contains(['\n', '\r', '\0']) {
+        return Err("the command must be one line".to_owned());
+    }
+    Ok(text.to_owned())
 }
 
 fn parse_drill(text: &str) -> Result<Drill, String> {
@@ -621,23 +638,33 @@ fn wait_of(args: &RunArgs, s: &Scenario) -> anyhow::Result<Wait> {
     Ok(wait)
 }
 
-fn dry_run(s: &Scenario, robot: &tightloop::Robot) -> anyhow::Result<()> {
+fn dry_run(s: &Scenario, robot: &tightloop::Robot, controller_cmd: Option<&str>) -> anyhow::Result<()> {
     s.check_workspace(robot)?;
-    controller::Preset::load(&s.controller.preset, s.rate_hz)?;
+    // A law of the user's own takes no preset of ours: it is checked when it is launched.
+    let law = match controller_cmd {
+        Some(cmd) => format!("the law of `{}`", printable(cmd)),
+        None => {
+            controller::Preset::load(&s.controller.preset, s.rate_hz)?;
+            format!("law {}, preset {}", s.controller.law, printable(&s.controller.preset))
+        }
+    };
     // The session carries the case switches within the run; steps after its end never apply.
     let after_end = s.step_cycles().filter(|&(k, _)| k > s.cycles()).count();
     println!(
-        "ok: {} at {} Hz for {} s ({} cycles), case {}, law {}, preset {}, {} case switches, {} parameter steps{}, {} drills{}",
+        "ok: {} at {} Hz for {} s ({} cycles), case {}, {}, {} case switches, {} parameter steps{}, {} drills{}",
         printable(&s.name),
         s.rate_hz,
         s.duration_s,
         s.cycles(),
         s.case,
-        s.controller.law,
-        printable(&s.controller.preset),
+        law,
         s.switch_cycles().count(),
         s.schedule.iter().filter(|st| st.steps_parameters()).count(),
-        if after_end > 0 { format!(" ({after_end} steps after the run's end, which never apply)") } else { String::new() },
+        if after_end > 0 {
+            format!(" ({after_end} steps after the run's end, which never apply)")
+        } else {
+            String::new()
+        },
         s.drill.len(),
         s.standby.map(|st| format!(", standby after {} misses", st.takeover_after_misses)).unwrap_or_default()
     );
@@ -656,7 +683,7 @@ fn run_supervised(args: RunArgs) -> anyhow::Result<bool> {
         tightloop_live::check_address(addr)?;
     }
     if args.dry_run {
-        dry_run(&s, &robot)?;
+        dry_run(&s, &robot, args.controller_cmd.as_deref())?;
         return Ok(true);
     }
     let warnings =
@@ -670,6 +697,10 @@ fn run_supervised(args: RunArgs) -> anyhow::Result<bool> {
         pacing: args.pacing,
         lockstep: args.lockstep,
         plant: args.plant,
+        controller: match args.controller_cmd {
+            Some(cmd) => tightloop_run::launch::Program::Command(cmd),
+            None => tightloop_run::launch::Program::Beside("tightloop-controller"),
+        },
         prefix: args.prefix,
         out: args.out,
         fifo_priority: (args.fifo_priority > 0).then_some(args.fifo_priority),

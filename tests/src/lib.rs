@@ -14,27 +14,38 @@ fn profile_dir() -> PathBuf {
     exe.parent().and_then(Path::parent).expect("test binary inside target/<profile>/deps").to_path_buf()
 }
 
-/// Path of a workspace binary, built once per test process if needed.
-pub fn binary(name: &str) -> PathBuf {
+/// Builds the workspace's binaries and libraries (the C ABI's among them), once per test
+/// process, a no-op when up to date. With the tests' own targets selected too: cargo resolves
+/// features over what it builds, and the dev-dependencies (proptest, cbindgen) turn on
+/// features of shared crates (bitflags, regex-syntax, toml), so that a build of the binaries
+/// alone would build half the graph again beside `cargo test --workspace`'s (5 minutes of CI).
+fn build_workspace() {
     static BUILT: OnceLock<Result<(), String>> = OnceLock::new();
-    let dir = profile_dir();
     let built = BUILT.get_or_init(|| {
         let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".to_owned());
         let mut cmd = Command::new(cargo);
-        cmd.args(["build", "--quiet", "--bins", "--manifest-path"]).arg(workspace_root().join("Cargo.toml"));
-        if dir.file_name().is_some_and(|n| n == "release") {
+        // The Python package's module is pip's to build (tests/run), with its interpreter.
+        cmd.args(["build", "--quiet", "--workspace", "--exclude", "tightloop-python", "--lib", "--bins", "--tests"])
+            .arg("--manifest-path")
+            .arg(workspace_root().join("Cargo.toml"));
+        if profile_dir().file_name().is_some_and(|n| n == "release") {
             cmd.arg("--release");
         }
         match cmd.status() {
             Ok(s) if s.success() => Ok(()),
-            Ok(s) => Err(format!("cargo build --bins failed: {s}")),
+            Ok(s) => Err(format!("cargo build of the workspace's binaries and libraries failed: {s}")),
             Err(e) => Err(format!("cannot run cargo: {e}")),
         }
     });
     if let Err(e) = built {
         panic!("{e}");
     }
-    let path = dir.join(name);
+}
+
+/// Path of a workspace binary, built once per test process if needed.
+pub fn binary(name: &str) -> PathBuf {
+    build_workspace();
+    let path = profile_dir().join(name);
     assert!(path.exists(), "{} was not built", path.display());
     path
 }
@@ -134,4 +145,25 @@ pub fn privileged(tools: &[&str], what: &str) -> bool {
     assert!(std::env::var_os("TIGHTLOOP_REQUIRE_ROOT_TESTS").is_none(), "{why}, and .ci/run requires this test to run");
     eprintln!("skipped: {why}");
     false
+}
+
+/// A C program of the workspace's (`source`, from its root) compiled against the C ABI's
+/// static library (built with the workspace): the binary's path.
+pub fn build_c(source: &str, name: &str) -> PathBuf {
+    build_workspace();
+    let lib = profile_dir().join("libtightloop_c.a");
+    assert!(lib.exists(), "{} was not built", lib.display());
+    let out = scratch(&format!("{name}_build")).join(name);
+    let root = workspace_root();
+    let status = Command::new("cc")
+        .args(["-O2", "-std=c11", "-Wall", "-Wextra", "-Werror", "-I"])
+        .arg(root.join("include"))
+        .arg(root.join(source))
+        .arg(&lib)
+        .args(["-lpthread", "-ldl", "-lm", "-o"])
+        .arg(&out)
+        .status()
+        .expect("cc is installed");
+    assert!(status.success(), "cc failed: {status}");
+    out
 }

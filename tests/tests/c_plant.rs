@@ -5,34 +5,10 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 
 use serde_json::Value;
-use tests::{binary, prefix, scratch, serial, tightloop, workspace_root};
+use tests::{prefix, scratch, serial, tightloop};
 
 fn build_c_plant() -> PathBuf {
-    // The static library sits beside the binaries; build it (a no-op when up to date).
-    let dir = binary("tightloop").parent().unwrap().to_path_buf();
-    let mut cargo = Command::new(std::env::var("CARGO").unwrap_or_else(|_| "cargo".into()));
-    cargo
-        .args(["build", "--quiet", "-p", "tightloop-capi", "--manifest-path"])
-        .arg(workspace_root().join("Cargo.toml"));
-    if dir.file_name().is_some_and(|n| n == "release") {
-        cargo.arg("--release");
-    }
-    assert!(cargo.status().unwrap().success(), "cargo build -p tightloop-capi failed");
-    let lib = dir.join("libtightloop_c.a");
-    assert!(lib.exists(), "{} was not built", lib.display());
-    let out = scratch("c_plant_build").join("c-plant");
-    let root = workspace_root();
-    let status = Command::new("cc")
-        .args(["-O2", "-std=c11", "-Wall", "-Wextra", "-Werror", "-I"])
-        .arg(root.join("include"))
-        .arg(root.join("examples/c-plant/plant.c"))
-        .arg(&lib)
-        .args(["-lpthread", "-ldl", "-lm", "-o"])
-        .arg(&out)
-        .status()
-        .expect("cc is installed");
-    assert!(status.success(), "cc failed: {status}");
-    out
+    tests::build_c("examples/c-plant/plant.c", "c-plant")
 }
 
 /// A supervised run with `flags` and the C plant beside it, under prefix `p`: both end well,

@@ -20,21 +20,63 @@ pub fn launch_from(dir: std::path::PathBuf) {
     let _ = PROGRAMS.set(dir);
 }
 
-/// Starts `bin` from the supervisor's folder (or [`launch_from`]'s).
-pub fn spawn(bin: &str, args: &[String]) -> anyhow::Result<Child> {
-    let path = match PROGRAMS.get() {
-        Some(dir) => dir.join(bin),
-        None => std::env::current_exe()?.parent().context("the executable has a folder")?.join(bin),
-    };
-    if !path.exists() {
-        bail!("{} is missing: build the workspace with `cargo build --release`", path.display());
+/// What a role runs: one of the workspace's binaries, or the user's command.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Program {
+    /// A binary beside the supervisor's own (or [`launch_from`]'s folder).
+    Beside(&'static str),
+    /// A command line of the user's, run by `/bin/sh`: the program and its own arguments,
+    /// to which the role's arguments are appended (`--controller-cmd`).
+    Command(String),
+}
+
+impl Program {
+    /// The user's command, if it is one.
+    pub fn command(&self) -> Option<&str> {
+        match self {
+            Program::Beside(_) => None,
+            Program::Command(cmd) => Some(cmd),
+        }
     }
-    let mut cmd = Process::new(&path);
-    cmd.args(args).stdout(Stdio::piped()).stderr(Stdio::piped()).stdin(Stdio::null());
+}
+
+impl std::fmt::Display for Program {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Program::Beside(bin) => f.write_str(bin),
+            Program::Command(cmd) => write!(f, "`{}`", tightloop::contract::text::printable(cmd)),
+        }
+    }
+}
+
+/// Starts `program` with `args`.
+pub fn spawn(program: &Program, args: &[String]) -> anyhow::Result<Child> {
+    let mut cmd = match program {
+        Program::Beside(bin) => {
+            let path = match PROGRAMS.get() {
+                Some(dir) => dir.join(bin),
+                None => std::env::current_exe()?.parent().context("the executable has a folder")?.join(bin),
+            };
+            if !path.exists() {
+                bail!("{} is missing: build the workspace with `cargo build --release`", path.display());
+            }
+            let mut cmd = Process::new(&path);
+            cmd.args(args);
+            cmd
+        }
+        Program::Command(line) => {
+            // `exec`, so that the pid the supervisor pins, observes, signals and kills in a
+            // drill is the law's process, not a shell's. "$@" keeps each argument whole.
+            let mut cmd = Process::new("/bin/sh");
+            cmd.arg("-c").arg(format!("exec {line} \"$@\"")).arg("tightloop-controller-cmd").args(args);
+            cmd
+        }
+    };
+    cmd.stdout(Stdio::piped()).stderr(Stdio::piped()).stdin(Stdio::null());
     // Own process group: a Ctrl-C reaches the supervisor only, which then stops the plant
     // safely by command.
     std::os::unix::process::CommandExt::process_group(&mut cmd, 0);
-    cmd.spawn().with_context(|| format!("launching {}", path.display()))
+    cmd.spawn().with_context(|| format!("launching {program}"))
 }
 
 /// A launched child and the JSON lines it prints.
@@ -53,7 +95,7 @@ impl Launched {
     /// `events`.
     pub fn start(
         role: &'static str,
-        bin: &str,
+        bin: &Program,
         args: &[String],
         timeout: Duration,
         events: &crate::events::Events,

@@ -473,6 +473,10 @@ pub fn assemble(run: &RunHeader, end: &Value, a: &crate::analysis::Analysed) -> 
     if let Some(violation) = rate_violation(seen, period_ns) {
         reasons.push(violation);
     }
+    // The controller's first fault in its words (the law's, or the runtime's).
+    if let Some(words) = end["processes"]["controller_outcome"]["fault"].as_str() {
+        reasons.push(format!("the controller's first fault, at {}", tightloop::contract::text::bounded(words, 1024)));
+    }
     let plant_outcome = &end["processes"]["plant_outcome"];
     if let Some(f) = seen.final_state.filter(|f| f.flags & state_flags::FAULT != 0) {
         let said = plant_outcome["fault"].as_str().map(|f| format!(": {f}")).unwrap_or_default();
@@ -537,10 +541,14 @@ pub fn assemble(run: &RunHeader, end: &Value, a: &crate::analysis::Analysed) -> 
         .iter()
         .map(|(case, i)| Ok((case.to_string(), serde_json::to_value(i)?)))
         .collect::<anyhow::Result<_>>()?;
+    // The law as the controller declared itself (a recording from before it did: the
+    // scenario's); a law of the user's own has no preset of ours.
+    let own_law = h["controller_cmd"].is_string();
     let mut report = json!({
         "scenario": scenario.name,
-        "law": scenario.controller.law,
-        "preset": scenario.controller.preset,
+        "law": if h["law"].is_string() { h["law"].clone() } else { json!(scenario.controller.law) },
+        "controller_cmd": h["controller_cmd"],
+        "preset": if own_law { Value::Null } else { json!(scenario.controller.preset) },
         // What `preset` resolved to (`tuned` names one preset per rate).
         "preset_name": h["preset_name"],
         "rate_hz": scenario.rate_hz,

@@ -20,7 +20,7 @@ use tightloop::contract::{self, command_kind, Command, StateSample, Telemetry};
 use tightloop::{Robot, Scenario};
 
 use crate::analysis::Analysis;
-use crate::launch::Launched;
+use crate::launch::{Launched, Program};
 use crate::recording::{Item, Writer};
 use crate::report;
 use tightloop_fleet::{Beacon, CommandKind, RemoteCommand};
@@ -52,6 +52,9 @@ pub struct RunOptions {
     pub pacing: Pacing,
     pub lockstep: bool,
     pub plant: PlantKind,
+    /// What runs as the controller (and the standby): the shipped `tightloop-controller`,
+    /// or a law of the user's own (`--controller-cmd`).
+    pub controller: Program,
     pub prefix: String,
     pub out: PathBuf,
     pub fifo_priority: Option<i32>,
@@ -236,7 +239,7 @@ impl Peers {
         controller_args.extend(["--wait".into(), options.wait.to_string(), "--idle-timeout".into(), patience.clone()]);
         events.push("INFO", "start", json!({"prefix": options.prefix, "rate_hz": scenario.rate_hz, "cycles": scenario.cycles(),
             "wait": options.wait, "pacing": options.pacing, "fifo_priority": options.fifo_priority, "plant": format!("{:?}", options.plant)}));
-        let mut controller = Launched::start("controller", "tightloop-controller", &controller_args, startup, events)?;
+        let mut controller = Launched::start("controller", &options.controller, &controller_args, startup, events)?;
         // The standby shares the primary's core one FIFO priority below it, so that the primary
         // always answers first and the standby computes in the rest of the period.
         let mut standby = None;
@@ -246,7 +249,7 @@ impl Peers {
             let mut args = standby_process.to_args();
             args.extend(["--wait".into(), options.wait.to_string(), "--idle-timeout".into(), patience.clone()]);
             args.extend(["--role".into(), "standby".into()]);
-            match Launched::start("standby", "tightloop-controller", &args, startup, events) {
+            match Launched::start("standby", &options.controller, &args, startup, events) {
                 Ok(s) => standby = Some(s),
                 Err(e) => {
                     controller.finish(Duration::ZERO);
@@ -270,7 +273,7 @@ impl Peers {
             if options.lockstep {
                 plant_args.push("--lockstep".into());
             }
-            match Launched::start("plant", "tightloop-plant", &plant_args, startup, events) {
+            match Launched::start("plant", &Program::Beside("tightloop-plant"), &plant_args, startup, events) {
                 Ok(p) => plant = Some(p),
                 Err(e) => {
                     controller.finish(Duration::ZERO);
@@ -616,7 +619,10 @@ impl Live {
         let header = json!({
             "kernel_evidence": kernel_evidence,
             "scenario_toml": prepared.scenario_text,
-            "preset_name": prepared.preset.name,
+            // A law of the user's own has no preset of ours; it names itself in its ready line.
+            "preset_name": if options.controller.command().is_some() { Value::Null } else { json!(prepared.preset.name) },
+            "law": peers.controller.report["law"],
+            "controller_cmd": options.controller.command(),
             "mode": if options.lockstep { "lockstep" } else { "realtime" },
             "wait": options.wait,
             "pacing": options.pacing,
@@ -1236,11 +1242,14 @@ fn early_report(
     processes: Value,
 ) -> anyhow::Result<Value> {
     let s = &options.scenario;
+    let own_law = options.controller.command().is_some();
     let report = json!({
         "scenario": s.name,
-        "law": s.controller.law,
-        "preset": s.controller.preset,
-        "preset_name": preset_name,
+        // A law of the user's own names itself once it is up; before, it is its command.
+        "law": if own_law { Value::Null } else { json!(s.controller.law) },
+        "controller_cmd": options.controller.command(),
+        "preset": if own_law { Value::Null } else { json!(s.controller.preset) },
+        "preset_name": if own_law { Value::Null } else { json!(preset_name) },
         "rate_hz": s.rate_hz,
         "duration_s": s.duration_s,
         "mode": if options.lockstep { "lockstep" } else { "realtime" },
