@@ -171,6 +171,10 @@ def run_controller(law: Law, *, args: Optional[Sequence[str]] = None) -> int:
     if not isinstance(law, Law):
         raise TypeError(f"run_controller takes a tightloop.Law, not {type(law).__name__}")
     name = law.name if isinstance(law.name, str) and law.name else type(law).__name__
+    # Imported now, not in the first cycle: numpy's import takes a few hundred ms of CPU, which
+    # the first state would wait for (the plant holds at cycle 0 until it is answered).
+    import numpy  # noqa: F401
+
     return _native.run_law(law, name, [name, *(args or [])], Refused)
 
 
