@@ -4,7 +4,6 @@
 use std::ffi::{c_char, c_int, c_void, CStr};
 use std::panic::{catch_unwind, AssertUnwindSafe};
 
-use clap::Parser;
 use controller::law::{ControlLaw, LawInput, LawOutput, LawSetup};
 
 use crate::{failure, fresh, TL_REASON_LEN};
@@ -149,12 +148,7 @@ pub extern "C" fn tl_run_controller(law: *const tl_law, argc: c_int, argv: *cons
     };
     // SAFETY: checked for NULL; the caller passes a NUL-terminated string.
     let name = unsafe { CStr::from_ptr(law.name) }.to_string_lossy().into_owned();
-    #[derive(Parser)]
-    struct Args {
-        #[command(flatten)]
-        controller: controller::ControllerArgs,
-    }
-    let args = match Args::try_parse_from(crate::c_args(argc, argv)) {
+    let args = match controller::ControllerArgs::try_parse_from(crate::c_args(argc, argv)) {
         Ok(args) => args,
         Err(e) => {
             let _ = e.print();
@@ -163,11 +157,45 @@ pub extern "C" fn tl_run_controller(law: *const tl_law, argc: c_int, argv: *cons
     };
     let callbacks = Callbacks { user: law.user, name, configure: law.configure, torque };
     // A panic must not unwind into C.
-    match catch_unwind(AssertUnwindSafe(|| controller::run(callbacks, &args.controller))) {
+    match catch_unwind(AssertUnwindSafe(|| controller::run(callbacks, &args))) {
         Ok(code) => c_int::from(code),
         Err(_) => {
             eprintln!("tl_run_controller: the runtime panicked");
             1
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use controller::law::{Dynamics, JointTarget, Mat2, Vec2};
+
+    /// Answers with M's off-diagonal terms as they arrived: m[1] (row 1, column 2) and m[2].
+    extern "C" fn off_diagonal(_: *mut c_void, x: *const tl_law_input, tau: *mut f64) -> c_int {
+        // SAFETY: the runtime passes a valid input and room for two torques.
+        unsafe {
+            *tau = (*x).m[1];
+            *tau.add(1) = (*x).m[2];
+        }
+        0
+    }
+
+    #[test]
+    fn the_inertia_matrix_reaches_c_row_by_row() {
+        let mut law = Callbacks { user: std::ptr::null_mut(), name: "t".into(), configure: None, torque: off_diagonal };
+        let zero = Vec2::zeros();
+        let model = Dynamics { m: Mat2::new(1.0, 2.0, 3.0, 4.0), c_dq: zero, g: zero, dphi: zero };
+        let input = LawInput {
+            k: 0,
+            t: 0.0,
+            dt: 1e-3,
+            q: zero,
+            dq: zero,
+            target: JointTarget { q: zero, dq: zero, ddq: zero },
+            model,
+        };
+        // Mat2::new takes rows: M = [1 2; 3 4], so m[1] = 2 and m[2] = 3.
+        assert_eq!(law.torque(&input).unwrap().tau, Vec2::new(2.0, 3.0));
     }
 }

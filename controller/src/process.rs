@@ -83,6 +83,18 @@ struct ShippedArgs {
     controller: ControllerArgs,
 }
 
+impl ControllerArgs {
+    /// A controller's whole command line (`argv[0]` the program's name), for a law's host
+    /// that has no flags of its own (the C ABI, the Python package).
+    pub fn try_parse_from<I, T>(argv: I) -> Result<Self, clap::Error>
+    where
+        I: IntoIterator<Item = T>,
+        T: Into<OsString> + Clone,
+    {
+        ShippedArgs::try_parse_from(argv).map(|a| a.controller)
+    }
+}
+
 /// A controller's role in the run.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum Role {

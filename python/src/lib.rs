@@ -204,6 +204,19 @@ impl Drop for SavedSignals {
     }
 }
 
+/// A command line as parsed: the arguments, None after `--help` (printed), or a `ValueError`
+/// that names what is wrong.
+fn arguments<A>(parsed: Result<A, clap::Error>) -> PyResult<Option<A>> {
+    match parsed {
+        Ok(args) => Ok(Some(args)),
+        Err(e) if e.exit_code() == 0 => {
+            print!("{}", e.render());
+            Ok(None)
+        }
+        Err(e) => Err(PyValueError::new_err(e.render().to_string())),
+    }
+}
+
 /// Runs `device` (a `tightloop.Driver`) as a plant under the contract, with the command line
 /// of every tightloop plant in `argv` (`argv[0]` the program's name). Returns the exit status
 /// (0 done, 3 trip or fault, 1 error, 2 bad arguments) and the outcome as JSON, or the error.
@@ -214,20 +227,7 @@ fn run_driver(
     argv: Vec<String>,
     refused: Py<PyAny>,
 ) -> PyResult<(u8, Option<String>, Option<String>)> {
-    let args = match DriverArgs::try_parse_from(&argv) {
-        Ok(args) => args,
-        Err(e) => {
-            let text = e.render().to_string();
-            return match e.exit_code() {
-                0 => {
-                    // --help
-                    print!("{text}");
-                    Ok((0, None, None))
-                }
-                _ => Err(PyValueError::new_err(text)),
-            };
-        }
-    };
+    let Some(args) = arguments(DriverArgs::try_parse_from(&argv))? else { return Ok((0, None, None)) };
     let role = argv.first().map_or("python-plant", |s| s.as_str()).to_owned();
     let mut driver = PyDriver { device, refused, read_ns: histogram(), write_ns: histogram() };
     let _saved = SavedSignals::save();
@@ -253,13 +253,16 @@ struct PyLaw {
     refused: Py<PyAny>,
 }
 
-/// An exception's traceback as Python prints it: it names the line that failed.
+/// An exception's traceback as Python prints it (it names the line that failed), after the
+/// exception itself: a report that bounds the text keeps what was raised.
 fn traceback_text(py: Python<'_>, e: &PyErr) -> String {
-    py.import("traceback")
+    let traceback = py
+        .import("traceback")
         .and_then(|tb| tb.call_method1("format_exception", (e.get_type(py), e.value(py), e.traceback(py))))
         .and_then(|lines| lines.extract::<Vec<String>>())
         .map(|lines| lines.concat().trim_end().to_owned())
-        .unwrap_or_else(|_| e.to_string())
+        .unwrap_or_default();
+    format!("{e}; {traceback}")
 }
 
 impl controller::law::ControlLaw for PyLaw {
@@ -320,27 +323,10 @@ impl controller::law::ControlLaw for PyLaw {
 /// the run ended, 1 it could not run, 2 bad arguments).
 #[pyfunction]
 fn run_law(py: Python<'_>, law: Py<PyAny>, name: String, argv: Vec<String>, refused: Py<PyAny>) -> PyResult<u8> {
-    #[derive(Parser)]
-    struct Args {
-        #[command(flatten)]
-        controller: controller::ControllerArgs,
-    }
-    let args = match Args::try_parse_from(&argv) {
-        Ok(args) => args,
-        Err(e) => {
-            let text = e.render().to_string();
-            return match e.exit_code() {
-                0 => {
-                    print!("{text}");
-                    Ok(0)
-                }
-                _ => Err(PyValueError::new_err(text)),
-            };
-        }
-    };
+    let Some(args) = arguments(controller::ControllerArgs::try_parse_from(&argv))? else { return Ok(0) };
     let law = PyLaw { law, name, refused };
     let _saved = SavedSignals::save();
-    Ok(py.detach(|| controller::run(law, &args.controller)))
+    Ok(py.detach(|| controller::run(law, &args)))
 }
 
 /// One column of a batch.

@@ -291,13 +291,32 @@ fn watch(zenoh: &ZenohArgs, json: bool, seconds: Option<f64>) -> anyhow::Result<
     Ok(())
 }
 
-/// A command line of the user's: not empty, one line, no NUL (the shell could not take it).
+/// A command line of the user's: one program and its arguments, to which the supervisor
+/// appends the controller's (`exec CMD "$@"`). What would lose or misroute those arguments, or
+/// take the ready line from the supervisor, is refused by name: a pipe, a list, a redirection,
+/// a comment, a trailing backslash, a leading `NAME=value` (exec would run it as a program).
 fn parse_controller_cmd(text: &str) -> Result<String, String> {
+    let wrap = "put it in a script and give the script";
     if text.trim().is_empty() {
         return Err("the command is empty: give the law's program, e.g. `./target/release/pd-law`".to_owned());
     }
     if text.contains(['\n', '\r', '\0']) {
         return Err("the command must be one line".to_owned());
+    }
+    if let Some(c) = text.chars().find(|c| matches!(c, ';' | '&' | '|' | '>' | '<' | '#')) {
+        return Err(format!(
+            "`{c}`: the command is one program and its arguments, and the controller's arguments are appended to it; {wrap}"
+        ));
+    }
+    if text.trim_end().ends_with('\\') {
+        return Err("the command ends with a backslash, which would glue the first appended argument to it".to_owned());
+    }
+    let first = text.split_whitespace().next().unwrap_or_default();
+    if first
+        .split_once('=')
+        .is_some_and(|(name, _)| !name.is_empty() && name.chars().all(|c| c.is_ascii_alphanumeric() || c == '_'))
+    {
+        return Err(format!("`{first}`: an environment assignment before the program is not run as one here; {wrap}, or export it before `tightloop run`"));
     }
     Ok(text.to_owned())
 }

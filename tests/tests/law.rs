@@ -59,6 +59,31 @@ fn a_law_by_command_in_lockstep_gives_the_shipped_laws_trace_bit_for_bit() {
     for (n, (a, b)) in ipc.lines().zip(local.lines()).enumerate() {
         assert_eq!(a, b, "line {n} differs");
     }
+    // `replay` knows the shipped laws only: it refuses, rather than name a difference at 0.
+    let replay = tightloop().arg("replay").arg(&out).output().unwrap();
+    let stderr = String::from_utf8_lossy(&replay.stderr);
+    assert!(!replay.status.success() && stderr.contains("the run's law was the user's own"), "{stderr}");
+}
+
+#[test]
+fn a_command_that_would_lose_the_appended_arguments_is_refused_by_name() {
+    for (cmd, needle) in [
+        ("./law | tee log", "`|`: the command is one program and its arguments"),
+        ("./law > log", "`>`"),
+        ("cd d; ./law", "`;`"),
+        ("FOO=1 ./law", "`FOO=1`: an environment assignment"),
+        ("./law \\", "ends with a backslash"),
+        ("  ", "the command is empty"),
+    ] {
+        let output = tightloop().args(["run", "--dry-run", "--controller-cmd", cmd]).output().unwrap();
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert_eq!(output.status.code(), Some(2), "{cmd}: {stderr}");
+        assert!(stderr.contains(needle), "{cmd}: {stderr}");
+    }
+    // And --law, --preset are the shipped laws': they conflict with it.
+    let output =
+        tightloop().args(["run", "--dry-run", "--controller-cmd", "./law", "--law", "nftsmc"]).output().unwrap();
+    assert_eq!(output.status.code(), Some(2));
 }
 
 #[test]
@@ -197,7 +222,8 @@ fn the_c_example_law_runs_on_the_same_runtime_and_matches_the_rust_one_bit_for_b
     assert!(rmse.is_finite() && rmse < 0.05, "settled RMSE {rmse}: {report}");
 
     // The same formula in C and in Rust, in lockstep: the same trace, bit for bit, which the
-    // C ABI's marshalling (M row by row, the reference, the model's terms) must not disturb.
+    // C ABI's marshalling (the state, the reference, the model's terms) must not disturb. (M is
+    // symmetric here: its row order is capi's unit test, on one that is not.)
     let mut traces = Vec::new();
     for (name, cmd) in
         [("c", c_law.display().to_string()), ("rust", format!("{} --omega 40", binary("pd-law").display()))]

@@ -356,20 +356,37 @@ fn a_stalled_plant_and_a_stalled_controller_are_each_attributed_to_their_cause()
     let reasons = report["verdict_reasons"].to_string();
     assert!(reasons.contains("skipped cycles") && reasons.contains("plant_stall"), "{reasons}");
 
-    // The controller's 10 ms: about 10 unanswered cycles, controller_silent.
+    // The controller's 10 ms: about 10 cycles, controller_silent. The host may stall the plant
+    // meanwhile (once in CI its timer woke 9.8 ms late in the middle of the stop): those cycles
+    // are then skipped, and named for the plant's stall, not silent. Together, the silent and
+    // the skipped cycles of the episodes that start within the stop's window cover it.
     let silent = episode_near(&report, "controller_silent", controller_at, -5_000_000..10_000_000)
         .unwrap_or_else(|| panic!("no controller_silent episode at the SIGSTOP: {}", report["episodes"]));
-    let length_ms = silent["cycles"].as_f64().unwrap();
-    assert!(
-        (controller_ms - 3.0..=controller_ms + 15.0).contains(&length_ms),
-        "controller silent for {length_ms} ms, stopped for {controller_ms:.1} ms: {silent}"
-    );
-    assert!(report["unanswered"].as_u64().unwrap() >= 7, "{report}");
-    assert!(reasons.contains("controller_silent"), "{reasons}");
-    // Both appear in the per-cause table.
-    for cause in ["plant_stall", "controller_silent"] {
-        assert!(report["misses_by_cause"][cause]["longest_ns"].as_u64().unwrap() >= 7_000_000, "{cause}: {report}");
+    let window = -5_000_000..(controller_ms * 1e6) as i64 + 10_000_000;
+    let (mut silent_cycles, mut skipped_cycles) = (0.0, 0.0);
+    for e in report["episodes"].as_array().unwrap() {
+        let start = e["start_ns"].as_u64().unwrap_or(0) as i64 - controller_at as i64;
+        if window.contains(&start) {
+            let cycles = e["cycles"].as_f64().unwrap();
+            if e["cause"] == "controller_silent" {
+                silent_cycles += cycles;
+            } else if e["skipped"] == true {
+                skipped_cycles += cycles;
+            }
+        }
     }
+    assert!(
+        (controller_ms - 3.0..=controller_ms + 15.0).contains(&(silent_cycles + skipped_cycles)),
+        "controller silent for {silent_cycles} ms and {skipped_cycles} skipped, stopped for {controller_ms:.1} ms: {}",
+        report["episodes"]
+    );
+    assert!(report["unanswered"].as_f64().unwrap() + skipped_cycles >= 7.0, "{report}");
+    assert!(reasons.contains("controller_silent"), "{reasons}");
+    // Both appear in the per-cause table, the longest episode of each at least as long as the
+    // one found.
+    assert!(report["misses_by_cause"]["plant_stall"]["longest_ns"].as_u64().unwrap() >= 7_000_000, "{report}");
+    let silent_ns = silent["cycles"].as_u64().unwrap() * 1_000_000;
+    assert!(report["misses_by_cause"]["controller_silent"]["longest_ns"].as_u64().unwrap() >= silent_ns, "{report}");
 }
 
 /// The probe binary of this package, run as `uid` (None: as this user).

@@ -94,6 +94,15 @@ pub fn replay(dir: &Path) -> anyhow::Result<Replay> {
         .ok()
         .and_then(|t| serde_json::from_str(&t).ok())
         .unwrap_or_default();
+    // The trace is replayed through the shipped laws; a law of the user's own is not ours to
+    // rebuild, and replaying the scenario's law instead would name a difference at cycle 0.
+    if let Some(cmd) = report["controller_cmd"].as_str() {
+        bail!(
+            "{}: the run's law was the user's own (`{}`): replay feeds a trace through the shipped laws only",
+            dir.display(),
+            tightloop::contract::text::printable(cmd)
+        );
+    }
     let robot_file = report["robot_file"].as_str().map(std::path::PathBuf::from);
     let robot = tightloop::process::load_robot(robot_file.as_deref())?;
     let preset = Preset::load(&scenario.controller.preset, scenario.rate_hz)?;

@@ -138,6 +138,13 @@ impl Launched {
         self.child.id()
     }
 
+    /// The law a controller declared in its ready line: escaped and bounded, since a program
+    /// of the user's may print anything there; None where it declared none.
+    pub fn law(&self) -> Option<String> {
+        use tightloop::contract::text::{bounded, printable};
+        self.report["law"].as_str().map(|name| bounded(&printable(name), 64))
+    }
+
     /// Stops it (after `grace`) and returns its exit code and last line (its outcome).
     pub fn finish(&mut self, grace: Duration) -> (Option<i32>, Value) {
         let code = stop_child(&mut self.child, grace);

@@ -546,7 +546,12 @@ pub fn assemble(run: &RunHeader, end: &Value, a: &crate::analysis::Analysed) -> 
     let own_law = h["controller_cmd"].is_string();
     let mut report = json!({
         "scenario": scenario.name,
-        "law": if h["law"].is_string() { h["law"].clone() } else { json!(scenario.controller.law) },
+        "law": match (h["law"].as_str(), own_law) {
+            (Some(law), _) => json!(law),
+            // A command that declared no law is not the scenario's.
+            (None, true) => Value::Null,
+            (None, false) => json!(scenario.controller.law),
+        },
         "controller_cmd": h["controller_cmd"],
         "preset": if own_law { Value::Null } else { json!(scenario.controller.preset) },
         // What `preset` resolved to (`tuned` names one preset per rate).

@@ -90,7 +90,7 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
     let interrupted = |phase: &str| {
         fs::create_dir_all(&options.out).with_context(|| format!("creating {}", options.out.display()))?;
         let reason = format!("interrupted in phase `{phase}`, before the loop started");
-        early_report(options, &options.scenario.controller.preset, phase, reason, true, Value::Null)
+        early_report(options, &options.scenario.controller.preset, None, phase, reason, true, Value::Null)
     };
     if signals::requested() {
         return interrupted("start");
@@ -116,7 +116,8 @@ pub fn run(options: &RunOptions) -> anyhow::Result<Value> {
 /// What the run is before anything is launched: the scenario as written for the peers, the
 /// session, and the supervisor's ports (which create every service of the prefix).
 struct Prepared {
-    preset: controller::Preset,
+    /// The shipped law's preset; None for a law of the user's own, which has its own gains.
+    preset: Option<controller::Preset>,
     scenario_path: PathBuf,
     scenario_text: String,
     session: Session,
@@ -141,7 +142,10 @@ impl Prepared {
         // would record the first one's samples as its own.
         let lock = PrefixLock::take(&options.prefix, tightloop::contract::lock::LockRole::Supervisor)?;
         let scenario = &options.scenario;
-        let preset = controller::Preset::load(&scenario.controller.preset, scenario.rate_hz)?;
+        let preset = match options.controller {
+            Program::Beside(_) => Some(controller::Preset::load(&scenario.controller.preset, scenario.rate_hz)?),
+            Program::Command(_) => None,
+        };
         scenario.check_workspace(&options.robot)?;
         fs::create_dir_all(&options.out).with_context(|| format!("creating {}", options.out.display()))?;
         let scenario_path = options.out.join("scenario.toml");
@@ -404,7 +408,9 @@ impl Peers {
         let plant_exit = self.plant.as_mut().map(|p| p.finish(Duration::from_secs(2)).0);
         let processes = json!({"controller_exit": controller_exit, "plant_exit": plant_exit,
             "controller_ended": self.controller.ended(), "plant_ended": self.plant.as_mut().and_then(Launched::ended)});
-        early_report(options, &prepared.preset.name, phase, reason, interrupted, processes).map(Handshake::Ended)
+        let preset_name = prepared.preset.as_ref().map_or("", |p| p.name.as_str());
+        early_report(options, preset_name, self.controller.law(), phase, reason, interrupted, processes)
+            .map(Handshake::Ended)
     }
 }
 
@@ -620,8 +626,8 @@ impl Live {
             "kernel_evidence": kernel_evidence,
             "scenario_toml": prepared.scenario_text,
             // A law of the user's own has no preset of ours; it names itself in its ready line.
-            "preset_name": if options.controller.command().is_some() { Value::Null } else { json!(prepared.preset.name) },
-            "law": peers.controller.report["law"],
+            "preset_name": prepared.preset.as_ref().map(|p| p.name.clone()),
+            "law": peers.controller.law(),
             "controller_cmd": options.controller.command(),
             "mode": if options.lockstep { "lockstep" } else { "realtime" },
             "wait": options.wait,
@@ -1033,7 +1039,9 @@ impl Live {
         tightloop_live::terminal::Glance {
             title: format!(
                 "{} at {} Hz, prefix {}{}",
-                scenario.controller.law,
+                self.run_header.header["law"]
+                    .as_str()
+                    .map_or_else(|| scenario.controller.law.to_string(), str::to_owned),
                 scenario.rate_hz,
                 options.prefix,
                 if options.lockstep { ", lockstep" } else { "" }
@@ -1236,6 +1244,7 @@ impl Live {
 fn early_report(
     options: &RunOptions,
     preset_name: &str,
+    declared_law: Option<String>,
     phase: &str,
     reason: String,
     interrupted: bool,
@@ -1245,8 +1254,9 @@ fn early_report(
     let own_law = options.controller.command().is_some();
     let report = json!({
         "scenario": s.name,
-        // A law of the user's own names itself once it is up; before, it is its command.
-        "law": if own_law { Value::Null } else { json!(s.controller.law) },
+        // A law of the user's own names itself once it is up (null before; `controller_cmd`
+        // says what was launched).
+        "law": if own_law { json!(declared_law) } else { json!(s.controller.law) },
         "controller_cmd": options.controller.command(),
         "preset": if own_law { Value::Null } else { json!(s.controller.preset) },
         "preset_name": if own_law { Value::Null } else { json!(preset_name) },
