@@ -38,7 +38,15 @@ fn a_fifo_90_hog_on_the_controllers_core_is_named_as_what_ran_instead() {
 }
 
 fn hog_is_named(name: &str, reader: &str) {
-    let (out, report) = run(name, &["--drill", "hog-controller-core@1:30", "--kernel-reader", reader]);
+    let flags = ["--drill", "hog-controller-core@1:30", "--kernel-reader", reader];
+    let (mut out, mut report) = run(name, &flags);
+    // A run the host ended before the drill (once in CI: the plant stalled 170 ms at cycle
+    // 693, and the supervisor ends a run whose plant is silent for 100 ms) has no hog to name:
+    // said here, and run once more. A second such run fails below.
+    if report["drills"][0]["at_k"].is_null() {
+        eprintln!("the run ended before the drill, run again: {}", report["verdict_reasons"]);
+        (out, report) = run(name, &flags);
+    }
     assert_eq!(report["kernel_evidence"]["status"], "available", "{}", report["kernel_evidence"]);
     assert_eq!(report["kernel_evidence"]["reader"], reader, "{}", report["kernel_evidence"]);
     assert!(report["kernel_evidence"]["events_read"].as_u64().unwrap() > 1000, "{}", report["kernel_evidence"]);
