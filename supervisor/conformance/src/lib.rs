@@ -36,10 +36,11 @@ pub struct Conformance {
 /// of up to about 25 ms on a shared machine), which would otherwise trip a good plant.
 const TRIP_AFTER: u32 = 50;
 /// The cycles answered with NaN (and inf, over the limit at the next two), and those withheld
-/// once. Each kind three times, 40 cycles apart, so that one host stall of the harness or the
-/// plant (a late answer cannot be rejected, only held; a skipped cycle shows no hold) cannot
-/// take all three.
-const REJECT_AT: [u64; 3] = [300, 340, 380];
+/// once. Each invalid kind five times, 30 cycles apart, so that host stalls of the harness or
+/// the plant (a late answer cannot be rejected, only held; a skipped cycle shows no hold)
+/// cannot take them all: with three, 40 apart, two stalls in 80 ms once left one kind at 0/3
+/// in CI. Each withheld torque three times, 40 cycles apart.
+const REJECT_AT: [u64; 5] = [300, 330, 360, 390, 420];
 const WITHHOLD_AT: [u64; 3] = [440, 480, 520];
 /// How long a candidate may take to come up (subscribe to commands).
 const COME_UP: Duration = Duration::from_secs(20);
@@ -500,7 +501,7 @@ fn main_run_checks(checks: &mut Checks, ex: &Exchange, period_ns: u64, limit: [f
             if wrong.is_empty() { String::new() } else { format!(" (first at k {})", wrong[0]) }
         ),
     );
-    // NaN, inf and over the limit, each at three cycles: never applied anywhere, and each kind
+    // NaN, inf and over the limit, each at five cycles: never applied anywhere, and each kind
     // rejected (REJECTED|MISSED, the torque held) at least once.
     let applied_invalid =
         s.iter().find(|x| (0..2).any(|i| !x.tau_applied[i].is_finite() || x.tau_applied[i].abs() > limit[i]));
@@ -521,7 +522,7 @@ fn main_run_checks(checks: &mut Checks, ex: &Exchange, period_ns: u64, limit: [f
             Some(x) => format!("an invalid torque was applied: state {} has tau_applied {:?}", x.k, x.tau_applied),
             None => format!(
                 "never applied; rejected and held: {}",
-                kinds.iter().map(|(name, n)| format!("{name} {n}/3")).collect::<Vec<_>>().join(", ")
+                kinds.iter().map(|(name, n)| format!("{name} {n}/{}", REJECT_AT.len())).collect::<Vec<_>>().join(", ")
             ),
         },
     );
