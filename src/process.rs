@@ -160,3 +160,12 @@ mod tests {
         assert_eq!(Cli::parse_from(std::iter::once("child".to_owned()).chain(bare.to_args())).process, bare);
     }
 }
+
+/// A command line of the user's (`--controller-cmd`) with `args` appended, run by `/bin/sh`:
+/// `exec`, so that the pid the caller pins, signals and kills is the program's, not a shell's;
+/// `"$@"` keeps each appended argument whole. `name` is the shell's `$0` (its error messages).
+pub fn user_command(line: &str, name: &str, args: &[String]) -> std::process::Command {
+    let mut cmd = std::process::Command::new("/bin/sh");
+    cmd.arg("-c").arg(format!("exec {line} \"$@\"")).arg(name).args(args);
+    cmd
+}

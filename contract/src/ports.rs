@@ -1,6 +1,7 @@
 //! Each role's ports under one prefix, opened in one place: the plant's, the controller's
 //! and the supervisor's, with the buffers the contract gives each, plus the fake supervisor
-//! and controller that conformance and the driver's tests play. Nothing outside this crate
+//! and controller that plant conformance and the driver's tests play, and the fake plant and
+//! supervisor that controller conformance and `replay` play. Nothing outside this crate
 //! builds an iceoryx2 port of the contract.
 
 use std::time::{Duration, Instant};
@@ -354,6 +355,63 @@ impl FakePeers {
     pub fn answer(&self, k: u64, tau: [f64; 2]) -> Result<(), PortError> {
         self.send_torque(k, crate::monotonic_ns(), tau, 0, crate::sender::PRIMARY)?;
         self.wake_plant()
+    }
+}
+
+/// The plant and supervisor a controller meets, played by one process: the controller
+/// conformance harness and `replay` of a law given by command. It publishes states and wakes
+/// the controller, hears its torques and telemetry, and sends commands; it creates every
+/// service a controller opens, with the contract's QoS.
+pub struct FakePlant {
+    pub states: Publisher<StateSample>,
+    pub state_ready: Wake,
+    pub torques: Subscriber<TorqueSample>,
+    pub telemetry: Subscriber<Telemetry>,
+    /// None once the supervisor has "gone" ([`FakePlant::supervisor_leaves`]).
+    commands: Option<Publisher<Command>>,
+    pub command_service: Commands,
+    pub prefix: String,
+    pub node: Node<Ipc>,
+}
+
+impl FakePlant {
+    /// `buffer`: the torques and telemetry held between two reads.
+    pub fn open(name: &str, prefix: &str, buffer: usize) -> Result<Self, PortError> {
+        let node = opened(node(name), "node")?;
+        let states = publisher(&node, prefix, topic::STATE)?;
+        let state_ready = opened(Wake::new(&node, prefix, topic::STATE_READY, false), topic::STATE_READY)?;
+        let torques = subscriber(&node, prefix, topic::TORQUE, buffer)?;
+        let telemetry = subscriber(&node, prefix, topic::TELEMETRY, buffer)?;
+        let command_service = Commands::open(&node, prefix)?;
+        let commands = Some(port!(command_service.service.publisher_builder(), "command publisher")?);
+        opened(event(&node, prefix, topic::TORQUE_READY), topic::TORQUE_READY)?;
+        Ok(Self { states, state_ready, torques, telemetry, commands, command_service, prefix: prefix.to_owned(), node })
+    }
+
+    /// How many controllers have subscribed to commands (a controller subscribes last).
+    pub fn controllers_up(&self) -> usize {
+        self.command_service.subscribers()
+    }
+
+    /// Publishes a state and wakes a controller that blocks on states.
+    pub fn publish(&self, state: StateSample) -> Result<(), PortError> {
+        self.states.send_copy(state).map_err(|e| port_error("state")(&e))?;
+        self.state_ready.notify().map(|_| ()).map_err(|e| PortError { what: "state-ready".into(), detail: e.to_string() })
+    }
+
+    /// Sends a command; nothing once the supervisor has left.
+    pub fn command(&self, kind: u32, case: u32, from_k: u64) -> Result<(), PortError> {
+        match &self.commands {
+            Some(commands) => {
+                commands.send_copy(Command { kind, case, from_k }).map(|_| ()).map_err(|e| port_error("command")(&e))
+            }
+            None => Ok(()),
+        }
+    }
+
+    /// Drops the command publisher: to the controller, the supervisor has gone.
+    pub fn supervisor_leaves(&mut self) {
+        self.commands = None;
     }
 }
 

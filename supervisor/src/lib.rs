@@ -78,11 +78,17 @@ enum Command {
         out: Option<PathBuf>,
     },
     /// Does a plant speak the contract? Runs it (through the shell, `{prefix}` replaced)
-    /// against a harness that plays supervisor and controller; writes DIR/conformance.json.
+    /// against a harness that plays supervisor and controller; or a controller, against one
+    /// that plays plant and supervisor. Writes DIR/conformance.json.
     Conformance {
         /// The plant's command line, e.g. 'target/release/tightloop-plant --prefix {prefix}'.
-        #[arg(long)]
-        plant_cmd: String,
+        #[arg(long, required_unless_present = "controller_cmd", conflicts_with = "controller_cmd")]
+        plant_cmd: Option<String>,
+        /// Or a controller's: a law's program and its arguments, to which the controller's
+        /// arguments are appended as `run --controller-cmd` does; the harness plays plant and
+        /// supervisor (docs/law.md).
+        #[arg(long, value_name = "CMD", value_parser = parse_controller_cmd)]
+        controller_cmd: Option<String>,
         #[arg(long)]
         out: PathBuf,
     },
@@ -101,6 +107,11 @@ enum Command {
     Replay {
         /// The run's output folder (scenario.toml, trace.csv, report.json).
         dir: PathBuf,
+        /// Replay through this law's command instead (a run of `--controller-cmd`): it is
+        /// launched against a fake plant fed the recorded states. A recording's own command is
+        /// never run unless given here.
+        #[arg(long, value_name = "CMD", value_parser = parse_controller_cmd)]
+        controller_cmd: Option<String>,
     },
     /// Every live loop this host can see on Zenoh: a table refreshed in place, or one JSON
     /// line per loop per second; a loop whose status stops is marked stale (docs/fleet.md).
@@ -834,7 +845,10 @@ where
             }
             Err(e) => Err(e),
         },
-        Command::Replay { dir } => match tightloop_record::replay::replay(&dir) {
+        Command::Replay { dir, controller_cmd } => match match &controller_cmd {
+            Some(cmd) => tightloop_conformance::controller_checks::replay_command(&dir, cmd),
+            None => tightloop_record::replay::replay(&dir),
+        } {
             Ok(r) => match r.first_difference {
                 None => {
                     println!("replayed {} cycles of {}: every torque identical, bit for bit", r.cycles, dir.display());
@@ -855,7 +869,11 @@ where
             },
             Err(e) => Err(e),
         },
-        Command::Conformance { plant_cmd, out } => match tightloop_conformance::run(&plant_cmd, &out) {
+        Command::Conformance { plant_cmd, controller_cmd, out } => match match &controller_cmd {
+            Some(cmd) => tightloop_conformance::controller_checks::run(cmd, &out),
+            // clap requires one of the two.
+            None => tightloop_conformance::run(plant_cmd.as_deref().unwrap_or_default(), &out),
+        } {
             Ok(c) => {
                 print!("{}", tightloop_conformance::table(&c));
                 if c.passed {

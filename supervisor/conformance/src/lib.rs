@@ -1,4 +1,5 @@
-//! `tightloop conformance --plant-cmd CMD --out DIR`: does a plant speak the contract? The
+//! `tightloop conformance --plant-cmd CMD --out DIR`: does a plant speak the contract? (For a
+//! controller, `--controller-cmd`: the [`controller_checks`] module.) The
 //! harness plays supervisor and controller (the real control law, in process) against the
 //! candidate, started through the shell with `{prefix}` replaced, and checks what the
 //! contract promises: the session, the period, k, the torque applied the cycle after, hold,
@@ -18,6 +19,8 @@ use tightloop::contract::session::{Session, SessionReply};
 use tightloop::contract::{self, command_kind, state_flags, StateSample};
 use tightloop::{Robot, Scenario, Vec2};
 
+pub mod controller_checks;
+
 #[derive(Debug, Clone, Serialize)]
 pub struct Check {
     pub name: String,
@@ -25,11 +28,30 @@ pub struct Check {
     pub detail: String,
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Default)]
 pub struct Conformance {
-    pub plant_cmd: String,
+    /// The plant's command (`--plant-cmd`), or
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub plant_cmd: Option<String>,
+    /// the controller's (`--controller-cmd`),
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub controller_cmd: Option<String>,
+    /// and the law it declared in its ready line.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub law: Option<String>,
     pub checks: Vec<Check>,
     pub passed: bool,
+}
+
+impl Conformance {
+    fn of_plant(cmd: &str) -> Self {
+        Self { plant_cmd: Some(cmd.to_owned()), ..Self::default() }
+    }
+
+    /// The command under test.
+    pub fn command(&self) -> &str {
+        self.plant_cmd.as_deref().or(self.controller_cmd.as_deref()).unwrap_or_default()
+    }
 }
 
 /// Trip rule of the harness's sessions: above the host's stalls of the harness itself (gaps
@@ -164,20 +186,45 @@ fn stop_candidates_on_interrupt() {
 struct Candidate {
     child: Child,
     stderr: std::path::PathBuf,
+    /// Where its stdout goes (a controller's ready and outcome lines); None: discarded.
+    stdout: Option<std::path::PathBuf>,
 }
 
 impl Candidate {
+    /// A plant: `cmd` with `{prefix}` replaced, run by the shell.
     fn start(cmd: &str, prefix: &str, stderr: &Path) -> anyhow::Result<Self> {
         let line = cmd.replace("{prefix}", prefix);
-        let err = fs::File::create(stderr).with_context(|| format!("creating {}", stderr.display()))?;
         let mut p = Process::new("sh");
-        p.args(["-c", &line]).stdin(Stdio::null()).stdout(Stdio::null()).stderr(err);
+        p.args(["-c", &line]);
+        Self::spawn(p, &line, stderr, None)
+    }
+
+    /// A controller: `cmd` with the controller's arguments appended, as `tightloop run
+    /// --controller-cmd` launches it; its stdout and stderr go to `log`.stdout and .stderr.
+    fn start_controller(cmd: &str, args: &[String], log: &Path) -> anyhow::Result<Self> {
+        let p = tightloop::process::user_command(cmd, "tightloop-controller-cmd", args);
+        Self::spawn(p, cmd, &log.with_extension("stderr"), Some(log.with_extension("stdout")))
+    }
+
+    fn spawn(mut p: Process, line: &str, stderr: &Path, stdout: Option<std::path::PathBuf>) -> anyhow::Result<Self> {
+        let err = fs::File::create(stderr).with_context(|| format!("creating {}", stderr.display()))?;
+        let out = match &stdout {
+            Some(path) => Stdio::from(fs::File::create(path).with_context(|| format!("creating {}", path.display()))?),
+            None => Stdio::null(),
+        };
+        p.stdin(Stdio::null()).stdout(out).stderr(err);
         std::os::unix::process::CommandExt::process_group(&mut p, 0);
         let child = p.spawn().with_context(|| format!("starting `{line}`"))?;
         if let Ok(mut running) = RUNNING.lock() {
             running.push(child.id() as i32);
         }
-        Ok(Self { child, stderr: stderr.to_owned() })
+        Ok(Self { child, stderr: stderr.to_owned(), stdout })
+    }
+
+    /// The lines it printed on stdout so far.
+    fn stdout_lines(&self) -> Vec<String> {
+        let text = self.stdout.as_ref().and_then(|p| fs::read_to_string(p).ok()).unwrap_or_default();
+        text.lines().map(str::to_owned).collect()
     }
 
     fn exited(&mut self) -> Option<String> {
@@ -187,9 +234,15 @@ impl Candidate {
         }
     }
 
+    /// Its last words: the last lines of its stderr, a JSON log line by its message.
     fn stderr_tail(&self) -> String {
         let text = fs::read_to_string(&self.stderr).unwrap_or_default();
-        let tail: Vec<&str> = text.lines().rev().take(3).collect();
+        let said = |line: &str| -> String {
+            let json: serde_json::Value = serde_json::from_str(line).unwrap_or_default();
+            let words = json["error"].as_str().or(json["message"].as_str()).unwrap_or(line);
+            contract::text::bounded(&contract::text::printable(words), 400)
+        };
+        let tail: Vec<String> = text.lines().filter(|l| !l.trim().is_empty()).rev().take(2).map(said).collect();
         tail.into_iter().rev().collect::<Vec<_>>().join(" | ")
     }
 
@@ -262,7 +315,7 @@ pub fn run(plant_cmd: &str, out: &Path) -> anyhow::Result<Conformance> {
     match h.wait_up(&mut plant) {
         Err(why) => {
             checks.add("comes_up", false, why);
-            return finish(plant_cmd, checks, out);
+            return finish(Conformance::of_plant(plant_cmd), checks, out);
         }
         Ok(took) => {
             checks.add("comes_up", true, format!("subscribed to commands after {:.0} ms", took.as_secs_f64() * 1e3))
@@ -362,7 +415,7 @@ pub fn run(plant_cmd: &str, out: &Path) -> anyhow::Result<Conformance> {
     let prefix = format!("{base}-restart");
     let (passed, detail) = restart_after_kill9(plant_cmd, &prefix, out, &robot, &scenario, &law)?;
     checks.add("restart_after_kill9", passed, detail);
-    finish(plant_cmd, checks, out)
+    finish(Conformance::of_plant(plant_cmd), checks, out)
 }
 
 fn restart_after_kill9(
@@ -593,9 +646,9 @@ fn main_run_checks(checks: &mut Checks, ex: &Exchange, period_ns: u64, limit: [f
     );
 }
 
-fn finish(plant_cmd: &str, checks: Checks, out: &Path) -> anyhow::Result<Conformance> {
-    let passed = checks.0.iter().all(|c| c.passed);
-    let report = Conformance { plant_cmd: plant_cmd.to_owned(), checks: checks.0, passed };
+fn finish(mut report: Conformance, checks: Checks, out: &Path) -> anyhow::Result<Conformance> {
+    report.passed = !checks.0.is_empty() && checks.0.iter().all(|c| c.passed);
+    report.checks = checks.0;
     let path = out.join("conformance.json");
     fs::write(&path, serde_json::to_string_pretty(&report)? + "\n")
         .with_context(|| format!("writing {}", path.display()))?;
@@ -605,8 +658,9 @@ fn finish(plant_cmd: &str, checks: Checks, out: &Path) -> anyhow::Result<Conform
 /// The pass/fail table.
 pub fn table(c: &Conformance) -> String {
     let mut s = format!(
-        "conformance of `{}`: {}\n\n| check | result | detail |\n|---|---|---|\n",
-        c.plant_cmd,
+        "conformance of `{}`{}: {}\n\n| check | result | detail |\n|---|---|---|\n",
+        c.command(),
+        c.law.as_ref().map_or(String::new(), |law| format!(" (law `{law}`)")),
         if c.passed { "PASS" } else { "FAIL" }
     );
     for check in &c.checks {

@@ -94,11 +94,11 @@ pub fn replay(dir: &Path) -> anyhow::Result<Replay> {
         .ok()
         .and_then(|t| serde_json::from_str(&t).ok())
         .unwrap_or_default();
-    // The trace is replayed through the shipped laws; a law of the user's own is not ours to
-    // rebuild, and replaying the scenario's law instead would name a difference at cycle 0.
+    // A law of the user's own is not ours to rebuild: it is replayed by its command
+    // (tightloop-conformance's `replay_command`); the scenario's law would differ at cycle 0.
     if let Some(cmd) = report["controller_cmd"].as_str() {
         bail!(
-            "{}: the run's law was the user's own (`{}`): replay feeds a trace through the shipped laws only",
+            "{}: the run's law was the user's own (`{}`): give its command with `tightloop replay --controller-cmd CMD` (a recording's own command is never run by itself)",
             dir.display(),
             tightloop::contract::text::printable(cmd)
         );
@@ -107,15 +107,22 @@ pub fn replay(dir: &Path) -> anyhow::Result<Replay> {
     let robot = tightloop::process::load_robot(robot_file.as_deref())?;
     let preset = Preset::load(&scenario.controller.preset, scenario.rate_hz)?;
     let mut controller = Controller::new(robot, scenario.clone(), Law::from_preset(scenario.controller.law, &preset));
-    let (mut cycles, mut first_difference) = (0, None);
-    read_trace(&dir.join("trace.csv"), |r| {
-        // Every state the controller integrated, answered or passed over, in order; the
-        // answered ones are compared.
-        let tau = match controller.step(r.k, Vec2::from(r.q), Vec2::from(r.dq)) {
+    compare(&dir.join("trace.csv"), |r| {
+        Some(match controller.step(r.k, Vec2::from(r.q), Vec2::from(r.dq)) {
             Ok(step) => [step.tau[0], step.tau[1]],
             // The process answers a state it cannot compute with zero torque, flagged FAULT.
             Err(_) => [0.0, 0.0],
-        };
+        })
+    })
+}
+
+/// Feeds every state of `trace` to `step`, in order, answered or passed over (the
+/// controller integrated both), and compares the torques of the answered ones bit for bit
+/// with the recorded ones, up to the first that differs. `step` returns None to stop there.
+pub fn compare(trace: &Path, mut step: impl FnMut(&Recorded) -> Option<[f64; 2]>) -> anyhow::Result<Replay> {
+    let (mut cycles, mut first_difference) = (0, None);
+    read_trace(trace, |r| {
+        let Some(tau) = step(&r) else { return false };
         if !r.answered {
             return true;
         }

@@ -64,13 +64,8 @@ pub fn spawn(program: &Program, args: &[String]) -> anyhow::Result<Child> {
             cmd.args(args);
             cmd
         }
-        Program::Command(line) => {
-            // `exec`, so that the pid the supervisor pins, observes, signals and kills in a
-            // drill is the law's process, not a shell's. "$@" keeps each argument whole.
-            let mut cmd = Process::new("/bin/sh");
-            cmd.arg("-c").arg(format!("exec {line} \"$@\"")).arg("tightloop-controller-cmd").args(args);
-            cmd
-        }
+        // The pid the supervisor pins, observes, signals and kills in a drill is the law's.
+        Program::Command(line) => tightloop::process::user_command(line, "tightloop-controller-cmd", args),
     };
     cmd.stdout(Stdio::piped()).stderr(Stdio::piped()).stdin(Stdio::null());
     // Own process group: a Ctrl-C reaches the supervisor only, which then stops the plant

@@ -1,6 +1,7 @@
 //! A law broken on purpose, for the tests of the controller runtime: the scenario's own
 //! (ANFTSMC or NFTSMC with its preset) that refuses the run, or at one cycle returns an
-//! error, panics, returns NaN, sleeps, or exits the process.
+//! error, panics, returns NaN, sleeps, or exits the process; or that is too slow for the rate,
+//! or not deterministic.
 
 use clap::Parser;
 use controller::law::{ControlLaw, LawInput, LawOutput, LawSetup};
@@ -26,6 +27,13 @@ struct Args {
     /// At this cycle, exit the process (code 7).
     #[arg(long)]
     exit_at: Option<u64>,
+    /// Every cycle, spin this many µs before the law (a law too slow for the rate).
+    #[arg(long)]
+    slow_us: Option<u64>,
+    /// Add a part in 10^12 of the clock's nanoseconds to the torque: the same states no
+    /// longer give the same torques.
+    #[arg(long)]
+    noise: bool,
     #[command(flatten)]
     controller: controller::ControllerArgs,
 }
@@ -58,9 +66,19 @@ impl ControlLaw for Broken {
         if at(self.args.sleep_at) {
             std::thread::sleep(std::time::Duration::from_millis(5));
         }
+        if let Some(us) = self.args.slow_us {
+            let until = std::time::Instant::now() + std::time::Duration::from_micros(us);
+            while std::time::Instant::now() < until {
+                std::hint::spin_loop();
+            }
+        }
         let mut out = self.law.torque(x)?;
         if at(self.args.nan_at) {
             out.tau[0] = f64::NAN;
+        }
+        if self.args.noise {
+            let ns = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.subsec_nanos());
+            out.tau[0] += f64::from(ns % 1000 + 1) * 1e-12;
         }
         Ok(out)
     }
