@@ -396,7 +396,10 @@ impl FakePlant {
     /// Publishes a state and wakes a controller that blocks on states.
     pub fn publish(&self, state: StateSample) -> Result<(), PortError> {
         self.states.send_copy(state).map_err(|e| port_error("state")(&e))?;
-        self.state_ready.notify().map(|_| ()).map_err(|e| PortError { what: "state-ready".into(), detail: e.to_string() })
+        self.state_ready
+            .notify()
+            .map(|_| ())
+            .map_err(|e| PortError { what: "state-ready".into(), detail: e.to_string() })
     }
 
     /// Sends a command; nothing once the supervisor has left.

@@ -58,6 +58,10 @@ enum Command {
         /// halved, case 3 disturbance doubled) and write robust.json.
         #[arg(long)]
         robust: bool,
+        /// A law of your own beside the paper's: its program and arguments, as for `run
+        /// --controller-cmd`. Each case is a supervised lockstep run of it (DIR/caseN_own/).
+        #[arg(long, value_name = "CMD", value_parser = parse_controller_cmd)]
+        controller_cmd: Option<String>,
     },
     /// Searches a law's gains by particle swarm over lockstep simulations of the cases;
     /// writes the tuned preset, every evaluation, tune.json and objective.png.
@@ -475,10 +479,20 @@ fn model(q: Vec2, dq: Vec2, robot: Option<PathBuf>) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn run_study(options: StudyOptions, robust: bool, robot: Option<PathBuf>, out: PathBuf) -> anyhow::Result<()> {
-    let robot = tightloop::process::load_robot(robot.as_deref())?;
+fn run_study(
+    options: StudyOptions,
+    robust: bool,
+    robot_file: Option<PathBuf>,
+    controller_cmd: Option<String>,
+    out: PathBuf,
+) -> anyhow::Result<()> {
+    let robot = tightloop::process::load_robot(robot_file.as_deref())?;
     let started = Instant::now();
-    let report = study::study(&robot, &options, &out)?;
+    let run_own = |scenario: &Scenario, dir: &std::path::Path| {
+        own_law_case(controller_cmd.as_deref().unwrap_or_default(), robot_file.as_ref(), &robot, scenario, dir)
+    };
+    let own = controller_cmd.as_ref().map(|cmd| study::OwnLaw { cmd: cmd.clone(), run: &run_own });
+    let report = study::study(&robot, &options, own.as_ref(), &out)?;
     print!("{}", study::table(&report));
     println!("wrote {}/study.json, traces and figures in {:.1} s", out.display(), started.elapsed().as_secs_f64());
     if robust {
@@ -493,6 +507,69 @@ fn run_study(options: StudyOptions, robust: bool, robot: Option<PathBuf>, out: P
         println!("wrote {} in {:.1} s", path.display(), started.elapsed().as_secs_f64());
     }
     Ok(())
+}
+
+/// One case of the study with the user's law: a supervised lockstep run (`tightloop run
+/// --lockstep --controller-cmd CMD`) into `dir`, its cycles read back from its trace. A run
+/// that ended early, or whose error left the divergence limit, is cut there, as the study's
+/// own lockstep runs are.
+fn own_law_case(
+    cmd: &str,
+    robot_file: Option<&PathBuf>,
+    robot: &tightloop::Robot,
+    scenario: &Scenario,
+    dir: &std::path::Path,
+) -> anyhow::Result<study::OwnRun> {
+    let options = RunOptions {
+        scenario: scenario.clone(),
+        robot_file: robot_file.cloned(),
+        robot: robot.clone(),
+        wait: Wait::Event,
+        pacing: Pacing::Sleep,
+        lockstep: true,
+        plant: PlantKind::Sim,
+        controller: tightloop_run::launch::Program::Command(cmd.to_owned()),
+        prefix: format!("tl-study-{}-case{}", std::process::id(), scenario.case),
+        out: dir.to_owned(),
+        fifo_priority: None,
+        view: tightloop_live::terminal::View::Lines,
+        foxglove: None,
+        foxglove_max_clients: 1,
+        kernel_record: None,
+        cpu_dma_latency_us: None,
+        zenoh: ZenohArgs::default(),
+        warnings: Vec::new(),
+    };
+    let report = tightloop_run::run::run(&options)?;
+    let law = report["law"].as_str().unwrap_or("own law").to_owned();
+    let mut cycles = tightloop_record::replay::read_cycles(&dir.join("trace.csv"))?;
+    let mut diverged = None;
+    if let Some(i) = cycles.iter().position(|c| c.e().amax() > scenario.divergence_limit) {
+        diverged = Some(format!(
+            "cycle {}: |e| = {:.3} rad exceeds the limit {} rad",
+            cycles[i].k,
+            cycles[i].e().amax(),
+            scenario.divergence_limit
+        ));
+        cycles.truncate(i + 1);
+    } else if (cycles.len() as u64) < scenario.cycles() {
+        let reasons: Vec<&str> =
+            report["verdict_reasons"].as_array().into_iter().flatten().filter_map(|r| r.as_str()).collect();
+        diverged = Some(format!(
+            "the run ended after {} of {} cycles: {}",
+            cycles.len(),
+            scenario.cycles(),
+            reasons.join("; ")
+        ));
+    }
+    println!(
+        "case {}, the law `{law}`: a supervised lockstep run of {} cycles in {} (verdict {})",
+        scenario.case,
+        cycles.len(),
+        dir.display(),
+        report["verdict"].as_str().unwrap_or("none")
+    );
+    Ok(study::OwnRun { law, cycles, diverged })
 }
 
 fn run_tune(args: TuneArgs) -> anyhow::Result<()> {
@@ -797,12 +874,13 @@ where
             .try_init();
     }
     let result = match cli.command {
-        Command::Study { out, scenario, preset, rate, duration, robot, no_plots, robust } => {
+        Command::Study { out, scenario, preset, rate, duration, robot, no_plots, robust, controller_cmd } => {
             match scenario.as_deref().map(load_scenario).transpose() {
                 Ok(scenario) => run_study(
                     StudyOptions { scenario, preset, rate_hz: rate, duration_s: duration, plots: !no_plots },
                     robust,
                     robot,
+                    controller_cmd,
                     out,
                 ),
                 Err(e) => Err(e),

@@ -239,3 +239,141 @@ fn the_c_example_law_runs_on_the_same_runtime_and_matches_the_rust_one_bit_for_b
         assert_eq!(a, b, "line {n} differs");
     }
 }
+
+/// `tightloop conformance --controller-cmd CMD`: its exit code and conformance.json.
+fn controller_conformance(cmd: &str, name: &str) -> (Option<i32>, Value) {
+    let out = scratch(&format!("cconf_{name}"));
+    let output = tightloop().args(["conformance", "--controller-cmd", cmd, "--out"]).arg(&out).output().unwrap();
+    let report = std::fs::read_to_string(out.join("conformance.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok())
+        .unwrap_or(Value::Null);
+    (output.status.code(), report)
+}
+
+/// The names of the checks that failed.
+fn failed(report: &Value) -> Vec<String> {
+    report["checks"]
+        .as_array()
+        .into_iter()
+        .flatten()
+        .filter(|c| c["passed"] != true)
+        .map(|c| c["name"].as_str().unwrap_or_default().to_owned())
+        .collect()
+}
+
+const CONTROLLER_CHECKS: [&str; 9] = [
+    "comes_up",
+    "answers_every_state",
+    "torques_valid",
+    "fault_in_words",
+    "final_and_release",
+    "second_primary_refused",
+    "same_states_same_torques",
+    "deadline",
+    "supervisor_gone",
+];
+
+#[test]
+fn the_shipped_controller_and_the_rust_and_c_laws_pass_controller_conformance() {
+    let _guard = serial();
+    let c_law = tests::build_c("examples/c-law/law.c", "c-law");
+    for (name, cmd, law) in [
+        ("shipped", binary("tightloop-controller").display().to_string(), "anftsmc"),
+        ("rust", format!("{} --omega 40", binary("pd-law").display()), "pd-computed-torque"),
+        ("c", c_law.display().to_string(), "c-pd-computed-torque"),
+    ] {
+        let (code, report) = controller_conformance(&cmd, name);
+        assert_eq!(code, Some(0), "{name}: {report:#}");
+        assert_eq!(report["passed"], true, "{name}: {report:#}");
+        assert_eq!(report["law"], law, "{name}: {report:#}");
+        let names: Vec<&str> =
+            report["checks"].as_array().unwrap().iter().map(|c| c["name"].as_str().unwrap()).collect();
+        assert_eq!(names, CONTROLLER_CHECKS, "{name}");
+    }
+}
+
+#[test]
+fn a_law_broken_on_purpose_fails_the_controller_check_it_breaks_and_only_that() {
+    let _guard = serial();
+    // A refusal: the candidate never comes up, and the check quotes the law.
+    let (code, report) = controller_conformance(&broken_law("--refuse 'no torque sensor'"), "refuses");
+    assert_eq!(code, Some(2), "{report:#}");
+    assert_eq!(failed(&report), ["comes_up"], "{report:#}");
+    let detail = report["checks"][0]["detail"].as_str().unwrap();
+    assert!(detail.contains("refused the run: no torque sensor"), "{detail}");
+    for (flags, check, words) in [
+        ("--nan-at 300", "torques_valid", "cycle 300: the law produced a non-finite torque"),
+        // Over the 1 ms period of the session, every cycle.
+        ("--slow-us 1500", "deadline", "over the period of 1000 µs"),
+        ("--noise", "same_states_same_torques", "the first time"),
+    ] {
+        let (code, report) = controller_conformance(&broken_law(flags), "broken");
+        assert_eq!(code, Some(2), "{flags}: {report:#}");
+        assert_eq!(failed(&report), [check], "{flags}: {report:#}");
+        let detail =
+            report["checks"].as_array().unwrap().iter().find(|c| c["name"] == check).unwrap()["detail"].to_string();
+        assert!(detail.contains(words), "{flags}: {detail}");
+    }
+}
+
+#[test]
+fn the_study_judges_a_law_by_command_beside_the_papers_and_replay_reproduces_it() {
+    let _guard = serial();
+    let out = scratch("study_own");
+    // The shipped controller by command: the same law as the study's ANFTSMC (the scenario's
+    // law and preset), through the real processes in lockstep. Its indices must be the
+    // in-process run's, to the bit.
+    let cmd = binary("tightloop-controller").display().to_string();
+    let output = tightloop()
+        .args(["study", "--duration", "1", "--no-plots", "--controller-cmd", &cmd, "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    assert!(output.status.success(), "{stdout} {}", String::from_utf8_lossy(&output.stderr));
+    let study: Value = serde_json::from_str(&std::fs::read_to_string(out.join("study.json")).unwrap()).unwrap();
+    let runs = study["runs"].as_array().unwrap();
+    assert_eq!(runs.len(), 9, "{study:#}");
+    for case in 1..=3 {
+        let find = |law: &str, own: bool| {
+            runs.iter()
+                .find(|r| r["case"] == case && r["law"] == law && r["controller_cmd"].is_string() == own)
+                .unwrap()
+        };
+        let (paper, own) = (find("anftsmc", false), find("anftsmc", true));
+        for index in ["rmse", "rmse_settled", "peak_torque", "chattering", "clamped_cycles", "cycles"] {
+            assert_eq!(paper[index], own[index], "case {case} {index}: {paper} {own}");
+        }
+        assert_eq!(own["trace"], format!("case{case}_own/trace.csv"));
+        assert!(study["comparison"][case - 1]["own_rmse_settled_change_percent"].is_array(), "{study:#}");
+    }
+    assert!(stdout.contains("effort: the share of cycles clamped"), "{stdout}");
+
+    // A law of the user's own, in the table with the paper's; its run replays bit for bit
+    // through its command, and another command differs at once.
+    let out = scratch("study_pd");
+    let pd = format!("{} --omega 40", binary("pd-law").display());
+    let output = tightloop()
+        .args(["study", "--duration", "1", "--no-plots", "--controller-cmd", &pd, "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    assert!(output.status.success(), "{stdout} {}", String::from_utf8_lossy(&output.stderr));
+    assert!(stdout.contains("pd-computed"), "{stdout}");
+    let study: Value = serde_json::from_str(&std::fs::read_to_string(out.join("study.json")).unwrap()).unwrap();
+    let own: Vec<&Value> =
+        study["runs"].as_array().unwrap().iter().filter(|r| r["law"] == "pd-computed-torque").collect();
+    assert_eq!(own.len(), 3, "{study:#}");
+    assert!(own.iter().all(|r| r["rmse_settled"][0].as_f64().is_some_and(|x| x > 0.0 && x < 0.05)));
+    let replay = |cmd: &str| {
+        tightloop().arg("replay").arg(out.join("case1_own")).args(["--controller-cmd", cmd]).output().unwrap()
+    };
+    let same = replay(&pd);
+    assert!(same.status.success(), "{}", String::from_utf8_lossy(&same.stderr));
+    assert!(String::from_utf8_lossy(&same.stdout).contains("1000 cycles"), "{}", String::from_utf8_lossy(&same.stdout));
+    let other = replay(&format!("{} --omega 41", binary("pd-law").display()));
+    assert_eq!(other.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&other.stdout).contains("first difference at cycle 0"));
+}

@@ -77,12 +77,18 @@ impl Feeder {
     /// Opens the plant's and supervisor's side of `prefix` and launches `cmd` on it; waits
     /// until it printed its ready line and subscribed to commands. Err: why not, in words (a
     /// law that refused the run says why here).
-    pub fn start(cmd: &str, args: &[String], prefix: &str, log: &Path) -> anyhow::Result<Result<(Self, Duration), String>> {
+    pub fn start(
+        cmd: &str,
+        args: &[String],
+        prefix: &str,
+        log: &Path,
+    ) -> anyhow::Result<Result<(Self, Duration), String>> {
         let plant = FakePlant::open("conformance", prefix, BUFFER)?;
         let mut candidate = Candidate::start_controller(cmd, args, log)?;
         let started = Instant::now();
         loop {
-            let ready = candidate.stdout_lines().first().map(|l| serde_json::from_str::<Value>(l).unwrap_or(Value::Null));
+            let ready =
+                candidate.stdout_lines().first().map(|l| serde_json::from_str::<Value>(l).unwrap_or(Value::Null));
             if let Some(ready) = &ready {
                 if plant.controllers_up() > 0 {
                     let law = ready["law"].as_str().map(|l| contract::text::bounded(&contract::text::printable(l), 64));
@@ -141,7 +147,12 @@ impl Feeder {
     /// was still running when RELEASE came, and how it ended.
     pub fn finish(&mut self, k: u64, linger: Duration) -> (bool, Ended) {
         let _ = self.plant.command(command_kind::STOP, 0, k);
-        let _ = self.plant.publish(StateSample { k, flags: state_flags::FINAL, published_ns: contract::monotonic_ns(), ..Default::default() });
+        let _ = self.plant.publish(StateSample {
+            k,
+            flags: state_flags::FINAL,
+            published_ns: contract::monotonic_ns(),
+            ..Default::default()
+        });
         std::thread::sleep(linger);
         let kept = self.candidate.exited().is_none();
         let _ = self.plant.command(command_kind::RELEASE, 0, 0);
@@ -166,7 +177,14 @@ impl Feeder {
 /// The state the plant publishes at cycle k.
 fn state_of(k: u64, sim: &Simulator, tau_applied: [f64; 2]) -> StateSample {
     let (q, dq) = sim.state();
-    StateSample { k, q: q.into(), dq: dq.into(), tau_applied, published_ns: contract::monotonic_ns(), ..Default::default() }
+    StateSample {
+        k,
+        q: q.into(),
+        dq: dq.into(),
+        tau_applied,
+        published_ns: contract::monotonic_ns(),
+        ..Default::default()
+    }
 }
 
 /// The simulated robot of the scenario, at the reference's start.
@@ -210,7 +228,8 @@ pub fn run(controller_cmd: &str, out: &Path) -> anyhow::Result<Conformance> {
     let mut scenario = Scenario::shipped("default")?;
     scenario.schedule.clear();
     let scenario_path = out.join("scenario.toml");
-    fs::write(&scenario_path, toml::to_string(&scenario)?).with_context(|| format!("writing {}", scenario_path.display()))?;
+    fs::write(&scenario_path, toml::to_string(&scenario)?)
+        .with_context(|| format!("writing {}", scenario_path.display()))?;
     let limit = robot.torque_limit();
     let base = format!("tl-cconf-{}", std::process::id());
     let mut report = Conformance { controller_cmd: Some(controller_cmd.to_owned()), ..Conformance::default() };
@@ -258,13 +277,18 @@ pub fn run(controller_cmd: &str, out: &Path) -> anyhow::Result<Conformance> {
         answered as u64 == LOCKSTEP_CYCLES && feeder.stray == 0,
         format!(
             "{answered} of {LOCKSTEP_CYCLES} states answered with their k{}{}",
-            if feeder.stray > 0 { format!(", {} torques for another k or from a standby", feeder.stray) } else { String::new() },
+            if feeder.stray > 0 {
+                format!(", {} torques for another k or from a standby", feeder.stray)
+            } else {
+                String::new()
+            },
             broke.as_ref().map_or(String::new(), |why| format!("; stopped: {why}"))
         ),
     );
     // A state no law can compute: NaN joint angles. The answer is a fault, zero torque.
     let k = first.states.len() as u64;
-    let nan = StateSample { k, q: [f64::NAN; 2], dq: [0.0; 2], published_ns: contract::monotonic_ns(), ..Default::default() };
+    let nan =
+        StateSample { k, q: [f64::NAN; 2], dq: [0.0; 2], published_ns: contract::monotonic_ns(), ..Default::default() };
     let nan_answer = feeder.answer(nan, ANSWER_WITHIN);
     let (kept, ended) = feeder.finish(k + 1, Duration::from_millis(300));
     let fault_words = ended.outcome["fault"].as_str().map(str::to_owned);
@@ -332,13 +356,19 @@ pub fn run(controller_cmd: &str, out: &Path) -> anyhow::Result<Conformance> {
                 Some(code) if lines.is_empty() && !code.contains("exit status: 0") => {
                     (true, format!("{code}: {}", intruder.stderr_tail()))
                 }
-                Some(code) => (false, format!("{code} after printing {} line(s): {}", lines.len(), intruder.stderr_tail())),
+                Some(code) => {
+                    (false, format!("{code} after printing {} line(s): {}", lines.len(), intruder.stderr_tail()))
+                }
                 None => (false, format!("still running {} s beside the first primary", COME_UP.as_secs())),
             };
             drop(intruder);
             checks.add("second_primary_refused", passed, detail);
             let again = lockstep(&mut feeder, |k, _| first.states.get(k as usize).copied());
-            let differ = first.answers.iter().zip(&again.answers).find(|(a, b)| a.tau.map(f64::to_bits) != b.tau.map(f64::to_bits));
+            let differ = first
+                .answers
+                .iter()
+                .zip(&again.answers)
+                .find(|(a, b)| a.tau.map(f64::to_bits) != b.tau.map(f64::to_bits));
             let compared = first.answers.len().min(again.answers.len());
             checks.add(
                 "same_states_same_torques",
@@ -475,7 +505,8 @@ pub fn replay_command(dir: &Path, cmd: &str) -> anyhow::Result<tightloop_record:
     let mut last_k = 0;
     let replay = tightloop_record::replay::compare(&dir.join("trace.csv"), |r| {
         last_k = r.k;
-        let state = StateSample { k: r.k, q: r.q, dq: r.dq, published_ns: contract::monotonic_ns(), ..Default::default() };
+        let state =
+            StateSample { k: r.k, q: r.q, dq: r.dq, published_ns: contract::monotonic_ns(), ..Default::default() };
         match feeder.answer(state, ANSWER_WITHIN) {
             // The process answers a state it cannot compute with zero torque, flagged FAULT.
             Ok(t) => Some(t.tau),

@@ -30,10 +30,15 @@ pub struct Replay {
     pub first_difference: Option<(u64, [f64; 2], [f64; 2])>,
 }
 
+/// The column `name` of [`TRACE_HEADER`].
+fn col(name: &str) -> usize {
+    TRACE_HEADER.split(',').position(|c| c == name).expect("a trace column")
+}
+
 /// Reads a run's trace.csv line by line (a run of hours is never in memory), handing each
-/// cycle to `on_cycle` until it returns false. A file of another version, or one cut short, is
-/// refused with one error.
-pub fn read_trace(path: &Path, mut on_cycle: impl FnMut(Recorded) -> bool) -> anyhow::Result<()> {
+/// line's k and every column as a number (k's too, as read) to `on_row` until it returns
+/// false. A file of another version, or one cut short, is refused with one error.
+pub fn read_rows(path: &Path, mut on_row: impl FnMut(u64, &[f64]) -> bool) -> anyhow::Result<()> {
     let file =
         tightloop::contract::files::open_regular(path).with_context(|| format!("cannot read {}", path.display()))?;
     let mut reader = BufReader::new(file);
@@ -57,8 +62,8 @@ pub fn read_trace(path: &Path, mut on_cycle: impl FnMut(Recorded) -> bool) -> an
         bail!("{}: not a trace of this version (its header differs from this tightloop's)", path.display());
     }
     let fields = TRACE_HEADER.split(',').count();
-    let col = |name: &str| TRACE_HEADER.split(',').position(|c| c == name).expect("a trace column");
-    let (ck, cq, cdq, ctau, cans) = (col("k"), col("q1"), col("dq1"), col("tau1"), col("answered"));
+    let ck = col("k");
+    let mut row = vec![0.0; fields];
     let mut line_no = 1;
     while read(&mut line)? {
         line_no += 1;
@@ -66,22 +71,58 @@ pub fn read_trace(path: &Path, mut on_cycle: impl FnMut(Recorded) -> bool) -> an
         if v.len() != fields {
             bail!("{}: line {line_no} has {} fields, expected {fields} (truncated?)", path.display(), v.len());
         }
-        let num = |i: usize| -> anyhow::Result<f64> {
-            v[i].parse::<f64>()
-                .with_context(|| format!("{}: line {line_no}: `{}` is not a number", path.display(), v[i]))
-        };
-        let cycle = Recorded {
-            k: v[ck].parse().with_context(|| format!("{}: line {line_no}: bad k `{}`", path.display(), v[ck]))?,
-            q: [num(cq)?, num(cq + 1)?],
-            dq: [num(cdq)?, num(cdq + 1)?],
-            tau: [num(ctau)?, num(ctau + 1)?],
-            answered: v[cans] == "1",
-        };
-        if !on_cycle(cycle) {
+        for (x, text) in row.iter_mut().zip(&v) {
+            *x = text
+                .parse::<f64>()
+                .with_context(|| format!("{}: line {line_no}: `{text}` is not a number", path.display()))?;
+        }
+        let k = v[ck].parse().with_context(|| format!("{}: line {line_no}: bad k `{}`", path.display(), v[ck]))?;
+        if !on_row(k, &row) {
             break;
         }
     }
     Ok(())
+}
+
+/// [`read_rows`], each line as what the controller saw and answered.
+pub fn read_trace(path: &Path, mut on_cycle: impl FnMut(Recorded) -> bool) -> anyhow::Result<()> {
+    let (cq, cdq, ctau, cans) = (col("q1"), col("dq1"), col("tau1"), col("answered"));
+    read_rows(path, |k, v| {
+        on_cycle(Recorded {
+            k,
+            q: [v[cq], v[cq + 1]],
+            dq: [v[cdq], v[cdq + 1]],
+            tau: [v[ctau], v[ctau + 1]],
+            answered: v[cans] == 1.0,
+        })
+    })
+}
+
+/// Every cycle of a trace, as the study keeps them. The trace has ė, not q̇_a: q̇_a is read as
+/// q̇ - ė (within an ulp of what the run had; ė itself is the recorded one within an ulp).
+pub fn read_cycles(path: &Path) -> anyhow::Result<Vec<crate::CycleRecord>> {
+    let pair = |v: &[f64], name: &str| tightloop::Vec2::new(v[col(name)], v[col(name) + 1]);
+    let mut cycles = Vec::new();
+    read_rows(path, |k, v| {
+        let dq = pair(v, "dq1");
+        cycles.push(crate::CycleRecord {
+            k,
+            t: v[col("t")],
+            q: pair(v, "q1"),
+            dq,
+            q_a: pair(v, "qa1"),
+            dq_a: dq - pair(v, "de1"),
+            tau: pair(v, "tau1"),
+            s: pair(v, "s1"),
+            adaptive_bound: pair(v, "m0hat1"),
+            kp_hat: pair(v, "kphat1"),
+            kd_hat: pair(v, "kdhat1"),
+            uncertainty: pair(v, "F1"),
+            clamped: v[col("clamped")] == 1.0,
+        });
+        true
+    })?;
+    Ok(cycles)
 }
 
 /// Feeds every recorded state through a fresh controller of the run's scenario.

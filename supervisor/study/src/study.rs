@@ -1,6 +1,7 @@
 //! `tightloop study`: the paper's section 5 on the default robot. Three cases times two
 //! laws in lockstep, the Table 2 indices, one CSV trace per run and the figures; or one
-//! scenario of the user's with its schedule, and each step's windows.
+//! scenario of the user's with its schedule, and each step's windows. A law of the user's own
+//! ([`OwnLaw`]) joins the paper's on the same cases, run by its command.
 
 use std::fmt::Write as _;
 use std::fs;
@@ -29,10 +30,49 @@ pub struct StudyOptions {
     pub plots: bool,
 }
 
+/// A law of the study: one of the paper's, run in process, or the user's own, named as it
+/// declared itself and run by its command.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+#[serde(untagged)]
+pub enum StudyLaw {
+    Paper(LawKind),
+    Own(String),
+}
+
+impl StudyLaw {
+    /// How tables and figures name it: the paper's in capitals, the user's as declared.
+    pub fn label(&self) -> String {
+        match self {
+            Self::Paper(law) => law.name().to_uppercase(),
+            Self::Own(name) => name.clone(),
+        }
+    }
+}
+
+/// A law of the user's own in the study: its command, and how one case is run with it (the
+/// caller's: a supervised lockstep run, so that the study needs no processes of its own).
+pub struct OwnLaw<'a> {
+    pub cmd: String,
+    /// Runs `scenario` with the law, its files in the folder given; the run's cycles.
+    pub run: &'a dyn Fn(&Scenario, &Path) -> anyhow::Result<OwnRun>,
+}
+
+/// One case run with the user's law.
+pub struct OwnRun {
+    /// The law as it declared itself.
+    pub law: String,
+    pub cycles: Vec<tightloop_record::CycleRecord>,
+    /// Why the run ended before its last cycle, if it did.
+    pub diverged: Option<String>,
+}
+
 #[derive(Debug, Clone, Serialize)]
 pub struct RunSummary {
     pub case: u8,
-    pub law: LawKind,
+    pub law: StudyLaw,
+    /// The user's law's command; absent for the paper's.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub controller_cmd: Option<String>,
     #[serde(flatten)]
     pub indices: Indices,
     pub diverged: bool,
@@ -53,6 +93,11 @@ pub struct Comparison {
     /// (ANFTSMC - NFTSMC) / NFTSMC of the whole-run RMSE per joint, percent.
     pub rmse_change_percent: [f64; 2],
     pub rmse_settled_change_percent: [f64; 2],
+    /// The user's law against NFTSMC, the same way, where the study ran one.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub own_rmse_change_percent: Option<[f64; 2]>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub own_rmse_settled_change_percent: Option<[f64; 2]>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -88,9 +133,10 @@ pub fn scenarios(robot: &Robot, options: &StudyOptions) -> anyhow::Result<Vec<Sc
         scenario.check_workspace(robot)?;
         out.push(scenario);
     }
-    // Every run of the study (3 cases, 2 laws) is kept until its figures are drawn.
+    // Every run of the study (3 cases, 2 laws and perhaps the user's) is kept until its
+    // figures are drawn.
     let longest = out.iter().map(Scenario::cycles).max().unwrap_or(0);
-    lockstep::check_memory(longest, 3 * LawKind::ALL.len() as u64)?;
+    lockstep::check_memory(longest, 3 * (LawKind::ALL.len() as u64 + 1))?;
     Ok(out)
 }
 
@@ -115,16 +161,23 @@ pub fn write_trace(path: &Path, run: &RunRecord) -> anyhow::Result<()> {
     w.finish()
 }
 
-fn law_color(law: LawKind) -> plots::RGBColor {
+fn law_color(law: &StudyLaw) -> plots::RGBColor {
     match law {
-        LawKind::Nftsmc => plots::RED,
-        LawKind::Anftsmc => plots::BLUE,
+        StudyLaw::Paper(LawKind::Nftsmc) => plots::RED,
+        StudyLaw::Paper(LawKind::Anftsmc) => plots::BLUE,
+        StudyLaw::Own(_) => plots::GREEN,
     }
 }
 
+/// One law's run of a case, to draw.
+pub struct Drawn<'a> {
+    pub law: StudyLaw,
+    pub cycles: &'a [lockstep::CycleRecord],
+}
+
 /// Figures like the paper's Figs. 3-14: per case torques, position errors, velocity errors
-/// and the total uncertainty F, both laws overlaid, one panel per joint.
-pub fn write_figures(dir: &Path, case: u8, runs: &[&RunRecord]) -> anyhow::Result<Vec<PathBuf>> {
+/// and the total uncertainty F, the laws overlaid, one panel per joint.
+pub fn write_figures(dir: &Path, case: u8, runs: &[Drawn]) -> anyhow::Result<Vec<PathBuf>> {
     type Pick = fn(&lockstep::CycleRecord) -> nalgebra::Vector2<f64>;
     let figures: [(&str, &str, &str, Pick); 4] = [
         ("torque", "control torque", "tau (N m)", |c| c.tau),
@@ -140,8 +193,8 @@ pub fn write_figures(dir: &Path, case: u8, runs: &[&RunRecord]) -> anyhow::Resul
                 series: runs
                     .iter()
                     .map(|r| Series {
-                        label: r.law.name().to_uppercase(),
-                        color: law_color(r.law),
+                        label: r.law.label(),
+                        color: law_color(&r.law),
                         points: r.cycles.iter().map(|c| (c.t, pick(c)[j])).collect(),
                     })
                     .collect(),
@@ -154,7 +207,7 @@ pub fn write_figures(dir: &Path, case: u8, runs: &[&RunRecord]) -> anyhow::Resul
     Ok(written)
 }
 
-/// The Table 2 style text table.
+/// The Table 2 style text table, then each run's effort (clamped share, chattering).
 pub fn table(report: &StudyReport) -> String {
     let mut out = String::new();
     let _ = writeln!(
@@ -162,18 +215,31 @@ pub fn table(report: &StudyReport) -> String {
         "preset `{}`, {} Hz, {} s per run, settled after {} s; RMSE in rad",
         report.preset, report.rate_hz, report.duration_s, report.settle_s
     );
-    let _ = writeln!(
+    let own = report.runs.iter().find_map(|r| match &r.law {
+        StudyLaw::Own(name) => Some(name.clone()),
+        StudyLaw::Paper(_) => None,
+    });
+    let _ = write!(
         out,
-        "{:<5} {:<5} {:>11} {:>11} {:>8}   {:>11} {:>11} {:>8}   {:>7} {:>7}",
-        "case", "joint", "NFTSMC", "ANFTSMC", "change", "NFTSMC set", "ANFTSMC set", "change", "clampN", "clampA"
+        "{:<5} {:<5} {:>11} {:>11} {:>8}   {:>11} {:>11} {:>8}",
+        "case", "joint", "NFTSMC", "ANFTSMC", "change", "NFTSMC set", "ANFTSMC set", "change"
     );
+    if let Some(name) = &own {
+        let short: String = name.chars().take(11).collect();
+        let _ = write!(out, "   {short:>11} {:>8} {:>11} {:>8}", "change", "settled", "change");
+    }
+    let _ = writeln!(out);
     for cmp in &report.comparison {
-        let find = |law| report.runs.iter().find(|r| r.case == cmp.case && r.law == law);
-        let (Some(n), Some(a)) = (find(LawKind::Nftsmc), find(LawKind::Anftsmc)) else { continue };
+        let find = |law: StudyLaw| report.runs.iter().find(|r| r.case == cmp.case && r.law == law);
+        let (Some(n), Some(a)) = (find(StudyLaw::Paper(LawKind::Nftsmc)), find(StudyLaw::Paper(LawKind::Anftsmc)))
+        else {
+            continue;
+        };
+        let o = own.clone().and_then(|name| find(StudyLaw::Own(name)));
         for j in 0..2 {
-            let _ = writeln!(
+            let _ = write!(
                 out,
-                "{:<5} {:<5} {:>11.3e} {:>11.3e} {:>+7.1}%   {:>11.3e} {:>11.3e} {:>+7.1}%   {:>7} {:>7}",
+                "{:<5} {:<5} {:>11.3e} {:>11.3e} {:>+7.1}%   {:>11.3e} {:>11.3e} {:>+7.1}%",
                 cmp.case,
                 j + 1,
                 n.indices.rmse[j],
@@ -182,17 +248,46 @@ pub fn table(report: &StudyReport) -> String {
                 n.indices.rmse_settled[j],
                 a.indices.rmse_settled[j],
                 cmp.rmse_settled_change_percent[j],
-                n.indices.clamped_cycles,
-                a.indices.clamped_cycles,
             );
+            if let (Some(o), Some(whole), Some(settled)) =
+                (o, cmp.own_rmse_change_percent, cmp.own_rmse_settled_change_percent)
+            {
+                let _ = write!(
+                    out,
+                    "   {:>11.3e} {:>+7.1}% {:>11.3e} {:>+7.1}%",
+                    o.indices.rmse[j], whole[j], o.indices.rmse_settled[j], settled[j]
+                );
+            }
+            let _ = writeln!(out);
         }
+    }
+    if own.is_some() {
+        let _ = writeln!(out, "(the changes are against NFTSMC, the paper's baseline)");
+    }
+    let _ = writeln!(
+        out,
+        "\neffort: the share of cycles clamped, and chattering (total variation of tau per second, N m/s)"
+    );
+    let _ = writeln!(out, "{:<5} {:<24} {:>8} {:>12} {:>12}", "case", "law", "clamped", "chatter 1", "chatter 2");
+    for r in &report.runs {
+        let share = r.indices.clamped_cycles as f64 / r.indices.cycles.max(1) as f64;
+        let label: String = r.law.label().chars().take(24).collect();
+        let _ = writeln!(
+            out,
+            "{:<5} {:<24} {:>7.1}% {:>12.1} {:>12.1}",
+            r.case,
+            label,
+            100.0 * share,
+            r.indices.chattering[0],
+            r.indices.chattering[1]
+        );
     }
     for r in report.runs.iter().filter(|r| r.diverged) {
         let _ = writeln!(
             out,
             "case {} {}: DIVERGED ({})",
             r.case,
-            r.law,
+            r.law.label(),
             r.diverged_reason.as_deref().unwrap_or("no reason recorded")
         );
     }
@@ -200,7 +295,9 @@ pub fn table(report: &StudyReport) -> String {
 }
 
 /// The whole study: runs, writes DIR/study.json, traces and figures, returns the report.
-pub fn study(robot: &Robot, options: &StudyOptions, out: &Path) -> anyhow::Result<StudyReport> {
+/// With `own`, the user's law runs each case too, after the paper's (its runs are
+/// supervised ones, each in DIR/caseN_own/).
+pub fn study(robot: &Robot, options: &StudyOptions, own: Option<&OwnLaw>, out: &Path) -> anyhow::Result<StudyReport> {
     let scenarios = scenarios(robot, options)?;
     let preset = Preset::load(&options.preset, scenarios[0].rate_hz)?;
     fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
@@ -212,7 +309,8 @@ pub fn study(robot: &Robot, options: &StudyOptions, out: &Path) -> anyhow::Resul
         runs.push(RunSummary {
             steps: crate::steps::windows(&r.scenario, &r.cycles),
             case: r.scenario.case,
-            law: r.law,
+            law: StudyLaw::Paper(r.law),
+            controller_cmd: None,
             indices: Indices::of(&r.cycles, r.scenario.settle_s, r.scenario.period_s()),
             diverged: r.diverged.is_some(),
             diverged_reason: r.diverged.clone(),
@@ -221,19 +319,53 @@ pub fn study(robot: &Robot, options: &StudyOptions, out: &Path) -> anyhow::Resul
                 .then(|| crate::floors::FloorsBinding::of(&preset.anftsmc, &r.cycles, r.scenario.settle_s)),
         });
     }
+    let mut own_runs = Vec::new();
+    if let Some(own) = own {
+        for s in &scenarios {
+            let dir = format!("case{}_own", s.case);
+            let run =
+                (own.run)(s, &out.join(&dir)).with_context(|| format!("case {}, the law `{}`", s.case, own.cmd))?;
+            runs.push(RunSummary {
+                steps: crate::steps::windows(s, &run.cycles),
+                case: s.case,
+                law: StudyLaw::Own(run.law.clone()),
+                controller_cmd: Some(own.cmd.clone()),
+                indices: Indices::of(&run.cycles, s.settle_s, s.period_s()),
+                diverged: run.diverged.is_some(),
+                diverged_reason: run.diverged.clone(),
+                trace: format!("{dir}/trace.csv"),
+                floors_binding: None,
+            });
+            own_runs.push((s.case, run));
+        }
+    }
     let mut comparison = Vec::new();
     for s in &scenarios {
-        let find = |law| runs.iter().find(|r| r.case == s.case && r.law == law);
+        let find = |law: LawKind| runs.iter().find(|r| r.case == s.case && r.law == StudyLaw::Paper(law));
+        let own_run = runs.iter().find(|r| r.case == s.case && matches!(r.law, StudyLaw::Own(_)));
         if let (Some(n), Some(a)) = (find(LawKind::Nftsmc), find(LawKind::Anftsmc)) {
             comparison.push(Comparison {
                 case: s.case,
                 rmse_change_percent: change_percent(n.indices.rmse, a.indices.rmse),
                 rmse_settled_change_percent: change_percent(n.indices.rmse_settled, a.indices.rmse_settled),
+                own_rmse_change_percent: own_run.map(|o| change_percent(n.indices.rmse, o.indices.rmse)),
+                own_rmse_settled_change_percent: own_run
+                    .map(|o| change_percent(n.indices.rmse_settled, o.indices.rmse_settled)),
             });
         }
         if options.plots {
-            let pair: Vec<&RunRecord> = records.iter().filter(|r| r.scenario.case == s.case).collect();
-            write_figures(out, s.case, &pair)?;
+            let mut drawn: Vec<Drawn> = records
+                .iter()
+                .filter(|r| r.scenario.case == s.case)
+                .map(|r| Drawn { law: StudyLaw::Paper(r.law), cycles: &r.cycles })
+                .collect();
+            drawn.extend(
+                own_runs
+                    .iter()
+                    .filter(|(case, _)| *case == s.case)
+                    .map(|(_, run)| Drawn { law: StudyLaw::Own(run.law.clone()), cycles: &run.cycles }),
+            );
+            write_figures(out, s.case, &drawn)?;
         }
     }
     let first = &scenarios[0];
