@@ -73,3 +73,15 @@ def test_a_standby_of_the_python_law_takes_a_killed_primary_over(tmp_path):
     kill = next(d for d in report["drills"] if d["kind"] == "kill-controller")
     assert kill["outcome"] == "took_over", kill
     assert report["last_k"] == 3000, report
+
+
+def test_the_example_law_passes_controller_conformance(tmp_path):
+    cmd = f"{sys.executable} {EXAMPLE_LAW} --omega 40"
+    done = subprocess.run([program("tightloop"), "conformance", "--controller-cmd", cmd, "--out", str(tmp_path)],
+                          capture_output=True, text=True, timeout=180)
+    report = json.loads((tmp_path / "conformance.json").read_text())
+    assert done.returncode == 0, report
+    assert report["law"] == "python-pd-computed-torque", report
+    assert [c["name"] for c in report["checks"] if c["passed"]] == [
+        "comes_up", "answers_every_state", "torques_valid", "fault_in_words", "final_and_release",
+        "second_primary_refused", "same_states_same_torques", "deadline", "supervisor_gone"], report
