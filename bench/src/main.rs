@@ -46,6 +46,10 @@ struct Common {
     /// Only these transports (comma-separated); default all.
     #[arg(long, value_enum, value_delimiter = ',')]
     transports: Vec<Transport>,
+    /// Also measure the contract rows with this controller binary, each right after this
+    /// build's (one built from an earlier commit: the before of a before-and-after).
+    #[arg(long, value_name = "PATH")]
+    baseline_controller: Option<PathBuf>,
 }
 
 #[derive(Subcommand)]
@@ -262,6 +266,7 @@ fn run(part: &Part, c: &Common) -> anyhow::Result<BenchReport> {
         work: c.out.join("work"),
         bench_exe: std::env::current_exe()?,
         controller_exe: PathBuf::new(),
+        baseline_controller: c.baseline_controller.clone(),
         prefix: prefix.clone(),
         link: round_trip::Link::Loopback,
     };
@@ -322,6 +327,7 @@ fn cross_host(json: &Path, round_trips: u64, warmup: u64, cores: (usize, usize))
         work: work.clone(),
         bench_exe: std::env::current_exe()?,
         controller_exe: service_binary("tightloop-controller")?,
+        baseline_controller: None,
         prefix: format!("tl-bench-{}", std::process::id()),
         link: round_trip::Link::Loopback,
     };

@@ -89,7 +89,7 @@ impl BenchReport {
     /// The targets that this report has the figures for.
     pub fn evaluate_targets(&mut self) {
         let mut targets = Vec::new();
-        let rt = |t: Transport| self.round_trip.iter().find(|r| r.transport == t);
+        let rt = |t: Transport| self.round_trip.iter().find(|r| r.transport == t && r.controller.is_none());
         if let (Some(busy), Some(bare)) = (rt(Transport::Iceoryx2Busy), rt(Transport::Iceoryx2Bare)) {
             let ratio = busy.p50_ns as f64 / bare.p50_ns as f64;
             targets.push(Target {
@@ -195,14 +195,15 @@ impl BenchReport {
             let _ = writeln!(md, "## Round trip state -> controller -> torque, two processes on two cores (µs)\n");
             let _ = writeln!(
                 md,
-                "| transport | wait | controller step | p50 | p90 | p99 | p99.9 | max | p50 / iceoryx2-busy |"
+                "| transport | wait | controller step | p50 | p90 | p99 | p99.9 | max | p50 / iceoryx2-busy | step p50 / p99 |"
             );
-            let _ = writeln!(md, "|---|---|---|---:|---:|---:|---:|---:|---:|");
+            let _ = writeln!(md, "|---|---|---|---:|---:|---:|---:|---:|---:|---:|");
             for r in &self.round_trip {
                 let _ = writeln!(
                     md,
-                    "| {} | {} | {} | {} | {} | {} | {} | {} | {:.2} |",
+                    "| {}{} | {} | {} | {} | {} | {} | {} | {} | {:.2} | {} |",
                     r.transport.name(),
+                    r.controller.as_ref().map_or(String::new(), |c| format!(" (baseline `{c}`)")),
                     r.wait,
                     if r.controller_step_in_echo { "yes" } else { "no (floor)" },
                     us(r.p50_ns),
@@ -210,7 +211,8 @@ impl BenchReport {
                     us(r.p99_ns),
                     us(r.p999_ns),
                     us(r.max_ns),
-                    r.ratio_to_iceoryx2_busy
+                    r.ratio_to_iceoryx2_busy,
+                    r.step.map_or("-".to_owned(), |p| format!("{} / {}", us(p.p50_ns), us(p.p99_ns)))
                 );
             }
             let _ = writeln!(md);

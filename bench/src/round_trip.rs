@@ -112,6 +112,13 @@ impl Transport {
 #[derive(Debug, Clone, Serialize)]
 pub struct RoundTripRow {
     pub transport: Transport,
+    /// The controller binary of a contract row where it is not this build's (`--baseline-
+    /// controller`: the before of a before-and-after); absent for this build's.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub controller: Option<String>,
+    /// The controller's own step time (its telemetry's compute_ns) on the contract rows.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub step: Option<Percentiles>,
     pub wait: &'static str,
     pub controller_step_in_echo: bool,
     pub count: u64,
@@ -138,6 +145,9 @@ pub struct RoundTripSettings {
     /// This binary, for the echo role.
     pub bench_exe: PathBuf,
     pub controller_exe: PathBuf,
+    /// Another controller binary whose contract rows are measured beside this build's, each
+    /// right after it (one built from an earlier commit: a before-and-after in one run).
+    pub baseline_controller: Option<PathBuf>,
     pub prefix: String,
     /// Where the socket rows' echo runs: on this host's loopback, or in another network
     /// namespace across a veth pair (`bench cross-host`).
@@ -188,6 +198,8 @@ pub(crate) fn row(transport: Transport, h: Histogram<u64>) -> RoundTripRow {
     let Percentiles { count, p50_ns, p90_ns, p99_ns, p999_ns, max_ns } = Percentiles::of(&h);
     RoundTripRow {
         transport,
+        controller: None,
+        step: None,
         wait: if transport.busy() { "busy-poll" } else { "blocking" },
         controller_step_in_echo: transport.computes(),
         count,
@@ -292,7 +304,14 @@ pub fn measure(settings: &RoundTripSettings, transports: &[Transport]) -> anyhow
     for &t in transports {
         let h = match t {
             Transport::Iceoryx2Busy | Transport::Iceoryx2BusyNotifyAlways | Transport::Iceoryx2Event => {
-                contract_round_trip(settings, &scenario_file, &source, t)?
+                for exe in std::iter::once(&settings.controller_exe).chain(&settings.baseline_controller) {
+                    let (h, step) = contract_round_trip(settings, exe, &scenario_file, &source, t)?;
+                    let mut r = row(t, h);
+                    r.step = Some(Percentiles::of(&step));
+                    r.controller = (exe != &settings.controller_exe).then(|| exe.display().to_string());
+                    rows.push(r);
+                }
+                continue;
             }
             Transport::Iceoryx2Bare => bare_round_trip(settings)?,
             Transport::UdpLoopback | Transport::UdpLoopbackBlocking => udp_round_trip(settings, &source, t)?,
@@ -301,7 +320,8 @@ pub fn measure(settings: &RoundTripSettings, transports: &[Transport]) -> anyhow
         };
         rows.push(row(t, h));
     }
-    let busy = rows.iter().find(|r| r.transport == Transport::Iceoryx2Busy).map(|r| r.p50_ns as f64);
+    let busy =
+        rows.iter().find(|r| r.transport == Transport::Iceoryx2Busy && r.controller.is_none()).map(|r| r.p50_ns as f64);
     for r in &mut rows {
         r.ratio_to_iceoryx2_busy = busy.map_or(f64::NAN, |b| r.p50_ns as f64 / b);
     }
@@ -355,7 +375,16 @@ pub fn pin_current(core: usize) -> anyhow::Result<()> {
 /// Runs `once(k)` (one timed round trip) warm-up + N times on the measuring core.
 pub(crate) fn timed(
     settings: &RoundTripSettings,
+    once: impl FnMut(u64) -> anyhow::Result<()>,
+) -> anyhow::Result<Histogram<u64>> {
+    timed_then(settings, once, |_| Ok(()))
+}
+
+/// As [`timed`], with `after(k)` run after each round trip, off its clock.
+pub(crate) fn timed_then(
+    settings: &RoundTripSettings,
     mut once: impl FnMut(u64) -> anyhow::Result<()>,
+    mut after: impl FnMut(u64) -> anyhow::Result<()>,
 ) -> anyhow::Result<Histogram<u64>> {
     let mut h = histogram();
     for k in 0..settings.warmup + settings.round_trips {
@@ -365,6 +394,7 @@ pub(crate) fn timed(
         if k >= settings.warmup {
             h.record(dt.max(1))?;
         }
+        after(k)?;
     }
     Ok(h)
 }
@@ -372,12 +402,14 @@ pub(crate) fn timed(
 /// How long a round trip may take before the measurement gives up on the echo.
 pub(crate) const STALL: Duration = Duration::from_secs(5);
 
+/// The contract's round trip with the controller `exe`, and that controller's step times.
 fn contract_round_trip(
     settings: &RoundTripSettings,
+    exe: &Path,
     scenario_file: &Path,
     source: &StateSource,
     t: Transport,
-) -> anyhow::Result<Histogram<u64>> {
+) -> anyhow::Result<(Histogram<u64>, Histogram<u64>)> {
     let prefix = format!("{}-{}", settings.prefix, t.name());
     let err = |e: Box<dyn std::error::Error>| anyhow::anyhow!("{e}");
     // As the plant runtime: notify only where a listener waits, listen only when blocking
@@ -387,8 +419,10 @@ fn contract_round_trip(
     ports.state_ready.notify_always(always);
     let PlantPorts { states: state_pub, torques: torque_sub, torque_ready, state_ready, .. } = &ports;
     let commands = contract::ports::command_publisher(&ports.node, &prefix)?;
+    let telemetry = contract::ports::telemetry_subscriber(&ports.node, &prefix)?;
+    let mut step = histogram();
 
-    let mut cmd = Command::new(&settings.controller_exe);
+    let mut cmd = Command::new(exe);
     cmd.arg("--scenario").arg(scenario_file).args(["--prefix", &prefix, "--core", &settings.cores.1.to_string()]);
     cmd.args(["--wait", if t.busy() { "spin" } else { "event" }]);
     if always {
@@ -399,27 +433,39 @@ fn contract_round_trip(
     let obtained: serde_json::Value = serde_json::from_str(&echo.ready).unwrap_or_default();
     anyhow::ensure!(obtained["pinning"] == "ok", "{}: the controller did not pin: {}", t.name(), echo.ready.trim());
     let busy = t.busy();
-    let h = timed(settings, |k| {
-        state_pub.send_copy(source.sample(k))?;
-        state_ready.notify().map_err(err)?;
-        let since = Instant::now();
-        loop {
-            while let Some(torque) = torque_sub.receive()? {
-                if torque.k == k {
-                    return Ok(());
+    let h = timed_then(
+        settings,
+        |k| {
+            state_pub.send_copy(source.sample(k))?;
+            state_ready.notify().map_err(err)?;
+            let since = Instant::now();
+            loop {
+                while let Some(torque) = torque_sub.receive()? {
+                    if torque.k == k {
+                        return Ok(());
+                    }
+                }
+                match (&torque_ready, busy) {
+                    (Some(listener), false) => {
+                        listener.timed_wait(|_| {}, Duration::from_millis(100))?;
+                    }
+                    _ => std::hint::spin_loop(),
+                }
+                if since.elapsed() > STALL {
+                    bail!("{}: no torque for cycle {k} within {STALL:?}", t.name());
                 }
             }
-            match (&torque_ready, busy) {
-                (Some(listener), false) => {
-                    listener.timed_wait(|_| {}, Duration::from_millis(100))?;
+        },
+        // The telemetry of each round trip, off its clock: the controller's own step time.
+        |_| {
+            while let Some(t) = telemetry.receive()? {
+                if t.k >= settings.warmup {
+                    step.record(t.compute_ns.max(1))?;
                 }
-                _ => std::hint::spin_loop(),
             }
-            if since.elapsed() > STALL {
-                bail!("{}: no torque for cycle {k} within {STALL:?}", t.name());
-            }
-        }
-    })?;
+            Ok(())
+        },
+    )?;
     let mut last = source.sample(settings.warmup + settings.round_trips);
     last.flags = state_flags::FINAL;
     state_pub.send_copy(last)?;
@@ -427,7 +473,7 @@ fn contract_round_trip(
     std::thread::sleep(Duration::from_millis(20));
     commands.send_copy(contract::Command { kind: command_kind::RELEASE, case: 0, from_k: 0 })?;
     echo.finish(Duration::from_secs(5))?;
-    Ok(h)
+    Ok((h, step))
 }
 
 type BarePing = [u64; STATE_BYTES / 8];

@@ -245,6 +245,11 @@ pub fn state_subscriber(node: &Node<Ipc>, prefix: &str) -> Result<Subscriber<Sta
     subscriber(node, prefix, topic::STATE, crate::MAX_BUFFER)
 }
 
+/// A telemetry subscriber alone, for a benchmark that reads the controller's step times.
+pub fn telemetry_subscriber(node: &Node<Ipc>, prefix: &str) -> Result<Subscriber<Telemetry>, PortError> {
+    subscriber(node, prefix, topic::TELEMETRY, crate::MAX_BUFFER)
+}
+
 /// A command publisher alone, for a benchmark that plays the plant and releases its peer.
 pub fn command_publisher(node: &Node<Ipc>, prefix: &str) -> Result<Publisher<Command>, PortError> {
     port!(Commands::open(node, prefix)?.service.publisher_builder(), "command publisher")
