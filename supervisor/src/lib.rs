@@ -542,16 +542,14 @@ fn own_law_case(
     };
     let report = tightloop_run::run::run(&options)?;
     let law = report["law"].as_str().unwrap_or("own law").to_owned();
-    let mut cycles = tightloop_record::replay::read_cycles(&dir.join("trace.csv"))?;
+    let read = tightloop_record::replay::read_cycles(&dir.join("trace.csv"))?;
+    let mut cycles = read.cycles;
     let mut diverged = None;
-    if let Some(i) = cycles.iter().position(|c| c.e().amax() > scenario.divergence_limit) {
-        diverged = Some(format!(
-            "cycle {}: |e| = {:.3} rad exceeds the limit {} rad",
-            cycles[i].k,
-            cycles[i].e().amax(),
-            scenario.divergence_limit
-        ));
+    if let Some(i) = cycles.iter().position(|c| tightloop_study::lockstep::diverges(scenario, c).is_some()) {
+        diverged = tightloop_study::lockstep::diverges(scenario, &cycles[i]);
         cycles.truncate(i + 1);
+    } else if let Some(k) = read.first_unanswered {
+        diverged = Some(format!("cycle {k}: the law did not answer it (the record stops there)"));
     } else if (cycles.len() as u64) < scenario.cycles() {
         let reasons: Vec<&str> =
             report["verdict_reasons"].as_array().into_iter().flatten().filter_map(|r| r.as_str()).collect();

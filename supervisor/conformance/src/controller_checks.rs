@@ -6,7 +6,7 @@
 //! answers a state it cannot compute with a fault in words, ends on FINAL and keeps its ports
 //! until RELEASE, gives the same torques for the same states (what the hot standby and
 //! `replay` need), refuses a second primary on its prefix, computes within its period at
-//! the session's rate, and leaves when the supervisor and the plant are gone.
+//! the session's rate, and leaves when the supervisor is gone and no state comes.
 //!
 //! Three runs of the candidate: in lockstep (the harness waits for each answer), again in
 //! lockstep on the same states, and on the clock at the session's rate.
@@ -134,7 +134,7 @@ impl Feeder {
         }
         let mut found = None;
         while let Some(t) = self.plant.torques.receive().map_err(|e| format!("torque: {e:?}"))? {
-            if t.k == k && t.sender == sender::PRIMARY {
+            if t.k == k && t.sender == sender::PRIMARY && found.is_none() {
                 found = Some(*t);
             } else {
                 self.stray += 1;
@@ -323,6 +323,9 @@ pub fn run(controller_cmd: &str, out: &Path) -> anyhow::Result<Conformance> {
         (Ok(t), _) if t.flags & torque_flags::FAULT == 0 => {
             (false, format!("state {k} of NaN angles answered with {:?}, not a fault", t.tau))
         }
+        (Ok(t), _) if t.tau != [0.0, 0.0] => {
+            (false, format!("state {k} of NaN angles answered with a fault but torque {:?}, not zero", t.tau))
+        }
         (Ok(_), _) => (false, "the fault was answered, but the outcome names no fault in words".to_owned()),
         (Err(why), _) => (false, format!("state {k} of NaN angles: {why}")),
     };
@@ -353,7 +356,9 @@ pub fn run(controller_cmd: &str, out: &Path) -> anyhow::Result<Conformance> {
             let exit = intruder.wait_exit(COME_UP);
             let lines = intruder.stdout_lines();
             let (passed, detail) = match exit {
-                Some(code) if lines.is_empty() && !code.contains("exit status: 0") => {
+                Some(code)
+                    if lines.is_empty() && !code.contains("exit status: 0") && !intruder.stderr_tail().is_empty() =>
+                {
                     (true, format!("{code}: {}", intruder.stderr_tail()))
                 }
                 Some(code) => {
@@ -392,21 +397,27 @@ pub fn run(controller_cmd: &str, out: &Path) -> anyhow::Result<Conformance> {
             checks.add("supervisor_gone", false, why);
         }
         Ok((mut feeder, _)) => {
-            let (passed, detail) = clocked(&mut feeder, &robot, &scenario)?;
+            let (passed, detail) = clocked(&mut feeder, &robot, &scenario)
+                .unwrap_or_else(|e| (false, format!("the harness could not go on: {e:#}")));
             checks.add("deadline", passed, detail);
+            // The supervisor leaves and no state comes any more: a controller must not wait
+            // for ever (the runtime's idle timeout), and must leave cleanly.
+            let running = feeder.candidate.exited().is_none();
             feeder.plant.supervisor_leaves();
             let gone = Instant::now();
             let ended = feeder.ended(Duration::from_secs_f64(IDLE_TIMEOUT_S + 5.0));
             let took = gone.elapsed().as_secs_f64();
+            let ended_by = ended.outcome["ended_by"].as_str().unwrap_or("no outcome line").to_owned();
+            let clean = ended.exit.as_deref().is_some_and(|e| e.contains("exit status: 0"));
             checks.add(
                 "supervisor_gone",
-                ended.exit.is_some(),
+                running && clean && took <= IDLE_TIMEOUT_S + 3.0 && ended_by.starts_with("idle timeout"),
                 match &ended.exit {
+                    _ if !running => "it had already exited before the supervisor left".to_owned(),
                     Some(code) => format!(
-                        "left {took:.1} s after the last state and the supervisor's going (idle timeout {IDLE_TIMEOUT_S} s): {code}, ended by `{}`",
-                        ended.outcome["ended_by"].as_str().unwrap_or("no outcome line")
+                        "left {took:.1} s after the last state and the supervisor's going (idle timeout {IDLE_TIMEOUT_S} s): {code}, ended by `{ended_by}`"
                     ),
-                    None => format!("still running {took:.1} s after the supervisor and the plant went"),
+                    None => format!("still running {took:.1} s after the supervisor left and the states stopped"),
                 },
             );
         }
@@ -425,6 +436,7 @@ fn clocked(feeder: &mut Feeder, robot: &Robot, scenario: &Scenario) -> anyhow::R
     let mut sim = simulator(robot, scenario)?;
     let start = contract::monotonic_ns() + 2 * period;
     let (mut late, mut response, mut tau) = (0u64, Vec::new(), [0.0; 2]);
+    let mut held_from = None;
     feeder.compute_ns.clear();
     for k in 0..CLOCKED_CYCLES {
         let ideal = start + k * period;
@@ -445,8 +457,10 @@ fn clocked(feeder: &mut Feeder, robot: &Robot, scenario: &Scenario) -> anyhow::R
                 Some(_) => {}
                 None => late += 1,
             }
-            if sim.advance(Vec2::from(tau)).is_err() {
-                return Ok((false, format!("the simulated robot left its workspace at cycle {k}")));
+            // Torques held through a host stall may take the robot out of its workspace:
+            // the robot then stays where it is, and the law's time is judged all the same.
+            if held_from.is_none() && sim.advance(Vec2::from(tau)).is_err() {
+                held_from = Some(k);
             }
         }
         let mut state = state_of(k, &sim, tau);
@@ -465,12 +479,14 @@ fn clocked(feeder: &mut Feeder, robot: &Robot, scenario: &Scenario) -> anyhow::R
     let pct = |v: &[u64], p: usize| v.get((v.len() * p / 100).min(v.len().saturating_sub(1))).copied().unwrap_or(0);
     let us = |ns: u64| ns as f64 / 1e3;
     let p99 = pct(&compute, 99);
+    // Telemetry of at least half the cycles: a law that falls behind for good answers few.
     let passed = compute.len() as u64 >= CLOCKED_CYCLES / 2 && p99 <= period;
     Ok((
         passed,
         format!(
-            "{} Hz: the law's compute p50 {:.1} µs, p99 {:.1} µs, max {:.1} µs ({} the period of {:.0} µs); the loop here: {late} of {} answers late, the answer p50 {:.1} µs, p99 {:.1} µs after the cycle's start",
+            "{} Hz, {} cycles timed: the law's compute p50 {:.1} µs, p99 {:.1} µs, max {:.1} µs ({} the period of {:.0} µs); the loop here: {late} of {} answers late, the answer p50 {:.1} µs, p99 {:.1} µs after the cycle's start",
             scenario.rate_hz,
+            compute.len(),
             us(pct(&compute, 50)),
             us(p99),
             us(compute.last().copied().unwrap_or(0)),
@@ -479,7 +495,7 @@ fn clocked(feeder: &mut Feeder, robot: &Robot, scenario: &Scenario) -> anyhow::R
             CLOCKED_CYCLES - 1,
             us(pct(&response, 50)),
             us(pct(&response, 99)),
-        ),
+        ) + &held_from.map_or(String::new(), |k| format!("; the simulated robot left its workspace at cycle {k} and was held there")),
     ))
 }
 
@@ -487,6 +503,20 @@ fn clocked(feeder: &mut Feeder, robot: &Robot, scenario: &Scenario) -> anyhow::R
 /// plant on a private prefix, fed the recorded states in order, one at a time; each answered
 /// torque compared bit for bit with the recorded one.
 pub fn replay_command(dir: &Path, cmd: &str) -> anyhow::Result<tightloop_record::replay::Replay> {
+    if !dir.is_dir() {
+        anyhow::bail!("{}: no such run folder", dir.display());
+    }
+    crate::stop_candidates_on_interrupt();
+    // The candidate's stdout and stderr, in a folder of this process's own, made new (never
+    // one planted there), and removed after.
+    let logs_dir = std::env::temp_dir().join(format!("tl-replay-{}-{}", std::process::id(), contract::monotonic_ns()));
+    fs::create_dir(&logs_dir).with_context(|| format!("creating {}", logs_dir.display()))?;
+    let replay = replay_in(dir, cmd, &logs_dir.join("candidate"));
+    let _ = fs::remove_dir_all(&logs_dir);
+    replay
+}
+
+fn replay_in(dir: &Path, cmd: &str, logs: &Path) -> anyhow::Result<tightloop_record::replay::Replay> {
     contract::quiet_logs();
     contract::clean_stale_resources();
     let report: Value = contract::files::read_regular_text(&dir.join("report.json"), 64 << 20)
@@ -495,9 +525,8 @@ pub fn replay_command(dir: &Path, cmd: &str) -> anyhow::Result<tightloop_record:
         .unwrap_or_default();
     let robot = report["robot_file"].as_str().map(PathBuf::from);
     let prefix = format!("tl-replay-{}", std::process::id());
-    let logs = std::env::temp_dir().join(format!("{prefix}-candidate"));
     let args = arguments(&dir.join("scenario.toml"), robot.as_deref(), &prefix, 30.0);
-    let mut feeder = match Feeder::start(cmd, &args, &prefix, &logs)? {
+    let mut feeder = match Feeder::start(cmd, &args, &prefix, logs)? {
         Ok((feeder, _)) => feeder,
         Err(why) => anyhow::bail!("the law's command `{}`: {why}", contract::text::printable(cmd)),
     };
@@ -516,7 +545,7 @@ pub fn replay_command(dir: &Path, cmd: &str) -> anyhow::Result<tightloop_record:
             }
         }
     });
-    let _ = feeder.finish(last_k + 1, Duration::ZERO);
+    let _ = feeder.finish(last_k.saturating_add(1), Duration::ZERO);
     if let Some(why) = broke {
         anyhow::bail!("the law's command `{}`: {why}", contract::text::printable(cmd));
     }

@@ -98,31 +98,46 @@ pub fn read_trace(path: &Path, mut on_cycle: impl FnMut(Recorded) -> bool) -> an
     })
 }
 
-/// Every cycle of a trace, as the study keeps them. The trace has ė, not q̇_a: q̇_a is read as
-/// q̇ - ė (within an ulp of what the run had; ė itself is the recorded one within an ulp).
-pub fn read_cycles(path: &Path) -> anyhow::Result<Vec<crate::CycleRecord>> {
-    let pair = |v: &[f64], name: &str| tightloop::Vec2::new(v[col(name)], v[col(name) + 1]);
-    let mut cycles = Vec::new();
-    read_rows(path, |k, v| {
-        let dq = pair(v, "dq1");
-        cycles.push(crate::CycleRecord {
-            k,
-            t: v[col("t")],
-            q: pair(v, "q1"),
-            dq,
-            q_a: pair(v, "qa1"),
-            dq_a: dq - pair(v, "de1"),
-            tau: pair(v, "tau1"),
-            s: pair(v, "s1"),
-            adaptive_bound: pair(v, "m0hat1"),
-            kp_hat: pair(v, "kphat1"),
-            kd_hat: pair(v, "kdhat1"),
-            uncertainty: pair(v, "F1"),
-            clamped: v[col("clamped")] == 1.0,
+/// The cycles of a trace, as the study keeps them, up to the first the controller did not
+/// answer (its row has no torque and no reference: NaN), whose k is then given.
+pub struct TraceCycles {
+    pub cycles: Vec<crate::CycleRecord>,
+    pub first_unanswered: Option<u64>,
+}
+
+/// Reads a trace's cycles. The trace has ė, not q̇_a: q̇_a is read as q̇ - ė, within an ulp
+/// of q̇ of what the run had, so that indices of ė may differ from the run's in their last bits
+/// (those of e, τ and the clamp are the run's exactly).
+pub fn read_cycles(path: &Path) -> anyhow::Result<TraceCycles> {
+    let [t, q, dq, qa, de, tau, s, m0, kp, kd, f, clamped, answered] =
+        ["t", "q1", "dq1", "qa1", "de1", "tau1", "s1", "m0hat1", "kphat1", "kdhat1", "F1", "clamped", "answered"]
+            .map(col);
+    let pair = |v: &[f64], at: usize| tightloop::Vec2::new(v[at], v[at + 1]);
+    let mut out = TraceCycles { cycles: Vec::new(), first_unanswered: None };
+    read_rows(path, |row_k, v| {
+        if v[answered] != 1.0 {
+            out.first_unanswered = Some(row_k);
+            return false;
+        }
+        let dq_now = pair(v, dq);
+        out.cycles.push(crate::CycleRecord {
+            k: row_k,
+            t: v[t],
+            q: pair(v, q),
+            dq: dq_now,
+            q_a: pair(v, qa),
+            dq_a: dq_now - pair(v, de),
+            tau: pair(v, tau),
+            s: pair(v, s),
+            adaptive_bound: pair(v, m0),
+            kp_hat: pair(v, kp),
+            kd_hat: pair(v, kd),
+            uncertainty: pair(v, f),
+            clamped: v[clamped] == 1.0,
         });
         true
     })?;
-    Ok(cycles)
+    Ok(out)
 }
 
 /// Feeds every recorded state through a fresh controller of the run's scenario.

@@ -31,6 +31,14 @@ pub fn check_memory(cycles: u64, runs: u64) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Why a cycle ends a run, if it does: its error beyond the scenario's divergence limit (or
+/// not a number).
+pub fn diverges(scenario: &Scenario, c: &CycleRecord) -> Option<String> {
+    let worst = c.e().amax();
+    (!(worst <= scenario.divergence_limit))
+        .then(|| format!("cycle {}: |e| = {worst:.3} rad exceeds the limit {} rad", c.k, scenario.divergence_limit))
+}
+
 /// Runs a scenario with one law, in lockstep, to the end or to divergence. The controller's
 /// nominal model is the robot description, as in the paper.
 pub fn run(robot: &Robot, scenario: &Scenario, law: LawKind, preset: &Preset) -> anyhow::Result<RunRecord> {
@@ -106,10 +114,8 @@ pub fn run_with_model(
             clamped: step.clamped,
         };
         cycles.push(record);
-        let worst = record.e().amax();
-        if worst > scenario.divergence_limit {
-            diverged =
-                Some(format!("cycle {k}: |e| = {worst:.3} rad exceeds the limit {} rad", scenario.divergence_limit));
+        if let Some(why) = diverges(scenario, &record) {
+            diverged = Some(why);
             break;
         }
         if let Err(e) = plant.advance(step.tau) {

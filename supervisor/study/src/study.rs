@@ -70,7 +70,8 @@ pub struct OwnRun {
 pub struct RunSummary {
     pub case: u8,
     pub law: StudyLaw,
-    /// The user's law's command; absent for the paper's.
+    /// The user's law's command; absent for the paper's (a law of the user's may declare a
+    /// paper law's name: select on this field, not the name).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub controller_cmd: Option<String>,
     #[serde(flatten)]
@@ -133,10 +134,9 @@ pub fn scenarios(robot: &Robot, options: &StudyOptions) -> anyhow::Result<Vec<Sc
         scenario.check_workspace(robot)?;
         out.push(scenario);
     }
-    // Every run of the study (3 cases, 2 laws and perhaps the user's) is kept until its
-    // figures are drawn.
+    // Every run of the study (3 cases, 2 laws) is kept until its figures are drawn.
     let longest = out.iter().map(Scenario::cycles).max().unwrap_or(0);
-    lockstep::check_memory(longest, 3 * (LawKind::ALL.len() as u64 + 1))?;
+    lockstep::check_memory(longest, 3 * LawKind::ALL.len() as u64)?;
     Ok(out)
 }
 
@@ -235,7 +235,7 @@ pub fn table(report: &StudyReport) -> String {
         else {
             continue;
         };
-        let o = own.clone().and_then(|name| find(StudyLaw::Own(name)));
+        let o = report.runs.iter().find(|r| r.case == cmp.case && matches!(r.law, StudyLaw::Own(_)));
         for j in 0..2 {
             let _ = write!(
                 out,
@@ -299,6 +299,11 @@ pub fn table(report: &StudyReport) -> String {
 /// supervised ones, each in DIR/caseN_own/).
 pub fn study(robot: &Robot, options: &StudyOptions, own: Option<&OwnLaw>, out: &Path) -> anyhow::Result<StudyReport> {
     let scenarios = scenarios(robot, options)?;
+    if own.is_some() {
+        // And the user's law's runs beside them.
+        let longest = scenarios.iter().map(Scenario::cycles).max().unwrap_or(0);
+        lockstep::check_memory(longest, 3 * (LawKind::ALL.len() as u64 + 1))?;
+    }
     let preset = Preset::load(&options.preset, scenarios[0].rate_hz)?;
     fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let records = run_all(robot, &scenarios, &preset)?;
