@@ -126,6 +126,15 @@ pub fn stop_child(child: &mut std::process::Child, grace: std::time::Duration) -
     }
 }
 
+/// A command line of the user's (`--controller-cmd`) with `args` appended, run by `/bin/sh`:
+/// `exec`, so that the pid the caller pins, signals and kills is the program's, not a shell's;
+/// `"$@"` keeps each appended argument whole. `name` is the shell's `$0` (its error messages).
+pub fn user_command(line: &str, name: &str, args: &[String]) -> std::process::Command {
+    let mut cmd = std::process::Command::new("/bin/sh");
+    cmd.arg("-c").arg(format!("exec {line} \"$@\"")).arg(name).args(args);
+    cmd
+}
+
 #[cfg(test)]
 mod tests {
     use clap::Parser;
@@ -161,11 +170,3 @@ mod tests {
     }
 }
 
-/// A command line of the user's (`--controller-cmd`) with `args` appended, run by `/bin/sh`:
-/// `exec`, so that the pid the caller pins, signals and kills is the program's, not a shell's;
-/// `"$@"` keeps each appended argument whole. `name` is the shell's `$0` (its error messages).
-pub fn user_command(line: &str, name: &str, args: &[String]) -> std::process::Command {
-    let mut cmd = std::process::Command::new("/bin/sh");
-    cmd.arg("-c").arg(format!("exec {line} \"$@\"")).arg(name).args(args);
-    cmd
-}

@@ -35,7 +35,7 @@ pub fn check_memory(cycles: u64, runs: u64) -> anyhow::Result<()> {
 /// not a number).
 pub fn diverges(scenario: &Scenario, c: &CycleRecord) -> Option<String> {
     let worst = c.e().amax();
-    (!(worst <= scenario.divergence_limit))
+    (worst.is_nan() || worst > scenario.divergence_limit)
         .then(|| format!("cycle {}: |e| = {worst:.3} rad exceeds the limit {} rad", c.k, scenario.divergence_limit))
 }
 
