@@ -169,4 +169,3 @@ mod tests {
         assert_eq!(Cli::parse_from(std::iter::once("child".to_owned()).chain(bare.to_args())).process, bare);
     }
 }
-
