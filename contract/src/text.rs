@@ -23,6 +23,41 @@ pub fn printable(s: &str) -> Cow<'_, str> {
     Cow::Owned(out)
 }
 
+/// Reads `reader` line by line, each line at most `max` bytes (the rest of a longer line is
+/// read and dropped, never held), handing each, without its end and lossily decoded, to
+/// `each` until it returns false or the input ends: how the supervisor reads a child's
+/// output, whatever the child writes.
+pub fn for_each_line(reader: impl std::io::BufRead, max: usize, mut each: impl FnMut(String) -> bool) {
+    use std::io::BufRead as _;
+    let mut reader = reader;
+    let mut buf = Vec::with_capacity(256);
+    loop {
+        buf.clear();
+        let Ok(n) = std::io::Read::take(&mut reader, max as u64).read_until(b'\n', &mut buf) else { return };
+        if n == 0 {
+            return;
+        }
+        if buf.last() != Some(&b'\n') && n == max {
+            // Too long: the rest of it, to its end, goes unread into a small buffer.
+            let mut rest = Vec::with_capacity(256);
+            loop {
+                rest.clear();
+                match std::io::Read::take(&mut reader, 4096).read_until(b'\n', &mut rest) {
+                    Ok(0) | Err(_) => break,
+                    Ok(_) if rest.last() == Some(&b'\n') => break,
+                    Ok(_) => {}
+                }
+            }
+        }
+        while matches!(buf.last(), Some(b'\n' | b'\r')) {
+            buf.pop();
+        }
+        if !each(String::from_utf8_lossy(&buf).into_owned()) {
+            return;
+        }
+    }
+}
+
 /// [`printable`], cut to at most `max` characters of the original (an ellipsis says it was
 /// cut): what the watcher keeps and prints of a peer's field.
 pub fn bounded(s: &str, max: usize) -> String {
@@ -76,6 +111,21 @@ pub fn printable_lines(s: &str) -> String {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn a_line_longer_than_the_bound_is_cut_and_the_next_one_read() {
+        let input = format!("first\n{}\nthird\r\nlast", "x".repeat(10_000));
+        let mut lines = Vec::new();
+        super::for_each_line(input.as_bytes(), 100, |l| {
+            lines.push(l);
+            true
+        });
+        assert_eq!(lines.len(), 4, "{lines:?}");
+        assert_eq!(
+            (lines[0].as_str(), lines[1].len(), lines[2].as_str(), lines[3].as_str()),
+            ("first", 100, "third", "last")
+        );
+    }
+
     use super::*;
 
     #[test]

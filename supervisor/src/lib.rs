@@ -567,7 +567,14 @@ fn own_law_case(
         dir.display(),
         report["verdict"].as_str().unwrap_or("none")
     );
-    Ok(study::OwnRun { law, cycles, diverged })
+    let first_fault = report["processes"]["controller_outcome"]["fault"].as_str().map(str::to_owned);
+    Ok(study::OwnRun {
+        law,
+        cycles,
+        diverged_reason: diverged,
+        controller_faults: report["controller_faults"].as_u64().unwrap_or(0),
+        first_fault,
+    })
 }
 
 fn run_tune(args: TuneArgs) -> anyhow::Result<()> {

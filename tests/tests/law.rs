@@ -376,4 +376,23 @@ fn the_study_judges_a_law_by_command_beside_the_papers_and_replay_reproduces_it(
     let other = replay(&format!("{} --omega 41", binary("pd-law").display()));
     assert_eq!(other.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&other.stdout).contains("first difference at cycle 0"));
+
+    // A law that errs at one cycle: the study says so, per case, in the law's words.
+    let out = scratch("study_faults");
+    let output = tightloop()
+        .args(["study", "--duration", "0.5", "--no-plots", "--controller-cmd", &broken_law("--error-at 300"), "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    assert!(output.status.success(), "{stdout} {}", String::from_utf8_lossy(&output.stderr));
+    let study: Value = serde_json::from_str(&std::fs::read_to_string(out.join("study.json")).unwrap()).unwrap();
+    let own: Vec<&Value> =
+        study["runs"].as_array().unwrap().iter().filter(|r| r["controller_cmd"].is_string()).collect();
+    assert_eq!(own.len(), 3, "{study:#}");
+    for r in own {
+        assert_eq!(r["controller_faults"], 1, "{r}");
+        assert!(r["first_fault"].as_str().unwrap().starts_with("cycle 300: the law: no torque at cycle 300"), "{r}");
+    }
+    assert_eq!(stdout.matches("1 controller fault(s), the first: cycle 300").count(), 3, "{stdout}");
 }

@@ -87,8 +87,7 @@ impl Feeder {
         let mut candidate = Candidate::start_controller(cmd, args, log)?;
         let started = Instant::now();
         loop {
-            let ready =
-                candidate.stdout_lines().first().map(|l| serde_json::from_str::<Value>(l).unwrap_or(Value::Null));
+            let ready = candidate.first_line().map(|l| serde_json::from_str::<Value>(&l).unwrap_or(Value::Null));
             if let Some(ready) = &ready {
                 if plant.controllers_up() > 0 {
                     let law = ready["law"].as_str().map(|l| contract::text::bounded(&contract::text::printable(l), 64));
@@ -162,14 +161,7 @@ impl Feeder {
     /// Waits up to `within` for the candidate's exit; its outcome line.
     fn ended(&mut self, within: Duration) -> Ended {
         let exit = self.candidate.wait_exit(within);
-        let outcome = self
-            .candidate
-            .stdout_lines()
-            .iter()
-            .skip(1)
-            .last()
-            .and_then(|l| serde_json::from_str(l).ok())
-            .unwrap_or(Value::Null);
+        let outcome = self.candidate.last_line().and_then(|l| serde_json::from_str(&l).ok()).unwrap_or(Value::Null);
         Ended { exit, outcome }
     }
 }
@@ -354,15 +346,14 @@ pub fn run(controller_cmd: &str, out: &Path) -> anyhow::Result<Conformance> {
         Ok((mut feeder, _)) => {
             let mut intruder = Candidate::start_controller(controller_cmd, &args(&prefix, 30.0), &log("intruder"))?;
             let exit = intruder.wait_exit(COME_UP);
-            let lines = intruder.stdout_lines();
+            let printed = intruder.first_line().is_some();
             let (passed, detail) = match exit {
-                Some(code)
-                    if lines.is_empty() && !code.contains("exit status: 0") && !intruder.stderr_tail().is_empty() =>
-                {
+                Some(code) if !printed && !code.contains("exit status: 0") && !intruder.stderr_tail().is_empty() => {
                     (true, format!("{code}: {}", intruder.stderr_tail()))
                 }
                 Some(code) => {
-                    (false, format!("{code} after printing {} line(s): {}", lines.len(), intruder.stderr_tail()))
+                    let after = if printed { " after printing a ready line" } else { "" };
+                    (false, format!("{code}{after}: {}", intruder.stderr_tail()))
                 }
                 None => (false, format!("still running {} s beside the first primary", COME_UP.as_secs())),
             };

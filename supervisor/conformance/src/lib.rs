@@ -64,6 +64,8 @@ const TRIP_AFTER: u32 = 50;
 /// in CI. Each withheld torque three times, 40 cycles apart.
 const REJECT_AT: [u64; 5] = [300, 330, 360, 390, 420];
 const WITHHOLD_AT: [u64; 3] = [440, 480, 520];
+/// The longest line of a candidate's stdout the harness reads.
+const LINE_MAX: usize = 64 << 10;
 /// How long a candidate may take to come up (subscribe to commands).
 const COME_UP: Duration = Duration::from_secs(20);
 
@@ -190,6 +192,18 @@ struct Candidate {
     stdout: Option<std::path::PathBuf>,
 }
 
+/// The last 64 KiB of a file, lossily decoded: what a candidate printed last, however much
+/// it printed before.
+fn tail_of(path: &Path) -> Option<String> {
+    use std::io::{Read, Seek, SeekFrom};
+    let mut file = fs::File::open(path).ok()?;
+    let len = file.metadata().ok()?.len();
+    file.seek(SeekFrom::Start(len.saturating_sub(LINE_MAX as u64))).ok()?;
+    let mut tail = Vec::new();
+    file.take(LINE_MAX as u64).read_to_end(&mut tail).ok()?;
+    Some(String::from_utf8_lossy(&tail).into_owned())
+}
+
 impl Candidate {
     /// A plant: `cmd` with `{prefix}` replaced, run by the shell.
     fn start(cmd: &str, prefix: &str, stderr: &Path) -> anyhow::Result<Self> {
@@ -221,10 +235,23 @@ impl Candidate {
         Ok(Self { child, stderr: stderr.to_owned(), stdout })
     }
 
-    /// The lines it printed on stdout so far.
-    fn stdout_lines(&self) -> Vec<String> {
-        let text = self.stdout.as_ref().and_then(|p| fs::read_to_string(p).ok()).unwrap_or_default();
-        text.lines().map(str::to_owned).collect()
+    /// The first line it printed on stdout (a controller's ready line), 64 KiB at most.
+    fn first_line(&self) -> Option<String> {
+        let file = fs::File::open(self.stdout.as_ref()?).ok()?;
+        let mut first = None;
+        contract::text::for_each_line(std::io::BufReader::new(file), LINE_MAX, |line| {
+            first = Some(line);
+            false
+        });
+        first
+    }
+
+    /// The last line it printed on stdout after its first (a controller's outcome), read off
+    /// the file's last 64 KiB whatever the candidate printed before.
+    fn last_line(&self) -> Option<String> {
+        let text = tail_of(self.stdout.as_ref()?)?;
+        let last = text.lines().rev().find(|l| !l.trim().is_empty())?.to_owned();
+        (Some(&last) != self.first_line().as_ref()).then_some(last)
     }
 
     fn exited(&mut self) -> Option<String> {
@@ -236,7 +263,7 @@ impl Candidate {
 
     /// Its last words: the last lines of its stderr, a JSON log line by its message.
     fn stderr_tail(&self) -> String {
-        let text = fs::read_to_string(&self.stderr).unwrap_or_default();
+        let text = tail_of(&self.stderr).unwrap_or_default();
         let said = |line: &str| -> String {
             let json: serde_json::Value = serde_json::from_str(line).unwrap_or_default();
             let words = json["error"].as_str().or(json["message"].as_str()).unwrap_or(line);

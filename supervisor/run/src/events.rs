@@ -5,7 +5,7 @@
 //! only errors and the warnings an operator must see do (`RUST_LOG` filters what the
 //! processes log).
 
-use std::io::{BufRead, BufReader, Write};
+use std::io::{BufReader, Write};
 use std::sync::mpsc::{channel, Receiver, Sender};
 
 use serde_json::{json, Value};
@@ -61,7 +61,7 @@ impl Events {
         let tail = StderrTail::default();
         let kept = tail.clone();
         std::thread::spawn(move || {
-            for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+            tightloop::contract::text::for_each_line(BufReader::new(stderr), 64 << 10, |line| {
                 kept.keep(&line);
                 match serde_json::from_str::<Value>(&line) {
                     Ok(Value::Object(mut map)) => {
@@ -75,13 +75,16 @@ impl Events {
                         if level == "ERROR" || (level == "WARN" && (!block || told)) {
                             tightloop_live::terminal::say(format!("{role}: {}", Value::Object(map.clone())));
                         }
-                        if tx.send(Value::Object(map)).is_err() {
-                            break;
-                        }
+                        tx.send(Value::Object(map)).is_ok()
                     }
-                    _ => tightloop_live::terminal::say(format!("{role}: {line}")),
+                    // A line of a program's own (a user's law may print anything): escaped.
+                    _ => {
+                        let words = tightloop::contract::text::bounded(&line, 2048);
+                        tightloop_live::terminal::say(format!("{role}: {words}"));
+                        true
+                    }
                 }
-            }
+            });
         });
         tail
     }

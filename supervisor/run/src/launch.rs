@@ -1,7 +1,7 @@
 //! Launching the loop's processes: the binaries beside the supervisor's own, each in its own
 //! process group, with its stdout read on a thread (the start-up report and the outcome).
 
-use std::io::{BufRead, BufReader};
+use std::io::BufReader;
 use std::process::{Child, Command as Process, Stdio};
 use std::time::Duration;
 
@@ -188,15 +188,28 @@ fn said(tail: &crate::events::StderrTail) -> String {
     tail.text().map_or(String::new(), |t| format!("; it said: {t}"))
 }
 
-/// Reads a child's stdout lines on a thread.
+/// The longest line of a child's output the supervisor keeps (a ready or outcome line is a
+/// few hundred bytes).
+const LINE_MAX: usize = 64 << 10;
+
+/// Reads a child's stdout on a thread: its first line (the start-up report) as it comes, and
+/// its last (the outcome) when its output closes. Lines between are read and dropped: a
+/// program of the user's that prints every cycle neither fills the supervisor's memory nor
+/// blocks on a full pipe.
 fn read_lines(child: &mut Child) -> std::sync::mpsc::Receiver<String> {
     let (tx, rx) = std::sync::mpsc::channel();
     if let Some(out) = child.stdout.take() {
         std::thread::spawn(move || {
-            for line in BufReader::new(out).lines().map_while(Result::ok) {
-                if tx.send(line).is_err() {
-                    break;
+            let (mut first, mut last) = (true, None);
+            tightloop::contract::text::for_each_line(BufReader::new(out), LINE_MAX, |line| {
+                if std::mem::take(&mut first) {
+                    return tx.send(line).is_ok();
                 }
+                last = Some(line);
+                true
+            });
+            if let Some(line) = last {
+                let _ = tx.send(line);
             }
         });
     }

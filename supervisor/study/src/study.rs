@@ -63,7 +63,11 @@ pub struct OwnRun {
     pub law: String,
     pub cycles: Vec<tightloop_record::CycleRecord>,
     /// Why the run ended before its last cycle, if it did.
-    pub diverged: Option<String>,
+    pub diverged_reason: Option<String>,
+    /// Cycles the law could not answer (its error, panic or non-finite torque: the plant held
+    /// the torque before), and the first one in words.
+    pub controller_faults: u64,
+    pub first_fault: Option<String>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -79,6 +83,12 @@ pub struct RunSummary {
     pub diverged: bool,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub diverged_reason: Option<String>,
+    /// The user's law only: its run's controller faults (cycles it did not compute a torque
+    /// for), and the first in words.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub controller_faults: Option<u64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub first_fault: Option<String>,
     pub trace: String,
     /// The schedule's steps as this run met them: RMSE before and after, peaks, recovery.
     #[serde(skip_serializing_if = "Vec::is_empty")]
@@ -282,6 +292,16 @@ pub fn table(report: &StudyReport) -> String {
             r.indices.chattering[1]
         );
     }
+    for r in report.runs.iter().filter(|r| r.controller_faults.is_some_and(|n| n > 0)) {
+        let _ = writeln!(
+            out,
+            "case {} {}: {} controller fault(s), the first: {}",
+            r.case,
+            r.law.label(),
+            r.controller_faults.unwrap_or(0),
+            r.first_fault.as_deref().unwrap_or("no words recorded")
+        );
+    }
     for r in report.runs.iter().filter(|r| r.diverged) {
         let _ = writeln!(
             out,
@@ -319,6 +339,8 @@ pub fn study(robot: &Robot, options: &StudyOptions, own: Option<&OwnLaw>, out: &
             indices: Indices::of(&r.cycles, r.scenario.settle_s, r.scenario.period_s()),
             diverged: r.diverged.is_some(),
             diverged_reason: r.diverged.clone(),
+            controller_faults: None,
+            first_fault: None,
             trace,
             floors_binding: (r.law == LawKind::Anftsmc)
                 .then(|| crate::floors::FloorsBinding::of(&preset.anftsmc, &r.cycles, r.scenario.settle_s)),
@@ -336,8 +358,10 @@ pub fn study(robot: &Robot, options: &StudyOptions, own: Option<&OwnLaw>, out: &
                 law: StudyLaw::Own(run.law.clone()),
                 controller_cmd: Some(own.cmd.clone()),
                 indices: Indices::of(&run.cycles, s.settle_s, s.period_s()),
-                diverged: run.diverged.is_some(),
-                diverged_reason: run.diverged.clone(),
+                diverged: run.diverged_reason.is_some(),
+                diverged_reason: run.diverged_reason.clone(),
+                controller_faults: Some(run.controller_faults),
+                first_fault: run.first_fault.clone(),
                 trace: format!("{dir}/trace.csv"),
                 floors_binding: None,
             });
