@@ -475,7 +475,7 @@ fn clocked(feeder: &mut Feeder, robot: &Robot, scenario: &Scenario) -> anyhow::R
     Ok((
         passed,
         format!(
-            "{} Hz, {} cycles timed: the law's compute p50 {:.1} µs, p99 {:.1} µs, max {:.1} µs ({} the period of {:.0} µs); the loop here: {late} of {} answers late, the answer p50 {:.1} µs, p99 {:.1} µs after the cycle's start",
+            "{} Hz, {} cycles timed: the law's compute p50 {:.1} µs, p99 {:.1} µs, max {:.1} µs ({} the period of {:.0} µs); the loop here: {late} of {} answers late, {}",
             scenario.rate_hz,
             compute.len(),
             us(pct(&compute, 50)),
@@ -484,8 +484,15 @@ fn clocked(feeder: &mut Feeder, robot: &Robot, scenario: &Scenario) -> anyhow::R
             if p99 <= period { "within" } else { "over" },
             us(period),
             CLOCKED_CYCLES - 1,
-            us(pct(&response, 50)),
-            us(pct(&response, 99)),
+            if response.is_empty() {
+                "none came before the next cycle".to_owned()
+            } else {
+                format!(
+                    "the answer p50 {:.1} µs, p99 {:.1} µs after the cycle's start",
+                    us(pct(&response, 50)),
+                    us(pct(&response, 99))
+                )
+            },
         ) + &held_from.map_or(String::new(), |k| format!("; the simulated robot left its workspace at cycle {k} and was held there")),
     ))
 }
