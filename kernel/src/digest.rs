@@ -45,10 +45,16 @@ struct Cpu {
 /// Reads a task's scheduling policy and real-time priority from its pid (None once gone).
 pub type PolicyLookup = Box<dyn FnMut(u32) -> Option<(Policy, i32)> + Send>;
 
+/// The most tasks a digest follows: a program that spawns threads without end is followed in
+/// its first ones.
+const MAX_TASKS: usize = 1024;
+
 pub struct Digest {
     tasks: Vec<(LoopTask, Option<Waiting>)>,
+    /// Threads (and children) a followed task creates are followed too, in its role.
+    follow_children: bool,
     cpus: Vec<Option<Cpu>>,
-    timers: HashMap<u64, (Role, u64)>,
+    timers: HashMap<u64, (Role, u32, u64)>,
     policies: HashMap<u32, (Policy, i32)>,
     lookup: PolicyLookup,
     out: Vec<KernelSample>,
@@ -62,6 +68,7 @@ impl Digest {
     pub fn new(tasks: &[LoopTask], lookup: PolicyLookup) -> Self {
         Self {
             tasks: tasks.iter().map(|&t| (t, None)).collect(),
+            follow_children: false,
             cpus: Vec::new(),
             timers: HashMap::new(),
             policies: HashMap::new(),
@@ -72,6 +79,13 @@ impl Digest {
             newest_ns: 0,
             progress_ns: 0,
         }
+    }
+
+    /// Follows, from now on, every task a followed task creates (`task_newtask`), in its
+    /// creator's role: a program observed from its start, whose threads come later.
+    pub fn follow_children(mut self) -> Self {
+        self.follow_children = true;
+        self
     }
 
     /// The samples made since the last call.
@@ -150,19 +164,33 @@ impl Digest {
                     }
                 }
             }
-            RawKind::TimerStart { timer, expires } => {
+            RawKind::TimerStart { timer, expires, .. } => {
                 if let Some(i) = self.role_of(e.common_pid) {
                     if self.timers.len() > 1024 {
                         self.timers.clear();
                     }
-                    self.timers.insert(timer, (self.tasks[i].0.role, expires));
+                    self.timers.insert(timer, (self.tasks[i].0.role, e.common_pid, expires));
                 }
             }
             RawKind::TimerExpire { timer, now } => {
-                if let Some((role, expiry)) = self.timers.remove(&timer) {
+                if let Some((role, pid, expiry)) = self.timers.remove(&timer) {
                     let late = now.saturating_sub(expiry);
                     if (TIMER_LATE_NS..TIMER_SANE_NS).contains(&late) {
-                        self.out.push(KernelSample::TimerLate { role, cpu: e.cpu, expiry_ns: expiry, fired_ns: now });
+                        self.out.push(KernelSample::TimerLate {
+                            role,
+                            pid,
+                            cpu: e.cpu,
+                            expiry_ns: expiry,
+                            fired_ns: now,
+                        });
+                    }
+                }
+            }
+            RawKind::TaskNew { pid } => {
+                if let Some(i) = self.role_of(e.common_pid).filter(|_| self.follow_children) {
+                    if self.tasks.len() < MAX_TASKS && self.role_of(pid).is_none() {
+                        let role = self.tasks[i].0.role;
+                        self.tasks.push((LoopTask { role, pid }, None));
                     }
                 }
             }
@@ -186,7 +214,8 @@ impl Digest {
             }
             RawKind::PageFault => {
                 if let Some(i) = self.role_of(e.common_pid) {
-                    self.out.push(KernelSample::PageFault { role: self.tasks[i].0.role, t_ns: e.t_ns });
+                    let role = self.tasks[i].0.role;
+                    self.out.push(KernelSample::PageFault { role, pid: e.common_pid, t_ns: e.t_ns });
                 }
             }
         }
@@ -229,6 +258,7 @@ impl Digest {
                     let (culprit, culprit_ns) = culprit.unwrap_or((Task::idle(), 0));
                     self.out.push(KernelSample::Waited {
                         role,
+                        pid: next.pid,
                         cpu,
                         woken: w.woken,
                         since_ns: w.since_ns,
@@ -309,6 +339,7 @@ mod tests {
             out,
             vec![KernelSample::TimerLate {
                 role: Role::Plant,
+                pid: 200,
                 cpu: 1,
                 expiry_ns: 1_001_000_000,
                 fired_ns: 1_004_000_000

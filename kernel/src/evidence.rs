@@ -26,12 +26,24 @@ pub struct Evidence {
 
 /// Sums the samples that overlap [from, to] for `roles` (and, for interrupts, their `cpus`).
 pub fn evidence(samples: &[KernelSample], roles: &[Role], cpus: &[u32], from: u64, to: u64) -> Evidence {
+    evidence_of(samples, |role, _| roles.contains(&role), cpus, from, to)
+}
+
+/// Sums the samples that overlap [from, to] of the tasks `late` picks by role and thread id
+/// (and, for interrupts, of `cpus`): one thread of an observed program among several.
+pub fn evidence_of(
+    samples: &[KernelSample],
+    late: impl Fn(Role, u32) -> bool,
+    cpus: &[u32],
+    from: u64,
+    to: u64,
+) -> Evidence {
     let mut e = Evidence::default();
     let mut culprits: Vec<(Task, u64)> = Vec::new();
     for s in samples.iter().filter(|s| s.t_ns() <= to && s.end_ns() >= from) {
         match *s {
-            KernelSample::Waited { role, since_ns, until_ns, culprit, culprit_ns, idle_ns, .. }
-                if roles.contains(&role) =>
+            KernelSample::Waited { role, pid, since_ns, until_ns, culprit, culprit_ns, idle_ns, .. }
+                if late(role, pid) =>
             {
                 e.waited_ns += until_ns.saturating_sub(since_ns);
                 e.idle_ns += idle_ns;
@@ -42,11 +54,11 @@ pub fn evidence(samples: &[KernelSample], roles: &[Role], cpus: &[u32], from: u6
                     }
                 }
             }
-            KernelSample::TimerLate { role, expiry_ns, fired_ns, .. } if roles.contains(&role) => {
+            KernelSample::TimerLate { role, pid, expiry_ns, fired_ns, .. } if late(role, pid) => {
                 e.timer_late_ns = e.timer_late_ns.max(fired_ns.saturating_sub(expiry_ns));
             }
             KernelSample::Irq { cpu, ns, .. } if cpus.contains(&cpu) => e.irq_ns += ns,
-            KernelSample::PageFault { role, .. } if roles.contains(&role) => e.page_faults += 1,
+            KernelSample::PageFault { role, pid, .. } if late(role, pid) => e.page_faults += 1,
             _ => {}
         }
     }
@@ -69,6 +81,7 @@ mod tests {
     fn waited(role: Role, since: u64, until: u64, culprit: Task, culprit_ns: u64) -> KernelSample {
         KernelSample::Waited {
             role,
+            pid: 0,
             cpu: 0,
             woken: true,
             since_ns: since,
@@ -88,7 +101,7 @@ mod tests {
             waited(Role::Controller, 600, 700, task("b", 2), 60),
             waited(Role::Plant, 300, 900, task("c", 3), 600),
             waited(Role::Controller, 5_000, 9_000, task("d", 4), 4_000),
-            KernelSample::TimerLate { role: Role::Controller, cpu: 0, expiry_ns: 150, fired_ns: 190 },
+            KernelSample::TimerLate { role: Role::Controller, pid: 0, cpu: 0, expiry_ns: 150, fired_ns: 190 },
             KernelSample::Irq { cpu: 0, start_ns: 400, ns: 20, soft: false, name: Comm::new("virtio") },
             KernelSample::Irq { cpu: 1, start_ns: 400, ns: 20, soft: false, name: Comm::new("virtio") },
         ];

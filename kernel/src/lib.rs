@@ -20,8 +20,8 @@ mod sample;
 mod tracer;
 
 pub use digest::{Digest, LoopTask, IRQ_THRESHOLD_NS, WAIT_THRESHOLD_NS};
-pub use evidence::{evidence, Evidence};
-pub use parse::{parse, RawEvent, RawKind};
+pub use evidence::{evidence, evidence_of, Evidence};
+pub use parse::{parse, RawEvent, RawKind, SwitchTask};
 pub use raw::{decode_page, Formats};
 pub use sample::{Comm, KernelSample, Policy, Role, Task};
-pub use tracer::{probe, tracefs_root, Finished, Reader, Status, Tracer};
+pub use tracer::{probe, tracefs_root, Finished, Reader, Setup, Status, Tap, Tracer};

@@ -25,10 +25,13 @@ pub enum RawKind {
         target_cpu: u32,
     },
     /// The task `common_pid` armed `timer` to fire by `expires` (its hard expiry, ns of the
-    /// timer's clock: the soft one is earlier by the task's timer slack).
+    /// timer's clock), and no earlier than `soft_expires`: the time the task asked for (the
+    /// hard one is later by the task's timer slack, 50 µs for a normal task, 0 for a
+    /// real-time one).
     TimerStart {
         timer: u64,
         expires: u64,
+        soft_expires: u64,
     },
     /// `timer` fired at `now`.
     TimerExpire {
@@ -43,6 +46,10 @@ pub enum RawKind {
         soft: bool,
     },
     PageFault,
+    /// The task `common_pid` created the task `pid` (a thread, or a process).
+    TaskNew {
+        pid: u32,
+    },
     /// The kernel's buffer dropped `n` events of this CPU.
     Lost {
         n: u64,
@@ -95,10 +102,14 @@ pub fn parse(line: &str) -> Option<RawEvent> {
             pid: field(fields, "pid")?.parse().ok()?,
             target_cpu: field(fields, "target_cpu")?.parse().ok()?,
         },
-        "hrtimer_start" => RawKind::TimerStart {
-            timer: u64::from_str_radix(field(fields, "hrtimer")?, 16).ok()?,
-            expires: field(fields, "expires")?.parse().ok()?,
-        },
+        "hrtimer_start" => {
+            let expires = field(fields, "expires")?.parse().ok()?;
+            RawKind::TimerStart {
+                timer: u64::from_str_radix(field(fields, "hrtimer")?, 16).ok()?,
+                expires,
+                soft_expires: field(fields, "softexpires").and_then(|v| v.parse().ok()).unwrap_or(expires),
+            }
+        }
         "hrtimer_expire_entry" => RawKind::TimerExpire {
             timer: u64::from_str_radix(field(fields, "hrtimer")?, 16).ok()?,
             now: field(fields, "now")?.parse().ok()?,
@@ -113,6 +124,7 @@ pub fn parse(line: &str) -> Option<RawEvent> {
         }
         "softirq_exit" => RawKind::IrqExit { soft: true },
         "page_fault_user" => RawKind::PageFault,
+        "task_newtask" => RawKind::TaskNew { pid: field(fields, "pid")?.parse().ok()? },
         // The x86 vectors (local timer, reschedule, function calls): interrupts too.
         other => match (other.strip_suffix("_entry"), other.strip_suffix("_exit")) {
             (Some(vector), _) => RawKind::IrqEntry { soft: false, name: Comm::new(vector) },
@@ -201,7 +213,10 @@ mod tests {
         let e = parse("   tightloop-pla-77      [001] d..4. 10.5: sched_waking: comm=tightloop-contr pid=78 prio=49 target_cpu=000").unwrap();
         assert_eq!((e.common_pid, e.t_ns, e.kind), (77, 10_500_000_000, RawKind::Waking { pid: 78, target_cpu: 0 }));
         let e = parse("  x-77 [001] d..1. 1.000002: hrtimer_start: hrtimer=000000006c1ae4f2 function=hrtimer_wakeup expires=1000550000 softexpires=1000500000 mode=ABS was_armed=0").unwrap();
-        assert_eq!(e.kind, RawKind::TimerStart { timer: 0x6c1ae4f2, expires: 1_000_550_000 });
+        assert_eq!(
+            e.kind,
+            RawKind::TimerStart { timer: 0x6c1ae4f2, expires: 1_000_550_000, soft_expires: 1_000_500_000 }
+        );
         let e = parse("  <idle>-0 [001] d.h1. 1.000600: hrtimer_expire_entry: hrtimer=000000006c1ae4f2 now=1000600123 function=hrtimer_wakeup/0x0").unwrap();
         assert_eq!(e.kind, RawKind::TimerExpire { timer: 0x6c1ae4f2, now: 1_000_600_123 });
         let e = parse("  <idle>-0 [000] ..s1. 2.0: softirq_entry: vec=1 [action=TIMER]").unwrap();

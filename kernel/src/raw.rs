@@ -57,6 +57,7 @@ enum Decoder {
     TimerStart {
         timer: Field,
         expires: Field,
+        soft_expires: Option<Field>,
     },
     TimerExpire {
         timer: Field,
@@ -76,6 +77,9 @@ enum Decoder {
         name: Comm,
     },
     PageFault,
+    TaskNew {
+        pid: Field,
+    },
 }
 
 /// The decoders of the events a record enabled, by the id in each event's `common_type`.
@@ -122,13 +126,18 @@ impl Formats {
                 next_prio: get("next_prio")?,
             },
             ("sched", "sched_waking") => Decoder::Waking { pid: get("pid")?, target_cpu: get("target_cpu")? },
-            ("timer", "hrtimer_start") => Decoder::TimerStart { timer: get("hrtimer")?, expires: get("expires")? },
+            ("timer", "hrtimer_start") => Decoder::TimerStart {
+                timer: get("hrtimer")?,
+                expires: get("expires")?,
+                soft_expires: f.get("softexpires").copied(),
+            },
             ("timer", "hrtimer_expire_entry") => Decoder::TimerExpire { timer: get("hrtimer")?, now: get("now")? },
             ("irq", "irq_handler_entry") => Decoder::IrqEntry { name: get("name")? },
             ("irq", "softirq_entry") => Decoder::SoftirqEntry { vec: get("vec")? },
             ("irq", "irq_handler_exit") => Decoder::Exit { soft: false },
             ("irq", "softirq_exit") => Decoder::Exit { soft: true },
             ("exceptions", "page_fault_user") => Decoder::PageFault,
+            ("task", "task_newtask") => Decoder::TaskNew { pid: get("pid")? },
             (_, name) => match (name.strip_suffix("_entry"), name.strip_suffix("_exit")) {
                 (Some(vector), _) => Decoder::Vector { name: Comm::new(vector) },
                 (_, Some(_)) => Decoder::Exit { soft: false },
@@ -213,8 +222,10 @@ impl Decoder {
             Decoder::Waking { pid, target_cpu } => {
                 RawKind::Waking { pid: int(data, *pid, true)? as u32, target_cpu: int(data, *target_cpu, true)? as u32 }
             }
-            Decoder::TimerStart { timer, expires } => {
-                RawKind::TimerStart { timer: uint(data, *timer)?, expires: int(data, *expires, true)? as u64 }
+            Decoder::TimerStart { timer, expires, soft_expires } => {
+                let expires = int(data, *expires, true)? as u64;
+                let soft_expires = soft_expires.and_then(|f| int(data, f, true)).map_or(expires, |v| v as u64);
+                RawKind::TimerStart { timer: uint(data, *timer)?, expires, soft_expires }
             }
             Decoder::TimerExpire { timer, now } => {
                 RawKind::TimerExpire { timer: uint(data, *timer)?, now: int(data, *now, true)? as u64 }
@@ -229,6 +240,7 @@ impl Decoder {
             Decoder::Exit { soft } => RawKind::IrqExit { soft: *soft },
             Decoder::Vector { name } => RawKind::IrqEntry { soft: false, name: *name },
             Decoder::PageFault => RawKind::PageFault,
+            Decoder::TaskNew { pid } => RawKind::TaskNew { pid: int(data, *pid, true)? as u32 },
         })
     }
 }

@@ -97,6 +97,8 @@ pub enum Role {
     Controller,
     Plant,
     Standby,
+    /// A thread of a program `tightloop observe` watches (not one of ours).
+    Observed,
 }
 
 /// One thing the kernel's record says about the loop.
@@ -109,6 +111,9 @@ pub enum KernelSample {
     /// idle state, or the host had not scheduled the vCPU); `irq_ns` went to interrupts.
     Waited {
         role: Role,
+        /// The waiting task (its thread id; 0 in recordings made before it was kept).
+        #[serde(default)]
+        pid: u32,
         cpu: u32,
         woken: bool,
         since_ns: u64,
@@ -120,11 +125,23 @@ pub enum KernelSample {
     },
     /// A timer a loop task armed fired `fired_ns - expiry_ns` late: the CPU did not take the
     /// interrupt when it was due (the host did not run the vCPU, or interrupts were off).
-    TimerLate { role: Role, cpu: u32, expiry_ns: u64, fired_ns: u64 },
+    TimerLate {
+        role: Role,
+        #[serde(default)]
+        pid: u32,
+        cpu: u32,
+        expiry_ns: u64,
+        fired_ns: u64,
+    },
     /// A hard or soft interrupt on a loop core that took `ns` from `start_ns`.
     Irq { cpu: u32, start_ns: u64, ns: u64, soft: bool, name: Comm },
     /// A user page fault of a loop task.
-    PageFault { role: Role, t_ns: u64 },
+    PageFault {
+        role: Role,
+        #[serde(default)]
+        pid: u32,
+        t_ns: u64,
+    },
     /// The record is complete up to `t_ns`; `events` read and `lost` dropped by the kernel's
     /// buffer so far.
     Progress { t_ns: u64, events: u64, lost: u64 },

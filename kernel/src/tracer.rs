@@ -47,6 +47,9 @@ const EVENTS: [(&str, &str, Filter); 17] = [
     ("irq_vectors", "irq_work_exit", Filter::None),
 ];
 
+/// Followed in a program observed from its start: the threads it creates.
+const NEW_TASKS: (&str, &str) = ("task", "task_newtask");
+
 #[derive(Clone, Copy)]
 enum Filter {
     None,
@@ -114,7 +117,22 @@ pub fn tracefs_root() -> Result<PathBuf, String> {
     Ok(dir.to_owned())
 }
 
-/// A running record; `finish` stops it and removes its instance.
+/// Sees every event of the record, in time order, on the reader thread, before the digest
+/// does: `tightloop observe` builds its cycles from them.
+pub type Tap = Box<dyn FnMut(&RawEvent) + Send>;
+
+/// What a record follows and how it is read.
+pub struct Setup<'a> {
+    pub tasks: &'a [LoopTask],
+    pub cpus: &'a [u32],
+    pub reader: Reader,
+    /// Follow the threads the tasks create, too. The pid filters are then left off (a new
+    /// thread's id is not known when they are written): the record holds the wake-ups and
+    /// timers of every task on `cpus`, and the digest keeps those of the followed ones.
+    pub follow_children: bool,
+    pub tap: Option<Tap>,
+}
+
 /// What a record's end gives: the samples made since the last take, and the reader
 /// thread's time on CPU over the whole record (the kernel's formatting of text included).
 #[derive(Debug, Default)]
@@ -250,8 +268,8 @@ const COMMIT_MARGIN_NS: u64 = 1_000_000;
 
 /// The reader thread: drains the buffers every [`READ_EVERY`], digests the events in time
 /// order and sends the samples on, until `stop` (then drains once more).
-fn read_record(source: Source, digest: Digest, stop: &AtomicBool, tx: &std::sync::mpsc::Sender<KernelSample>) -> u64 {
-    drain_until_stopped(source, digest, stop, tx);
+fn read_record(source: Source, sink: Sink, stop: &AtomicBool, tx: &std::sync::mpsc::Sender<KernelSample>) -> u64 {
+    drain_until_stopped(source, sink, stop, tx);
     // The kernel formats trace_pipe's text inside this thread's reads: its time on CPU is
     // what reading the record cost, the kernel's share included.
     thread_cpu_ns()
@@ -265,19 +283,29 @@ fn thread_cpu_ns() -> u64 {
     ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
 }
 
-fn drain_until_stopped(
-    source: Source,
-    mut digest: Digest,
-    stop: &AtomicBool,
-    tx: &std::sync::mpsc::Sender<KernelSample>,
-) {
+/// Where the events go: the tap first (if any), then the digest.
+struct Sink {
+    digest: Digest,
+    tap: Option<Tap>,
+}
+
+impl Sink {
+    fn push(&mut self, e: RawEvent) {
+        if let Some(tap) = self.tap.as_mut() {
+            tap(&e);
+        }
+        self.digest.push(e);
+    }
+}
+
+fn drain_until_stopped(source: Source, mut sink: Sink, stop: &AtomicBool, tx: &std::sync::mpsc::Sender<KernelSample>) {
     let mut text = TextLines::default();
     let mut binary_pending: Vec<RawEvent> = Vec::new();
     let (mut source, mut page) = (source, Vec::new());
     loop {
         let stopping = stop.load(Ordering::Relaxed);
         match &mut source {
-            Source::Text(pipe) => text.drain(pipe, &mut digest),
+            Source::Text(pipe) => text.drain(pipe, &mut sink),
             Source::Binary(b) => {
                 page.resize(b.page_size, 0);
                 // Every CPU is read to its end after this instant: what is older is all here
@@ -303,12 +331,12 @@ fn drain_until_stopped(
                     binary_pending.partition_point(|e| e.t_ns <= upto)
                 };
                 for e in binary_pending.drain(..ready) {
-                    digest.push(e);
+                    sink.push(e);
                 }
             }
         }
-        digest.progress();
-        for s in digest.take() {
+        sink.digest.progress();
+        for s in sink.digest.take() {
             if tx.send(s).is_err() {
                 return;
             }
@@ -327,7 +355,7 @@ struct TextLines {
 }
 
 impl TextLines {
-    fn drain(&mut self, pipe: &mut fs::File, digest: &mut Digest) {
+    fn drain(&mut self, pipe: &mut fs::File, sink: &mut Sink) {
         // Small reads: the kernel formats each read's text in one go, on a loop core.
         let mut buf = [0u8; 8 << 10];
         loop {
@@ -337,7 +365,7 @@ impl TextLines {
                     for &b in &buf[..n] {
                         if b == b'\n' {
                             if let Some(e) = std::str::from_utf8(&self.line).ok().and_then(parse) {
-                                digest.push(e);
+                                sink.push(e);
                             }
                             self.line.clear();
                         } else if self.line.len() < 4096 {
@@ -356,6 +384,12 @@ impl Tracer {
     /// Opens a record of `cpus` that follows `tasks`, read the way `reader` says; Err says why
     /// it cannot be opened.
     pub fn start(tasks: &[LoopTask], cpus: &[u32], reader: Reader) -> Result<Tracer, String> {
+        Self::start_with(Setup { tasks, cpus, reader, follow_children: false, tap: None })
+    }
+
+    /// Opens a record as `setup` says; Err says why it cannot be opened.
+    pub fn start_with(setup: Setup) -> Result<Tracer, String> {
+        let Setup { tasks, cpus, reader, follow_children, tap } = setup;
         let root = tracefs_root()?;
         remove_stale(&root);
         static RUNS: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
@@ -383,13 +417,15 @@ impl Tracer {
             }
             let pids = |key: &str| tasks.iter().map(|t| format!("{key} == {}", t.pid)).collect::<Vec<_>>().join(" || ");
             let (mut enabled, mut missing) = (Vec::new(), Vec::new());
-            for (system, event, filter) in EVENTS {
+            let follow = follow_children.then_some((NEW_TASKS.0, NEW_TASKS.1, Filter::None));
+            for (system, event, filter) in EVENTS.into_iter().chain(follow) {
                 let dir = instance.join("events").join(system).join(event);
                 if !dir.is_dir() {
                     missing.push(format!("{system}:{event}"));
                     continue;
                 }
                 match filter {
+                    _ if follow_children => {}
                     Filter::None => {}
                     Filter::Pid => write(&dir.join("filter"), &pids("pid"))?,
                     Filter::CommonPid => write(&dir.join("filter"), &pids("common_pid"))?,
@@ -430,10 +466,14 @@ impl Tracer {
         let stop = Arc::new(AtomicBool::new(false));
         let flag = stop.clone();
         let (tx, rx) = channel();
-        let digest = Digest::new(tasks, Box::new(policy_of));
+        let mut digest = Digest::new(tasks, Box::new(policy_of));
+        if follow_children {
+            digest = digest.follow_children();
+        }
+        let sink = Sink { digest, tap };
         let thread = std::thread::Builder::new()
             .name("kernel-record".into())
-            .spawn(move || read_record(source, digest, &flag, &tx))
+            .spawn(move || read_record(source, sink, &flag, &tx))
             .map_err(|e| remove(format!("starting the reader thread: {e}")))?;
         let status = Status::Available {
             tracefs: root.display().to_string(),

@@ -146,6 +146,41 @@ enum Command {
         #[command(flatten)]
         zenoh: ZenohArgs,
     },
+    /// Explains any periodic thread's cycles from the kernel's record alone (root): each
+    /// cycle's due time, wake-up, time on CPU, on time or late, and each episode of bad cycles
+    /// with its cause. Writes DIR/observe.json (docs/observe.md).
+    Observe {
+        /// A running process: all its threads, and those it creates while observed.
+        #[arg(long, conflicts_with_all = ["tid", "command"], required_unless_present_any = ["tid", "command"])]
+        pid: Option<u32>,
+        /// One thread of a process.
+        #[arg(long, conflicts_with = "command")]
+        tid: Option<u32>,
+        /// The loop's period (e.g. 1ms, 100us); default: inferred per thread from its cycles.
+        #[arg(long, value_parser = parse_duration_ns)]
+        period: Option<u64>,
+        /// The deadline from each cycle's due time; default: the period.
+        #[arg(long, value_parser = parse_duration_ns)]
+        deadline: Option<u64>,
+        /// Wake-up latencies over this are counted per thread (cyclictest's threshold).
+        #[arg(long, value_parser = parse_duration_ns, default_value = "100us")]
+        threshold: u64,
+        /// End after this many seconds (default: when the program ends, or on Ctrl-C).
+        #[arg(long)]
+        seconds: Option<f64>,
+        /// Output folder for observe.json (and cycles.csv).
+        #[arg(long, default_value = "out/observe")]
+        out: PathBuf,
+        /// Also write every cycle to DIR/cycles.csv.
+        #[arg(long)]
+        cycles_csv: bool,
+        /// No line every second while observing.
+        #[arg(long)]
+        quiet: bool,
+        /// A program to launch and observe from its start: `-- PROGRAM ARGS...`.
+        #[arg(last = true, value_name = "PROGRAM")]
+        command: Vec<String>,
+    },
     /// Prints the nominal model at one state as JSON: M, C q̇, G, the end effector, φ.
     Model {
         /// Active joint angles θ1,θ2 in rad.
@@ -290,6 +325,49 @@ struct RunArgs {
     host: HostSetupArgs,
     #[command(flatten)]
     zenoh: ZenohArgs,
+}
+
+/// A duration with its unit: `1ms`, `100us` (or `100µs`), `250ns`, `0.5s`; in ns, above 0.
+fn parse_duration_ns(text: &str) -> Result<u64, String> {
+    let t = text.trim();
+    let (number, scale) = [("ns", 1.0), ("us", 1e3), ("µs", 1e3), ("ms", 1e6), ("s", 1e9)]
+        .iter()
+        .find_map(|(unit, scale)| t.strip_suffix(unit).map(|n| (n, *scale)))
+        .ok_or_else(|| format!("{text:?}: a duration with its unit, e.g. 1ms, 100us, 250ns or 0.5s"))?;
+    let value: f64 = number.trim().parse().map_err(|_| format!("{text:?}: {number:?} is not a number"))?;
+    let ns = value * scale;
+    if !(ns.is_finite() && ns >= 1.0 && ns <= 3.6e12) {
+        return Err(format!("{text:?}: from 1 ns to one hour"));
+    }
+    Ok(ns.round() as u64)
+}
+
+/// `tightloop observe`.
+#[allow(clippy::too_many_arguments)]
+fn observe(
+    pid: Option<u32>,
+    tid: Option<u32>,
+    command: Vec<String>,
+    judgement: tightloop_observe::Judgement,
+    seconds: Option<f64>,
+    out: PathBuf,
+    cycles_csv: bool,
+    quiet: bool,
+) -> anyhow::Result<()> {
+    use tightloop_observe::Target;
+    if seconds.is_some_and(|s| !(s.is_finite() && s > 0.0)) {
+        anyhow::bail!("--seconds must be a number of seconds above 0");
+    }
+    let target = match (pid, tid) {
+        (Some(p), _) => Target::Pid(p),
+        (_, Some(t)) => Target::Tid(t),
+        _ => Target::Launch(command),
+    };
+    let options = tightloop_observe::ObserveOptions { target, judgement, seconds, out, cycles_csv, quiet };
+    let report = tightloop_observe::observe(&options, &signals::requested)?;
+    eprint!("{}", printable_lines(&tightloop_observe::summary(&report)));
+    eprintln!("wrote {}", options.out.join("observe.json").display());
+    Ok(())
 }
 
 /// `tightloop watch`: until `seconds` or Ctrl-C.
@@ -859,7 +937,7 @@ where
     };
     match cli.command {
         // A rebuild stops on Ctrl-C between two samples and removes its scratch folder.
-        Command::Run(_) | Command::Report { .. } => signals::catch(),
+        Command::Run(_) | Command::Report { .. } | Command::Observe { .. } => signals::catch(),
         _ => signals::unblock(),
     }
     // The terminal shows warnings and errors as they happen; RUST_LOG chooses otherwise.
@@ -920,6 +998,18 @@ where
             }
         }
         Command::Doctor { seconds, json, out } => doctor(seconds, json, out),
+        Command::Observe { pid, tid, period, deadline, threshold, seconds, out, cycles_csv, quiet, command } => {
+            observe(
+                pid,
+                tid,
+                command,
+                tightloop_observe::Judgement { period_ns: period, deadline_ns: deadline, threshold_ns: threshold },
+                seconds,
+                out,
+                cycles_csv,
+                quiet,
+            )
+        }
         Command::Report { dir, out } => match tightloop_run::rebuild::rebuild(&dir, out.as_deref()) {
             Ok(report) => {
                 print!("{}", printable_lines(&tightloop_run::run::summary(&report)));

@@ -2,7 +2,7 @@
 //! gaps) and, where it was open, the kernel's own record.
 
 use tightloop_host::host::{HostSample, Role};
-use tightloop_kernel::KernelSample;
+use tightloop_kernel::{Evidence, KernelSample};
 
 use super::accountant::Pending;
 use super::vocabulary::{Cause, Explanation};
@@ -16,7 +16,8 @@ const SAMPLE_TOLERANCE_NS: u64 = 3_000_000;
 /// quarter period: see `min_evidence`).
 const MIN_EVIDENCE_NS: u64 = 50_000;
 
-fn min_evidence(period_ns: u64) -> u64 {
+/// The least evidence that explains a bad cycle of a loop of `period_ns`.
+pub fn min_evidence(period_ns: u64) -> u64 {
     MIN_EVIDENCE_NS.min(period_ns / 4).max(1)
 }
 
@@ -88,26 +89,15 @@ pub(super) fn explain(p: &mut Pending, host: &[HostSample], period_ns: u64, kern
     // Without the kernel's record of the window (none, or it had stopped coming), a run-queue
     // wait is the only sign of another task.
     let runq_preempted = if kernel_complete { 0 } else { e.runq_wait_ns };
-    // Each kind of evidence with the time it accounts for; the largest explains the episode
-    // (ties go to the earlier: the host before this machine's tasks).
-    let candidates = [
-        (Explanation::HostSteal, if e.steal_ns >= steal_needed { e.steal_ns } else { 0 }),
-        (Explanation::TimerLate, k.timer_late_ns),
-        (Explanation::Preempted, k.culprit_ns.max(runq_preempted)),
-        (Explanation::WakeFromIdle, k.idle_ns),
-        (Explanation::Interrupts, k.irq_ns),
-        (Explanation::HostGap, host_gap),
-    ];
-    let best =
-        candidates.iter().filter(|(_, ns)| *ns >= min).fold(None, |best: Option<(Explanation, u64)>, &(x, ns)| {
-            if best.is_none_or(|(_, b)| ns > b) {
-                Some((x, ns))
-            } else {
-                best
-            }
-        });
+    let weights = Weights {
+        steal_ns: if e.steal_ns >= steal_needed { e.steal_ns } else { 0 },
+        kernel: k,
+        runq_preempted,
+        host_gap,
+    };
+    let best = strongest(&weights, min);
     e.explanation = match best {
-        Some((x, _)) => x,
+        Some(x) => x,
         // With the record open and nothing taking the CPU, a long compute or a page fault is
         // the loop's own slowness.
         None if e.kernel.is_some()
@@ -117,4 +107,40 @@ pub(super) fn explain(p: &mut Pending, host: &[HostSample], period_ns: u64, kern
         }
         None => Explanation::None,
     };
+}
+
+/// What an episode's window holds, each kind in the ns it accounts for: the run's episodes
+/// and `tightloop observe`'s are weighed by the same rule.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Weights {
+    /// Steal on the late task's core, where it covered enough of the episode (else 0).
+    pub steal_ns: u64,
+    /// The kernel's record of the window.
+    pub kernel: Evidence,
+    /// A run-queue wait that only the host's counters show (no kernel record of the window).
+    pub runq_preempted: u64,
+    /// The late task's own spin gaps that no run-queue wait accounts for.
+    pub host_gap: u64,
+}
+
+/// The evidence that accounts for the most time, from `min` ns; ties go to the earlier in
+/// this list: the host before this machine's tasks.
+pub fn strongest(w: &Weights, min: u64) -> Option<Explanation> {
+    let k = &w.kernel;
+    let candidates = [
+        (Explanation::HostSteal, w.steal_ns),
+        (Explanation::TimerLate, k.timer_late_ns),
+        (Explanation::Preempted, k.culprit_ns.max(w.runq_preempted)),
+        (Explanation::WakeFromIdle, k.idle_ns),
+        (Explanation::Interrupts, k.irq_ns),
+        (Explanation::HostGap, w.host_gap),
+    ];
+    candidates
+        .iter()
+        .filter(|(_, ns)| *ns >= min)
+        .fold(None, |best: Option<(Explanation, u64)>, &(x, ns)| match best {
+            Some((_, b)) if ns <= b => best,
+            _ => Some((x, ns)),
+        })
+        .map(|(x, _)| x)
 }

@@ -22,6 +22,7 @@ use std::collections::BTreeMap;
 use hdrhistogram::Histogram;
 
 pub use accountant::{resolution_lag, Accountant, Resolved, UNCLOCKED_HOST_READINGS};
+pub use explain::{min_evidence, strongest, Weights};
 pub use tightloop_record::measure::{fmt_ns, histogram};
 pub use verdict::{verdict, RunFacts};
 pub use vocabulary::{Cause, CauseCount, Episode, Explanation, Outcome};

@@ -363,6 +363,7 @@ fn hogged(cycles: u64) -> (Synth, Vec<KernelSample>) {
     let samples = vec![
         KernelSample::Waited {
             role: tightloop_kernel::Role::Controller,
+            pid: 0,
             cpu: 0,
             woken: true,
             since_ns: woken,
@@ -375,6 +376,7 @@ fn hogged(cycles: u64) -> (Synth, Vec<KernelSample>) {
         // A late timer of the plant elsewhere in the run explains nothing here.
         KernelSample::TimerLate {
             role: tightloop_kernel::Role::Plant,
+            pid: 0,
             cpu: 1,
             expiry_ns: T0 + 800 * T,
             fired_ns: T0 + 800 * T + 400_000,
@@ -453,6 +455,7 @@ fn a_late_timer_of_the_plant_explains_its_skips_as_the_hosts() {
     t.plant_stall(600, 3);
     let samples = [KernelSample::TimerLate {
         role: tightloop_kernel::Role::Plant,
+        pid: 0,
         cpu: 1,
         expiry_ns: T0 + 600 * T,
         fired_ns: T0 + 603 * T,

@@ -128,12 +128,15 @@ pub enum Explanation {
     /// The kernel's record: the late process held its CPU and was slow by itself (its own
     /// compute, page faults); nothing took the CPU from it.
     OnCpu,
+    /// `tightloop observe`: the late thread was blocked within its cycle, waiting for another
+    /// task (a lock, a reply, I/O), longer than anything else took: the program's own design.
+    Blocked,
     /// No evidence of any kind.
     None,
 }
 
 impl Explanation {
-    pub const ALL: [Explanation; 8] = [
+    pub const ALL: [Explanation; 9] = [
         Explanation::HostSteal,
         Explanation::TimerLate,
         Explanation::HostGap,
@@ -141,6 +144,7 @@ impl Explanation {
         Explanation::WakeFromIdle,
         Explanation::Interrupts,
         Explanation::OnCpu,
+        Explanation::Blocked,
         Explanation::None,
     ];
 

@@ -1,0 +1,472 @@
+//! A thread's cycles, rebuilt from the kernel's events alone: when it was due (the expiry its
+//! own timer was programmed for, or the moment another task woke it), when it ran, how long
+//! it held its CPU and when it blocked again. Pure: fed the record's events in time order,
+//! tested on synthetic ones.
+
+use serde::Serialize;
+use tightloop_kernel::{RawEvent, RawKind};
+
+/// Timers a thread keeps armed at once that the builder remembers (a sleep, a timeout).
+const TIMERS_PER_THREAD: usize = 8;
+/// A timer's expiry and a wake-up further apart than this are not cause and effect.
+const WAKE_AFTER_FIRE_NS: u64 = 1_000_000;
+/// An expiry this far from its firing is of another clock (realtime, boottime): its wake-up
+/// is read as one by another task.
+const SANE_LATENESS_NS: u64 = 10_000_000_000;
+
+/// What woke the thread for a cycle.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Wake {
+    /// A timer the thread armed itself (clock_nanosleep, timerfd, a sleep in any language):
+    /// the cycle was due at the timer's programmed expiry.
+    Timer,
+    /// Another task (an event, a socket, a futex): the cycle was due when it was woken.
+    Woken,
+}
+
+/// One cycle of an observed thread, on CLOCK_MONOTONIC (the record's clock).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct Cycle {
+    pub tid: u32,
+    pub wake: Wake,
+    /// When it was due: the timer's programmed (soft) expiry, the time the program asked for;
+    /// or the wake-up, for a thread woken by another.
+    pub due_ns: u64,
+    /// The timer fired (= `woken_ns` for a thread woken by another).
+    pub fired_ns: u64,
+    /// The kernel made it runnable.
+    pub woken_ns: u64,
+    /// It first ran; its wake-up latency is `running_ns - due_ns`.
+    pub running_ns: u64,
+    /// It blocked for the last time before its next cycle: the cycle's work was done. A
+    /// thread woken by its timer may block and be woken by others within a cycle (a lock, a
+    /// reply, the torque it waits for): those are part of the cycle, until its timer wakes it
+    /// again.
+    pub end_ns: u64,
+    /// Time on CPU between `running_ns` and `end_ns`.
+    pub on_cpu_ns: u64,
+    /// Time runnable but not running between `running_ns` and `end_ns` (preempted, or woken
+    /// within the cycle and not yet running).
+    pub preempted_ns: u64,
+    /// Time blocked within the cycle (waiting for others) between `running_ns` and `end_ns`.
+    pub blocked_ns: u64,
+    /// The CPU it first ran on.
+    pub cpu: u32,
+}
+
+impl Cycle {
+    /// From due to running: what cyclictest calls latency (it reads the clock a little later,
+    /// back in user space).
+    pub fn latency_ns(&self) -> u64 {
+        self.running_ns.saturating_sub(self.due_ns)
+    }
+
+    /// From due to blocked again.
+    pub fn response_ns(&self) -> u64 {
+        self.end_ns.saturating_sub(self.due_ns)
+    }
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Open {
+    wake: Wake,
+    due_ns: u64,
+    fired_ns: u64,
+    woken_ns: u64,
+    running_ns: Option<u64>,
+    cpu: u32,
+    on_cpu_ns: u64,
+    preempted_ns: u64,
+    blocked_ns: u64,
+    in_since: Option<u64>,
+    preempted_since: Option<u64>,
+    /// Blocked since (a timer cycle waits here for its timer, or another's wake-up).
+    blocked_since: Option<u64>,
+    /// It last armed a timer (its next sleep, as a rule): where its work ended if its timer
+    /// fires before it is seen to block.
+    armed_ns: Option<u64>,
+}
+
+impl Open {
+    fn cycle(&self, tid: u32) -> Option<Cycle> {
+        Some(Cycle {
+            tid,
+            wake: self.wake,
+            due_ns: self.due_ns,
+            fired_ns: self.fired_ns,
+            woken_ns: self.woken_ns,
+            running_ns: self.running_ns?,
+            end_ns: self.blocked_since.or(self.armed_ns)?,
+            on_cpu_ns: self.on_cpu_ns,
+            preempted_ns: self.preempted_ns,
+            blocked_ns: self.blocked_ns,
+            cpu: self.cpu,
+        })
+    }
+}
+
+#[derive(Debug, Clone, Default)]
+struct Thread {
+    tid: u32,
+    /// Times the thread was seen running (an event of its own) where the record showed no
+    /// switch to it: the record's holes. That cycle's `running_ns` is the first such event,
+    /// so its latency is an upper bound.
+    unseen_switch_ins: u64,
+    /// Timers it armed and that have not fired: (address, programmed soft expiry).
+    timers: Vec<(u64, u64)>,
+    /// Its timer that fired last and has not yet woken it: (soft expiry, fired).
+    fired: Option<(u64, u64)>,
+    open: Option<Open>,
+}
+
+/// The cycles of the followed threads, from the events of the record.
+#[derive(Debug, Default)]
+pub struct CycleBuilder {
+    threads: Vec<Thread>,
+    max_threads: usize,
+    out: Vec<Cycle>,
+}
+
+impl CycleBuilder {
+    /// Follows `tids`, and the threads they create up to `max_threads` in all.
+    pub fn new(tids: &[u32], max_threads: usize) -> Self {
+        let threads = tids.iter().map(|&tid| Thread { tid, ..Thread::default() }).collect();
+        Self { threads, max_threads, out: Vec::new() }
+    }
+
+    /// The threads followed so far.
+    pub fn tids(&self) -> impl Iterator<Item = u32> + '_ {
+        self.threads.iter().map(|t| t.tid)
+    }
+
+    /// Ends the record: each thread's last cycle, if it had blocked, is finished.
+    pub fn finish(&mut self) {
+        for t in &mut self.threads {
+            if let Some(c) = t.open.take().and_then(|o| o.cycle(t.tid)) {
+                self.out.push(c);
+            }
+        }
+    }
+
+    /// The cycles finished since the last call.
+    pub fn take(&mut self) -> std::vec::Drain<'_, Cycle> {
+        self.out.drain(..)
+    }
+
+    fn thread(&mut self, tid: u32) -> Option<&mut Thread> {
+        if tid == 0 {
+            return None;
+        }
+        self.threads.iter_mut().find(|t| t.tid == tid)
+    }
+
+    /// Switches into each thread that the record did not show, by thread.
+    pub fn holes(&self) -> impl Iterator<Item = (u32, u64)> + '_ {
+        self.threads.iter().map(|t| (t.tid, t.unseen_switch_ins))
+    }
+
+    /// An event of the thread's own (it armed a timer, woke another): it is on a CPU, whether
+    /// or not the record showed the switch to it.
+    fn seen_running(&mut self, tid: u32, t_ns: u64, cpu: u32) {
+        let Some(t) = self.thread(tid) else { return };
+        let Some(o) = t.open.as_mut() else { return };
+        if o.in_since.is_some() {
+            return;
+        }
+        t.unseen_switch_ins += 1;
+        if o.running_ns.is_none() {
+            o.running_ns = Some(t_ns);
+            o.cpu = cpu;
+        }
+        if let Some(since) = o.preempted_since.take() {
+            o.preempted_ns += t_ns.saturating_sub(since);
+        }
+        if let Some(since) = o.blocked_since.take() {
+            o.blocked_ns += t_ns.saturating_sub(since);
+        }
+        o.in_since = Some(t_ns);
+    }
+
+    pub fn push(&mut self, e: &RawEvent) {
+        match e.kind {
+            RawKind::Switch { .. } | RawKind::Lost { .. } => {}
+            _ => self.seen_running(e.common_pid, e.t_ns, e.cpu),
+        }
+        match e.kind {
+            RawKind::Lost { .. } => {
+                // Who ran and who was woken is not known across the gap: no cycle spans it.
+                for t in &mut self.threads {
+                    t.open = None;
+                    t.fired = None;
+                    t.timers.clear();
+                }
+            }
+            RawKind::TaskNew { pid } => {
+                if self.thread(e.common_pid).is_some()
+                    && self.thread(pid).is_none()
+                    && self.threads.len() < self.max_threads
+                {
+                    self.threads.push(Thread { tid: pid, ..Thread::default() });
+                }
+            }
+            RawKind::TimerStart { timer, soft_expires, .. } => {
+                if let Some(t) = self.thread(e.common_pid) {
+                    t.timers.retain(|&(a, _)| a != timer);
+                    if t.timers.len() == TIMERS_PER_THREAD {
+                        t.timers.remove(0);
+                    }
+                    t.timers.push((timer, soft_expires));
+                    if let Some(o) = t.open.as_mut() {
+                        o.armed_ns = Some(e.t_ns);
+                    }
+                }
+            }
+            RawKind::TimerExpire { timer, now } => {
+                for t in &mut self.threads {
+                    if let Some(i) = t.timers.iter().position(|&(a, _)| a == timer) {
+                        let (_, soft) = t.timers.swap_remove(i);
+                        t.fired = Some((soft, now));
+                        break;
+                    }
+                }
+            }
+            RawKind::Waking { pid, .. } => {
+                let t_ns = e.t_ns;
+                let Some(t) = self.thread(pid) else { return };
+                let by_timer = t.fired.take().filter(|&(soft, fired)| {
+                    fired <= t_ns
+                        && t_ns - fired <= WAKE_AFTER_FIRE_NS
+                        && soft <= fired.saturating_add(SANE_LATENESS_NS)
+                        && fired.saturating_sub(soft) < SANE_LATENESS_NS
+                });
+                let tid = t.tid;
+                // Its timer fired before it was seen to block: it armed the timer and was held
+                // on its CPU (an interrupt, a vCPU the host did not run) until the expiry
+                // passed, so it never slept. A new cycle, running from the wake-up on.
+                let unblocked = t.open.as_ref().filter(|o| o.blocked_since.is_none());
+                let on_cpu = unblocked.is_some_and(|o| o.in_since.is_some());
+                let preempted = unblocked.is_some_and(|o| o.in_since.is_none());
+                match (t.open.as_mut(), by_timer) {
+                    (Some(o), Some(_)) if o.blocked_since.is_none() && o.armed_ns.is_some() => {
+                        if let Some(since) = o.in_since.take() {
+                            o.on_cpu_ns += t_ns.saturating_sub(since);
+                        }
+                    }
+                    // Woken again while its cycle runs (a lock, a reply): the same cycle.
+                    (Some(o), _) if o.blocked_since.is_none() => return,
+                    // A timer cycle blocked within its cycle, woken by another: it goes on.
+                    (Some(o), None) if o.wake == Wake::Timer => {
+                        if let Some(since) = o.blocked_since.take() {
+                            o.blocked_ns += t_ns.saturating_sub(since);
+                        }
+                        o.preempted_since = Some(t_ns);
+                        return;
+                    }
+                    _ => {}
+                }
+                // Its timer woke it (or it is woken by others and its last cycle ended when it
+                // blocked): the last cycle is over, a new one begins.
+                let finished = t.open.take().and_then(|o| o.cycle(tid));
+                let (wake, due_ns, fired_ns) = match by_timer {
+                    Some((soft, fired)) => (Wake::Timer, soft, fired),
+                    None => (Wake::Woken, t_ns, t_ns),
+                };
+                t.open = Some(Open {
+                    wake,
+                    due_ns,
+                    fired_ns,
+                    woken_ns: t_ns,
+                    running_ns: on_cpu.then_some(t_ns),
+                    cpu: e.cpu,
+                    on_cpu_ns: 0,
+                    preempted_ns: 0,
+                    blocked_ns: 0,
+                    in_since: on_cpu.then_some(t_ns),
+                    preempted_since: preempted.then_some(t_ns),
+                    blocked_since: None,
+                    armed_ns: None,
+                });
+                self.out.extend(finished);
+            }
+            RawKind::Switch { prev, prev_runnable, next } => {
+                let (cpu, t_ns) = (e.cpu, e.t_ns);
+                let mut finished = None;
+                self.seen_running(prev.pid, t_ns, cpu);
+                if let Some(t) = self.thread(prev.pid) {
+                    let tid = t.tid;
+                    if let Some(o) = t.open.as_mut().filter(|o| o.blocked_since.is_none()) {
+                        if let Some(since) = o.in_since.take() {
+                            o.on_cpu_ns += t_ns.saturating_sub(since);
+                        }
+                        if prev_runnable {
+                            o.preempted_since = Some(t_ns);
+                        } else if o.running_ns.is_some() {
+                            o.blocked_since = Some(t_ns);
+                            // Woken by another: its cycle ends when it blocks. A timer cycle
+                            // waits for its next timer to say it is over.
+                            if o.wake == Wake::Woken {
+                                finished = t.open.take().and_then(|o| o.cycle(tid));
+                            }
+                        } else {
+                            t.open = None; // blocked before it was seen to run: a gap
+                        }
+                    }
+                }
+                self.out.extend(finished);
+                if let Some(o) = self.thread(next.pid).and_then(|t| t.open.as_mut()) {
+                    if o.running_ns.is_none() {
+                        o.running_ns = Some(t_ns);
+                        o.cpu = cpu;
+                    }
+                    if let Some(since) = o.preempted_since.take() {
+                        o.preempted_ns += t_ns.saturating_sub(since);
+                    }
+                    o.in_since = Some(t_ns);
+                }
+            }
+            _ => {}
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tightloop_kernel::parse;
+
+    fn feed(b: &mut CycleBuilder, lines: &[&str]) -> Vec<Cycle> {
+        for l in lines {
+            b.push(&parse(l).unwrap_or_else(|| panic!("unparsed: {l}")));
+        }
+        b.take().collect()
+    }
+
+    #[test]
+    fn a_sleeping_thread_is_due_at_its_timers_programmed_expiry_and_ends_when_it_sleeps_again() {
+        let mut b = CycleBuilder::new(&[300], 8);
+        let out = feed(&mut b, &[
+            // The task arms its sleep to 2.000000 (hard expiry later by its 50 µs slack).
+            "  ct-300 [001] d..1. 1.999000: hrtimer_start: hrtimer=00000000000000aa function=hrtimer_wakeup expires=2000050000 softexpires=2000000000 mode=ABS",
+            "  ct-300 [001] d..2. 1.999001: sched_switch: prev_comm=ct prev_pid=300 prev_prio=49 prev_state=S ==> next_comm=swapper/1 next_pid=0 next_prio=120",
+            "  <idle>-0 [001] d.h1. 2.000010: hrtimer_expire_entry: hrtimer=00000000000000aa now=2000010000 function=hrtimer_wakeup/0x0",
+            "  <idle>-0 [001] d.h2. 2.000011: sched_waking: comm=ct pid=300 prio=49 target_cpu=001",
+            "  <idle>-0 [001] d..2. 2.000015: sched_switch: prev_comm=swapper/1 prev_pid=0 prev_prio=120 prev_state=R ==> next_comm=ct next_pid=300 next_prio=49",
+            // Preempted for 100 µs, then back, then asleep.
+            "  ct-300 [001] d..2. 2.000020: sched_switch: prev_comm=ct prev_pid=300 prev_prio=49 prev_state=R+ ==> next_comm=hog next_pid=9 next_prio=9",
+            "  hog-9 [001] d..2. 2.000120: sched_switch: prev_comm=hog prev_pid=9 prev_prio=9 prev_state=S ==> next_comm=ct next_pid=300 next_prio=49",
+            "  ct-300 [001] d..1. 2.000125: hrtimer_start: hrtimer=00000000000000aa function=hrtimer_wakeup expires=2001050000 softexpires=2001000000 mode=ABS",
+            "  ct-300 [001] d..2. 2.000130: sched_switch: prev_comm=ct prev_pid=300 prev_prio=49 prev_state=S ==> next_comm=swapper/1 next_pid=0 next_prio=120",
+        ]);
+        assert!(out.is_empty(), "a timer cycle ends at the next timer's wake-up: {out:?}");
+        let out = feed(&mut b, &[
+            "  <idle>-0 [001] d.h1. 2.001002: hrtimer_expire_entry: hrtimer=00000000000000aa now=2001002000 function=hrtimer_wakeup/0x0",
+            "  <idle>-0 [001] d.h2. 2.001003: sched_waking: comm=ct pid=300 prio=49 target_cpu=001",
+        ]);
+        let [c] = out[..] else { panic!("{out:?}") };
+        assert_eq!(c.wake, Wake::Timer);
+        assert_eq!(
+            (c.due_ns, c.fired_ns, c.woken_ns, c.running_ns),
+            (2_000_000_000, 2_000_010_000, 2_000_011_000, 2_000_015_000)
+        );
+        assert_eq!((c.latency_ns(), c.response_ns()), (15_000, 130_000));
+        assert_eq!((c.on_cpu_ns, c.preempted_ns, c.blocked_ns, c.cpu), (15_000, 100_000, 0, 1));
+        b.finish();
+        assert!(b.take().next().is_none(), "the cycle woken at 2.001003 has not run");
+    }
+
+    #[test]
+    fn a_timer_that_fires_before_its_thread_could_sleep_starts_the_next_cycle_on_cpu() {
+        let mut b = CycleBuilder::new(&[300], 8);
+        let out = feed(&mut b, &[
+            "  ct-300 [001] d..1. 1.999000: hrtimer_start: hrtimer=00000000000000aa function=hrtimer_wakeup expires=2000000000 softexpires=2000000000 mode=ABS",
+            "  <idle>-0 [001] d.h1. 2.000002: hrtimer_expire_entry: hrtimer=00000000000000aa now=2000002000 function=hrtimer_wakeup/0x0",
+            "  <idle>-0 [001] d.h2. 2.000003: sched_waking: comm=ct pid=300 prio=49 target_cpu=001",
+            "  <idle>-0 [001] d..2. 2.000005: sched_switch: prev_comm=swapper/1 prev_pid=0 prev_prio=120 prev_state=R ==> next_comm=ct next_pid=300 next_prio=49",
+            // It arms its next sleep, and the CPU is held 1.5 ms before it can: the expiry
+            // passes while it is still on the CPU.
+            "  ct-300 [001] d..1. 2.000010: hrtimer_start: hrtimer=00000000000000aa function=hrtimer_wakeup expires=2001000000 softexpires=2001000000 mode=ABS",
+            "  ct-300 [001] d.h1. 2.001500: hrtimer_expire_entry: hrtimer=00000000000000aa now=2001500000 function=hrtimer_wakeup/0x0",
+            "  ct-300 [001] d.h2. 2.001501: sched_waking: comm=ct pid=300 prio=49 target_cpu=001",
+            "  ct-300 [001] d..1. 2.001520: hrtimer_start: hrtimer=00000000000000aa function=hrtimer_wakeup expires=2002000000 softexpires=2002000000 mode=ABS",
+            "  ct-300 [001] d..2. 2.001521: sched_switch: prev_comm=ct prev_pid=300 prev_prio=49 prev_state=S ==> next_comm=swapper/1 next_pid=0 next_prio=120",
+        ]);
+        let [first] = out[..] else { panic!("{out:?}") };
+        assert_eq!((first.latency_ns(), first.response_ns()), (5_000, 10_000));
+        b.finish();
+        let out: Vec<_> = b.take().collect();
+        let [late] = out[..] else { panic!("{out:?}") };
+        assert_eq!((late.due_ns, late.latency_ns(), late.response_ns()), (2_001_000_000, 501_000, 521_000));
+        assert_eq!(late.on_cpu_ns, 20_000);
+    }
+
+    #[test]
+    fn a_thread_seen_running_without_its_switch_in_runs_from_its_first_event_and_the_hole_is_counted() {
+        let mut b = CycleBuilder::new(&[300], 8);
+        feed(&mut b, &[
+            "  ct-300 [000] d..1. 1.999000: hrtimer_start: hrtimer=00000000000000aa function=hrtimer_wakeup expires=2000000000 softexpires=2000000000 mode=ABS",
+            "  tokio-348 [000] d.h1. 2.000002: hrtimer_expire_entry: hrtimer=00000000000000aa now=2000002000 function=hrtimer_wakeup/0x0",
+            "  tokio-348 [000] d.h2. 2.000003: sched_waking: comm=ct pid=300 prio=49 target_cpu=000",
+            // The switch from tokio to ct is missing from the record; ct's own events are not.
+            "  ct-300 [000] d..1. 2.000060: hrtimer_start: hrtimer=00000000000000bb function=hrtimer_wakeup expires=2001000000 softexpires=2001000000 mode=ABS",
+            "  ct-300 [000] d..2. 2.000062: sched_switch: prev_comm=ct prev_pid=300 prev_prio=49 prev_state=S ==> next_comm=swapper/0 next_pid=0 next_prio=120",
+        ]);
+        b.finish();
+        let out: Vec<_> = b.take().collect();
+        let [c] = out[..] else { panic!("{out:?}") };
+        assert_eq!((c.latency_ns(), c.on_cpu_ns, c.response_ns()), (60_000, 2_000, 62_000));
+        assert_eq!(b.holes().collect::<Vec<_>>(), vec![(300, 1)]);
+    }
+
+    #[test]
+    fn a_timer_cycle_that_waits_for_another_task_within_the_cycle_stays_one_cycle() {
+        let mut b = CycleBuilder::new(&[300], 8);
+        feed(&mut b, &[
+            "  ct-300 [001] d..1. 1.999000: hrtimer_start: hrtimer=00000000000000aa function=hrtimer_wakeup expires=2000000000 softexpires=2000000000 mode=ABS",
+            "  <idle>-0 [001] d.h1. 2.000002: hrtimer_expire_entry: hrtimer=00000000000000aa now=2000002000 function=hrtimer_wakeup/0x0",
+            "  <idle>-0 [001] d.h2. 2.000003: sched_waking: comm=ct pid=300 prio=49 target_cpu=001",
+            "  <idle>-0 [001] d..2. 2.000005: sched_switch: prev_comm=swapper/1 prev_pid=0 prev_prio=120 prev_state=R ==> next_comm=ct next_pid=300 next_prio=49",
+            // It publishes and waits for the answer, which another task sends 40 µs later.
+            "  ct-300 [001] d..2. 2.000010: sched_switch: prev_comm=ct prev_pid=300 prev_prio=49 prev_state=S ==> next_comm=swapper/1 next_pid=0 next_prio=120",
+            "  ctl-7 [000] d..4. 2.000050: sched_waking: comm=ct pid=300 prio=49 target_cpu=001",
+            "  <idle>-0 [001] d..2. 2.000052: sched_switch: prev_comm=swapper/1 prev_pid=0 prev_prio=120 prev_state=R ==> next_comm=ct next_pid=300 next_prio=49",
+            "  ct-300 [001] d..1. 2.000060: hrtimer_start: hrtimer=00000000000000aa function=hrtimer_wakeup expires=2001000000 softexpires=2001000000 mode=ABS",
+            "  ct-300 [001] d..2. 2.000062: sched_switch: prev_comm=ct prev_pid=300 prev_prio=49 prev_state=S ==> next_comm=swapper/1 next_pid=0 next_prio=120",
+        ]);
+        b.finish();
+        let out: Vec<_> = b.take().collect();
+        let [c] = out[..] else { panic!("{out:?}") };
+        assert_eq!((c.latency_ns(), c.response_ns()), (5_000, 62_000));
+        assert_eq!((c.on_cpu_ns, c.blocked_ns, c.preempted_ns), (15_000, 40_000, 2_000));
+    }
+
+    #[test]
+    fn a_thread_woken_by_another_is_due_at_its_wake_up_and_a_gap_in_the_record_drops_the_cycle() {
+        let mut b = CycleBuilder::new(&[300], 8);
+        let out = feed(&mut b, &[
+            "  other-5 [000] d..4. 3.000000: sched_waking: comm=ct pid=300 prio=120 target_cpu=001",
+            "  <idle>-0 [001] d..2. 3.000040: sched_switch: prev_comm=swapper/1 prev_pid=0 prev_prio=120 prev_state=R ==> next_comm=ct next_pid=300 next_prio=120",
+            "  ct-300 [001] d..2. 3.000100: sched_switch: prev_comm=ct prev_pid=300 prev_prio=120 prev_state=S ==> next_comm=swapper/1 next_pid=0 next_prio=120",
+            "  other-5 [000] d..4. 4.000000: sched_waking: comm=ct pid=300 prio=120 target_cpu=001",
+            "CPU:1 [LOST 3 EVENTS]",
+            "  ct-300 [001] d..2. 4.000100: sched_switch: prev_comm=ct prev_pid=300 prev_prio=120 prev_state=S ==> next_comm=swapper/1 next_pid=0 next_prio=120",
+        ]);
+        let [c] = out[..] else { panic!("{out:?}") };
+        assert_eq!((c.wake, c.due_ns, c.latency_ns(), c.on_cpu_ns), (Wake::Woken, 3_000_000_000, 40_000, 60_000));
+    }
+
+    #[test]
+    fn threads_a_followed_thread_creates_are_followed_and_others_are_not() {
+        let mut b = CycleBuilder::new(&[300], 3);
+        feed(
+            &mut b,
+            &[
+                "  ct-300 [000] d..1. 1.0: task_newtask: pid=301 comm=ct clone_flags=3d0f00 oom_score_adj=0",
+                "  zz-77 [000] d..1. 1.0: task_newtask: pid=78 comm=zz clone_flags=3d0f00 oom_score_adj=0",
+                "  ct-301 [000] d..1. 1.0: task_newtask: pid=302 comm=ct clone_flags=3d0f00 oom_score_adj=0",
+                "  ct-302 [000] d..1. 1.0: task_newtask: pid=303 comm=ct clone_flags=3d0f00 oom_score_adj=0",
+            ],
+        );
+        assert_eq!(b.tids().collect::<Vec<_>>(), vec![300, 301, 302]);
+    }
+}
