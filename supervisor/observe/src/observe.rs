@@ -88,7 +88,10 @@ pub struct RecordReport {
 /// A task named as the culprit of bad cycles, and how many.
 #[derive(Debug, Clone, Serialize)]
 pub struct CulpritCount {
+    /// As it was named when it held a thread off longest (a task may rename itself, or
+    /// change its policy, while observed).
     pub culprit: String,
+    pub longest_ns: u64,
     pub pid: u32,
     pub bad_cycles: u64,
     pub episodes: u64,
@@ -230,13 +233,18 @@ impl Episodes {
         let bad = e.bad_cycles();
         *self.by_explanation.entry(e.explanation).or_default() += bad;
         *self.by_thread.entry(e.tid).or_default().entry(e.explanation).or_default() += bad;
-        if let Some(c) = e.kernel.and_then(|k| k.culprit).filter(|_| e.explanation == Explanation::Preempted) {
+        let preempted = e.kernel.filter(|_| e.explanation == Explanation::Preempted);
+        if let Some((c, held)) = preempted.and_then(|k| Some((k.culprit?, k.culprit_ns))) {
             let line = self.culprits.entry(c.pid).or_insert_with(|| CulpritCount {
                 culprit: c.describe(),
+                longest_ns: held,
                 pid: c.pid,
                 bad_cycles: 0,
                 episodes: 0,
             });
+            if held > line.longest_ns {
+                (line.culprit, line.longest_ns) = (c.describe(), held);
+            }
             line.bad_cycles += bad;
             line.episodes += 1;
         }
