@@ -336,7 +336,7 @@ fn parse_duration_ns(text: &str) -> Result<u64, String> {
         .ok_or_else(|| format!("{text:?}: a duration with its unit, e.g. 1ms, 100us, 250ns or 0.5s"))?;
     let value: f64 = number.trim().parse().map_err(|_| format!("{text:?}: {number:?} is not a number"))?;
     let ns = value * scale;
-    if !(ns.is_finite() && ns >= 1.0 && ns <= 3.6e12) {
+    if !(ns.is_finite() && (1.0..=3.6e12).contains(&ns)) {
         return Err(format!("{text:?}: from 1 ns to one hour"));
     }
     Ok(ns.round() as u64)

@@ -202,13 +202,12 @@ impl CycleBuilder {
                     t.timers.clear();
                 }
             }
-            RawKind::TaskNew { pid } => {
+            RawKind::TaskNew { pid }
                 if self.thread(e.common_pid).is_some()
                     && self.thread(pid).is_none()
-                    && self.threads.len() < self.max_threads
-                {
-                    self.threads.push(Thread { tid: pid, ..Thread::default() });
-                }
+                    && self.threads.len() < self.max_threads =>
+            {
+                self.threads.push(Thread { tid: pid, ..Thread::default() });
             }
             RawKind::TimerStart { timer, soft_expires, .. } => {
                 if let Some(t) = self.thread(e.common_pid) {

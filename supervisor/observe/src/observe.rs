@@ -322,19 +322,23 @@ impl Observation {
     /// Explains the episodes the record has come past (all of them when `all`), and drops
     /// what is older than the window.
     fn settle(&mut self, all: bool) {
-        let kernel: Vec<KernelSample> = self.kernel.iter().copied().collect();
-        let mut still = Vec::new();
-        for mut e in std::mem::take(&mut self.waiting) {
-            if !all && e.end_ns.saturating_add(SETTLE_NS) > self.record_ns {
-                still.push(e);
-                continue;
+        if !self.waiting.is_empty() {
+            // The window as one slice, without a copy: the record is read in place.
+            let kernel: &[KernelSample] = self.kernel.make_contiguous();
+            let mut still = Vec::new();
+            for mut e in std::mem::take(&mut self.waiting) {
+                if !all && e.end_ns.saturating_add(SETTLE_NS) > self.record_ns {
+                    still.push(e);
+                    continue;
+                }
+                let period =
+                    self.accounts.iter().find(|a| a.tid == e.tid).and_then(|a| a.period_ns()).unwrap_or(1_000_000);
+                let complete = e.end_ns <= self.record_ns;
+                explain(&mut e, period, kernel, Some(complete), &self.host);
+                self.episodes.add(e);
             }
-            let period = self.accounts.iter().find(|a| a.tid == e.tid).and_then(|a| a.period_ns()).unwrap_or(1_000_000);
-            let complete = e.end_ns <= self.record_ns;
-            explain(&mut e, period, &kernel, Some(complete), &self.host);
-            self.episodes.add(e);
+            self.waiting = still;
         }
-        self.waiting = still;
         let horizon = self.record_ns.saturating_sub(WINDOW_NS);
         while self.kernel.front().is_some_and(|s| s.end_ns() < horizon) {
             self.kernel.pop_front();
