@@ -212,6 +212,7 @@ impl Digest {
                     self.out.push(KernelSample::Irq { cpu: e.cpu, start_ns: start, ns, soft, name });
                 }
             }
+            RawKind::SleepReturn => {}
             RawKind::PageFault => {
                 if let Some(i) = self.role_of(e.common_pid) {
                     let role = self.tasks[i].0.role;

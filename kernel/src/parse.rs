@@ -46,6 +46,9 @@ pub enum RawKind {
         soft: bool,
     },
     PageFault,
+    /// The task `common_pid` returned from clock_nanosleep or nanosleep (read from the
+    /// binary record only: the text format does not name the syscall's exit).
+    SleepReturn,
     /// The task `common_pid` created the task `pid` (a thread, or a process).
     TaskNew {
         pid: u32,

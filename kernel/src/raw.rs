@@ -80,6 +80,7 @@ enum Decoder {
     TaskNew {
         pid: Field,
     },
+    SleepReturn,
 }
 
 /// The decoders of the events a record enabled, by the id in each event's `common_type`.
@@ -138,6 +139,7 @@ impl Formats {
             ("irq", "softirq_exit") => Decoder::Exit { soft: true },
             ("exceptions", "page_fault_user") => Decoder::PageFault,
             ("task", "task_newtask") => Decoder::TaskNew { pid: get("pid")? },
+            ("syscalls", "sys_exit_clock_nanosleep" | "sys_exit_nanosleep") => Decoder::SleepReturn,
             (_, name) => match (name.strip_suffix("_entry"), name.strip_suffix("_exit")) {
                 (Some(vector), _) => Decoder::Vector { name: Comm::new(vector) },
                 (_, Some(_)) => Decoder::Exit { soft: false },
@@ -241,6 +243,7 @@ impl Decoder {
             Decoder::Vector { name } => RawKind::IrqEntry { soft: false, name: *name },
             Decoder::PageFault => RawKind::PageFault,
             Decoder::TaskNew { pid } => RawKind::TaskNew { pid: int(data, *pid, true)? as u32 },
+            Decoder::SleepReturn => RawKind::SleepReturn,
         })
     }
 }

@@ -49,6 +49,8 @@ const EVENTS: [(&str, &str, Filter); 17] = [
 
 /// Followed in a program observed from its start: the threads it creates.
 const NEW_TASKS: (&str, &str) = ("task", "task_newtask");
+/// A sleep's return to user space: where a program that sleeps on a timer reads its clock.
+const SLEEP_RETURNS: [(&str, &str); 2] = [("syscalls", "sys_exit_clock_nanosleep"), ("syscalls", "sys_exit_nanosleep")];
 
 #[derive(Clone, Copy)]
 enum Filter {
@@ -130,6 +132,8 @@ pub struct Setup<'a> {
     /// thread's id is not known when they are written): the record holds the wake-ups and
     /// timers of every task on `cpus`, and the digest keeps those of the followed ones.
     pub follow_children: bool,
+    /// Record each return from clock_nanosleep and nanosleep too (the binary reader only).
+    pub sleep_returns: bool,
     pub tap: Option<Tap>,
 }
 
@@ -384,12 +388,12 @@ impl Tracer {
     /// Opens a record of `cpus` that follows `tasks`, read the way `reader` says; Err says why
     /// it cannot be opened.
     pub fn start(tasks: &[LoopTask], cpus: &[u32], reader: Reader) -> Result<Tracer, String> {
-        Self::start_with(Setup { tasks, cpus, reader, follow_children: false, tap: None })
+        Self::start_with(Setup { tasks, cpus, reader, follow_children: false, sleep_returns: false, tap: None })
     }
 
     /// Opens a record as `setup` says; Err says why it cannot be opened.
     pub fn start_with(setup: Setup) -> Result<Tracer, String> {
-        let Setup { tasks, cpus, reader, follow_children, tap } = setup;
+        let Setup { tasks, cpus, reader, follow_children, sleep_returns, tap } = setup;
         let root = tracefs_root()?;
         remove_stale(&root);
         static RUNS: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
@@ -418,7 +422,8 @@ impl Tracer {
             let pids = |key: &str| tasks.iter().map(|t| format!("{key} == {}", t.pid)).collect::<Vec<_>>().join(" || ");
             let (mut enabled, mut missing) = (Vec::new(), Vec::new());
             let follow = follow_children.then_some((NEW_TASKS.0, NEW_TASKS.1, Filter::None));
-            for (system, event, filter) in EVENTS.into_iter().chain(follow) {
+            let returns = SLEEP_RETURNS.iter().filter(|_| sleep_returns).map(|&(s, e)| (s, e, Filter::CommonPid));
+            for (system, event, filter) in EVENTS.into_iter().chain(follow).chain(returns) {
                 let dir = instance.join("events").join(system).join(event);
                 if !dir.is_dir() {
                     missing.push(format!("{system}:{event}"));

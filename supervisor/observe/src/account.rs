@@ -76,13 +76,20 @@ pub struct ThreadAccount {
     threshold_ns: u64,
     /// Cycles held until the period is known.
     warmup: Vec<Cycle>,
+    /// The last cycle, held until the next shows whether it is a cycle of its own.
+    held: Option<Cycle>,
+    /// Timer wake-ups within a cycle (less than half a period after its due time) merged
+    /// into it: a second timer of the thread's own, a timed wait that timed out.
+    pub merged: u64,
     last_due_ns: Option<u64>,
     pub cycles: u64,
     pub on_time: u64,
     pub late: u64,
     pub skipped: u64,
     pub over_threshold: u64,
+    pub sleep_returns: u64,
     latency: Histogram<u64>,
+    switch_latency: Histogram<u64>,
     response: Histogram<u64>,
     on_cpu: Histogram<u64>,
     open: Option<Episode>,
@@ -98,13 +105,17 @@ impl ThreadAccount {
             deadline_ns: j.deadline_ns,
             threshold_ns: j.threshold_ns,
             warmup: Vec::new(),
+            held: None,
+            merged: 0,
             last_due_ns: None,
             cycles: 0,
             on_time: 0,
             late: 0,
             skipped: 0,
             over_threshold: 0,
+            sleep_returns: 0,
             latency: histogram(),
+            switch_latency: histogram(),
             response: histogram(),
             on_cpu: histogram(),
             open: None,
@@ -128,11 +139,30 @@ impl ThreadAccount {
             }
             self.period_ns = infer_period(&self.warmup);
             for c in std::mem::take(&mut self.warmup) {
-                self.judge(c, closed);
+                self.hold(c, closed);
             }
             return;
         }
-        self.judge(c, closed);
+        self.hold(c, closed);
+    }
+
+    /// A timer wake-up less than half a period after the held cycle's due time is part of
+    /// that cycle (a paced loop has one due time a period); anything else judges the held
+    /// cycle and holds this one.
+    fn hold(&mut self, c: Cycle, closed: &mut Vec<Episode>) {
+        let half = self.period_ns.unwrap_or(0) / 2;
+        if let Some(h) = self.held.as_mut().filter(|h| self.wake == Wake::Timer && c.due_ns < h.due_ns + half) {
+            h.blocked_ns += c.woken_ns.saturating_sub(h.end_ns);
+            h.preempted_ns += c.running_ns.saturating_sub(c.woken_ns) + c.preempted_ns;
+            h.on_cpu_ns += c.on_cpu_ns;
+            h.blocked_ns += c.blocked_ns;
+            h.end_ns = h.end_ns.max(c.end_ns);
+            self.merged += 1;
+            return;
+        }
+        if let Some(h) = self.held.replace(c) {
+            self.judge(h, closed);
+        }
     }
 
     fn judge(&mut self, c: Cycle, closed: &mut Vec<Episode>) {
@@ -143,7 +173,7 @@ impl ThreadAccount {
         let swallowed = match (self.wake, self.last_due_ns) {
             (Wake::Timer, Some(last)) if c.due_ns > last => {
                 let gap = c.due_ns - last;
-                (gap + period / 2) / period - 1
+                ((gap + period / 2) / period).saturating_sub(1)
             }
             _ => 0,
         };
@@ -151,6 +181,8 @@ impl ThreadAccount {
         self.cycles += 1;
         let (latency, response) = (c.latency_ns(), c.response_ns());
         self.latency.saturating_record(latency.max(1));
+        self.switch_latency.saturating_record(c.switch_latency_ns().max(1));
+        self.sleep_returns += u64::from(c.returned_ns.is_some());
         self.response.saturating_record(response.max(1));
         self.on_cpu.saturating_record(c.on_cpu_ns.max(1));
         if latency > self.threshold_ns {
@@ -217,8 +249,11 @@ impl ThreadAccount {
         if self.period_ns.is_none() && !self.warmup.is_empty() {
             self.period_ns = infer_period(&self.warmup);
             for c in std::mem::take(&mut self.warmup) {
-                self.judge(c, closed);
+                self.hold(c, closed);
             }
+        }
+        if let Some(h) = self.held.take() {
+            self.judge(h, closed);
         }
         closed.extend(self.open.take());
     }
@@ -242,7 +277,10 @@ impl ThreadAccount {
             late: self.late,
             skipped: self.skipped,
             over_threshold: self.over_threshold,
+            merged: self.merged,
             latency_ns: percentiles(&self.latency),
+            switch_latency_ns: percentiles(&self.switch_latency),
+            sleep_returns: self.sleep_returns,
             latency_min_ns: self.latency.min(),
             latency_mean_ns: self.latency.mean(),
             response_ns: percentiles(&self.response),
@@ -285,8 +323,15 @@ pub struct ThreadReport {
     pub skipped: u64,
     /// Cycles whose wake-up latency was over `threshold_ns`.
     pub over_threshold: u64,
-    /// Wake-up latency: from due (the programmed expiry) to running.
+    /// Timer wake-ups less than half a period after a cycle's due time, merged into it (a
+    /// timed wait within the cycle that timed out).
+    pub merged: u64,
+    /// Wake-up latency: from due (the programmed expiry) to the return from its sleep, where
+    /// the record has it (`sleep_returns` of the cycles), else to the switch to it.
     pub latency_ns: Percentiles,
+    /// From due to the switch to it, for every cycle: the kernel's share.
+    pub switch_latency_ns: Percentiles,
+    pub sleep_returns: u64,
     pub latency_min_ns: u64,
     pub latency_mean_ns: f64,
     /// From due to blocked again (the cycle's work done).
@@ -310,6 +355,7 @@ mod tests {
             fired_ns: due + latency / 2,
             woken_ns: due + latency / 2,
             running_ns: due + latency,
+            returned_ns: None,
             end_ns: due + latency + work,
             on_cpu_ns: work,
             preempted_ns: 0,
@@ -345,12 +391,28 @@ mod tests {
     }
 
     #[test]
+    fn a_second_timer_within_a_cycle_is_part_of_it_not_a_cycle_of_its_own() {
+        let j = Judgement { period_ns: Some(T), deadline_ns: None, threshold_ns: 100_000 };
+        let mut a = ThreadAccount::new(7, Wake::Timer, &j);
+        let mut closed = Vec::new();
+        a.push(cycle(0, 10_000, 5_000), &mut closed);
+        // A timed wait of 300 µs inside cycle 0 that timed out, then 2 cycles on time.
+        a.push(cycle(300_000, 5_000, 5_000), &mut closed);
+        a.push(cycle(T, 10_000, 5_000), &mut closed);
+        a.push(cycle(2 * T, 10_000, 5_000), &mut closed);
+        a.finish(&mut closed);
+        assert_eq!((a.cycles, a.merged, a.skipped, a.late), (3, 1, 0, 0));
+        assert!(closed.is_empty(), "{closed:?}");
+    }
+
+    #[test]
     fn a_given_period_and_deadline_judge_from_the_first_cycle() {
         let j = Judgement { period_ns: Some(T), deadline_ns: Some(T / 2), threshold_ns: 100_000 };
         let mut a = ThreadAccount::new(7, Wake::Timer, &j);
         let mut closed = Vec::new();
         a.push(cycle(0, 10_000, 600_000), &mut closed);
         a.push(cycle(T, 10_000, 100_000), &mut closed);
+        a.finish(&mut closed);
         assert_eq!((a.cycles, a.late), (2, 1));
         assert_eq!(closed.len(), 1);
     }

@@ -37,8 +37,11 @@ pub struct Cycle {
     pub fired_ns: u64,
     /// The kernel made it runnable.
     pub woken_ns: u64,
-    /// It first ran; its wake-up latency is `running_ns - due_ns`.
+    /// It first ran (the switch to it).
     pub running_ns: u64,
+    /// It returned to user space from its sleep (clock_nanosleep, nanosleep), where the
+    /// program reads its clock; None for other waits (timerfd, poll, a futex).
+    pub returned_ns: Option<u64>,
     /// It blocked for the last time before its next cycle: the cycle's work was done. A
     /// thread woken by its timer may block and be woken by others within a cycle (a lock, a
     /// reply, the torque it waits for): those are part of the cycle, until its timer wakes it
@@ -56,9 +59,15 @@ pub struct Cycle {
 }
 
 impl Cycle {
-    /// From due to running: what cyclictest calls latency (it reads the clock a little later,
-    /// back in user space).
+    /// Wake-up latency: from due to the return from its sleep where the record has it (what
+    /// cyclictest, and any loop that reads its clock after its sleep, measures), else to the
+    /// switch to it.
     pub fn latency_ns(&self) -> u64 {
+        self.returned_ns.unwrap_or(self.running_ns).saturating_sub(self.due_ns)
+    }
+
+    /// From due to the switch to it: the kernel's share of the wake-up alone.
+    pub fn switch_latency_ns(&self) -> u64 {
         self.running_ns.saturating_sub(self.due_ns)
     }
 
@@ -75,6 +84,7 @@ struct Open {
     fired_ns: u64,
     woken_ns: u64,
     running_ns: Option<u64>,
+    returned_ns: Option<u64>,
     cpu: u32,
     on_cpu_ns: u64,
     preempted_ns: u64,
@@ -97,6 +107,7 @@ impl Open {
             fired_ns: self.fired_ns,
             woken_ns: self.woken_ns,
             running_ns: self.running_ns?,
+            returned_ns: self.returned_ns,
             end_ns: self.blocked_since.or(self.armed_ns)?,
             on_cpu_ns: self.on_cpu_ns,
             preempted_ns: self.preempted_ns,
@@ -209,6 +220,13 @@ impl CycleBuilder {
             {
                 self.threads.push(Thread { tid: pid, ..Thread::default() });
             }
+            RawKind::SleepReturn => {
+                if let Some(o) = self.thread(e.common_pid).and_then(|t| t.open.as_mut()) {
+                    if o.running_ns.is_some() && o.returned_ns.is_none() && o.blocked_since.is_none() {
+                        o.returned_ns = Some(e.t_ns);
+                    }
+                }
+            }
             RawKind::TimerStart { timer, soft_expires, .. } => {
                 if let Some(t) = self.thread(e.common_pid) {
                     t.timers.retain(|&(a, _)| a != timer);
@@ -277,6 +295,7 @@ impl CycleBuilder {
                     fired_ns,
                     woken_ns: t_ns,
                     running_ns: on_cpu.then_some(t_ns),
+                    returned_ns: None,
                     cpu: e.cpu,
                     on_cpu_ns: 0,
                     preempted_ns: 0,
@@ -370,6 +389,7 @@ mod tests {
         );
         assert_eq!((c.latency_ns(), c.response_ns()), (15_000, 130_000));
         assert_eq!((c.on_cpu_ns, c.preempted_ns, c.blocked_ns, c.cpu), (15_000, 100_000, 0, 1));
+        assert_eq!(c.returned_ns, None);
         b.finish();
         assert!(b.take().next().is_none(), "the cycle woken at 2.001003 has not run");
     }
@@ -415,6 +435,28 @@ mod tests {
         let [c] = out[..] else { panic!("{out:?}") };
         assert_eq!((c.latency_ns(), c.on_cpu_ns, c.response_ns()), (60_000, 2_000, 62_000));
         assert_eq!(b.holes().collect::<Vec<_>>(), vec![(300, 1)]);
+    }
+
+    #[test]
+    fn the_return_from_its_sleep_is_where_the_wake_up_latency_ends() {
+        let mut b = CycleBuilder::new(&[300], 8);
+        feed(&mut b, &[
+            "  ct-300 [001] d..1. 1.999000: hrtimer_start: hrtimer=00000000000000aa function=hrtimer_wakeup expires=2000000000 softexpires=2000000000 mode=ABS",
+            "  <idle>-0 [001] d.h1. 2.000002: hrtimer_expire_entry: hrtimer=00000000000000aa now=2000002000 function=hrtimer_wakeup/0x0",
+            "  <idle>-0 [001] d.h2. 2.000003: sched_waking: comm=ct pid=300 prio=49 target_cpu=001",
+            "  <idle>-0 [001] d..2. 2.000005: sched_switch: prev_comm=swapper/1 prev_pid=0 prev_prio=120 prev_state=R ==> next_comm=ct next_pid=300 next_prio=49",
+        ]);
+        // The binary record's syscall exit (the text format does not name it).
+        for t in [2_000_008_000, 2_000_030_000] {
+            b.push(&RawEvent { cpu: 1, t_ns: t, common_pid: 300, kind: RawKind::SleepReturn });
+        }
+        feed(&mut b, &[
+            "  ct-300 [001] d..2. 2.000040: sched_switch: prev_comm=ct prev_pid=300 prev_prio=49 prev_state=S ==> next_comm=swapper/1 next_pid=0 next_prio=120",
+        ]);
+        b.finish();
+        let out: Vec<_> = b.take().collect();
+        let [c] = out[..] else { panic!("{out:?}") };
+        assert_eq!((c.returned_ns, c.latency_ns(), c.switch_latency_ns()), (Some(2_000_008_000), 8_000, 5_000));
     }
 
     #[test]

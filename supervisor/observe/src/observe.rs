@@ -282,12 +282,13 @@ impl Observation {
             };
             writeln!(
                 w,
-                "{},{wake},{},{},{},{},{},{},{},{},{},{}",
+                "{},{wake},{},{},{},{},{},{},{},{},{},{},{}",
                 c.tid,
                 c.due_ns,
                 c.fired_ns,
                 c.woken_ns,
                 c.running_ns,
+                c.returned_ns.unwrap_or(0),
                 c.end_ns,
                 c.latency_ns(),
                 c.on_cpu_ns,
@@ -399,6 +400,7 @@ pub fn observe(opts: &ObserveOptions, stop: &dyn Fn() -> bool) -> anyhow::Result
         cpus: &cpus,
         reader: Reader::Binary,
         follow_children: follow,
+        sleep_returns: true,
         tap: Some(tap),
     })
     .map_err(|why| anyhow::anyhow!("the kernel's record cannot be opened: {why}"))?;
@@ -416,7 +418,7 @@ pub fn observe(opts: &ObserveOptions, stop: &dyn Fn() -> bool) -> anyhow::Result
         let mut w = BufWriter::new(fs::File::create(&path).with_context(|| format!("creating {}", path.display()))?);
         writeln!(
             w,
-            "tid,wake,due_ns,fired_ns,woken_ns,running_ns,end_ns,latency_ns,on_cpu_ns,preempted_ns,blocked_ns,cpu"
+            "tid,wake,due_ns,fired_ns,woken_ns,running_ns,returned_ns,end_ns,latency_ns,on_cpu_ns,preempted_ns,blocked_ns,cpu"
         )?;
         Some(w)
     } else {
