@@ -247,6 +247,7 @@ impl StateSource {
             flags: 0,
             case: 1,
             skipped_before: 0,
+            callback_ns: 0,
         }
     }
 }

@@ -82,10 +82,11 @@ pub mod sender {
 /// v2 carries what the supervisor needs to account for every cycle on the one clock: the
 /// wake-up of the cycle the plant woke for (uncapped, so a 30 ms stall shows as 30 ms), the
 /// cycles it skipped before this one, when the applied torque was sent and taken, and the
-/// longest gap the plant's own spin wait saw (the CPU taken away from it).
+/// longest gap the plant's own spin wait saw (the CPU taken away from it). v3 adds the time
+/// the driver's own callbacks took, so that a slow device or driver is named as such.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, serde::Serialize, serde::Deserialize)]
-#[type_name("tightloop.StateSample.v2")]
+#[type_name("tightloop.StateSample.v3")]
 pub struct StateSample {
     /// Cycle number k, from 0.
     pub k: u64,
@@ -128,6 +129,11 @@ pub struct StateSample {
     /// Cycles skipped just before this one: states k - skipped_before .. k - 1 were never
     /// published.
     pub skipped_before: u32,
+    /// The time the driver's callbacks (its `read` for this sample and its `write`s since
+    /// the last one) took, ns: the user's own code on the plant's path. 0 in recordings made
+    /// before it was kept.
+    #[serde(default)]
+    pub callback_ns: u64,
 }
 
 impl StateSample {
@@ -447,13 +453,13 @@ mod tests {
     fn payloads_have_versioned_type_names_and_fixed_layouts() {
         // SAFETY: type_name only returns the attribute's string.
         unsafe {
-            assert_eq!(StateSample::type_name(), "tightloop.StateSample.v2");
+            assert_eq!(StateSample::type_name(), "tightloop.StateSample.v3");
             assert_eq!(TorqueSample::type_name(), "tightloop.TorqueSample.v2");
             assert_eq!(Telemetry::type_name(), "tightloop.Telemetry.v3");
             assert_eq!(Command::type_name(), "tightloop.Command.v1");
         }
         // docs/contract.md documents these sizes for drivers in other languages.
-        assert_eq!(std::mem::size_of::<StateSample>(), 152);
+        assert_eq!(std::mem::size_of::<StateSample>(), 160);
         assert_eq!(std::mem::size_of::<TorqueSample>(), 40);
         assert_eq!(std::mem::size_of::<Telemetry>(), 168);
         assert_eq!(std::mem::size_of::<Command>(), 16);
@@ -464,6 +470,7 @@ mod tests {
         assert_eq!(std::mem::offset_of!(session::Session, takeover_after_misses), 360);
         assert_eq!(std::mem::size_of::<session::SessionReply>(), 240);
         assert_eq!(std::mem::offset_of!(StateSample, skipped_before), 148);
+        assert_eq!(std::mem::offset_of!(StateSample, callback_ns), 152);
         assert_eq!(std::mem::offset_of!(Telemetry, wait_gap_ns), 152);
         assert_eq!(std::mem::offset_of!(session::Session, schedule), 104);
     }

@@ -373,6 +373,8 @@ fn run_guarded<P: Device>(guard: &mut SafeStop<P>, config: &RunConfig) -> Result
     let mut wake = WakeUp { at_ns: 0, spin_gap_ns: 0 };
     let mut ideal_ns = 0u64;
     let mut skipped_before = 0u32;
+    // The driver's own time since the last state (its read and writes), sent with the next.
+    let mut callback_ns = 0u64;
     let mut taken: Option<Taken> = None;
     let mut next_supervisor_check = 0u64;
     let mut arbiter = Arbiter::new(&session);
@@ -412,7 +414,7 @@ fn run_guarded<P: Device>(guard: &mut SafeStop<P>, config: &RunConfig) -> Result
         let read = if flags & state_flags::FAULT != 0 {
             Err(DriverError::Fault("stopped after a fault".into()))
         } else {
-            guard.driver().read()
+            timed(&mut callback_ns, || guard.driver().read())
         };
         let JointState { q, dq } = match read {
             Ok(state) => state,
@@ -458,6 +460,7 @@ fn run_guarded<P: Device>(guard: &mut SafeStop<P>, config: &RunConfig) -> Result
             flags,
             case: guard.device.case(),
             skipped_before,
+            callback_ns: std::mem::take(&mut callback_ns),
         };
         if let (true, Some(fault)) = (last, &outcome.fault) {
             // The words before the flag, so that a supervisor that sees FAULT has them. A note
@@ -559,7 +562,7 @@ fn run_guarded<P: Device>(guard: &mut SafeStop<P>, config: &RunConfig) -> Result
             held = [0.0; 2];
             outcome.tripped = true;
             flags |= state_flags::TRIPPED;
-        } else if let Err(e) = guard.driver().write(held) {
+        } else if let Err(e) = timed(&mut callback_ns, || guard.driver().write(held)) {
             guard.stop();
             outcome.fault = Some(e.to_string());
             flags |= state_flags::FAULT;
@@ -573,7 +576,7 @@ fn run_guarded<P: Device>(guard: &mut SafeStop<P>, config: &RunConfig) -> Result
                 && k < cycles
                 && contract::monotonic_ns() >= t0 + (k + 1) * period_ns
             {
-                if let Err(e) = guard.driver().write(held) {
+                if let Err(e) = timed(&mut callback_ns, || guard.driver().write(held)) {
                     guard.stop();
                     outcome.fault = Some(e.to_string());
                     flags |= state_flags::FAULT;
@@ -585,6 +588,14 @@ fn run_guarded<P: Device>(guard: &mut SafeStop<P>, config: &RunConfig) -> Result
         }
     }
     Ok(finish(guard, outcome))
+}
+
+/// Runs a driver callback, adding its time to `total`.
+fn timed<T>(total: &mut u64, f: impl FnOnce() -> T) -> T {
+    let before = contract::monotonic_ns();
+    let out = f();
+    *total += contract::monotonic_ns().saturating_sub(before);
+    out
 }
 
 fn finish<P: Device>(guard: &mut SafeStop<P>, mut outcome: RunOutcome) -> RunOutcome {

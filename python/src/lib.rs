@@ -485,7 +485,8 @@ fn fill(filler: &mut Filler, item: &Item) {
                 .u("misses_in_row", u64::from(s.misses_in_row))
                 .u("flags", u64::from(s.flags))
                 .u("case", u64::from(s.case))
-                .u("skipped_before", u64::from(s.skipped_before));
+                .u("skipped_before", u64::from(s.skipped_before))
+                .u("callback_ns", s.callback_ns);
         }
         Item::Telemetry(t) => {
             filler

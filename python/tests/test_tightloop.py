@@ -232,6 +232,36 @@ def test_an_exception_in_write_stops_safely_and_the_report_has_its_traceback(tmp
     assert "contract violation" not in reasons, reasons
 
 
+SLOW = """
+    import sys, time
+    sys.path.insert(0, {example!r})
+    from plant import Rotors
+    import tightloop
+
+    class Slow(Rotors):
+        calls = 0
+        def write(self, tau):
+            Slow.calls += 1
+            if Slow.calls == 1000:
+                time.sleep(0.05)
+            super().write(tau)
+
+    sys.exit(tightloop.run_driver(Slow(), args=sys.argv[1:]).exit_code)
+"""
+
+
+def test_a_driver_callback_that_sleeps_50_ms_is_the_evidence_for_its_episode(tmp_path):
+    body = SLOW.format(example=str(EXAMPLE_PLANT.parent))
+    plant, report = run_plant_beside(tmp_path, "slow", body)
+    assert plant.returncode in (0, 2), plant.stderr
+    episodes = [e for e in report["episodes"] if e["explanation"] == "driver_callback"]
+    assert episodes, report["episodes"]
+    # The 50 ms write swallowed about 50 periods of 1 ms: the plant skipped them.
+    skipped = sum(e["cycles"] for e in episodes if e["cause"] == "plant_stall" and e["skipped"])
+    assert 40 <= skipped <= 60, episodes
+    assert report["misses_by_explanation"]["driver_callback"] >= 40, report["misses_by_explanation"]
+
+
 # A device that stays where it is: a driver for the tests that are not about motion.
 STILL = """
     import os, signal, sys, time

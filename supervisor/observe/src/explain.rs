@@ -84,6 +84,7 @@ pub fn explain(
         kernel: Evidence { timer_late_ns: k.timer_late_ns.max(e.worst_fire_delay_ns), ..k },
         runq_preempted,
         host_gap: 0,
+        callback: (Explanation::None, 0),
     };
     e.explanation = match strongest(&weights, min) {
         Some(x) => x,

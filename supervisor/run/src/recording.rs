@@ -63,7 +63,9 @@ fn schema(name: &str) -> Value {
             for f in ["k", "published_ns", "ideal_ns", "start_ns", "misses", "skipped", "torque_sent_ns"] {
                 fields.push((f, &integer));
             }
-            for f in ["torque_taken_ns", "wait_gap_ns", "misses_in_row", "flags", "case", "skipped_before"] {
+            for f in
+                ["torque_taken_ns", "wait_gap_ns", "misses_in_row", "flags", "case", "skipped_before", "callback_ns"]
+            {
                 fields.push((f, &integer));
             }
             for f in ["q", "dq", "tau_applied", "uncertainty"] {

@@ -73,6 +73,8 @@ pub(super) struct Pending {
     pub(super) gaps: [u64; 2],
     /// The longest compute the active controller reported in it.
     pub(super) compute_ns: u64,
+    /// The longest the plant's driver callbacks took between two of its states in it.
+    pub(super) callback_ns: u64,
 }
 
 impl Pending {
@@ -80,6 +82,7 @@ impl Pending {
         if let Some(slot) = slot {
             if let Some(s) = slot.state {
                 self.gaps[Role::Plant as usize] = self.gaps[Role::Plant as usize].max(s.wait_gap_ns);
+                self.callback_ns = self.callback_ns.max(s.callback_ns);
             }
             if let Some(t) = slot.active() {
                 self.gaps[Role::Controller as usize] = self.gaps[Role::Controller as usize].max(t.wait_gap_ns);
@@ -339,6 +342,7 @@ impl Accountant {
                 },
                 gaps: [0; 2],
                 compute_ns: 0,
+                callback_ns: 0,
             };
             p.see(Some(slot));
             self.open = Some(p);

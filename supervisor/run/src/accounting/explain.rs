@@ -89,11 +89,23 @@ pub(super) fn explain(p: &mut Pending, host: &[HostSample], period_ns: u64, kern
     // Without the kernel's record of the window (none, or it had stopped coming), a run-queue
     // wait is the only sign of another task.
     let runq_preempted = if kernel_complete { 0 } else { e.runq_wait_ns };
+    // The user's own callbacks: a driver's on the plant's path, a law's compute on the
+    // controller's. Their time counts only beyond what the host and other tasks took meanwhile
+    // (a callback the host stalled is the host's).
+    // (schedstat's run-queue wait counts even where the kernel's record shows less: the
+    // record has holes).
+    let taken_meanwhile = e.steal_ns.max(k.waited_ns + k.irq_ns + k.timer_late_ns).max(e.runq_wait_ns);
+    let callback = match e.cause {
+        Cause::PlantStall => (Explanation::DriverCallback, p.callback_ns),
+        Cause::ComputeOverrun => (Explanation::LawCallback, p.compute_ns),
+        _ => (Explanation::DriverCallback, 0),
+    };
     let weights = Weights {
         steal_ns: if e.steal_ns >= steal_needed { e.steal_ns } else { 0 },
         kernel: k,
         runq_preempted,
         host_gap,
+        callback: (callback.0, callback.1.saturating_sub(taken_meanwhile)),
     };
     let best = strongest(&weights, min);
     e.explanation = match best {
@@ -111,7 +123,7 @@ pub(super) fn explain(p: &mut Pending, host: &[HostSample], period_ns: u64, kern
 
 /// What an episode's window holds, each kind in the ns it accounts for: the run's episodes
 /// and `tightloop observe`'s are weighed by the same rule.
-#[derive(Debug, Clone, Copy, Default)]
+#[derive(Debug, Clone, Copy)]
 pub struct Weights {
     /// Steal on the late task's core, where it covered enough of the episode (else 0).
     pub steal_ns: u64,
@@ -121,6 +133,9 @@ pub struct Weights {
     pub runq_preempted: u64,
     /// The late task's own spin gaps that no run-queue wait accounts for.
     pub host_gap: u64,
+    /// The user's callback (`DriverCallback` or `LawCallback`) and the time it took beyond
+    /// what the host and other tasks took meanwhile.
+    pub callback: (Explanation, u64),
 }
 
 /// The evidence that accounts for the most time, from `min` ns; ties go to the earlier in
@@ -134,6 +149,7 @@ pub fn strongest(w: &Weights, min: u64) -> Option<Explanation> {
         (Explanation::WakeFromIdle, k.idle_ns),
         (Explanation::Interrupts, k.irq_ns),
         (Explanation::HostGap, w.host_gap),
+        w.callback,
     ];
     candidates
         .iter()

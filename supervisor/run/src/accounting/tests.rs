@@ -37,6 +37,7 @@ fn state(k: u64) -> StateSample {
         flags: 0,
         case: 1,
         skipped_before: 0,
+        callback_ns: 0,
     }
 }
 
@@ -466,6 +467,22 @@ fn a_late_timer_of_the_plant_explains_its_skips_as_the_hosts() {
     assert_eq!(e.kernel.unwrap().timer_late_ns, 3 * T);
     assert_eq!(acc.unexplained(), 0);
     assert!(Explanation::TimerLate.by_host());
+}
+
+#[test]
+fn a_slow_driver_callback_explains_its_skips_as_the_drivers_unless_the_host_took_that_time() {
+    let mut t = Synth::new(1000);
+    t.plant_stall(600, 50);
+    // The state after the stall says the driver's write took 50 ms.
+    t.states[650].as_mut().unwrap().callback_ns = 50 * T;
+    let acc = account_with_kernel(&t, &[], T0 + 1_100 * T);
+    let e = acc.episodes[0];
+    assert_eq!((e.cause, e.skipped, e.explanation), (Cause::PlantStall, true, Explanation::DriverCallback));
+    assert!(!Explanation::DriverCallback.by_host());
+    // The host took 45 ms of it: 5 ms left for the driver, and steal explains the episode.
+    t.steal_on(Role::Plant, T0 + 610 * T, 45 * T);
+    let acc = account_with_kernel(&t, &[], T0 + 1_100 * T);
+    assert_eq!(acc.episodes[0].explanation, Explanation::HostSteal);
 }
 
 #[test]

@@ -128,6 +128,13 @@ pub enum Explanation {
     /// The kernel's record: the late process held its CPU and was slow by itself (its own
     /// compute, page faults); nothing took the CPU from it.
     OnCpu,
+    /// The plant's driver callbacks (its `read` and `write`, the user's code on the plant's
+    /// path) took the time, beyond what the host and other tasks took meanwhile: the
+    /// driver's or its device's to fix.
+    DriverCallback,
+    /// The law's own compute (its callback, as its runtime timed it) took the time, beyond
+    /// what the host and other tasks took meanwhile: the law's to fix.
+    LawCallback,
     /// `tightloop observe`: the late thread was blocked within its cycle, waiting for another
     /// task (a lock, a reply, I/O), longer than anything else took: the program's own design.
     Blocked,
@@ -136,7 +143,7 @@ pub enum Explanation {
 }
 
 impl Explanation {
-    pub const ALL: [Explanation; 9] = [
+    pub const ALL: [Explanation; 11] = [
         Explanation::HostSteal,
         Explanation::TimerLate,
         Explanation::HostGap,
@@ -144,6 +151,8 @@ impl Explanation {
         Explanation::WakeFromIdle,
         Explanation::Interrupts,
         Explanation::OnCpu,
+        Explanation::DriverCallback,
+        Explanation::LawCallback,
         Explanation::Blocked,
         Explanation::None,
     ];
