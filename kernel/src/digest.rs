@@ -60,6 +60,7 @@ pub struct Digest {
     out: Vec<KernelSample>,
     events: u64,
     lost: u64,
+    holes: u64,
     newest_ns: u64,
     progress_ns: u64,
 }
@@ -76,6 +77,7 @@ impl Digest {
             out: Vec::new(),
             events: 0,
             lost: 0,
+            holes: 0,
             newest_ns: 0,
             progress_ns: 0,
         }
@@ -102,7 +104,12 @@ impl Digest {
     pub fn progress(&mut self) {
         if self.newest_ns > self.progress_ns {
             self.progress_ns = self.newest_ns;
-            self.out.push(KernelSample::Progress { t_ns: self.newest_ns, events: self.events, lost: self.lost });
+            self.out.push(KernelSample::Progress {
+                t_ns: self.newest_ns,
+                events: self.events,
+                lost: self.lost,
+                holes: self.holes,
+            });
         }
     }
 
@@ -137,6 +144,9 @@ impl Digest {
     pub fn push(&mut self, e: RawEvent) {
         self.events += 1;
         self.newest_ns = self.newest_ns.max(e.t_ns);
+        if !matches!(e.kind, RawKind::Switch { .. } | RawKind::Lost { .. }) {
+            self.seen_running(e.common_pid, e.cpu, e.t_ns);
+        }
         match e.kind {
             RawKind::Lost { n } => {
                 // Events are missing: who runs where, and who waits since when, is no longer
@@ -222,6 +232,38 @@ impl Digest {
         }
     }
 
+    /// An event of a loop task's own (it armed a timer, woke another, faulted) while the
+    /// record has it waiting: it runs, and the switch to it is missing from the record. Its
+    /// wait ends here, and the hole is counted.
+    fn seen_running(&mut self, pid: u32, cpu: u32, t: u64) {
+        let Some(i) = self.role_of(pid) else { return };
+        let Some(w) = self.tasks[i].1.take() else { return };
+        self.holes += 1;
+        let role = self.tasks[i].0.role;
+        self.emit_wait(role, pid, cpu, w, t);
+    }
+
+    fn emit_wait(&mut self, role: Role, pid: u32, cpu: u32, w: Waiting, t: u64) {
+        if t.saturating_sub(w.since_ns) < WAIT_THRESHOLD_NS {
+            return;
+        }
+        let idle_ns = w.occupants.iter().filter(|(o, _)| o.is_idle()).map(|(_, ns)| ns).sum();
+        let culprit = w.occupants.iter().filter(|(o, _)| !o.is_idle()).max_by_key(|(_, ns)| *ns).copied();
+        let (culprit, culprit_ns) = culprit.unwrap_or((Task::idle(), 0));
+        self.out.push(KernelSample::Waited {
+            role,
+            pid,
+            cpu,
+            woken: w.woken,
+            since_ns: w.since_ns,
+            until_ns: t,
+            culprit,
+            culprit_ns,
+            idle_ns,
+            irq_ns: w.irq_ns,
+        });
+    }
+
     fn switch(&mut self, cpu: u32, t: u64, prev: SwitchTask, prev_runnable: bool, next: SwitchTask) {
         let next_task = self.task(&next);
         // The leaving task as it is now: its name and priority may have changed since it came
@@ -253,23 +295,7 @@ impl Digest {
         if let Some(i) = self.role_of(next.pid) {
             let role = self.tasks[i].0.role;
             if let Some(w) = self.tasks[i].1.take() {
-                if t.saturating_sub(w.since_ns) >= WAIT_THRESHOLD_NS {
-                    let idle_ns = w.occupants.iter().filter(|(o, _)| o.is_idle()).map(|(_, ns)| ns).sum();
-                    let culprit = w.occupants.iter().filter(|(o, _)| !o.is_idle()).max_by_key(|(_, ns)| *ns).copied();
-                    let (culprit, culprit_ns) = culprit.unwrap_or((Task::idle(), 0));
-                    self.out.push(KernelSample::Waited {
-                        role,
-                        pid: next.pid,
-                        cpu,
-                        woken: w.woken,
-                        since_ns: w.since_ns,
-                        until_ns: t,
-                        culprit,
-                        culprit_ns,
-                        idle_ns,
-                        irq_ns: w.irq_ns,
-                    });
-                }
+                self.emit_wait(role, next.pid, cpu, w, t);
             }
         }
     }
@@ -366,6 +392,24 @@ mod tests {
     }
 
     #[test]
+    fn a_loop_tasks_own_event_ends_a_wait_whose_switch_in_the_record_missed_and_counts_the_hole() {
+        let mut d = digest();
+        let out = feed(&mut d, &[
+            "  tokio-348 [000] d..4. 1.000000: sched_waking: comm=ctl pid=100 prio=49 target_cpu=000",
+            // The switch from tokio to ctl is not in the record; ctl's own timer is.
+            "  ctl-100 [000] d..1. 1.000300: hrtimer_start: hrtimer=00000000000000ab function=hrtimer_wakeup expires=1001000000 softexpires=1001000000 mode=ABS",
+            "  ctl-100 [000] d..2. 1.000310: sched_switch: prev_comm=ctl prev_pid=100 prev_prio=49 prev_state=S ==> next_comm=swapper/0 next_pid=0 next_prio=120",
+        ]);
+        let [KernelSample::Waited { role: Role::Controller, pid: 100, since_ns, until_ns, .. }] = out[..] else {
+            panic!("{out:?}")
+        };
+        assert_eq!((since_ns, until_ns), (1_000_000_000, 1_000_300_000));
+        d.progress();
+        let progress: Vec<_> = d.take().collect();
+        assert!(matches!(progress[..], [KernelSample::Progress { holes: 1, .. }]), "{progress:?}");
+    }
+
+    #[test]
     fn a_preempted_plant_waits_from_its_preemption_and_lost_events_are_counted() {
         let mut d = digest();
         let out = feed(&mut d, &[
@@ -382,7 +426,7 @@ mod tests {
         d.progress();
         assert_eq!(
             d.take().collect::<Vec<_>>(),
-            vec![KernelSample::Progress { t_ns: 2_000_500_000, events: 3, lost: 7 }]
+            vec![KernelSample::Progress { t_ns: 2_000_500_000, events: 3, lost: 7, holes: 0 }]
         );
     }
 }

@@ -143,8 +143,15 @@ pub enum KernelSample {
         t_ns: u64,
     },
     /// The record is complete up to `t_ns`; `events` read and `lost` dropped by the kernel's
-    /// buffer so far.
-    Progress { t_ns: u64, events: u64, lost: u64 },
+    /// buffer so far, and `holes`: times a loop task was seen running (an event of its own)
+    /// while the record had it waiting, its switch-in missing (this VM's kernel drops some).
+    Progress {
+        t_ns: u64,
+        events: u64,
+        lost: u64,
+        #[serde(default)]
+        holes: u64,
+    },
 }
 
 impl KernelSample {

@@ -74,10 +74,11 @@ pub fn explain(
     let k = e.kernel.unwrap_or_default();
     let length = to - from;
     let min = min_evidence(period_ns);
-    // Where the record holds no wait of the thread's (it had holes, or stopped coming) but
-    // schedstat says it waited on its run queue for at least half the episode: preempted, by
-    // a task the record does not name.
-    let runq_preempted = if k.waited_ns < min && e.runq_wait_ns >= (length / 2).max(min) { e.runq_wait_ns } else { 0 };
+    // Where the record holds no wait of the thread's, or one with no task on its CPU (it had
+    // holes), but schedstat says it waited on its run queue for at least half the episode:
+    // preempted, by a task the record does not name.
+    let unseen = k.waited_ns < min || k.waited_ns.saturating_sub(k.culprit_ns + k.idle_ns + k.irq_ns) >= min;
+    let runq_preempted = if unseen && e.runq_wait_ns >= (length / 2).max(min) { e.runq_wait_ns } else { 0 };
     let weights = Weights {
         steal_ns: if e.steal_ns >= (length / 2).max(1) { e.steal_ns } else { 0 },
         // A timer that fired late shows in the cycle itself too (its expiry and its firing).

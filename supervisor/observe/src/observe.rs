@@ -312,7 +312,7 @@ impl Observation {
     }
 
     fn take_kernel(&mut self, s: KernelSample) {
-        if let KernelSample::Progress { t_ns, events, lost } = s {
+        if let KernelSample::Progress { t_ns, events, lost, .. } = s {
             self.record_ns = t_ns;
             (self.events, self.lost) = (events, lost);
             return;

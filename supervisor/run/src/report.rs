@@ -428,6 +428,7 @@ fn kernel_json(h: &Value, end: &Value, acc: &Accounting) -> Value {
     if k["status"] == "available" {
         k["events_read"] = json!(acc.kernel_events);
         k["events_lost"] = json!(acc.kernel_lost);
+        k["record_holes"] = json!(acc.kernel_holes);
         k["episodes_explained_without_it"] = json!(acc.kernel_gave_up);
         // The reader thread's time on CPU (the kernel's formatting of text included), where
         // the recording has it.

@@ -150,6 +150,7 @@ impl Accountant {
                 after_resolution: 0,
                 kernel_events: 0,
                 kernel_lost: 0,
+                kernel_holes: 0,
                 kernel_gave_up: 0,
             },
             lag: resolution_lag(period_ns),
@@ -177,10 +178,11 @@ impl Accountant {
     pub fn push_kernel(&mut self, s: KernelSample) {
         let Some(k) = self.kernel.as_mut() else { return };
         match s {
-            KernelSample::Progress { t_ns, events, lost } => {
+            KernelSample::Progress { t_ns, events, lost, holes } => {
                 k.covered_ns = k.covered_ns.max(t_ns);
                 self.acc.kernel_events = events;
                 self.acc.kernel_lost = lost;
+                self.acc.kernel_holes = holes;
             }
             s => k.samples.push_back(s),
         }

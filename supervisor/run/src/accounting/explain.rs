@@ -87,8 +87,14 @@ pub(super) fn explain(p: &mut Pending, host: &[HostSample], period_ns: u64, kern
     let k = e.kernel.unwrap_or_default();
     let host_gap = roles.iter().filter(|&&r| gap(r) >= min && runq(r) < gap(r) / 2).map(|&r| gap(r)).max().unwrap_or(0);
     // Without the kernel's record of the window (none, or it had stopped coming), a run-queue
-    // wait is the only sign of another task.
-    let runq_preempted = if kernel_complete { 0 } else { e.runq_wait_ns };
+    // wait is the only sign of another task. With it, a run-queue wait that covers half of the
+    // episode, where the record shows no wait of the late process or one with no task on its
+    // CPU (the record missed who ran: its holes), is preemption by a task it does not name.
+    let unseen = e
+        .kernel
+        .is_some_and(|k| k.waited_ns < min || k.waited_ns.saturating_sub(k.culprit_ns + k.idle_ns + k.irq_ns) >= min);
+    let runq_preempted =
+        if !kernel_complete || (unseen && e.runq_wait_ns >= steal_needed.max(min)) { e.runq_wait_ns } else { 0 };
     // The user's own callbacks: a driver's on the plant's path, a law's compute on the
     // controller's. Their time counts only beyond what the host and other tasks took meanwhile
     // (a callback the host stalled is the host's).

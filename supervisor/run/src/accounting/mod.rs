@@ -64,6 +64,9 @@ pub struct Accounting {
     /// it stopped coming.
     pub kernel_events: u64,
     pub kernel_lost: u64,
+    /// Switches into a loop task the record did not show (its own event came while the record
+    /// had it waiting): the record's holes.
+    pub kernel_holes: u64,
     pub kernel_gave_up: u64,
 }
 

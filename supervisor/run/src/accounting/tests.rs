@@ -397,7 +397,7 @@ fn account_with_kernel(t: &Synth, samples: &[KernelSample], covered: u64) -> Acc
     for s in samples {
         a.push_kernel(*s);
     }
-    a.push_kernel(KernelSample::Progress { t_ns: covered, events: 99, lost: 1 });
+    a.push_kernel(KernelSample::Progress { t_ns: covered, events: 99, lost: 1, holes: 0 });
     for (s, tel) in t.states.iter().zip(&t.telemetry) {
         if let Some(tel) = tel {
             a.push_telemetry(*tel);
@@ -470,6 +470,21 @@ fn a_late_timer_of_the_plant_explains_its_skips_as_the_hosts() {
 }
 
 #[test]
+fn a_run_queue_wait_the_kernels_record_does_not_show_is_preemption_by_an_unnamed_task() {
+    let mut t = Synth::new(1000);
+    t.plant_stall(600, 3);
+    // schedstat: the plant waited 3 ms on its run queue over the stall; the record, complete
+    // for the window, has no wait of the plant in it (its holes).
+    for h in t.host.iter_mut().filter(|h| h.t_ns >= T0 + 603 * T) {
+        h.runq_wait_ns[Role::Plant as usize] += 3 * T;
+    }
+    let acc = account_with_kernel(&t, &[], T0 + 1_100 * T);
+    let e = acc.episodes[0];
+    assert_eq!((e.cause, e.explanation, e.runq_wait_ns), (Cause::PlantStall, Explanation::Preempted, 3 * T));
+    assert_eq!(e.kernel.unwrap().culprit, None, "unnamed: the record has no culprit");
+}
+
+#[test]
 fn a_slow_driver_callback_explains_its_skips_as_the_drivers_unless_the_host_took_that_time() {
     let mut t = Synth::new(1000);
     t.plant_stall(600, 50);
@@ -495,7 +510,7 @@ fn an_episode_waits_for_the_kernels_record_and_gives_up_on_one_that_stopped() {
     for s in &samples {
         a.push_kernel(*s);
     }
-    a.push_kernel(KernelSample::Progress { t_ns: T0 + 100 * T, events: 1, lost: 0 });
+    a.push_kernel(KernelSample::Progress { t_ns: T0 + 100 * T, events: 1, lost: 0, holes: 0 });
     let mut host = t.host.iter();
     for (s, tel) in t.states.iter().zip(&t.telemetry) {
         for h in host.by_ref().take(1) {
