@@ -66,7 +66,7 @@ fn every_cycle_of_cyclictests_threads_is_found_and_its_worst_wake_up_is_cyclicte
         assert_eq!(t["period_inferred"], true, "{t}");
     }
     // cyclictest's worst latency per thread, µs, against observe's (from the programmed
-    // expiry to the switch to the thread; cyclictest reads its clock a little later, in user
+    // expiry to the return from the sleep; cyclictest reads its clock just after, in user
     // space). Compared as sets: the order of threads is not the same.
     let mut theirs = cyclictest_line(&stdout, "Max Latencies");
     let mut ours: Vec<u64> = measured.iter().map(|t| t["latency_ns"]["max"].as_u64().unwrap() / 1_000).collect();

@@ -32,6 +32,8 @@ pub struct Judgement {
 #[derive(Debug, Clone, Serialize)]
 pub struct Episode {
     pub tid: u32,
+    /// Which of the thread's lines it is of (see `ThreadReport::wake`).
+    pub wake: Wake,
     /// Due time of its first bad cycle (for swallowed periods, the first one's).
     pub start_ns: u64,
     /// When its last bad cycle ended (or the last swallowed period's deadline).
@@ -42,7 +44,8 @@ pub struct Episode {
     pub skipped: u64,
     pub worst_latency_ns: u64,
     pub worst_response_ns: u64,
-    /// The latest a timer of its fired after its programmed expiry, from the cycles themselves.
+    /// The latest a timer of its fired after its hard expiry (the programmed one plus the
+    /// thread's timer slack), from the cycles themselves.
     pub worst_fire_delay_ns: u64,
     /// Summed over the episode's cycles: on CPU, preempted (runnable, not running) and
     /// blocked within the cycle (waiting for another task).
@@ -81,6 +84,10 @@ pub struct ThreadAccount {
     /// Timer wake-ups within a cycle (less than half a period after its due time) merged
     /// into it: a second timer of the thread's own, a timed wait that timed out.
     pub merged: u64,
+    /// Cycles after a gap in the record (lost events, a cycle it could not rebuild).
+    pub record_gaps: u64,
+    /// Cycles still running, or not yet run, when the observation ended.
+    pub unfinished: u64,
     last_due_ns: Option<u64>,
     pub cycles: u64,
     pub on_time: u64,
@@ -107,6 +114,8 @@ impl ThreadAccount {
             warmup: Vec::new(),
             held: None,
             merged: 0,
+            record_gaps: 0,
+            unfinished: 0,
             last_due_ns: None,
             cycles: 0,
             on_time: 0,
@@ -151,7 +160,9 @@ impl ThreadAccount {
     /// cycle and holds this one.
     fn hold(&mut self, c: Cycle, closed: &mut Vec<Episode>) {
         let half = self.period_ns.unwrap_or(0) / 2;
-        if let Some(h) = self.held.as_mut().filter(|h| self.wake == Wake::Timer && c.due_ns < h.due_ns + half) {
+        let within =
+            |h: &Cycle| self.wake == Wake::Timer && !c.after_gap && c.due_ns >= h.due_ns && c.due_ns < h.due_ns + half;
+        if let Some(h) = self.held.as_mut().filter(|h| within(h)) {
             h.blocked_ns += c.woken_ns.saturating_sub(h.end_ns);
             h.preempted_ns += c.running_ns.saturating_sub(c.woken_ns) + c.preempted_ns;
             h.on_cpu_ns += c.on_cpu_ns;
@@ -166,17 +177,27 @@ impl ThreadAccount {
     }
 
     fn judge(&mut self, c: Cycle, closed: &mut Vec<Episode>) {
-        let period = self.period_ns.unwrap_or(1).max(1);
-        let deadline = self.deadline_ns.unwrap_or(period);
+        // A thread with no period (too few cycles to infer one) and no deadline is counted and
+        // measured, not judged: there is nothing to be late against.
+        let period = self.period_ns.or(self.deadline_ns);
+        let deadline = self.deadline_ns.or(self.period_ns);
         // Periods swallowed: the thread's next due time came a period or more after the
-        // last (a paced loop moves its next expiry on past the periods it missed).
-        let swallowed = match (self.wake, self.last_due_ns) {
-            (Wake::Timer, Some(last)) if c.due_ns > last => {
-                let gap = c.due_ns - last;
-                ((gap + period / 2) / period).saturating_sub(1)
+        // last (a paced loop moves its next expiry on past the periods it missed). Across a
+        // gap in the record, the interval says nothing.
+        if c.after_gap {
+            self.record_gaps += 1;
+        }
+        if c.unfinished {
+            self.unfinished += 1;
+        }
+        let swallowed = match (self.wake, self.last_due_ns, self.period_ns) {
+            (Wake::Timer, Some(last), Some(period)) if c.due_ns > last && !c.after_gap => {
+                let period = period.max(1);
+                ((c.due_ns - last + period / 2) / period).saturating_sub(1)
             }
             _ => 0,
         };
+        let period = period.unwrap_or(0);
         self.last_due_ns = Some(c.due_ns);
         self.cycles += 1;
         let (latency, response) = (c.latency_ns(), c.response_ns());
@@ -188,7 +209,7 @@ impl ThreadAccount {
         if latency > self.threshold_ns {
             self.over_threshold += 1;
         }
-        let late = response > deadline;
+        let late = deadline.is_some_and(|d| response > d);
         if swallowed > 0 {
             self.skipped += swallowed;
             let e = self.episode_at(c.due_ns.saturating_sub(swallowed * period));
@@ -202,7 +223,7 @@ impl ThreadAccount {
             e.end_ns = e.end_ns.max(c.end_ns);
             e.worst_latency_ns = e.worst_latency_ns.max(latency);
             e.worst_response_ns = e.worst_response_ns.max(response);
-            e.worst_fire_delay_ns = e.worst_fire_delay_ns.max(c.fired_ns.saturating_sub(c.due_ns));
+            e.worst_fire_delay_ns = e.worst_fire_delay_ns.max(c.fire_delay_ns());
             e.on_cpu_ns += c.on_cpu_ns;
             e.preempted_ns += c.preempted_ns;
             e.blocked_ns += c.blocked_ns;
@@ -225,6 +246,7 @@ impl ThreadAccount {
     fn episode_at(&mut self, start_ns: u64) -> &mut Episode {
         self.open.get_or_insert_with(|| Episode {
             tid: self.tid,
+            wake: self.wake,
             start_ns,
             end_ns: start_ns,
             late: 0,
@@ -278,6 +300,8 @@ impl ThreadAccount {
             skipped: self.skipped,
             over_threshold: self.over_threshold,
             merged: self.merged,
+            record_gaps: self.record_gaps,
+            unfinished: self.unfinished,
             latency_ns: percentiles(&self.latency),
             switch_latency_ns: percentiles(&self.switch_latency),
             sleep_returns: self.sleep_returns,
@@ -326,6 +350,12 @@ pub struct ThreadReport {
     /// Timer wake-ups less than half a period after a cycle's due time, merged into it (a
     /// timed wait within the cycle that timed out).
     pub merged: u64,
+    /// Cycles after a gap in the record (lost events, a cycle it could not rebuild): no
+    /// skipped periods are counted across one.
+    pub record_gaps: u64,
+    /// Cycles still running, or not yet run, when the observation ended (judged on what they
+    /// had taken by then).
+    pub unfinished: u64,
     /// Wake-up latency: from due (the programmed expiry) to the return from its sleep, where
     /// the record has it (`sleep_returns` of the cycles), else to the switch to it.
     pub latency_ns: Percentiles,
@@ -361,6 +391,9 @@ mod tests {
             preempted_ns: 0,
             blocked_ns: 0,
             cpu: 1,
+            expires_ns: due,
+            after_gap: false,
+            unfinished: false,
         }
     }
 
@@ -403,6 +436,24 @@ mod tests {
         a.finish(&mut closed);
         assert_eq!((a.cycles, a.merged, a.skipped, a.late), (3, 1, 0, 0));
         assert!(closed.is_empty(), "{closed:?}");
+    }
+
+    #[test]
+    fn a_thread_with_no_period_is_measured_not_judged_and_a_gap_is_no_stall() {
+        let j = Judgement { period_ns: None, deadline_ns: None, threshold_ns: 100_000 };
+        let mut a = ThreadAccount::new(7, Wake::Woken, &j);
+        let mut closed = Vec::new();
+        a.push(cycle(0, 10_000, 5_000_000), &mut closed);
+        a.finish(&mut closed);
+        assert_eq!((a.cycles, a.late, a.skipped, a.period_ns()), (1, 0, 0, None));
+        assert!(closed.is_empty(), "{closed:?}");
+        // With a period: a due time 10 periods on, after a gap in the record, is no stall.
+        let j = Judgement { period_ns: Some(T), deadline_ns: None, threshold_ns: 100_000 };
+        let mut a = ThreadAccount::new(7, Wake::Timer, &j);
+        a.push(cycle(0, 10_000, 5_000), &mut closed);
+        a.push(Cycle { after_gap: true, ..cycle(10 * T, 10_000, 5_000) }, &mut closed);
+        a.finish(&mut closed);
+        assert_eq!((a.cycles, a.skipped, a.record_gaps), (2, 0, 1));
     }
 
     #[test]

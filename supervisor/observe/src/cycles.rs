@@ -15,7 +15,7 @@ const WAKE_AFTER_FIRE_NS: u64 = 1_000_000;
 const SANE_LATENESS_NS: u64 = 10_000_000_000;
 
 /// What woke the thread for a cycle.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Wake {
     /// A timer the thread armed itself (clock_nanosleep, timerfd, a sleep in any language):
@@ -33,6 +33,10 @@ pub struct Cycle {
     /// When it was due: the timer's programmed (soft) expiry, the time the program asked for;
     /// or the wake-up, for a thread woken by another.
     pub due_ns: u64,
+    /// The timer's hard expiry, later than `due_ns` by the thread's timer slack (50 µs for a
+    /// normal task, 0 for a real-time one): it fires between the two (= `due_ns` for a thread
+    /// woken by another).
+    pub expires_ns: u64,
     /// The timer fired (= `woken_ns` for a thread woken by another).
     pub fired_ns: u64,
     /// The kernel made it runnable.
@@ -54,6 +58,12 @@ pub struct Cycle {
     pub preempted_ns: u64,
     /// Time blocked within the cycle (waiting for others) between `running_ns` and `end_ns`.
     pub blocked_ns: u64,
+    /// The record had a gap (lost events, a cycle it could not rebuild) since this thread's
+    /// previous cycle: the interval from that one's due time says nothing of skipped periods.
+    pub after_gap: bool,
+    /// Still running, or not yet run, when the observation ended: `end_ns` (and, if it never
+    /// ran, `running_ns`) is that moment, so its response is a lower bound.
+    pub unfinished: bool,
     /// The CPU it first ran on.
     pub cpu: u32,
 }
@@ -75,12 +85,18 @@ impl Cycle {
     pub fn response_ns(&self) -> u64 {
         self.end_ns.saturating_sub(self.due_ns)
     }
+
+    /// How late its timer fired against the hard expiry (the slack is no lateness).
+    pub fn fire_delay_ns(&self) -> u64 {
+        self.fired_ns.saturating_sub(self.expires_ns)
+    }
 }
 
 #[derive(Debug, Clone, Copy)]
 struct Open {
     wake: Wake,
     due_ns: u64,
+    expires_ns: u64,
     fired_ns: u64,
     woken_ns: u64,
     running_ns: Option<u64>,
@@ -99,11 +115,12 @@ struct Open {
 }
 
 impl Open {
-    fn cycle(&self, tid: u32) -> Option<Cycle> {
+    fn cycle(&self, tid: u32, after_gap: bool) -> Option<Cycle> {
         Some(Cycle {
             tid,
             wake: self.wake,
             due_ns: self.due_ns,
+            expires_ns: self.expires_ns,
             fired_ns: self.fired_ns,
             woken_ns: self.woken_ns,
             running_ns: self.running_ns?,
@@ -113,6 +130,8 @@ impl Open {
             preempted_ns: self.preempted_ns,
             blocked_ns: self.blocked_ns,
             cpu: self.cpu,
+            after_gap,
+            unfinished: false,
         })
     }
 }
@@ -124,11 +143,28 @@ struct Thread {
     /// switch to it: the record's holes. That cycle's `running_ns` is the first such event,
     /// so its latency is an upper bound.
     unseen_switch_ins: u64,
-    /// Timers it armed and that have not fired: (address, programmed soft expiry).
-    timers: Vec<(u64, u64)>,
-    /// Its timer that fired last and has not yet woken it: (soft expiry, fired).
-    fired: Option<(u64, u64)>,
+    /// Timers it armed and that have not fired: (address, programmed soft expiry, hard expiry).
+    timers: Vec<(u64, u64, u64)>,
+    /// Its timer that fired last and has not yet woken it: (soft expiry, hard expiry, fired).
+    fired: Option<(u64, u64, u64)>,
     open: Option<Open>,
+    /// A wake-up the record put before the thread's own switch-out (the waker on another CPU
+    /// was recorded first): the thread did not sleep, or slept for no time.
+    woken_on_cpu: Option<u64>,
+    /// The record had a gap since its last cycle.
+    after_gap: bool,
+}
+
+impl Thread {
+    /// Its open cycle, finished (None if it had not run or not blocked).
+    fn finish_open(&mut self) -> Option<Cycle> {
+        let open = self.open.take()?;
+        let c = open.cycle(self.tid, self.after_gap);
+        // The flag goes with the first cycle after the gap; a cycle that cannot be rebuilt
+        // is a gap of its own.
+        self.after_gap = c.is_none();
+        c
+    }
 }
 
 /// The cycles of the followed threads, from the events of the record.
@@ -151,12 +187,34 @@ impl CycleBuilder {
         self.threads.iter().map(|t| t.tid)
     }
 
-    /// Ends the record: each thread's last cycle, if it had blocked, is finished.
-    pub fn finish(&mut self) {
+    /// Ends the record at `now_ns`: each thread's last cycle is finished. One that had not
+    /// blocked yet, or not even run, ends at `now_ns`, marked `unfinished`: a thread starved at
+    /// the end is still judged, on a response of at least that long.
+    pub fn finish(&mut self, now_ns: u64) {
         for t in &mut self.threads {
-            if let Some(c) = t.open.take().and_then(|o| o.cycle(t.tid)) {
-                self.out.push(c);
-            }
+            let gap = std::mem::take(&mut t.after_gap);
+            let Some(o) = t.open.take() else { continue };
+            let c = match o.cycle(t.tid, gap) {
+                Some(c) => c,
+                None => Cycle {
+                    tid: t.tid,
+                    wake: o.wake,
+                    due_ns: o.due_ns,
+                    expires_ns: o.expires_ns,
+                    fired_ns: o.fired_ns,
+                    woken_ns: o.woken_ns,
+                    running_ns: o.running_ns.unwrap_or(now_ns).max(o.woken_ns),
+                    returned_ns: o.returned_ns,
+                    end_ns: now_ns.max(o.woken_ns),
+                    on_cpu_ns: o.on_cpu_ns + o.in_since.map_or(0, |s| now_ns.saturating_sub(s)),
+                    preempted_ns: o.preempted_ns + o.preempted_since.map_or(0, |s| now_ns.saturating_sub(s)),
+                    blocked_ns: o.blocked_ns,
+                    cpu: o.cpu,
+                    after_gap: gap,
+                    unfinished: true,
+                },
+            };
+            self.out.push(c);
         }
     }
 
@@ -211,6 +269,8 @@ impl CycleBuilder {
                     t.open = None;
                     t.fired = None;
                     t.timers.clear();
+                    t.woken_on_cpu = None;
+                    t.after_gap = true;
                 }
             }
             RawKind::TaskNew { pid }
@@ -222,18 +282,26 @@ impl CycleBuilder {
             }
             RawKind::SleepReturn => {
                 if let Some(o) = self.thread(e.common_pid).and_then(|t| t.open.as_mut()) {
-                    if o.running_ns.is_some() && o.returned_ns.is_none() && o.blocked_since.is_none() {
+                    // The return from the sleep that ended, not from a sleep within the work.
+                    if o.running_ns.is_some()
+                        && o.returned_ns.is_none()
+                        && o.blocked_since.is_none()
+                        && o.armed_ns.is_none()
+                    {
                         o.returned_ns = Some(e.t_ns);
                     }
                 }
             }
-            RawKind::TimerStart { timer, soft_expires, .. } => {
+            RawKind::TimerStart { timer, expires, soft_expires } => {
+                // An address is one timer: a thread's stack reused by another forgets the old.
+                for t in &mut self.threads {
+                    t.timers.retain(|&(a, _, _)| a != timer);
+                }
                 if let Some(t) = self.thread(e.common_pid) {
-                    t.timers.retain(|&(a, _)| a != timer);
                     if t.timers.len() == TIMERS_PER_THREAD {
                         t.timers.remove(0);
                     }
-                    t.timers.push((timer, soft_expires));
+                    t.timers.push((timer, soft_expires, expires));
                     if let Some(o) = t.open.as_mut() {
                         o.armed_ns = Some(e.t_ns);
                     }
@@ -241,9 +309,9 @@ impl CycleBuilder {
             }
             RawKind::TimerExpire { timer, now } => {
                 for t in &mut self.threads {
-                    if let Some(i) = t.timers.iter().position(|&(a, _)| a == timer) {
-                        let (_, soft) = t.timers.swap_remove(i);
-                        t.fired = Some((soft, now));
+                    if let Some(i) = t.timers.iter().position(|&(a, _, _)| a == timer) {
+                        let (_, soft, hard) = t.timers.swap_remove(i);
+                        t.fired = Some((soft, hard, now));
                         break;
                     }
                 }
@@ -251,7 +319,7 @@ impl CycleBuilder {
             RawKind::Waking { pid, .. } => {
                 let t_ns = e.t_ns;
                 let Some(t) = self.thread(pid) else { return };
-                let by_timer = t.fired.take().filter(|&(soft, fired)| {
+                let by_timer = t.fired.take().filter(|&(soft, _, fired)| {
                     fired <= t_ns
                         && t_ns - fired <= WAKE_AFTER_FIRE_NS
                         && soft <= fired.saturating_add(SANE_LATENESS_NS)
@@ -270,8 +338,15 @@ impl CycleBuilder {
                             o.on_cpu_ns += t_ns.saturating_sub(since);
                         }
                     }
-                    // Woken again while its cycle runs (a lock, a reply): the same cycle.
-                    (Some(o), _) if o.blocked_since.is_none() => return,
+                    // Woken again while its cycle runs (a lock, a reply): the same cycle. If it
+                    // is on its CPU, the wake-up may be the record's, before the thread's own
+                    // switch-out on its CPU: remembered, so that switch-out is no sleep.
+                    (Some(o), _) if o.blocked_since.is_none() => {
+                        if o.in_since.is_some() {
+                            t.woken_on_cpu = Some(t_ns);
+                        }
+                        return;
+                    }
                     // A timer cycle blocked within its cycle, woken by another: it goes on.
                     (Some(o), None) if o.wake == Wake::Timer => {
                         if let Some(since) = o.blocked_since.take() {
@@ -284,14 +359,17 @@ impl CycleBuilder {
                 }
                 // Its timer woke it (or it is woken by others and its last cycle ended when it
                 // blocked): the last cycle is over, a new one begins.
-                let finished = t.open.take().and_then(|o| o.cycle(tid));
-                let (wake, due_ns, fired_ns) = match by_timer {
-                    Some((soft, fired)) => (Wake::Timer, soft, fired),
-                    None => (Wake::Woken, t_ns, t_ns),
+                let _ = tid;
+                let finished = t.finish_open();
+                t.woken_on_cpu = None;
+                let (wake, due_ns, expires_ns, fired_ns) = match by_timer {
+                    Some((soft, hard, fired)) => (Wake::Timer, soft, hard, fired),
+                    None => (Wake::Woken, t_ns, t_ns, t_ns),
                 };
                 t.open = Some(Open {
                     wake,
                     due_ns,
+                    expires_ns,
                     fired_ns,
                     woken_ns: t_ns,
                     running_ns: on_cpu.then_some(t_ns),
@@ -311,8 +389,9 @@ impl CycleBuilder {
                 let (cpu, t_ns) = (e.cpu, e.t_ns);
                 let mut finished = None;
                 self.seen_running(prev.pid, t_ns, cpu);
+                let mut reopen = None;
                 if let Some(t) = self.thread(prev.pid) {
-                    let tid = t.tid;
+                    let woken = t.woken_on_cpu.take();
                     if let Some(o) = t.open.as_mut().filter(|o| o.blocked_since.is_none()) {
                         if let Some(since) = o.in_since.take() {
                             o.on_cpu_ns += t_ns.saturating_sub(since);
@@ -324,23 +403,58 @@ impl CycleBuilder {
                             // Woken by another: its cycle ends when it blocks. A timer cycle
                             // waits for its next timer to say it is over.
                             if o.wake == Wake::Woken {
-                                finished = t.open.take().and_then(|o| o.cycle(tid));
+                                finished = t.finish_open();
+                                // Woken before this switch-out was recorded: its next cycle
+                                // began then, and it waits to run from now.
+                                reopen = woken;
+                            } else if woken.is_some() {
+                                // A timer cycle woken by another before it blocked: it goes
+                                // on, runnable from now.
+                                o.blocked_since = None;
+                                o.preempted_since = Some(t_ns);
                             }
                         } else {
                             t.open = None; // blocked before it was seen to run: a gap
+                            t.after_gap = true;
                         }
+                    }
+                    if let Some(woken_ns) = reopen {
+                        t.open = Some(Open {
+                            wake: Wake::Woken,
+                            due_ns: woken_ns,
+                            expires_ns: woken_ns,
+                            fired_ns: woken_ns,
+                            woken_ns,
+                            running_ns: None,
+                            returned_ns: None,
+                            cpu,
+                            on_cpu_ns: 0,
+                            preempted_ns: 0,
+                            blocked_ns: 0,
+                            in_since: None,
+                            preempted_since: Some(t_ns),
+                            blocked_since: None,
+                            armed_ns: None,
+                        });
                     }
                 }
                 self.out.extend(finished);
-                if let Some(o) = self.thread(next.pid).and_then(|t| t.open.as_mut()) {
-                    if o.running_ns.is_none() {
-                        o.running_ns = Some(t_ns);
-                        o.cpu = cpu;
+                if let Some(t) = self.thread(next.pid) {
+                    if let Some(o) = t.open.as_mut() {
+                        if o.running_ns.is_none() {
+                            o.running_ns = Some(t_ns);
+                            o.cpu = cpu;
+                        }
+                        if let Some(since) = o.preempted_since.take() {
+                            o.preempted_ns += t_ns.saturating_sub(since);
+                        }
+                        // Switched in while blocked: its wake-up is not in the record.
+                        if let Some(since) = o.blocked_since.take() {
+                            o.blocked_ns += t_ns.saturating_sub(since);
+                            t.unseen_switch_ins += 1;
+                        }
+                        o.in_since = Some(t_ns);
                     }
-                    if let Some(since) = o.preempted_since.take() {
-                        o.preempted_ns += t_ns.saturating_sub(since);
-                    }
-                    o.in_since = Some(t_ns);
                 }
             }
             _ => {}
@@ -390,8 +504,13 @@ mod tests {
         assert_eq!((c.latency_ns(), c.response_ns()), (15_000, 130_000));
         assert_eq!((c.on_cpu_ns, c.preempted_ns, c.blocked_ns, c.cpu), (15_000, 100_000, 0, 1));
         assert_eq!(c.returned_ns, None);
-        b.finish();
-        assert!(b.take().next().is_none(), "the cycle woken at 2.001003 has not run");
+        // The observation ends 7 µs later: the cycle woken at 2.001003 has not run yet, and is
+        // judged as unfinished, on what it has waited so far.
+        b.finish(2_001_010_000);
+        let out: Vec<_> = b.take().collect();
+        let [c] = out[..] else { panic!("{out:?}") };
+        assert!(c.unfinished && c.running_ns == 2_001_010_000 && c.response_ns() == 10_000, "{c:?}");
+        assert_eq!(c.fire_delay_ns(), 0, "fired before its hard expiry (2.001050): no lateness");
     }
 
     #[test]
@@ -412,7 +531,7 @@ mod tests {
         ]);
         let [first] = out[..] else { panic!("{out:?}") };
         assert_eq!((first.latency_ns(), first.response_ns()), (5_000, 10_000));
-        b.finish();
+        b.finish(3_000_000_000);
         let out: Vec<_> = b.take().collect();
         let [late] = out[..] else { panic!("{out:?}") };
         assert_eq!((late.due_ns, late.latency_ns(), late.response_ns()), (2_001_000_000, 501_000, 521_000));
@@ -430,7 +549,7 @@ mod tests {
             "  ct-300 [000] d..1. 2.000060: hrtimer_start: hrtimer=00000000000000bb function=hrtimer_wakeup expires=2001000000 softexpires=2001000000 mode=ABS",
             "  ct-300 [000] d..2. 2.000062: sched_switch: prev_comm=ct prev_pid=300 prev_prio=49 prev_state=S ==> next_comm=swapper/0 next_pid=0 next_prio=120",
         ]);
-        b.finish();
+        b.finish(3_000_000_000);
         let out: Vec<_> = b.take().collect();
         let [c] = out[..] else { panic!("{out:?}") };
         assert_eq!((c.latency_ns(), c.on_cpu_ns, c.response_ns()), (60_000, 2_000, 62_000));
@@ -453,10 +572,33 @@ mod tests {
         feed(&mut b, &[
             "  ct-300 [001] d..2. 2.000040: sched_switch: prev_comm=ct prev_pid=300 prev_prio=49 prev_state=S ==> next_comm=swapper/1 next_pid=0 next_prio=120",
         ]);
-        b.finish();
+        b.finish(3_000_000_000);
         let out: Vec<_> = b.take().collect();
         let [c] = out[..] else { panic!("{out:?}") };
         assert_eq!((c.returned_ns, c.latency_ns(), c.switch_latency_ns()), (Some(2_000_008_000), 8_000, 5_000));
+    }
+
+    #[test]
+    fn a_wake_up_recorded_before_its_switch_out_keeps_the_next_cycle_and_a_loss_is_a_gap() {
+        let mut b = CycleBuilder::new(&[300], 8);
+        let out = feed(&mut b, &[
+            "  other-5 [000] d..4. 3.000000: sched_waking: comm=ct pid=300 prio=120 target_cpu=001",
+            "  <idle>-0 [001] d..2. 3.000040: sched_switch: prev_comm=swapper/1 prev_pid=0 prev_prio=120 prev_state=R ==> next_comm=ct next_pid=300 next_prio=120",
+            // The next wake-up, from CPU 0, is recorded before ct's own switch-out on CPU 1.
+            "  other-5 [000] d..4. 3.000090: sched_waking: comm=ct pid=300 prio=120 target_cpu=001",
+            "  ct-300 [001] d..2. 3.000100: sched_switch: prev_comm=ct prev_pid=300 prev_prio=120 prev_state=S ==> next_comm=swapper/1 next_pid=0 next_prio=120",
+            "  <idle>-0 [001] d..2. 3.000110: sched_switch: prev_comm=swapper/1 prev_pid=0 prev_prio=120 prev_state=R ==> next_comm=ct next_pid=300 next_prio=120",
+            "  ct-300 [001] d..2. 3.000150: sched_switch: prev_comm=ct prev_pid=300 prev_prio=120 prev_state=S ==> next_comm=swapper/1 next_pid=0 next_prio=120",
+            "CPU:1 [LOST 3 EVENTS]",
+            "  other-5 [000] d..4. 4.000000: sched_waking: comm=ct pid=300 prio=120 target_cpu=001",
+            "  <idle>-0 [001] d..2. 4.000010: sched_switch: prev_comm=swapper/1 prev_pid=0 prev_prio=120 prev_state=R ==> next_comm=ct next_pid=300 next_prio=120",
+            "  ct-300 [001] d..2. 4.000020: sched_switch: prev_comm=ct prev_pid=300 prev_prio=120 prev_state=S ==> next_comm=swapper/1 next_pid=0 next_prio=120",
+        ]);
+        let [a, c, d] = out[..] else { panic!("{out:?}") };
+        assert_eq!((a.due_ns, a.end_ns, a.after_gap), (3_000_000_000, 3_000_100_000, false));
+        // Due at its wake-up (3.000090), runnable from the switch-out, ran from 3.000110.
+        assert_eq!((c.due_ns, c.latency_ns(), c.preempted_ns, c.on_cpu_ns), (3_000_090_000, 20_000, 10_000, 40_000));
+        assert!(!c.after_gap && d.after_gap, "the cycle after the loss says so: {d:?}");
     }
 
     #[test]
@@ -474,7 +616,7 @@ mod tests {
             "  ct-300 [001] d..1. 2.000060: hrtimer_start: hrtimer=00000000000000aa function=hrtimer_wakeup expires=2001000000 softexpires=2001000000 mode=ABS",
             "  ct-300 [001] d..2. 2.000062: sched_switch: prev_comm=ct prev_pid=300 prev_prio=49 prev_state=S ==> next_comm=swapper/1 next_pid=0 next_prio=120",
         ]);
-        b.finish();
+        b.finish(3_000_000_000);
         let out: Vec<_> = b.take().collect();
         let [c] = out[..] else { panic!("{out:?}") };
         assert_eq!((c.latency_ns(), c.response_ns()), (5_000, 62_000));

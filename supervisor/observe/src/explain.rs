@@ -37,8 +37,19 @@ fn growth(host: &VecDeque<HostReading>, from: u64, to: u64, pick: impl Fn(&HostR
     }
 }
 
+/// A counter's usual growth per ns over all the readings kept: what any window gathers by
+/// itself (a thread waits a little on its run queue at every wake-up).
+fn usual_rate(host: &VecDeque<HostReading>, pick: impl Fn(&HostReading) -> Option<u64>) -> f64 {
+    let (Some(first), Some(last)) = (host.front(), host.back()) else { return 0.0 };
+    match (pick(first), pick(last)) {
+        (Some(a), Some(b)) if last.t_ns > first.t_ns => b.saturating_sub(a) as f64 / (last.t_ns - first.t_ns) as f64,
+        _ => 0.0,
+    }
+}
+
 /// Fills in `e`'s evidence and explanation. `period_ns` is the thread's; `record_complete`
-/// says the kernel's record covers the window (None: no record at all).
+/// says the kernel's record covers the window, all of it kept (false: part of it is gone or
+/// was never read, so the record's evidence is left out; None: no record at all).
 pub fn explain(
     e: &mut Episode,
     period_ns: u64,
@@ -56,13 +67,15 @@ pub fn explain(
         .max()
         .unwrap_or(0);
     let tid = e.tid;
-    e.runq_wait_ns =
-        growth(host, from.saturating_sub(SAMPLE_TOLERANCE_NS), to.saturating_add(SAMPLE_TOLERANCE_NS), |h| {
-            h.runq_wait_ns.iter().find(|(t, _)| *t == tid).map(|&(_, w)| w)
-        });
+    let runq = |h: &HostReading| h.runq_wait_ns.iter().find(|(t, _)| *t == tid).map(|&(_, w)| w);
+    let (runq_from, runq_to) = (from.saturating_sub(SAMPLE_TOLERANCE_NS), to.saturating_add(SAMPLE_TOLERANCE_NS));
+    e.runq_wait_ns = growth(host, runq_from, runq_to, runq);
+    // Of it, what is more than the thread's usual wait over a window that long.
+    let usual = (usual_rate(host, runq) * (runq_to - runq_from) as f64) as u64;
+    let runq_excess = e.runq_wait_ns.saturating_sub(usual);
     // The record's window starts a period early: the wake-up for a cycle comes at its due
     // time, and its timer was armed up to a period before.
-    e.kernel = record_complete.map(|_| {
+    e.kernel = record_complete.filter(|&complete| complete).map(|_| {
         evidence_of(
             kernel,
             |role, pid| role == Role::Observed && pid == tid,
@@ -77,8 +90,11 @@ pub fn explain(
     // Where the record holds no wait of the thread's, or one with no task on its CPU (it had
     // holes), but schedstat says it waited on its run queue for at least half the episode:
     // preempted, by a task the record does not name.
+    // The cycles' own runnable time (switched out while runnable) counts as well: the
+    // scheduler ran another task in its place.
     let unseen = k.waited_ns < min || k.waited_ns.saturating_sub(k.culprit_ns + k.idle_ns + k.irq_ns) >= min;
-    let runq_preempted = if unseen && e.runq_wait_ns >= (length / 2).max(min) { e.runq_wait_ns } else { 0 };
+    let runq_preempted = if unseen && runq_excess >= (length / 2).max(min) { runq_excess } else { 0 };
+    let runq_preempted = runq_preempted.max(if e.preempted_ns >= (length / 2).max(min) { e.preempted_ns } else { 0 });
     let weights = Weights {
         steal_ns: if e.steal_ns >= (length / 2).max(1) { e.steal_ns } else { 0 },
         // A timer that fired late shows in the cycle itself too (its expiry and its firing).
@@ -90,8 +106,8 @@ pub fn explain(
     e.explanation = match strongest(&weights, min) {
         Some(x) => x,
         // Nothing took its CPU: its own work, or its waits for other tasks.
-        None if e.blocked_ns >= min && e.blocked_ns >= e.on_cpu_ns => Explanation::Blocked,
-        None if e.on_cpu_ns >= min || k.page_faults > 0 => Explanation::OnCpu,
+        None if e.blocked_ns >= (length / 2).max(min) && e.blocked_ns >= e.on_cpu_ns => Explanation::Blocked,
+        None if e.on_cpu_ns >= (length / 2).max(min) || k.page_faults > 0 => Explanation::OnCpu,
         None => Explanation::None,
     };
 }

@@ -68,6 +68,10 @@ pub struct TargetReport {
     pub command: Option<Vec<String>>,
     /// The launched program's exit status, where it ended by itself.
     pub exit_code: Option<i32>,
+    /// The signal that ended it, where one did (a crash; or observe's own SIGKILL when the
+    /// observation ended first, then `stopped_by_observe`).
+    pub exit_signal: Option<i32>,
+    pub stopped_by_observe: bool,
 }
 
 /// The kernel record's own account of itself.
@@ -114,6 +118,8 @@ pub struct ObserveReport {
     pub episodes_total: u64,
     pub episodes: Vec<Episode>,
     pub kernel_record: RecordReport,
+    /// Cycles of threads beyond the most followed (256 lines), not judged.
+    pub cycles_not_followed: u64,
     /// This observer's own time on CPU (all its threads), against the target's cores.
     pub observer_cpu_ns: u64,
 }
@@ -205,7 +211,9 @@ impl Launcher {
         std::thread::spawn(move || {
             let _ = tid_tx.send(gettid());
             if go_rx.recv().is_ok() {
-                let _ = child_tx.send(Command::new(&command[0]).args(&command[1..]).spawn());
+                // A process group of its own, so that stopping it stops what it started too.
+                use std::os::unix::process::CommandExt;
+                let _ = child_tx.send(Command::new(&command[0]).args(&command[1..]).process_group(0).spawn());
             }
         });
         let tid = tid_rx.recv().unwrap_or(0);
@@ -218,12 +226,54 @@ impl Launcher {
     }
 }
 
+/// The launched program, stopped with its process group whenever observe leaves (its end, an
+/// error, a panic) before the program did.
+struct ChildGuard(Option<Child>);
+
+impl ChildGuard {
+    fn try_wait(&mut self) -> std::io::Result<Option<std::process::ExitStatus>> {
+        match self.0.as_mut() {
+            Some(c) => {
+                let status = c.try_wait()?;
+                if status.is_some() {
+                    self.0 = None; // reaped: nothing left to stop
+                }
+                Ok(status)
+            }
+            None => Ok(None),
+        }
+    }
+}
+
+impl Drop for ChildGuard {
+    fn drop(&mut self) {
+        if let Some(mut c) = self.0.take() {
+            if let Ok(pid) = i32::try_from(c.id()) {
+                // SAFETY: kill only sends a signal, here to the child's own process group.
+                unsafe { libc::kill(-pid, libc::SIGKILL) };
+            }
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+/// The process is there and not a zombie (an exited process its parent has not reaped).
+fn alive(pid: u32) -> bool {
+    match fs::read_to_string(format!("/proc/{pid}/stat")) {
+        Ok(stat) => {
+            stat.rfind(')').and_then(|i| stat[i + 1..].split_whitespace().next()).is_some_and(|state| state != "Z")
+        }
+        Err(_) => false,
+    }
+}
+
 #[derive(Default)]
 struct Episodes {
     kept: Vec<Episode>,
     total: u64,
     by_explanation: BTreeMap<Explanation, u64>,
-    by_thread: HashMap<u32, BTreeMap<Explanation, u64>>,
+    by_thread: HashMap<(u32, Wake), BTreeMap<Explanation, u64>>,
     culprits: BTreeMap<u32, CulpritCount>,
 }
 
@@ -232,7 +282,7 @@ impl Episodes {
         self.total += 1;
         let bad = e.bad_cycles();
         *self.by_explanation.entry(e.explanation).or_default() += bad;
-        *self.by_thread.entry(e.tid).or_default().entry(e.explanation).or_default() += bad;
+        *self.by_thread.entry((e.tid, e.wake)).or_default().entry(e.explanation).or_default() += bad;
         let preempted = e.kernel.filter(|_| e.explanation == Explanation::Preempted);
         if let Some((c, held)) = preempted.and_then(|k| Some((k.culprit?, k.culprit_ns))) {
             let line = self.culprits.entry(c.pid).or_insert_with(|| CulpritCount {
@@ -263,11 +313,14 @@ struct Observation {
     waiting: Vec<Episode>,
     episodes: Episodes,
     kernel: VecDeque<KernelSample>,
+    /// The record is kept from here on (older samples were dropped from the window).
+    kept_from_ns: u64,
     record_ns: u64,
     events: u64,
     lost: u64,
     host: VecDeque<HostReading>,
     csv: Option<BufWriter<fs::File>>,
+    not_followed: u64,
 }
 
 impl Observation {
@@ -305,7 +358,10 @@ impl Observation {
                 self.accounts.push(ThreadAccount::new(c.tid, c.wake, &self.judgement));
                 self.accounts.len() - 1
             }
-            None => return Ok(()),
+            None => {
+                self.not_followed += 1;
+                return Ok(());
+            }
         };
         self.accounts[i].push(c, &mut self.waiting);
         Ok(())
@@ -332,9 +388,10 @@ impl Observation {
                     still.push(e);
                     continue;
                 }
-                let period =
-                    self.accounts.iter().find(|a| a.tid == e.tid).and_then(|a| a.period_ns()).unwrap_or(1_000_000);
-                let complete = e.end_ns <= self.record_ns;
+                let account = self.accounts.iter().find(|a| a.tid == e.tid && a.wake == e.wake);
+                let period = account.and_then(|a| a.period_ns().or(a.deadline_ns())).unwrap_or(1_000_000);
+                // The record's evidence counts only where all of the window is still kept.
+                let complete = e.end_ns <= self.record_ns && e.start_ns.saturating_sub(period) >= self.kept_from_ns;
                 explain(&mut e, period, kernel, Some(complete), &self.host);
                 self.episodes.add(e);
             }
@@ -343,6 +400,7 @@ impl Observation {
         let horizon = self.record_ns.saturating_sub(WINDOW_NS);
         while self.kernel.front().is_some_and(|s| s.end_ns() < horizon) {
             self.kernel.pop_front();
+            self.kept_from_ns = self.kept_from_ns.max(horizon);
         }
         while self.host.len() > 2 && self.host[1].t_ns < horizon {
             self.host.pop_front();
@@ -410,7 +468,7 @@ pub fn observe(opts: &ObserveOptions, stop: &dyn Fn() -> bool) -> anyhow::Result
     let stop_host = Arc::new(AtomicBool::new(false));
     let (host_rx, host_thread) = host_sampler(sampled.clone(), stop_host.clone());
     let mut child = match launcher {
-        Some(l) => Some(l.start()?),
+        Some(l) => Some(ChildGuard(Some(l.start()?))),
         None => None,
     };
     let csv = if opts.cycles_csv {
@@ -432,15 +490,17 @@ pub fn observe(opts: &ObserveOptions, stop: &dyn Fn() -> bool) -> anyhow::Result
         waiting: Vec::new(),
         episodes: Episodes::default(),
         kernel: VecDeque::new(),
+        kept_from_ns: 0,
         record_ns: 0,
         events: 0,
         lost: 0,
         host: VecDeque::new(),
         csv,
+        not_followed: 0,
     };
     let started = Instant::now();
     let cpu_before = process_cpu_ns();
-    let mut exit_code = None;
+    let (mut exit_code, mut exit_signal) = (None, None);
     let mut last_line = Instant::now();
     loop {
         std::thread::sleep(TICK);
@@ -465,11 +525,12 @@ pub fn observe(opts: &ObserveOptions, stop: &dyn Fn() -> bool) -> anyhow::Result
         }
         if let Some(c) = child.as_mut() {
             if let Some(status) = c.try_wait().context("waiting for the observed program")? {
-                exit_code = status.code();
+                use std::os::unix::process::ExitStatusExt;
+                (exit_code, exit_signal) = (status.code(), status.signal());
                 break;
             }
         }
-        if watched_pid.is_some_and(|p| !PathBuf::from(format!("/proc/{p}")).exists()) {
+        if watched_pid.is_some_and(|p| !alive(p)) {
             break;
         }
         if opts.seconds.is_some_and(|s| elapsed >= s) || stop() {
@@ -477,18 +538,20 @@ pub fn observe(opts: &ObserveOptions, stop: &dyn Fn() -> bool) -> anyhow::Result
         }
     }
     let seconds = started.elapsed().as_secs_f64();
-    // The last events: the record drained once more, each thread's last cycle finished.
+    // The last events: the record drained once more, its cycles taken in their order, then
+    // each thread's last cycle finished.
+    let end_ns = monotonic_ns();
     let finished = tracer.finish();
+    for c in cycle_rx.try_iter() {
+        o.take_cycle(c)?;
+    }
     let mut holes: HashMap<u32, u64> = HashMap::new();
     if let Ok(mut b) = builder.lock() {
-        b.finish();
+        b.finish(end_ns);
         for c in b.take().collect::<Vec<_>>() {
             o.take_cycle(c)?;
         }
         holes.extend(b.holes());
-    }
-    for c in cycle_rx.try_iter() {
-        o.take_cycle(c)?;
     }
     for s in finished.samples {
         o.take_kernel(s);
@@ -497,13 +560,9 @@ pub fn observe(opts: &ObserveOptions, stop: &dyn Fn() -> bool) -> anyhow::Result
     let _ = host_thread.join();
     o.host.extend(host_rx.try_iter());
     let observer_cpu_ns = process_cpu_ns().saturating_sub(cpu_before);
-    if let Some(mut c) = child {
-        // Ended by time or Ctrl-C: the launched program is stopped with us.
-        if exit_code.is_none() {
-            let _ = c.kill();
-            let _ = c.wait();
-        }
-    }
+    // Ended by time or Ctrl-C: the launched program (its whole process group) is stopped.
+    let stopped_by_observe = exit_code.is_none() && exit_signal.is_none() && child.is_some();
+    drop(child);
     let mut closed = Vec::new();
     for a in &mut o.accounts {
         a.finish(&mut closed);
@@ -518,7 +577,7 @@ pub fn observe(opts: &ObserveOptions, stop: &dyn Fn() -> bool) -> anyhow::Result
         .iter()
         .map(|a| {
             let comm = o.comms.get(&a.tid).cloned().unwrap_or_default();
-            let by = o.episodes.by_thread.get(&a.tid).cloned().unwrap_or_default();
+            let by = o.episodes.by_thread.get(&(a.tid, a.wake)).cloned().unwrap_or_default();
             a.report(&comm, by, holes.get(&a.tid).copied().unwrap_or(0))
         })
         .collect();
@@ -541,6 +600,8 @@ pub fn observe(opts: &ObserveOptions, stop: &dyn Fn() -> bool) -> anyhow::Result
                 _ => None,
             },
             exit_code,
+            exit_signal,
+            stopped_by_observe,
         },
         judgement: opts.judgement,
         seconds,
@@ -560,6 +621,7 @@ pub fn observe(opts: &ObserveOptions, stop: &dyn Fn() -> bool) -> anyhow::Result
             unseen_switch_ins: holes.values().sum(),
         },
         observer_cpu_ns,
+        cycles_not_followed: o.not_followed,
     };
     let path = opts.out.join("observe.json");
     fs::write(&path, serde_json::to_vec_pretty(&report)?).with_context(|| format!("writing {}", path.display()))?;

@@ -108,6 +108,8 @@ pub struct Accountant {
     /// Cycles [from, to) the plant never ran.
     skips: Vec<(u64, u64)>,
     host: VecDeque<HostSample>,
+    /// Steal grew on a loop core at some reading of the run: a host that steals (a VM).
+    host_steals: bool,
     open: Option<Pending>,
     closed: VecDeque<Pending>,
     misses_in_row: u64,
@@ -160,6 +162,7 @@ impl Accountant {
             takeover_k: None,
             skips: Vec::new(),
             host: VecDeque::new(),
+            host_steals: false,
             open: None,
             closed: VecDeque::new(),
             misses_in_row: 0,
@@ -243,6 +246,9 @@ impl Accountant {
     }
 
     pub fn push_host(&mut self, h: HostSample) {
+        if let Some(last) = self.host.back() {
+            self.host_steals |= h.steal_ns.iter().zip(last.steal_ns).any(|(now, before)| *now > before);
+        }
         self.host.push_back(h);
     }
 
@@ -373,7 +379,7 @@ impl Accountant {
                 standby_active: self.takeover_k.is_some_and(|t| p.episode.first_k >= t),
                 complete: !gave_up,
             });
-            explain(&mut p, self.host.make_contiguous(), self.acc.period_ns, kernel);
+            explain(&mut p, self.host.make_contiguous(), self.host_steals, self.acc.period_ns, kernel);
             self.acc.tally.add(&p.episode, self.acc.period_ns);
             if self.acc.episodes.len() < KEPT_EPISODES {
                 self.acc.episodes.push(p.episode);

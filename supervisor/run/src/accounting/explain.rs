@@ -10,6 +10,8 @@ use super::vocabulary::{Cause, Explanation};
 /// The tolerance around an episode within which steal counts: /proc/stat reports steal in
 /// 10 ms ticks, so an episode's steal can show up to a tick before or after it.
 pub(super) const STEAL_TOLERANCE_NS: u64 = 10_000_000;
+/// Two of /proc/stat's steal ticks: a host stall this long or longer shows as steal.
+const CALLBACK_BEYOND_STEAL_NS: u64 = 20_000_000;
 /// The tolerance for run-queue waits and CPU gaps (the supervisor samples every few ms).
 const SAMPLE_TOLERANCE_NS: u64 = 3_000_000;
 /// A run-queue wait or CPU gap shorter than this does not explain a miss (at 10 kHz, a
@@ -19,6 +21,16 @@ const MIN_EVIDENCE_NS: u64 = 50_000;
 /// The least evidence that explains a bad cycle of a loop of `period_ns`.
 pub fn min_evidence(period_ns: u64) -> u64 {
     MIN_EVIDENCE_NS.min(period_ns / 4).max(1)
+}
+
+/// A host counter's usual growth over `span` ns, at its mean rate over all the readings kept.
+fn usual_growth(host: &[HostSample], span: u64, pick: impl Fn(&HostSample) -> u64) -> u64 {
+    match (host.first(), host.last()) {
+        (Some(a), Some(b)) if b.t_ns > a.t_ns => {
+            (pick(b).saturating_sub(pick(a)) as f64 / (b.t_ns - a.t_ns) as f64 * span as f64) as u64
+        }
+        _ => 0,
+    }
 }
 
 /// Growth of a host counter over [from, to]: the reading at or before `from` to the reading
@@ -42,7 +54,13 @@ pub(super) struct KernelWindow<'a> {
     pub(super) complete: bool,
 }
 
-pub(super) fn explain(p: &mut Pending, host: &[HostSample], period_ns: u64, kernel: Option<KernelWindow>) {
+pub(super) fn explain(
+    p: &mut Pending,
+    host: &[HostSample],
+    host_steals: bool,
+    period_ns: u64,
+    kernel: Option<KernelWindow>,
+) {
     let e = &mut p.episode;
     if e.start_ns == 0 {
         return; // lockstep: no clock, no host to blame
@@ -93,25 +111,45 @@ pub(super) fn explain(p: &mut Pending, host: &[HostSample], period_ns: u64, kern
     let unseen = e
         .kernel
         .is_some_and(|k| k.waited_ns < min || k.waited_ns.saturating_sub(k.culprit_ns + k.idle_ns + k.irq_ns) >= min);
-    let runq_preempted =
-        if !kernel_complete || (unseen && e.runq_wait_ns >= steal_needed.max(min)) { e.runq_wait_ns } else { 0 };
+    // Of the wait, what is more than the process's usual wait over a window that long (it
+    // waits a little at every wake-up): the ± 3 ms of tolerance alone gathers tens of those.
+    let usual = roles
+        .iter()
+        .map(|&r| usual_growth(host, 2 * SAMPLE_TOLERANCE_NS + (to - from), |h| h.runq_wait_ns[r as usize]))
+        .max();
+    let runq_excess = e.runq_wait_ns.saturating_sub(usual.unwrap_or(0));
+    let runq_preempted = if !kernel_complete {
+        e.runq_wait_ns
+    } else if unseen && runq_excess >= steal_needed.max(min) {
+        runq_excess
+    } else {
+        0
+    };
     // The user's own callbacks: a driver's on the plant's path, a law's compute on the
     // controller's. Their time counts only beyond what the host and other tasks took meanwhile
     // (a callback the host stalled is the host's).
     // (schedstat's run-queue wait counts even where the kernel's record shows less: the
     // record has holes).
     let taken_meanwhile = e.steal_ns.max(k.waited_ns + k.irq_ns + k.timer_late_ns).max(e.runq_wait_ns);
+    // Only with the kernel's record: without it, the interrupts of the window are unknown.
     let callback = match e.cause {
+        _ if e.kernel.is_none() => (Explanation::DriverCallback, 0),
         Cause::PlantStall => (Explanation::DriverCallback, p.callback_ns),
         Cause::ComputeOverrun => (Explanation::LawCallback, p.compute_ns),
         _ => (Explanation::DriverCallback, 0),
     };
+    // On a host that steals (a VM), a stall of the vCPU inside a callback shows in no record
+    // but /proc/stat's steal, counted in 10 ms ticks: a callback's own time is told from the
+    // host's only from two ticks on. Shorter, it stays unexplained rather than be put on the
+    // user's code.
+    let own = callback.1.saturating_sub(taken_meanwhile);
+    let own = if host_steals && own < CALLBACK_BEYOND_STEAL_NS { 0 } else { own };
     let weights = Weights {
         steal_ns: if e.steal_ns >= steal_needed { e.steal_ns } else { 0 },
         kernel: k,
         runq_preempted,
         host_gap,
-        callback: (callback.0, callback.1.saturating_sub(taken_meanwhile)),
+        callback: (callback.0, own),
     };
     let best = strongest(&weights, min);
     e.explanation = match best {

@@ -501,6 +501,17 @@ fn a_slow_driver_callback_explains_its_skips_as_the_drivers_unless_the_host_took
 }
 
 #[test]
+fn on_a_host_that_steals_a_callback_shorter_than_two_steal_ticks_is_not_put_on_the_driver() {
+    let mut t = Synth::new(1000);
+    t.plant_stall(600, 5);
+    t.states[605].as_mut().unwrap().callback_ns = 5 * T;
+    // Steal on the plant's core, far from the stall: this host steals, in 10 ms ticks.
+    t.steal_on(Role::Plant, T0 + 100 * T, 10 * T);
+    let acc = account_with_kernel(&t, &[], T0 + 1_100 * T);
+    assert_eq!(acc.episodes[0].explanation, Explanation::None, "a 5 ms vCPU stall would look the same");
+}
+
+#[test]
 fn an_episode_waits_for_the_kernels_record_and_gives_up_on_one_that_stopped() {
     let (t, samples) = hogged(2000);
     // Streamed, the record covering only up to cycle 100: the episode at 400 is held back
