@@ -115,6 +115,24 @@ struct Open {
 }
 
 impl Open {
+    /// It is on a CPU from `t_ns`: its first run, the end of a preemption or of a block.
+    /// True where it was blocked: the record did not show its wake-up.
+    fn runs_from(&mut self, t_ns: u64, cpu: u32) -> bool {
+        if self.running_ns.is_none() {
+            self.running_ns = Some(t_ns);
+            self.cpu = cpu;
+        }
+        if let Some(since) = self.preempted_since.take() {
+            self.preempted_ns += t_ns.saturating_sub(since);
+        }
+        let blocked = self.blocked_since.take();
+        if let Some(since) = blocked {
+            self.blocked_ns += t_ns.saturating_sub(since);
+        }
+        self.in_since = Some(t_ns);
+        blocked.is_some()
+    }
+
     fn cycle(&self, tid: u32, after_gap: bool) -> Option<Cycle> {
         Some(Cycle {
             tid,
@@ -243,18 +261,8 @@ impl CycleBuilder {
         if o.in_since.is_some() {
             return;
         }
+        o.runs_from(t_ns, cpu);
         t.unseen_switch_ins += 1;
-        if o.running_ns.is_none() {
-            o.running_ns = Some(t_ns);
-            o.cpu = cpu;
-        }
-        if let Some(since) = o.preempted_since.take() {
-            o.preempted_ns += t_ns.saturating_sub(since);
-        }
-        if let Some(since) = o.blocked_since.take() {
-            o.blocked_ns += t_ns.saturating_sub(since);
-        }
-        o.in_since = Some(t_ns);
     }
 
     pub fn push(&mut self, e: &RawEvent) {
@@ -440,20 +448,9 @@ impl CycleBuilder {
                 }
                 self.out.extend(finished);
                 if let Some(t) = self.thread(next.pid) {
-                    if let Some(o) = t.open.as_mut() {
-                        if o.running_ns.is_none() {
-                            o.running_ns = Some(t_ns);
-                            o.cpu = cpu;
-                        }
-                        if let Some(since) = o.preempted_since.take() {
-                            o.preempted_ns += t_ns.saturating_sub(since);
-                        }
-                        // Switched in while blocked: its wake-up is not in the record.
-                        if let Some(since) = o.blocked_since.take() {
-                            o.blocked_ns += t_ns.saturating_sub(since);
-                            t.unseen_switch_ins += 1;
-                        }
-                        o.in_since = Some(t_ns);
+                    // Switched in while blocked: its wake-up is not in the record.
+                    if t.open.as_mut().is_some_and(|o| o.runs_from(t_ns, cpu)) {
+                        t.unseen_switch_ins += 1;
                     }
                 }
             }
